@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import pathlib
+from collections.abc import Callable
 from functools import partial
 
 import jax
@@ -70,6 +71,11 @@ SPRING, GRASP, POKE = 0, 1, 2
 RIGID_GROUP, COMPLIANT_GROUP = 2, 3
 N_ARM, N_HAND = len(ARM_JOINTS), len(HAND_JOINTS)
 
+HANDS = ("soft", "rigid")
+"""Hand variants: the compliant SoftHand, or the same hand made rigid (:func:`stiffen_hand`)."""
+RIGID_HAND_FACTOR = 100.0
+"""Default factor by which :func:`stiffen_hand` scales the hand's joint dynamics."""
+
 
 # --------------------------------------------------------------------------------------------
 # MJCF assembly
@@ -111,14 +117,17 @@ def attach(spec: mujoco.MjSpec, *, base_pose) -> None:
     spec.attach(child, frame=frame, prefix=PREFIX)
 
 
-def robot_spec(*, base_pose=(0, 0, 0, 1, 0, 0, 0), fixed_arm: bool = False) -> mujoco.MjSpec:
+def robot_spec(*, base_pose=(0, 0, 0, 1, 0, 0, 0), fixed_arm: bool = False,
+               hand: str = "soft") -> mujoco.MjSpec:
     """A spec holding only the robot (no table), names prefixed like in a scene.
 
     Args:
       base_pose: ``[7]`` pose of the arm base.
       fixed_arm: remove the arm joints and their actuators (the hand alone on a fixed mount),
         for tests of the hand.
+      hand: ``"soft"`` (the SoftHand) or ``"rigid"`` (:func:`stiffen_hand` applied).
     """
+    extras = hand_extras(hand)
     robot_file = _load_robot_file()
     spec = mujoco.MjSpec()
     spec.modelname = "nbpe_robot"
@@ -129,13 +138,84 @@ def robot_spec(*, base_pose=(0, 0, 0, 1, 0, 0, 0), fixed_arm: bool = False) -> m
         for name in ARM_JOINTS:
             spec.delete(spec.actuator(PREFIX + name))
             spec.delete(spec.joint(PREFIX + name))
+    for extra in extras:
+        extra(spec)
     return spec
 
 
-def load_robot_model(*, base_pose=(0, 0, 0, 1, 0, 0, 0), fixed_arm: bool = False
-                     ) -> mujoco.MjModel:
+def load_robot_model(*, base_pose=(0, 0, 0, 1, 0, 0, 0), fixed_arm: bool = False,
+                     hand: str = "soft") -> mujoco.MjModel:
     """Compiled :func:`robot_spec`."""
-    return robot_spec(base_pose=base_pose, fixed_arm=fixed_arm).compile()
+    return robot_spec(base_pose=base_pose, fixed_arm=fixed_arm, hand=hand).compile()
+
+
+def stiffen_hand(spec: mujoco.MjSpec, *, factor: float = RIGID_HAND_FACTOR,
+                 prefix: str = PREFIX) -> None:
+    """Make the SoftHand rigid in ``spec`` (in place): the same hand, geometry and synergy
+    closure, but contact no longer deflects its fingers.
+
+    Usable as an ``extras`` entry of ``nbpe.scene.build_spec`` or
+    ``nbpe.execute.build_execution_model`` (the robot must already be attached). Every
+    joint-space term of the 19 hand joints is scaled by ``factor``: joint stiffness ``E``,
+    damping and armature, and the synergy motor's gains ``kp``, ``kv`` and force range.
+
+    Why scale all of them and not the stiffness alone (or lock the joints):
+
+    - *Same closure.* The unloaded synergy posture ``q_open + B s`` of eq. 12 has
+      ``B = E^-1 R^T (R E^-1 R^T)^-1``, invariant under ``E -> k E``; the tendon motor must
+      grow by ``k`` too or the stiffer hand would stop short of the commanded tendon length
+      (its gain is 90x the hand's tendon-space stiffness, see the MJCF header). The contact
+      deflection ``A tau`` (``A`` of eq. 12, or ``E^-1 tau`` with a slack tendon) shrinks by
+      ``k``.
+    - *Same free motion, same stability.* With inertia (armature), damping, stiffness and
+      motor all times ``k`` the hand's contact-free equation of motion is the soft hand's
+      (up to the unscaled phalanx link inertias, ~5 % of the armature): the finger time
+      constants, the closing lag and the explicit-stiffness stability margin of the
+      ``implicitfast`` integrator (``dt^2 K / M``) are unchanged, so no timestep change is
+      needed; a stiffness-only scale would make the fingers ring at ``sqrt(k)`` times the
+      frequency with ``1 / sqrt(k)`` of the damping ratio, and a ``k``-times motor gain
+      would violate ``dt^2 kp < 4 M + 2 dt kv``.
+    - *Poke still locks.* The poke equalities hold the fist against the joint springs;
+      MuJoCo's soft constraints leave a residual proportional to the spring's acceleration
+      ``E q / M``, which only a stiffness-and-inertia scale keeps at the soft hand's value.
+    - Joint-locking equalities cannot follow the time-varying synergy closure of a grasp
+      without changing the executor, and would fight the poke equalities.
+
+    External contact forces are not scaled, so they deflect the hand ``k`` times less and
+    accelerate it ``k`` times less: with ``k = 100`` a 3 N fingertip load deflects a joint by
+    a few milliradians, and the fingertip is ~10x stiffer than the arm's position servos at the
+    wrist, i.e. the fingers behave like the palm (a rigid link).
+
+    Args:
+      spec: a spec with the robot attached under ``prefix``.
+      factor: ``k >= 1``.
+    """
+    if not (isinstance(factor, int | float) and math.isfinite(factor) and factor >= 1.0):
+        raise ValueError(f"factor must be finite and >= 1, got {factor!r}")
+    for name in HAND_JOINTS:
+        joint = spec.joint(prefix + name)
+        if joint is None:
+            raise ValueError(f"spec has no joint {prefix + name!r}: attach the robot first")
+        joint.stiffness = np.asarray(joint.stiffness) * factor
+        joint.damping = np.asarray(joint.damping) * factor
+        joint.armature = float(joint.armature) * factor
+    motor = spec.actuator(prefix + MOTOR)
+    if motor is None:
+        raise ValueError(f"spec has no actuator {prefix + MOTOR!r}: attach the robot first")
+    gain, bias = np.array(motor.gainprm), np.array(motor.biasprm)
+    gain[0] *= factor
+    bias[1:3] *= factor  # position actuator: bias = (0, -kp, -kv)
+    motor.gainprm, motor.biasprm = gain, bias
+    motor.forcerange = np.asarray(motor.forcerange) * factor
+
+
+def hand_extras(hand: str, *, factor: float = RIGID_HAND_FACTOR
+                ) -> tuple[Callable[[mujoco.MjSpec], None], ...]:
+    """Spec extras that build ``hand`` (:data:`HANDS`): none for ``"soft"``,
+    :func:`stiffen_hand` for ``"rigid"``."""
+    if hand not in HANDS:
+        raise ValueError(f"hand must be one of {HANDS}, got {hand!r}")
+    return () if hand == "soft" else (partial(stiffen_hand, factor=factor),)
 
 
 def _id(model: mujoco.MjModel, objtype: mujoco.mjtObj, name: str, prefix: str) -> int:
@@ -880,15 +960,20 @@ def wrench_offset_norm(f: Array, tau: Array, f0: Array, tau0: Array, lam: float 
 # --------------------------------------------------------------------------------------------
 
 
-def sweep(geom: RobotGeometry, params: SynergyParams, actions_one: Actions) -> Sweep:
+def sweep(geom: RobotGeometry, params: SynergyParams, actions_one: Actions, *,
+          rigid_hand: bool = False) -> Sweep:
     """Sphere model, labels and contact Jacobians along one (unbatched) action.
 
     Args:
       actions_one: ``primitive []``, ``wrist [T, 7]``, ``sigma [T]``, ``q_arm [T, 7]``
         (``valid`` is ignored). The arm follows ``q_arm``; the hand takes its contact-free
         configuration q0(t) (:func:`hand_posture`).
-    Returns: :class:`nbpe.types.Sweep`; for poke every sphere is rigid (the locked fist), and
-      ``compliance`` is ``E^-1`` (spring), ``A`` (grasp) or 0 (poke).
+      rigid_hand: the hand made rigid (:func:`stiffen_hand`): every sphere is rigid for every
+        primitive (:func:`rigid_hand_sweep`), so a touch anywhere stops the action on the
+        wrench threshold, like a rigid gripper with an F/T sensor.
+    Returns: :class:`nbpe.types.Sweep`; for poke (or ``rigid_hand``) every sphere is rigid
+      (the locked fist) and ``compliance`` is 0; otherwise ``compliance`` is ``E^-1``
+      (spring) or ``A`` (grasp).
     """
     q_arm = jnp.asarray(actions_one.q_arm, jnp.float32)
     if q_arm.ndim != 2 or q_arm.shape[-1] != N_ARM:
@@ -905,7 +990,7 @@ def sweep(geom: RobotGeometry, params: SynergyParams, actions_one: Actions) -> S
 
     centers, jac = jax.vmap(one)(q_arm, q_hand)
     poke = primitive == POKE
-    return Sweep(
+    out = Sweep(
         centers=centers,
         radii=geom.sphere_radius,
         rigid=jnp.where(poke, True, geom.rigid),
@@ -913,6 +998,16 @@ def sweep(geom: RobotGeometry, params: SynergyParams, actions_one: Actions) -> S
         contact_jac=jac,
         compliance=hand_compliance(params, primitive),
     )
+    return rigid_hand_sweep(out) if rigid_hand else out
+
+
+def rigid_hand_sweep(sweep_one: Sweep) -> Sweep:
+    """The same sweep with every sphere a rigid link (``rigid`` all True, ``link`` -1,
+    ``compliance`` 0): the fast model of the rigid hand. Centres and Jacobians are kept."""
+    rigid = jnp.ones(jnp.shape(sweep_one.rigid), bool)
+    return dataclasses.replace(
+        sweep_one, rigid=rigid, link=jnp.full(jnp.shape(sweep_one.link), -1, jnp.int32),
+        compliance=jnp.zeros_like(jnp.asarray(sweep_one.compliance)))
 
 
 def default_arm_posture() -> Array:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -443,6 +444,161 @@ def test_sweep_shapes_labels_and_compliance(geom, params):
     assert float(jnp.min(jnp.linalg.norm(out.centers[0, 0] - acts.wrist[0, 0, :3], axis=-1))) < 0.1
     with pytest.raises(ValueError, match="unbatched"):
         robot.sweep(geom, params, acts)
+
+
+def test_rigid_sweep_marks_all_spheres_rigid(geom, params):
+    """The rigid hand's fast model: every sphere rigid (no compliant link, zero compliance) for
+    every primitive, on the same geometry as the soft hand's sweep."""
+    acts = _actions_for(geom)
+    both = jax.jit(jax.vmap(lambda a: (robot.sweep(geom, params, a),
+                                       robot.sweep(geom, params, a, rigid_hand=True))))
+    soft, hard = both(acts)
+    assert not bool(jnp.all(soft.rigid[0]))  # the soft spring hand has compliant fingers
+    assert bool(jnp.all(hard.rigid)) and bool(jnp.all(hard.link == -1))
+    assert not bool(jnp.any(hard.compliance))
+    np.testing.assert_array_equal(hard.centers, soft.centers)
+    np.testing.assert_array_equal(hard.contact_jac, soft.contact_jac)
+    np.testing.assert_array_equal(hard.radii, soft.radii)
+
+
+# ------------------------------------------------------------------------------------------
+# Rigid hand (compliance ablation)
+# ------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def rigid_hand_model():
+    m = robot.load_robot_model(fixed_arm=True, hand="rigid")
+    m.opt.gravity[:] = 0.0
+    return m
+
+
+def test_stiffen_hand_scales_every_hand_term(hand_model, rigid_hand_model):
+    soft, hard = hand_model, rigid_hand_model
+    k = robot.RIGID_HAND_FACTOR
+    i_s, i_h = robot.robot_index(soft), robot.robot_index(hard)
+    jid = [mujoco.mj_name2id(soft, mujoco.mjtObj.mjOBJ_JOINT, robot.PREFIX + n)
+           for n in robot.HAND_JOINTS]
+    np.testing.assert_allclose(hard.jnt_stiffness[jid], k * soft.jnt_stiffness[jid])
+    for name in ("dof_damping", "dof_armature"):
+        np.testing.assert_allclose(getattr(hard, name)[list(i_h.hand_dof)],
+                                   k * getattr(soft, name)[list(i_s.hand_dof)])
+    np.testing.assert_allclose(hard.actuator_gainprm[i_h.motor, 0],
+                               k * soft.actuator_gainprm[i_s.motor, 0])
+    np.testing.assert_allclose(hard.actuator_biasprm[i_h.motor, :3],
+                               k * soft.actuator_biasprm[i_s.motor, :3])
+    np.testing.assert_allclose(hard.actuator_forcerange[i_h.motor],
+                               k * soft.actuator_forcerange[i_s.motor])
+    # Same synergy closure (B is invariant under E -> kE), k times less contact compliance.
+    p_s, p_h = robot.SynergyParams.from_mjmodel(soft), robot.SynergyParams.from_mjmodel(hard)
+    (a_s, b_s), (a_h, b_h) = robot.synergy_matrices(p_s), robot.synergy_matrices(p_h)
+    np.testing.assert_allclose(b_h, b_s, rtol=1e-5)
+    np.testing.assert_allclose(a_h, a_s / k, rtol=1e-4, atol=1e-9)
+    for f in ("R", "sigma_scale", "q_open", "q_poke", "ctrl_slack"):
+        np.testing.assert_array_equal(getattr(p_h, f), getattr(p_s, f))
+    # The arm is untouched.
+    arm = list(i_s.arm_dof)
+    np.testing.assert_array_equal(hard.dof_armature[arm], soft.dof_armature[arm])
+
+
+@pytest.mark.parametrize("primitive,sigma", [(robot.GRASP, 0.7), (robot.SPRING, 0.0),
+                                             (robot.POKE, 0.0)])
+def test_rigid_hand_same_posture_no_deflection(hand_model, rigid_hand_model, primitive, sigma):
+    """Unloaded, the rigid hand settles where the soft one does (same synergy closure, poke
+    still locks); under the same fingertip loads the soft hand deflects by centiradians and the
+    rigid one by less than 1/20 of that."""
+    forces = {1: [-1.0, 0.0, 0.0], 2: [-0.6, 0.2, 0.0], 0: [0.0, -0.6, 0.0]}
+    if primitive == robot.SPRING:
+        forces = {1: [0.4, 0.0, 0.0], 4: [0.3, 0.0, 0.0]}
+    q = {}
+    for name, m in (("soft", hand_model), ("rigid", rigid_hand_model)):
+        params = robot.SynergyParams.from_mjmodel(m)
+        idx = robot.robot_index(m)
+        for loaded in (False, True):
+            data = mujoco.MjData(m)
+            data.ctrl[idx.motor] = float(robot.tendon_ctrl(params, primitive, sigma))
+            data.eq_active[list(idx.poke_eq)] = primitive == robot.POKE
+            _settle(m, data, forces if loaded else {}, 2500)
+            assert np.abs(data.qvel).max() < 1e-5
+            q[name, loaded] = data.qpos[list(idx.hand_qpos)].copy()
+    np.testing.assert_allclose(q["rigid", False], q["soft", False], atol=2e-3)
+    soft_defl = np.abs(q["soft", True] - q["soft", False]).max()
+    rigid_defl = np.abs(q["rigid", True] - q["rigid", False]).max()
+    if primitive != robot.POKE:  # the locked fist is stiff in both hands
+        assert soft_defl > 0.02
+    assert rigid_defl < soft_defl / 20 + 1e-4
+
+
+def test_hand_switch_rejects_bad_values():
+    with pytest.raises(ValueError, match="hand"):
+        robot.hand_extras("metal")
+    with pytest.raises(ValueError, match="hand"):
+        robot.robot_spec(hand="wood")
+    with pytest.raises(ValueError, match="factor"):
+        robot.stiffen_hand(robot.robot_spec(), factor=0.5)
+    with pytest.raises(ValueError, match="attach"):
+        robot.stiffen_hand(mujoco.MjSpec())
+
+
+RIGID_T = 6
+
+
+@pytest.fixture(scope="module")
+def box_worlds():
+    """Soft- and rigid-hand execution models of the built-in box and two contact actions onto
+    its top: fingers closing (grasp) and the open hand pressed down (spring)."""
+    from nbpe import actions, execute
+    from nbpe.scene import Scene
+
+    cfg = execute.ExecConfig(substeps=50, settle_steps=40, hold_steps=20)
+    acfg = actions.ActionConfig(n_waypoints=RIGID_T, standoff=0.03, through=0.02)
+    scen = [(robot.GRASP, (0.0, 0.0, 0.08)), (robot.SPRING, (0.0, 0.0, 0.07))]
+    worlds = {}
+    for hand in robot.HANDS:
+        model = execute.build_execution_model(Scene(object="box"), config=cfg,
+                                              extras=robot.hand_extras(hand))
+        geom = robot.RobotGeometry.from_mjmodel(model)
+        params = robot.SynergyParams.from_mjmodel(model)
+        rest = mujoco.MjData(model)
+        mujoco.mj_forward(model, rest)
+        for _ in range(200):  # the box settles on the table
+            mujoco.mj_step(model, rest)
+        n = len(scen)
+        acts = actions.build_actions(
+            geom, params, jnp.asarray([p for p, _ in scen]),
+            jnp.asarray([t for _, t in scen], jnp.float32),
+            jnp.tile(jnp.asarray([0.0, 0.0, -1.0]), (n, 1)), jnp.full((n,), -np.pi),
+            config=acfg)
+        assert bool(jnp.all(acts.valid))
+        worlds[hand] = dict(model=model, geom=geom, params=params, rest=rest, acts=acts)
+
+    def run(hand, i, **overrides):
+        w = worlds[hand]
+        data = mujoco.MjData(w["model"])
+        mujoco.mj_copyData(data, w["model"], w["rest"])
+        one = jax.tree.map(lambda x: x[i], w["acts"])
+        return execute.execute_action(w["model"], data, w["geom"], w["params"], one,
+                                      config=dataclasses.replace(cfg, **overrides))
+
+    return cfg, run
+
+
+@pytest.mark.parametrize("i", [0, 1])
+def test_rigid_hand_contact_stops_on_wrench_never_joint_offset(box_worlds, i):
+    """With the default thresholds the rigid hand's contact stops on the wrench rule. With the
+    wrench rule out of the way (1 kN) the soft grasp's closing fingers pass the joint-offset
+    threshold while the rigid hand's joint offset stays below it along the whole path."""
+    cfg, run = box_worlds
+    r = run("rigid", i)
+    assert r.reason == "wrench" and r.contact[r.stop_time]
+    assert np.nanmax(r.joint_offset) < cfg.q_thres
+    off = run("rigid", i, wrench_threshold=1e3)
+    assert off.reason != "joint_offset" and off.contact.any()
+    assert np.nanmax(off.joint_offset) < cfg.q_thres
+    if i == 0:
+        soft = run("soft", i, wrench_threshold=1e3)
+        assert soft.reason == "joint_offset"
+        assert np.nanmax(off.joint_offset) < np.nanmax(soft.joint_offset)
 
 
 @pytest.mark.slow
