@@ -41,14 +41,37 @@ hides behind the body)::
     quantize = false            # Kinect disparity quantisation
     max_range = 4.0             # m; farther surfaces return nothing
 
+Several objects: instead of ``object`` / ``mass`` / ``scale`` / ``object_pose``, list them as
+an array of tables (at least one; every key but ``object`` optional)::
+
+    [[objects]]
+    object = "mug"              # built-in name or mesh path, as above
+    name = "mug"                # label, unique in the scene (default: the built-in name or the
+                                # mesh file's stem, numbered "_2", "_3" ... when repeated)
+    mass = 0.35                 # kg; omit for the object's default mass
+    scale = 1.0
+    pose = [0.0, 0.08, 0.0, 1.0, 0.0, 0.0, 0.0]
+
+    [[objects]]
+    object = "box"
+    pose = [0.0, -0.08, 0.0, 1.0, 0.0, 0.0, 0.0]
+
+The first object is "the object" of the single-object code paths (``Scene.object``,
+``Scene.object_pose`` ... mirror it, and its MuJoCo body keeps the name ``"object"``). A scene
+with several objects is also checked for objects whose convex parts interpenetrate at their
+true poses (more than ``OVERLAP_TOLERANCE``, MuJoCo's collision detection) and for objects
+whose position lies outside the grid box.
+
 Quaternions must be unit length to within 1e-3 (they are then normalised). A key that is not
-in the schema, a value of the wrong type, a non-unit quaternion, an empty grid box or a missing
-mesh file raise :class:`SceneError` naming the key or file.
+in the schema, a value of the wrong type, a non-unit quaternion, an empty grid box, a missing
+mesh file, both object forms at once, duplicate object names and overlapping objects raise
+:class:`SceneError` naming the key, file or objects.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -76,6 +99,19 @@ TABLE_GEOM = "table"
 """Name of the table's box geom (group 0)."""
 OBJECT_GROUP = 1
 """Geom group of the object's convex parts (the table is group 0; the robot uses 2-3)."""
+OVERLAP_TOLERANCE = 1e-3
+"""Largest interpenetration (m) of two objects' convex parts that a scene accepts."""
+
+
+def object_body(k: int) -> str:
+    """MuJoCo body name of the scene's object ``k``: ``"object"`` for the first (the
+    single-object name), ``"object_<k>"`` for the others."""
+    return OBJECT_BODY if k == 0 else f"{OBJECT_BODY}_{k}"
+
+
+def object_joint(k: int) -> str:
+    """Free-joint name of object ``k``: ``"object_free"``, then ``"object_<k>_free"``."""
+    return OBJECT_JOINT if k == 0 else f"{object_body(k)}_free"
 
 
 class SceneError(ValueError):
@@ -100,6 +136,8 @@ def _convert(value: Any, kind: str, key: str) -> Any:
         return value
     if kind == "optfloat":
         return None if value is None else _convert(value, "float", key)
+    if kind == "optstr":
+        return None if value is None else _convert(value, "str", key)
     if kind == "bool":
         if not isinstance(value, bool | np.bool_):
             raise SceneError(f"scene key {key!r}: expected true/false, got {value!r}")
@@ -218,6 +256,89 @@ class TableSpec:
             raise SceneError("scene key 'table': half_extents and thickness must be positive")
 
 
+def _default_name(obj: str) -> str:
+    return obj if obj in BUILTIN_OBJECTS else pathlib.Path(obj).stem
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectSpec:
+    """One object of a scene (an entry of the ``[[objects]]`` list).
+
+    Attributes:
+      object: built-in object name or mesh path.
+      name: label, unique in the scene; None: filled in by :class:`Scene` (the built-in name or
+        the mesh's stem, numbered when repeated).
+      mass: mass (kg); None for the object's default.
+      scale: uniform mesh scale.
+      pose: true pose ``(x, y, z, qw, qx, qy, qz)`` (m, unit quaternion).
+    """
+
+    object: str = _f("mug", "str")
+    name: str | None = _f(None, "optstr")
+    mass: float | None = _f(None, "optfloat")
+    scale: float = _f(1.0, "float")
+    pose: Pose = _f((0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0), "pose")
+
+    def __post_init__(self) -> None:
+        _check(self, "objects[].")
+        if self.mass is not None and not self.mass > 0:
+            raise SceneError(f"scene key 'objects[].mass' of {self.object!r}: must be "
+                             f"positive, got {self.mass}")
+        if not self.scale > 0:
+            raise SceneError(f"scene key 'objects[].scale' of {self.object!r}: must be "
+                             f"positive, got {self.scale}")
+        if self.object not in BUILTIN_OBJECTS and not pathlib.Path(self.object).is_file():
+            raise SceneError(f"scene key 'objects[].object': {self.object!r} is neither a "
+                             f"built-in object ({', '.join(BUILTIN_OBJECTS)}) nor an existing "
+                             "mesh file")
+
+    def load(self) -> ObjectModel:
+        """The object model (``nbpe.objects.load_object`` with mass and scale)."""
+        try:
+            return load_object(self.object, mass=self.mass, scale=self.scale)
+        except ObjectError as exc:
+            raise SceneError(f"scene object {self.name or self.object!r}: {exc}") from exc
+
+
+def _named(objects: Sequence[ObjectSpec]) -> tuple[ObjectSpec, ...]:
+    """Fill in missing names (numbered on repeats) and refuse duplicates."""
+    given = [o.name for o in objects if o.name is not None]
+    dup = sorted({n for n in given if given.count(n) > 1})
+    if dup:
+        raise SceneError(f"scene key 'objects': duplicate object name(s) {dup}")
+    taken, out = set(given), []
+    for o in objects:
+        if o.name is None:
+            base, name, i = _default_name(o.object), _default_name(o.object), 1
+            while name in taken:
+                i += 1
+                name = f"{base}_{i}"
+            taken.add(name)
+            o = dataclasses.replace(o, name=name)
+        out.append(o)
+    return tuple(out)
+
+
+@functools.lru_cache(maxsize=32)
+def _overlaps(objects: tuple[ObjectSpec, ...]) -> tuple[str, str, float] | None:
+    """The most interpenetrating pair of objects at their poses, ``(name_a, name_b, depth m)``,
+    if deeper than :data:`OVERLAP_TOLERANCE`; MuJoCo's collision detection of the convex
+    parts (the physics geometry) in a model of the objects alone."""
+    spec = mujoco.MjSpec()
+    for k, o in enumerate(objects):
+        _add_object(spec, o, k)
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    worst: tuple[str, str, float] | None = None
+    for c in data.contact[:data.ncon]:
+        a, b = model.geom_bodyid[c.geom[0]] - 1, model.geom_bodyid[c.geom[1]] - 1
+        depth = -float(c.dist)
+        if a != b and depth > OVERLAP_TOLERANCE and (worst is None or depth > worst[2]):
+            worst = (objects[min(a, b)].name, objects[max(a, b)].name, depth)
+    return worst
+
+
 @dataclasses.dataclass(frozen=True)
 class Scene:
     """One scene: object and its true pose, table, camera, grid bounds, robot base.
@@ -233,6 +354,9 @@ class Scene:
       grid_cell: cell edge (m).
       robot_base: pose of the arm's base, world frame.
       seed: episode seed.
+      objects: the scene's objects when there are several (``[[objects]]``); empty for the
+        single-object form. When given, ``object``, ``mass``, ``scale`` and ``object_pose``
+        mirror its first entry (left at their defaults or equal to it).
     """
 
     object: str = _f("mug", "str")
@@ -246,9 +370,11 @@ class Scene:
     grid_cell: float = _f(0.005, "float")
     robot_base: Pose = _f((0.0, -0.55, 0.0, 1.0, 0.0, 0.0, 0.0), "pose")
     seed: int = _f(0, "int")
+    objects: tuple[ObjectSpec, ...] = _f((), "sub")
 
     def __post_init__(self) -> None:
         _check(self, "")
+        self._check_objects()
         if not isinstance(self.table, TableSpec):
             raise SceneError(f"scene key 'table': expected a TableSpec, got {self.table!r}")
         if not isinstance(self.camera, CameraSpec):
@@ -266,6 +392,56 @@ class Scene:
             raise SceneError(f"scene key 'object': {self.object!r} is neither a built-in object "
                              f"({', '.join(BUILTIN_OBJECTS)}) nor an existing mesh file")
 
+    def _check_objects(self) -> None:
+        objs = self.objects
+        if isinstance(objs, ObjectSpec) or not isinstance(objs, Sequence) \
+                or isinstance(objs, str):
+            raise SceneError(f"scene key 'objects': expected a list of objects, got {objs!r}")
+        if not objs:
+            object.__setattr__(self, "objects", ())
+            return
+        objs = tuple(o if isinstance(o, ObjectSpec) else _object_from_dict(o, None, "scene")
+                     for o in objs)
+        objs = _named(objs)
+        first = objs[0]
+        mirror = {"object": first.object, "mass": first.mass, "scale": first.scale,
+                  "object_pose": first.pose}
+        defaults = {f.name: f.default for f in dataclasses.fields(Scene)}
+        for key, value in mirror.items():
+            mine = getattr(self, key)
+            if mine != defaults[key] and not _same(mine, value):
+                raise SceneError(f"scene key {key!r}: give the objects either as "
+                                 f"object/mass/scale/object_pose or as [[objects]], not both "
+                                 f"({key} = {mine!r}, objects[0] has {value!r})")
+            object.__setattr__(self, key, value)
+        object.__setattr__(self, "objects", objs)
+        if len(objs) > 1:
+            lo, hi = np.asarray(self.grid_lower), np.asarray(self.grid_upper)
+            for o in objs:
+                p = np.asarray(o.pose[:3])
+                if np.any(p < lo) or np.any(p > hi):
+                    raise SceneError(f"scene object {o.name!r}: position {list(o.pose[:3])} "
+                                     f"lies outside the grid box [{list(self.grid_lower)}, "
+                                     f"{list(self.grid_upper)}]")
+            bad = _overlaps(objs)
+            if bad is not None:
+                raise SceneError(f"scene objects {bad[0]!r} and {bad[1]!r} overlap by "
+                                 f"{bad[2] * 1000:.1f} mm at their poses (more than "
+                                 f"{OVERLAP_TOLERANCE * 1000:.1f} mm); move them apart")
+
+    @property
+    def object_specs(self) -> tuple[ObjectSpec, ...]:
+        """Every object of the scene (one for the single-object form), named."""
+        if self.objects:
+            return self.objects
+        return (ObjectSpec(object=self.object, name=_default_name(self.object), mass=self.mass,
+                           scale=self.scale, pose=self.object_pose),)
+
+    @property
+    def n_objects(self) -> int:
+        """Number of objects ``K``."""
+        return len(self.object_specs)
+
     def grid(self) -> GridSpec:
         """The occupancy grid covering ``[grid_lower, grid_upper]`` with ``grid_cell`` cells."""
         return GridSpec.from_bounds(self.grid_lower, self.grid_upper, self.grid_cell)
@@ -276,6 +452,38 @@ class Scene:
             return load_object(self.object, mass=self.mass, scale=self.scale)
         except ObjectError as exc:
             raise SceneError(f"scene key 'object': {exc}") from exc
+
+    def load_objects(self) -> list[ObjectModel]:
+        """Every object's model, in :attr:`object_specs` order."""
+        return [o.load() for o in self.object_specs]
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, tuple) and isinstance(b, tuple):
+        return len(a) == len(b) and all(math.isclose(x, y, abs_tol=1e-9)
+                                        for x, y in zip(a, b, strict=True))
+    return a == b
+
+
+def _object_from_dict(data: Any, base_dir: str | os.PathLike | None, source: str) -> ObjectSpec:
+    if not isinstance(data, Mapping):
+        raise SceneError(f"{source}: each entry of 'objects' must be a table of keys, got "
+                         f"{data!r}")
+    known = {f.name for f in dataclasses.fields(ObjectSpec)}
+    for key in data:
+        if key not in known:
+            raise SceneError(f"{source}: unknown scene key 'objects[].{key}' (known: "
+                             f"{', '.join(sorted(known))})")
+    kwargs = dict(data)
+    obj = kwargs.get("object")
+    if isinstance(obj, str) and obj not in BUILTIN_OBJECTS and base_dir is not None:
+        path = pathlib.Path(obj).expanduser()
+        if not path.is_absolute():
+            kwargs["object"] = str((pathlib.Path(base_dir) / path).resolve())
+    try:
+        return ObjectSpec(**kwargs)
+    except SceneError as exc:
+        raise SceneError(f"{source}: {exc}") from exc
 
 
 def default_scene() -> Scene:
@@ -316,6 +524,16 @@ def scene_from_dict(data: Mapping[str, Any], *, base_dir: str | os.PathLike | No
                 value = cls(**value)
             except SceneError as exc:
                 raise SceneError(f"{source}: {exc}") from exc
+        elif key == "objects":
+            if isinstance(value, str | bytes | Mapping) or not isinstance(value, Sequence) \
+                    or not value:
+                raise SceneError(f"{source}: scene key 'objects' must be a non-empty list of "
+                                 "tables ([[objects]])")
+            single = sorted(k for k in ("object", "mass", "scale", "object_pose") if k in data)
+            if single:
+                raise SceneError(f"{source}: scene keys {single} and 'objects' both given; "
+                                 "list every object under [[objects]] instead")
+            value = tuple(_object_from_dict(v, base_dir, source) for v in value)
         kwargs[key] = value
     obj = kwargs.get("object")
     if isinstance(obj, str) and obj not in BUILTIN_OBJECTS and base_dir is not None:
@@ -351,20 +569,24 @@ def scene_to_dict(scene: Scene) -> dict[str, Any]:
     """Plain dict (lists, numbers, strings; ``mass`` omitted when None) that
     :func:`scene_from_dict` / :func:`load_scene` turn back into an equal scene."""
 
-    def plain(obj: Any) -> dict[str, Any]:
+    def plain(obj: Any, skip: tuple[str, ...] = ()) -> dict[str, Any]:
         out: dict[str, Any] = {}
         for fld in dataclasses.fields(obj):
             value = getattr(obj, fld.name)
-            if value is None:
+            if value is None or fld.name in skip:
                 continue
             if dataclasses.is_dataclass(value):
                 value = plain(value)
+            elif isinstance(value, tuple) and value and dataclasses.is_dataclass(value[0]):
+                value = [plain(v) for v in value]
             elif isinstance(value, tuple):
                 value = list(value)
             out[fld.name] = value
         return out
 
-    return plain(scene)
+    if scene.objects:
+        return plain(scene, skip=("object", "mass", "scale", "object_pose"))
+    return plain(scene, skip=("objects",))
 
 
 def scene_to_toml(scene: Scene) -> str:
@@ -380,10 +602,13 @@ def scene_to_toml(scene: Scene) -> str:
         return "[" + ", ".join(val(x) for x in v) + "]"
 
     data = scene_to_dict(scene)
+    objects = data.pop("objects", [])
     lines = [f"{k} = {val(v)}" for k, v in data.items() if not isinstance(v, dict)]
     for k, v in data.items():
         if isinstance(v, dict):
             lines += ["", f"[{k}]"] + [f"{kk} = {val(vv)}" for kk, vv in v.items()]
+    for o in objects:
+        lines += ["", "[[objects]]"] + [f"{kk} = {val(vv)}" for kk, vv in o.items()]
     return "\n".join(lines) + "\n"
 
 
@@ -414,18 +639,38 @@ def _inertial(obj: ObjectModel) -> tuple[np.ndarray, np.ndarray]:
             np.array([i[0, 0], i[1, 1], i[2, 2], i[0, 1], i[0, 2], i[1, 2]]))
 
 
+def _add_object(spec: mujoco.MjSpec, o: ObjectSpec, k: int) -> None:
+    """Object ``k`` as a free body with its convex parts (see :func:`build_spec`)."""
+    obj = o.load()
+    name = object_body(k)
+    body = spec.worldbody.add_body(name=name, pos=list(o.pose[:3]), quat=list(o.pose[3:]))
+    body.add_freejoint(name=object_joint(k))
+    com, inertia = _inertial(obj)
+    body.explicitinertial = True
+    body.mass = obj.mass
+    body.ipos = com
+    body.fullinertia = inertia
+    for i, (part, label) in enumerate(zip(obj.parts, obj.part_labels, strict=True)):
+        mesh_name = f"{name}_part_{i:02d}"
+        spec.add_mesh(name=mesh_name, uservert=np.asarray(part.vertices).ravel().tolist(),
+                      userface=np.asarray(part.faces).ravel().tolist())
+        body.add_geom(name=f"{name}/{i:02d}_{label or 'part'}",
+                      type=mujoco.mjtGeom.mjGEOM_MESH, meshname=mesh_name, group=OBJECT_GROUP,
+                      rgba=[0.85, 0.85, 0.9, 1.0], friction=[0.6, 0.005, 0.0001])
+
+
 def build_spec(scene: Scene, *,
                extras: Sequence[Callable[[mujoco.MjSpec], None]] = ()) -> mujoco.MjSpec:
     """The scene as an (uncompiled) ``mujoco.MjSpec``.
 
-    Contents: the table box (geom ``"table"``, group 0), the object as a free body
-    ``"object"`` (joint ``"object_free"``, initial pose = ``scene.object_pose``) with one
-    convex mesh geom per part (``"object/NN_label"``, group 1), mass ``scene``'s object mass
-    and the inertia of a uniform solid of the mesh's shape, a light, and the camera
+    Contents: the table box (geom ``"table"``, group 0), each object ``k`` as a free body
+    :func:`object_body` ``(k)`` (``"object"``, ``"object_1"``, ...; joint :func:`object_joint`,
+    initial pose = its true pose) with one convex mesh geom per part (``"<body>/NN_label"``,
+    group 1), its mass and the inertia of a uniform solid of the mesh's shape, a light, and the
+    camera
     ``"depth_camera"`` (MuJoCo camera convention: looks along its -z, y up). Each callable in
     ``extras`` is then applied to the spec in order (e.g. ``nbpe.robot.attach``).
     """
-    obj = scene.load_object()
     spec = mujoco.MjSpec()
     spec.modelname = "nbpe_scene"
     spec.option.timestep = 0.002
@@ -436,22 +681,8 @@ def build_spec(scene: Scene, *,
                    pos=[0.0, 0.0, -t / 2], group=0, rgba=[0.55, 0.45, 0.35, 1.0],
                    friction=[0.8, 0.005, 0.0001])
     world.add_light(name="top", pos=[0.0, 0.0, 1.5], dir=[0.0, 0.0, -1.0])
-
-    body = world.add_body(name=OBJECT_BODY, pos=list(scene.object_pose[:3]),
-                          quat=list(scene.object_pose[3:]))
-    body.add_freejoint(name=OBJECT_JOINT)
-    com, inertia = _inertial(obj)
-    body.explicitinertial = True
-    body.mass = obj.mass
-    body.ipos = com
-    body.fullinertia = inertia
-    for i, (part, label) in enumerate(zip(obj.parts, obj.part_labels, strict=True)):
-        mesh_name = f"object_part_{i:02d}"
-        spec.add_mesh(name=mesh_name, uservert=np.asarray(part.vertices).ravel().tolist(),
-                      userface=np.asarray(part.faces).ravel().tolist())
-        body.add_geom(name=f"{OBJECT_BODY}/{i:02d}_{label or 'part'}",
-                      type=mujoco.mjtGeom.mjGEOM_MESH, meshname=mesh_name, group=OBJECT_GROUP,
-                      rgba=[0.85, 0.85, 0.9, 1.0], friction=[0.6, 0.005, 0.0001])
+    for k, o in enumerate(scene.object_specs):
+        _add_object(spec, o, k)
 
     cam = scene.camera
     rot = camera_rotation(cam)

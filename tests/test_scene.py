@@ -201,3 +201,80 @@ def test_default_view_hides_the_mug_handle():
     yaw = (math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4))
     turned = dataclasses.replace(scene, object_pose=(0.0, 0.0, 0.0) + yaw)
     assert _handle_visible_pixels(turned, cam) > 50
+
+
+# ---------------------------------------------------------------------------------------------
+# Several objects ([[objects]])
+# ---------------------------------------------------------------------------------------------
+
+MUG_BOX = (sc.ObjectSpec("mug", pose=(0.0, 0.08, 0.0, 1.0, 0.0, 0.0, 0.0)),
+           sc.ObjectSpec("box", mass=0.5, pose=(0.0, -0.08, 0.0, 1.0, 0.0, 0.0, 0.0)))
+
+
+def test_multi_object_toml_round_trips_and_mirrors_the_first_object(tmp_path):
+    scene = sc.Scene(objects=MUG_BOX)
+    assert [o.name for o in scene.objects] == ["mug", "box"]
+    # The single-object fields are "the object" = the first entry.
+    assert (scene.object, scene.object_pose) == ("mug", MUG_BOX[0].pose)
+    assert scene.n_objects == 2 and sc.default_scene().n_objects == 1
+    path = tmp_path / "two.toml"
+    path.write_text(sc.scene_to_toml(scene))
+    assert "[[objects]]" in path.read_text() and "object_pose" not in path.read_text()
+    assert sc.load_scene(path) == scene
+    assert dataclasses.replace(scene, seed=3).objects == scene.objects
+
+
+def test_repeated_objects_are_numbered_and_duplicates_refused():
+    far = (0.0, 0.1, 0.0, 1.0, 0.0, 0.0, 0.0)
+    scene = sc.Scene(objects=(sc.ObjectSpec("mug"), sc.ObjectSpec("mug", pose=far)))
+    assert [o.name for o in scene.objects] == ["mug", "mug_2"]
+    with pytest.raises(sc.SceneError, match="duplicate object name"):
+        sc.Scene(objects=(sc.ObjectSpec("mug", name="a"), sc.ObjectSpec("box", name="a",
+                                                                        pose=far)))
+
+
+@pytest.mark.parametrize("data,match", [
+    ({"object": "box", "objects": [{"object": "mug"}]}, "both given"),
+    ({"objects": []}, "non-empty list"),
+    ({"objects": [{"object": "mug", "colour": "red"}]}, "objects\\[\\].colour"),
+    ({"objects": [{"object": "no_such_thing"}]}, "objects\\[\\].object"),
+    ({"objects": [{"object": "mug", "mass": -1.0}]}, "objects\\[\\].mass"),
+    ({"objects": [{"object": "mug"}, {"object": "box", "pose": [0.03, 0, 0, 1, 0, 0, 0]}]},
+     "'mug' and 'box' overlap"),
+    ({"objects": [{"object": "mug"}, {"object": "box", "pose": [0.5, 0, 0, 1, 0, 0, 0]}]},
+     "'box'.*outside the grid box"),
+])
+def test_bad_multi_object_scenes_raise_scene_error(data, match):
+    with pytest.raises(sc.SceneError, match=match):
+        sc.scene_from_dict(data)
+
+
+def test_overlap_check_agrees_with_the_objects_bounds():
+    """Boxes side by side along x (14 cm long): overlapping iff the centres are < 14 cm apart
+    (MuJoCo's penetration depth is the overlap of the two boxes along x)."""
+    def two(dx):
+        return sc.Scene(objects=(sc.ObjectSpec("box"),
+                                 sc.ObjectSpec("box", pose=(dx, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0))))
+
+    two(0.142)  # 2 mm apart
+    two(0.1395)  # 0.5 mm interpenetration: within OVERLAP_TOLERANCE
+    with pytest.raises(sc.SceneError, match="overlap by 5.0 mm"):
+        two(0.135)
+
+
+def test_multi_object_model_has_one_free_body_per_object():
+    scene = sc.Scene(objects=MUG_BOX)
+    model = sc.build_model(scene)
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    for k, o in enumerate(scene.objects):
+        body = model.body(sc.object_body(k))
+        joint = model.joint(sc.object_joint(k))
+        assert model.jnt_type[joint.id] == mujoco.mjtJoint.mjJNT_FREE
+        assert model.jnt_bodyid[joint.id] == body.id
+        np.testing.assert_allclose(data.xpos[body.id], o.pose[:3], atol=1e-9)
+        np.testing.assert_allclose(model.body_mass[body.id], o.load().mass, rtol=1e-9)
+        geoms = np.flatnonzero(model.geom_bodyid == body.id)
+        assert len(geoms) == len(o.load().parts)
+        assert all(model.geom(g).name.startswith(sc.object_body(k) + "/") for g in geoms)
+    assert sc.object_body(0) == sc.OBJECT_BODY and sc.object_joint(0) == sc.OBJECT_JOINT
