@@ -6,6 +6,11 @@ and y down; pixel ``(u, v)`` (column, row) sees the ray ``((u - cx) / fx, (v - c
 MuJoCo camera ``"depth_camera"`` that ``nbpe.scene.build_spec`` adds is the same frame rotated
 by 180 degrees about x (MuJoCo cameras look along -z with y up).
 
+Several objects (a scene with ``[[objects]]``): :func:`capture_objects` returns the view and
+one label per point, the object it belongs to, from :func:`segment_view` (table-plane removal
+and connected components of the remaining points; see there for what comes from the
+simulator); :func:`object_view` keeps one object's points.
+
 Depth images are ``[h, w]`` arrays of depth along the optical axis (m). ``inf`` marks a ray
 that hit nothing within range, ``NaN`` a return the sensor dropped (noise model); both become
 ``valid = False`` in a :class:`nbpe.types.DepthView`. Invalid entries of a view hold finite
@@ -27,10 +32,12 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from nbpe import se3
-from nbpe.scene import CameraSpec, Scene, build_model, camera_rotation
+from nbpe.scene import CameraSpec, Scene, build_model, camera_rotation, object_body
 from nbpe.types import DepthView
 
 log = logging.getLogger(__name__)
@@ -104,6 +111,14 @@ def render_depth(model: mujoco.MjModel, data: mujoco.MjData, camera: CameraSpec,
       within ``camera.max_range``; with ``with_incidence`` also ``incidence [h, w]`` float64,
       the angle (rad) between the ray and the surface normal (NaN where nothing was hit).
     """
+    depth, incidence, _ = _cast(model, data, camera, geomgroup)
+    return (depth, incidence) if with_incidence else depth
+
+
+def _cast(model: mujoco.MjModel, data: mujoco.MjData, camera: CameraSpec,
+          geomgroup: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One ``mj_multiRay`` over every pixel: ``(depth, incidence, geomid)``, each ``[h, w]``
+    (see :func:`render_depth`; ``geomid`` -1 where nothing was hit)."""
     if len(geomgroup) != mujoco.mjNGROUP:
         raise ValueError(f"render_depth: geomgroup needs {mujoco.mjNGROUP} entries, "
                          f"got {len(geomgroup)}")
@@ -121,12 +136,10 @@ def render_depth(model: mujoco.MjModel, data: mujoco.MjData, camera: CameraSpec,
     hit = (geomid >= 0) & (dist >= 0) & (dist <= camera.max_range)
     h, w = camera.image_shape
     depth = np.where(hit, dist, np.inf).reshape(h, w)
-    if not with_incidence:
-        return depth
     unit = vec / np.linalg.norm(vec, axis=1, keepdims=True)
     cos = np.abs(np.sum(unit * normal.reshape(n, 3), axis=1))
     incidence = np.where(hit, np.arccos(np.clip(cos, 0.0, 1.0)), np.nan).reshape(h, w)
-    return depth, incidence
+    return depth, incidence, np.where(hit, geomid, -1).reshape(h, w)
 
 
 def kinect_sigma(depth: Array, incidence: Array | None = None) -> Array:
@@ -297,6 +310,113 @@ def capture(scene: Scene, model: mujoco.MjModel | None = None, *, key: Array,
         depth = kinect_noise(depth, key=key, incidence=incidence, dropout=cam.dropout,
                              grazing_deg=cam.grazing_deg, quantize=cam.quantize)
     return depth_to_view(depth, cam)
+
+
+def object_of_geom(model: mujoco.MjModel, n_objects: int) -> np.ndarray:
+    """``[ngeom + 1]`` int32: the scene object (``0 .. K-1``) each geom belongs to, -1 for
+    every other geom (table, robot); the last entry (index -1) is -1 for "no geom"."""
+    out = np.full(model.ngeom + 1, -1, np.int32)
+    for k in range(n_objects):
+        body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, object_body(k))
+        if body < 0:
+            raise ValueError(f"model has no body {object_body(k)!r} for object {k} "
+                             f"(nbpe.scene.build_spec)")
+        out[:-1][model.geom_bodyid == body] = k
+    return out
+
+
+def segment_view(view: DepthView, truth: np.ndarray, n_objects: int, *,
+                 table_z: float = 0.0, table_crop: float = 0.005, link_radius: float = 0.012,
+                 min_points: int = 20) -> np.ndarray:
+    """One object label per point of a view of several objects on a table.
+
+    Segmentation is geometric: points within ``table_crop`` of the known table plane
+    ``z = table_z`` (or below it) are table; the rest are linked when closer than
+    ``link_radius`` (``cKDTree.query_pairs``) and split into connected components
+    (``scipy.sparse.csgraph``); components of fewer than ``min_points`` points are dropped as
+    clutter. **Simulation shortcut:** each component is then *named* (matched to one of the known
+    objects) by the majority of ``truth``, the ray caster's per-pixel object ids
+    (:func:`capture_objects`), standing in for an object recogniser; the ids never split or
+    merge components. Objects whose views touch (closer than ``link_radius``) therefore fall
+    into one component and only the majority object gets it; the other gets no points.
+
+    Args:
+      view: ``N`` points (world frame).
+      truth: ``[N]`` int, the object each pixel's ray hit (-1: table, robot or nothing).
+      n_objects: number of objects ``K``.
+      table_z, table_crop: table plane height and the band above it that counts as table (m).
+      link_radius: largest gap (m) inside one object's points.
+      min_points: smallest component kept.
+    Returns:
+      ``[N]`` int32: object index ``0 .. K-1`` of each point, -1 for table, clutter and
+      invalid points.
+    """
+    pts = np.asarray(view.points, np.float64)
+    truth = np.asarray(truth).reshape(-1)
+    if truth.shape != (pts.shape[0],):
+        raise ValueError(f"segment_view: truth must be [N] = [{pts.shape[0]}], got "
+                         f"{truth.shape}")
+    if not link_radius > 0:
+        raise ValueError(f"segment_view: link_radius must be positive, got {link_radius}")
+    keep = np.asarray(view.valid, bool) & np.all(np.isfinite(pts), axis=1)
+    keep &= pts[:, 2] > table_z + table_crop
+    idx = np.flatnonzero(keep)
+    labels = np.full(pts.shape[0], -1, np.int32)
+    if idx.size == 0:
+        return labels
+    pairs = cKDTree(pts[idx]).query_pairs(link_radius, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])),
+                       shape=(idx.size, idx.size))
+    n_comp, comp = connected_components(graph, directed=False)
+    for c in range(n_comp):
+        members = idx[comp == c]
+        if members.size < min_points:
+            continue
+        ids = truth[members]
+        ids = ids[(ids >= 0) & (ids < n_objects)]
+        if ids.size == 0:
+            continue
+        labels[members] = int(np.bincount(ids, minlength=n_objects).argmax())
+    return labels
+
+
+def object_view(view: DepthView, labels: Array | np.ndarray, k: int) -> DepthView:
+    """The view with only object ``k``'s points valid (``labels`` from :func:`segment_view`);
+    same ``N``, so every object's view has the same static shape."""
+    mask = jnp.asarray(view.valid, bool) & (jnp.asarray(labels) == k)
+    return DepthView(origin=view.origin, points=jnp.where(mask[:, None], view.points,
+                                                          view.origin),
+                     normals=jnp.where(mask[:, None], view.normals, 0.0), valid=mask)
+
+
+def capture_objects(scene: Scene, model: mujoco.MjModel | None = None, *, key: Array,
+                    data: mujoco.MjData | None = None, table_crop: float = 0.005,
+                    link_radius: float = 0.012, min_points: int = 20
+                    ) -> tuple[DepthView, np.ndarray]:
+    """:func:`capture` plus one object label per point (:func:`segment_view`).
+
+    The same ray cast and the same noise as :func:`capture` (same ``key``, same view); the
+    per-pixel object ids of the noise-free cast name the components (the simulation shortcut
+    documented in :func:`segment_view`).
+
+    Returns:
+      ``(view, labels [N] int32)``: object index per point, -1 for table, clutter, invalid.
+    """
+    if model is None:
+        model = build_model(scene)
+    if data is None:
+        data = mujoco.MjData(model)
+        mujoco.mj_kinematics(model, data)
+    cam = scene.camera
+    depth, incidence, geomid = _cast(model, data, cam, (1, 1, 0, 0, 0, 0))
+    if cam.noise:
+        depth = kinect_noise(depth, key=key, incidence=incidence, dropout=cam.dropout,
+                             grazing_deg=cam.grazing_deg, quantize=cam.quantize)
+    view = depth_to_view(depth, cam)
+    truth = object_of_geom(model, scene.n_objects)[geomid.reshape(-1)]
+    labels = segment_view(view, truth, scene.n_objects, table_crop=table_crop,
+                          link_radius=link_radius, min_points=min_points)
+    return view, labels
 
 
 def load_cloud(path: str | os.PathLike, *, origin, k: int = 12) -> DepthView:

@@ -333,3 +333,62 @@ def test_load_cloud_errors(tmp_path):
         assert name in str(info.value)
     with pytest.raises(SensingError, match="origin"):
         sensing.load_cloud(tmp_path / "nan.xyz", origin=[0.0, np.nan, 0.0])
+
+
+# ---------------------------------------------------------------------------------------------
+# Several objects: per-object labels
+# ---------------------------------------------------------------------------------------------
+
+
+def _cloud_view(points):
+    from nbpe.types import DepthView
+
+    pts = np.asarray(points, np.float32)
+    return DepthView(origin=np.zeros(3, np.float32), points=pts,
+                     normals=np.zeros_like(pts), valid=np.ones(len(pts), bool))
+
+
+def test_segment_view_splits_components_and_names_them_by_majority():
+    """Two blobs 10 cm apart on a table, a stray point and table points: the blobs become two
+    components, each named by the majority id, whatever a minority of wrong ids says."""
+    rng = np.random.default_rng(0)
+    blob_a = rng.normal([0.0, 0.0, 0.05], 0.01, size=(200, 3))
+    blob_b = rng.normal([0.0, 0.15, 0.05], 0.01, size=(150, 3))
+    table = np.c_[rng.uniform(-0.2, 0.2, (300, 2)), rng.normal(0.0, 0.001, 300)]
+    stray = np.asarray([[0.3, 0.3, 0.1]])
+    view = _cloud_view(np.concatenate([blob_a, blob_b, table, stray]))
+    truth = np.concatenate([np.full(200, 1), np.full(150, 0), np.full(300, -1), [0]])
+    truth[:20] = 0  # wrong ids on 10 % of blob A: the majority still names it 1
+    labels = sensing.segment_view(view, truth, 2, link_radius=0.02, min_points=5)
+    assert np.all(labels[:200] == 1) and np.all(labels[200:350] == 0)
+    assert np.all(labels[350:] == -1)  # table band and the isolated stray point
+    # Touching blobs merge into one component: the majority object takes it.
+    near = _cloud_view(np.concatenate([blob_a, blob_a[:150] + [0.0, 0.015, 0.0]]))
+    merged = sensing.segment_view(near, np.r_[np.full(200, 1), np.full(150, 0)], 2,
+                                  link_radius=0.02, min_points=5)
+    assert np.all(merged == 1)
+
+
+def test_capture_objects_labels_follow_the_ray_caster_and_keep_the_view():
+    scene = Scene(objects=(sc.ObjectSpec("mug", pose=(0.0, 0.08, 0.0, 1.0, 0.0, 0.0, 0.0)),
+                           sc.ObjectSpec("box", pose=(0.0, -0.08, 0.0, 1.0, 0.0, 0.0, 0.0))))
+    model, data = _model(scene)
+    key = jax.random.key(3)
+    view, labels = sensing.capture_objects(scene, model, key=key, data=data)
+    plain = sensing.capture(scene, model, key=key, data=data)
+    np.testing.assert_array_equal(np.asarray(view.points), np.asarray(plain.points))
+    # Ground truth: the object each noise-free ray hits (geom -> body).
+    owner = sensing.object_of_geom(model, 2)
+    _, _, geomid = sensing._cast(model, data, scene.camera, (1, 1, 0, 0, 0, 0))
+    truth = owner[geomid.reshape(-1)]
+    seen = np.asarray(view.valid) & (np.asarray(view.points)[:, 2] > 0.005)
+    for k in range(2):
+        assert np.all(truth[labels == k] == k)  # the objects are apart: no mixed component
+        assert np.mean(labels[seen & (truth == k)] == k) > 0.97  # few points lost as clutter
+        pts = np.asarray(view.points)[labels == k]
+        assert len(pts) > 500
+        # Every point labelled k lies on object k's side of the table (y of the true pose).
+        assert np.all(np.sign(pts[:, 1]) == np.sign(scene.objects[k].pose[1]))
+        sub = sensing.object_view(view, labels, k)
+        assert int(np.sum(np.asarray(sub.valid))) == len(pts)
+    assert owner[-1] == -1 and set(np.unique(owner)) == {-1, 0, 1}
