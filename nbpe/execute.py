@@ -97,7 +97,15 @@ from jax.sharding import PartitionSpec as P
 
 from nbpe import robot
 from nbpe.robot import RobotGeometry, SynergyParams
-from nbpe.scene import OBJECT_BODY, OBJECT_JOINT, TABLE_GEOM, Scene, build_spec
+from nbpe.scene import (
+    OBJECT_BODY,
+    OBJECT_JOINT,
+    TABLE_GEOM,
+    Scene,
+    build_spec,
+    object_body,
+    object_joint,
+)
 from nbpe.types import Actions, Sweep, pytree_dataclass
 
 Array = jax.Array
@@ -244,6 +252,13 @@ class ExecutionResult:
         stop (before the retract; what the MJX rollouts measure).
       steps: physics steps simulated (without the twin run).
       data: the ``mujoco.MjData`` passed in, now in its final state.
+      objects_before, objects_after: ``[K, 7]`` every object's pose (scenes with several
+        objects: ``nbpe.scene.object_body`` order), before and at the end; row 0 is "the
+        object" of the fields above.
+      displacements_pos, displacements_angle: ``[K]`` each object's motion (m, rad) between
+        those poses; ``displacements_pos_at_stop``, ``displacements_angle_at_stop`` the same at
+        the stop. The stopping rule cannot tell which object the hand touched: these are ground
+        truth from the simulator.
     """
 
     stop_time: int
@@ -261,6 +276,12 @@ class ExecutionResult:
     displacement_angle_at_stop: float
     steps: int
     data: mujoco.MjData
+    objects_before: np.ndarray | None = None
+    objects_after: np.ndarray | None = None
+    displacements_pos: np.ndarray | None = None
+    displacements_angle: np.ndarray | None = None
+    displacements_pos_at_stop: np.ndarray | None = None
+    displacements_angle_at_stop: np.ndarray | None = None
 
     @property
     def stopped(self) -> bool:
@@ -329,6 +350,8 @@ class _Layout:
     object_geom: np.ndarray  # [ngeom] bool
     timestep: float
     rest_pose: np.ndarray  # [7] the object's pose in the model (qpos0)
+    objects_qpos: tuple[int, ...] = ()  # qpos address of every object's free joint (0 first)
+    objects_dof: tuple[int, ...] = ()
 
 
 def _layout(model: mujoco.MjModel, config: ExecConfig) -> _Layout:
@@ -349,14 +372,27 @@ def _layout(model: mujoco.MjModel, config: ExecConfig) -> _Layout:
     in_robot = np.zeros(model.nbody, bool)
     for b in range(model.nbody):
         in_robot[b] = b == base or (b > base and in_robot[model.body_parentid[b]])
+    # Further objects of a multi-object scene: "object_1", "object_2", ... (nbpe.scene).
+    joints, bodies = [jnt], [body]
+    while True:
+        k = len(joints)
+        j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, object_joint(k))
+        b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, object_body(k))
+        if j < 0 or b < 0 or model.jnt_type[j] != mujoco.mjtJoint.mjJNT_FREE:
+            break
+        joints.append(j)
+        bodies.append(b)
     return _Layout(
         idx=idx, obj_qpos=int(model.jnt_qposadr[jnt]), obj_dof=int(model.jnt_dofadr[jnt]),
         robot_dofs=tuple(idx.arm_dof) + tuple(idx.hand_dof), lead=lead.astype(np.float64),
         ctrl_lo=model.actuator_ctrlrange[act, 0].copy(),
         ctrl_hi=model.actuator_ctrlrange[act, 1].copy(),
-        robot_geom=in_robot[model.geom_bodyid], object_geom=model.geom_bodyid == body,
+        robot_geom=in_robot[model.geom_bodyid],
+        object_geom=np.isin(model.geom_bodyid, np.asarray(bodies)),
         timestep=float(model.opt.timestep),
-        rest_pose=model.qpos0[model.jnt_qposadr[jnt]:model.jnt_qposadr[jnt] + 7].copy())
+        rest_pose=model.qpos0[model.jnt_qposadr[jnt]:model.jnt_qposadr[jnt] + 7].copy(),
+        objects_qpos=tuple(int(model.jnt_qposadr[j]) for j in joints),
+        objects_dof=tuple(int(model.jnt_dofadr[j]) for j in joints))
 
 
 # --------------------------------------------------------------------------------------------
@@ -453,6 +489,12 @@ def _object_pose(data: mujoco.MjData, lay: _Layout) -> np.ndarray:
     return data.qpos[lay.obj_qpos:lay.obj_qpos + 7].copy()
 
 
+def _object_poses(data: mujoco.MjData, lay: _Layout) -> np.ndarray:
+    """``[K, 7]`` every object's pose (the first is :func:`_object_pose`)."""
+    adr = lay.objects_qpos or (lay.obj_qpos,)
+    return np.stack([data.qpos[a:a + 7].copy() for a in adr])
+
+
 def _pose_change(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     dot = abs(float(np.dot(a[3:] / np.linalg.norm(a[3:]), b[3:] / np.linalg.norm(b[3:]))))
     return float(np.linalg.norm(b[:3] - a[:3])), 2.0 * math.acos(min(1.0, dot))
@@ -496,8 +538,11 @@ def _twin_reference(model: mujoco.MjModel, data: mujoco.MjData, lay: _Layout,
     """Run the plan with the object moved far away: contact-free sensor and hand references."""
     twin = mujoco.MjData(model)
     mujoco.mj_copyData(twin, model, data)
-    twin.qpos[lay.obj_qpos:lay.obj_qpos + 3] += _FAR
-    twin.qvel[lay.obj_dof:lay.obj_dof + 6] = 0.0
+    # Every object goes, by the same offset: their arrangement (and resting contacts) is kept.
+    for qa, da in zip(lay.objects_qpos or (lay.obj_qpos,), lay.objects_dof or (lay.obj_dof,),
+                      strict=True):
+        twin.qpos[qa:qa + 3] += _FAR
+        twin.qvel[da:da + 6] = 0.0
     mujoco.mj_forward(model, twin)
     for _ in range(config.settle_steps):
         _step(model, twin, lay, plan["arm0"], plan["motor0"])
@@ -565,6 +610,7 @@ def execute_action(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeomet
         return f + e[:3], tau + e[3:6], data.qpos[hand] + e[6:]
 
     before = _object_pose(data, lay)
+    all_before = _object_poses(data, lay)
     _place(model, data, lay, plan)
     ref = _twin_reference(model, data, lay, plan, config) if config.reference == "twin" else None
     steps = 0
@@ -625,6 +671,7 @@ def execute_action(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeomet
         _step(model, data, lay, hold_arm, hold_motor)
         steps += 1
     at_stop = _object_pose(data, lay)
+    all_at_stop = _object_poses(data, lay)
 
     if config.retract:
         # Open the hand (tendon slack; poke stays locked) and back out along the executed path.
@@ -640,14 +687,20 @@ def execute_action(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeomet
             _step(model, data, lay, plan["arm0"], slack)
             steps += 1
     after = _object_pose(data, lay)
+    all_after = _object_poses(data, lay)
     d_pos, d_ang = _pose_change(before, after)
     s_pos, s_ang = _pose_change(before, at_stop)
+    d_all = np.asarray([_pose_change(a, b) for a, b in zip(all_before, all_after, strict=True)])
+    s_all = np.asarray([_pose_change(a, b) for a, b in zip(all_before, all_at_stop,
+                                                             strict=True)])
     return ExecutionResult(
         stop_time=int(stop), reason=reason, wrench_offset=w_off, joint_offset=q_off,
         contact=contact, q_arm=q_arm_m, q_hand=q_hand_m, object_before=before,
         object_after=after, displacement_pos=d_pos, displacement_angle=d_ang,
         displacement_pos_at_stop=s_pos, displacement_angle_at_stop=s_ang, steps=steps,
-        data=data)
+        data=data, objects_before=all_before, objects_after=all_after,
+        displacements_pos=d_all[:, 0], displacements_angle=d_all[:, 1],
+        displacements_pos_at_stop=s_all[:, 0], displacements_angle_at_stop=s_all[:, 1])
 
 
 def executed_sweep(geom: RobotGeometry, params: SynergyParams, action_one: Actions,

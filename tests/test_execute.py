@@ -328,3 +328,38 @@ def test_stop_agreement_against_brute_force():
         assert (row["pairs"], row["both_stop"], row["physics_only"], row["fast_only"],
                 row["neither"]) == (len(sel), both, p_only, f_only, none)
         assert row["agreement"] == pytest.approx(agree / len(sel))
+
+
+# ---------------------------------------------------------------------------------------------
+# Several objects
+# ---------------------------------------------------------------------------------------------
+
+
+def test_multi_object_scene_stops_on_any_object_and_reports_every_displacement(world, results):
+    """The box of the single-object tests becomes the *second* object, a mug stands 20 cm
+    behind it: the poke onto the box stops exactly as with the box alone (the twin reference
+    removes every object, otherwise the twin would touch the box too and cancel the stop),
+    and each object's displacement is reported, row 0 = the single-object fields."""
+    from nbpe.scene import ObjectSpec, object_body
+
+    scene = Scene(objects=(ObjectSpec("mug", pose=(-0.05, 0.2, 0.0, 1.0, 0.0, 0.0, 0.0)),
+                           ObjectSpec("box")), grid_upper=(0.15, 0.3, 0.18))
+    model = execute.build_execution_model(scene, config=CFG)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    for _ in range(200):
+        mujoco.mj_step(model, data)
+    box = model.body(object_body(1)).id
+    rest = np.concatenate([data.xpos[box], data.xquat[box]])
+    r = execute.execute_action(model, data, world["geom"], world["params"],
+                               _one(world["acts"], 0), config=CFG)
+    single = results[0]
+    assert (r.reason, r.stop_time) == (single.reason, single.stop_time) == ("wrench",
+                                                                             single.stop_time)
+    assert r.objects_before.shape == r.objects_after.shape == (2, 7)
+    assert r.displacements_pos.shape == r.displacements_angle.shape == (2,)
+    np.testing.assert_allclose(r.objects_before[1], rest, atol=1e-9)
+    np.testing.assert_allclose(r.objects_before[0], r.object_before)
+    assert r.displacements_pos[0] == r.displacement_pos < 1e-4  # the mug was never touched
+    assert r.displacements_pos_at_stop[1] < 2e-3  # the poked box barely moves
+    assert r.contact[r.stop_time]  # contact with the box counts as an object contact
