@@ -1,0 +1,225 @@
+"""Several objects (``nbpe.multi``): the joint gain against a brute-force enumeration of the
+joint hypotheses, its refusals, and the multi-object episode (tiny sizes)."""
+
+from __future__ import annotations
+
+import types
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from nbpe import gain as gm
+from nbpe import multi
+from nbpe.belief import Belief
+from nbpe.occupancy import GridSpec, SensorModel
+from nbpe.types import Sweep
+
+SPEC = GridSpec(lower=(0.0, 0.0, 0.0), cell=0.01, shape=(6, 5, 4))
+CONFIG = gm.GainConfig(measurement="free_space", q_thres=0.12, sensor=SensorModel(beta=0.05),
+                       max_radius=0.02)
+A, P, T, S, L, NJ = 4, 10, 7, 4, 2, 3
+Q_WEIGHTS = np.asarray([0.5, 1.25, 2.0], np.float32)
+
+
+def _sweep_fn(a: dict) -> Sweep:
+    return Sweep(**a)
+
+
+def _belief(rng: np.random.Generator, h: int, prune: float = 0.2) -> Belief:
+    g = SPEC.num_cells
+    cells = np.stack([rng.choice(g, size=P, replace=False) for _ in range(h)]).astype(np.int32)
+    normals = rng.normal(size=(h, P, 3))
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    log_w = rng.normal(size=h)
+    log_w[1:][rng.random(h - 1) < prune] = -np.inf
+    log_w -= np.logaddexp.reduce(log_w[np.isfinite(log_w)])
+    return Belief(poses=jnp.zeros((h, 7)), log_w=jnp.asarray(log_w, jnp.float32),
+                  cells=jnp.asarray(cells), normals=jnp.asarray(normals, jnp.float32))
+
+
+def _actions(rng: np.random.Generator) -> dict:
+    """Spheres crossing the grid from -x in T steps, so stops fall at many timesteps."""
+    upper = np.asarray(SPEC.upper)
+    start = rng.uniform([-0.03, 0.0, 0.0], [-0.01, upper[1], upper[2]], size=(A, 1, S, 3))
+    steps = np.asarray([(upper[0] + 0.03) / T, 0, 0]) + rng.normal(scale=0.003,
+                                                                    size=(A, T, S, 3))
+    steps[:, 0] = 0.0
+    rigid = rng.random((A, S)) < 0.5
+    b = rng.normal(size=(A, NJ, NJ))
+    return dict(
+        centers=jnp.asarray(start + np.cumsum(steps, axis=1), jnp.float32),
+        radii=jnp.asarray(rng.uniform(0.005, 0.012, size=(A, S)), jnp.float32),
+        rigid=jnp.asarray(rigid),
+        link=jnp.asarray(np.where(rigid, -1, rng.integers(0, L, size=(A, S))), jnp.int32),
+        contact_jac=jnp.asarray(rng.normal(scale=0.05, size=(A, T, L, 3, NJ)), jnp.float32),
+        compliance=jnp.asarray(2.0 * (b @ np.swapaxes(b, 1, 2) / NJ + 0.1 * np.eye(NJ)),
+                               jnp.float32))
+
+
+def _brute_force(log_w: list[np.ndarray], loglik: list[np.ndarray], stop: list[np.ndarray]
+                 ) -> tuple[float, np.ndarray, np.ndarray]:
+    """Expected joint gain, p_joint [T + 1] and KL_joint [T + 1] of one action for two objects
+    by enumerating every pair (i_1, i_2): prior w_1 w_2, global stop min(s_1, s_2), joint
+    likelihood exp(L_1 + L_2) of the free space swept before tau (float64 loops)."""
+    (w1, w2), (l1, l2), (s1, s2) = log_w, loglik, stop
+    t1 = l1.shape[1]
+    p = np.zeros(t1)
+    kl = np.zeros(t1)
+    pairs = [(i, j) for i in range(len(w1)) for j in range(len(w2))
+             if np.isfinite(w1[i]) and np.isfinite(w2[j])]
+    for i, j in pairs:
+        p[min(s1[i], s2[j])] += np.exp(w1[i] + w2[j])
+    for tau in range(t1):
+        prior = np.asarray([w1[i] + w2[j] for i, j in pairs])
+        post = prior + np.asarray([l1[i, tau] + l2[j, tau] for i, j in pairs])
+        post -= np.logaddexp.reduce(post)
+        kl[tau] = float(np.sum(np.exp(post) * (post - prior)))
+    return float(np.sum(p * kl)), p, kl
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_joint_gain_matches_brute_force_over_joint_hypotheses(seed):
+    """Two beliefs (5 and 4 hypotheses, some pruned) scored on the same 4 actions by the real
+    scorer; the joint gain from their GainResults equals the enumeration over all 20 pairs."""
+    rng = np.random.default_rng(seed)
+    beliefs = [_belief(rng, 5), _belief(rng, 4)]
+    log_odds = jnp.asarray(rng.uniform(-2.0, 2.0, size=SPEC.num_cells), jnp.float32)
+    acts = _actions(rng)
+    scorer = gm.make_scorer(SPEC, CONFIG, sweep_fn=_sweep_fn, q_weights=Q_WEIGHTS)
+    results = [scorer(b, log_odds, acts) for b in beliefs]
+    joint = multi.joint_gain(results)
+    stops_seen = set()
+    for a in range(A):
+        sweep = Sweep(**{k: v[a] for k, v in acts.items()})
+        lw, ll, st = [], [], []
+        for b in beliefs:
+            log_post, stop = gm.outcome_posteriors(b, log_odds, sweep, SPEC, CONFIG,
+                                                   q_weights=Q_WEIGHTS)
+            w = np.asarray(b.log_w, np.float64)
+            # log_post = log w + L(tau) - log Z(tau): L up to a per-outcome constant, which
+            # the normalisation over pairs cancels.
+            lw.append(w)
+            ll.append(np.where(np.isfinite(w)[:, None], np.asarray(log_post, np.float64)
+                               - np.where(np.isfinite(w), w, 0.0)[:, None], 0.0))
+            st.append(np.asarray(stop))
+            stops_seen |= set(np.asarray(stop)[np.isfinite(w)].tolist())
+        g, p, kl = _brute_force(lw, ll, st)
+        np.testing.assert_allclose(np.asarray(joint.p_outcome[a]), p, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(joint.kl[a]), kl, atol=1e-4)
+        np.testing.assert_allclose(float(joint.gain[a]), g, atol=1e-4)
+    assert len(stops_seen) >= 3  # the problem has several distinct stop times
+    np.testing.assert_allclose(np.asarray(joint.p_outcome).sum(axis=1), 1.0, atol=1e-5)
+
+
+def test_joint_gain_terms_match_brute_force_on_synthetic_outcomes():
+    """The same enumeration with random likelihoods and stop times (no scorer): three objects
+    (loops over triples) with KL_k and S_k computed from their definitions."""
+    rng = np.random.default_rng(7)
+    hs, t1 = (3, 4, 2), 6
+    w = [np.log(rng.dirichlet(np.ones(h))) for h in hs]
+    ll = [rng.normal(scale=2.0, size=(h, t1)) for h in hs]
+    st = [rng.integers(0, t1, size=h) for h in hs]
+    kl_k, surv_k = [], []
+    for wk, lk, sk in zip(w, ll, st, strict=True):
+        post = wk[:, None] + lk
+        post -= np.logaddexp.reduce(post, axis=0)
+        kl_k.append(np.sum(np.exp(post) * (post - wk[:, None]), axis=0))
+        surv_k.append(np.asarray([np.exp(wk)[sk > tau].sum() for tau in range(t1)]))
+    joint = multi.joint_gain_terms(np.asarray(kl_k)[:, None], np.asarray(surv_k)[:, None])
+    p = np.zeros(t1)
+    kl = np.zeros(t1)
+    triples = [(i, j, k) for i in range(hs[0]) for j in range(hs[1]) for k in range(hs[2])]
+    prior = np.asarray([w[0][i] + w[1][j] + w[2][k] for i, j, k in triples])
+    for (i, j, k), lp in zip(triples, prior, strict=True):
+        p[min(st[0][i], st[1][j], st[2][k])] += np.exp(lp)
+    for tau in range(t1):
+        post = prior + np.asarray([ll[0][i, tau] + ll[1][j, tau] + ll[2][k, tau]
+                                   for i, j, k in triples])
+        post -= np.logaddexp.reduce(post)
+        kl[tau] = np.sum(np.exp(post) * (post - prior))
+    np.testing.assert_allclose(np.asarray(joint.p_outcome[0]), p, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(joint.kl[0]), kl, atol=1e-4)
+    np.testing.assert_allclose(float(joint.gain[0]), float(np.sum(p * kl)), atol=1e-4)
+
+
+def test_one_object_joint_gain_is_the_scorer_gain():
+    rng = np.random.default_rng(4)
+    b = _belief(rng, 6)
+    log_odds = jnp.asarray(rng.uniform(-2.0, 2.0, size=SPEC.num_cells), jnp.float32)
+    res = gm.make_scorer(SPEC, CONFIG, sweep_fn=_sweep_fn, q_weights=Q_WEIGHTS)(
+        b, log_odds, _actions(rng))
+    joint = multi.joint_gain([res])
+    np.testing.assert_allclose(np.asarray(joint.p_outcome), np.asarray(res.p_stop), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(joint.gain), np.asarray(res.gain), rtol=1e-5,
+                               atol=1e-7)
+
+
+def test_contact_measurement_is_refused():
+    fake = types.SimpleNamespace(kl=np.zeros((2, 3)), survival=np.zeros((2, 3)))
+    with pytest.raises(NotImplementedError, match="free_space_and_contact"):
+        multi.joint_gain([fake, fake], measurement="free_space_and_contact")
+    from nbpe.episode import EpisodeConfig
+
+    with pytest.raises(NotImplementedError, match="free_space"):
+        multi.MultiConfig(episode=EpisodeConfig(measurement="free_space_and_contact"))
+    with pytest.raises(ValueError, match="planner"):
+        multi.MultiConfig(planner="greedy")
+    with pytest.raises(ValueError, match="one shape"):
+        multi.joint_gain([fake, types.SimpleNamespace(kl=np.zeros((2, 4)),
+                                                      survival=np.zeros((2, 4)))])
+
+
+def test_own_gain_targets_objects_in_turn_skipping_solved_ones():
+    assert [multi._next_target(s, [1.0, 1.0, 1.0], 0.3) for s in range(4)] == [0, 1, 2, 0]
+    assert [multi._next_target(s, [1.0, 0.1, 1.0], 0.3) for s in range(3)] == [0, 2, 2]
+    joint = types.SimpleNamespace(gain=np.asarray([0.1, 0.5, 0.9]))
+    own = [types.SimpleNamespace(gain=np.asarray([0.3, 0.0, 0.2])),
+           types.SimpleNamespace(gain=np.asarray([0.0, 0.4, 0.1]))]
+    valid = np.asarray([True, True, False])
+    import jax
+
+    key = jax.random.key(0)
+    assert multi.choose("joint_gain", joint, own, valid, target=None, key=key) == 1
+    assert multi.choose("own_gain", joint, own, valid, target=0, key=key) == 0
+    assert multi.choose("own_gain", joint, own, valid, target=1, key=key) == 1
+    assert multi.choose("random", joint, own, valid, target=None, key=key) in (0, 1)
+
+
+# --------------------------------------------------------------------------------------------
+# The episode (tiny sizes: it checks the plumbing, not the estimates)
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny_episode():
+    from nbpe.episode import auto_config
+    from nbpe.scene import ObjectSpec, Scene
+
+    scene = Scene(objects=(ObjectSpec("mug", pose=(0.0, 0.08, 0.0, 1.0, 0.0, 0.0, 0.0)),
+                           ObjectSpec("box", pose=(0.0, -0.08, 0.0, 1.0, 0.0, 0.0, 0.0))))
+    cfg = multi.MultiConfig(episode=auto_config(
+        backend="cpu", n_hypotheses=8, n_points=40, n_candidates=4, n_waypoints=6,
+        prior_steps=10, max_actions=1, entropy_threshold=0.0))
+    return scene, cfg, multi.run_multi_episode(scene, cfg, seed=1, progress=False)
+
+
+def test_multi_episode_reports_every_object(tiny_episode):
+    scene, cfg, r = tiny_episode
+    assert r.names == ["mug", "box"]
+    np.testing.assert_allclose(r.true_poses, [o.pose for o in scene.objects])
+    assert all(n > 100 for n in r.segment_sizes)
+    assert r.entropy_curves().shape == (2, len(r.steps) + 1)
+    assert r.final_object_poses.shape == (2, 7)
+    for s in r.steps:
+        assert len(s.displacements) == len(s.realised_gains) == len(s.expected_own_gains) == 2
+        assert 0 <= s.stop_time <= cfg.episode.n_waypoints
+        np.testing.assert_allclose(sum(s.predicted_stop_distribution), 1.0, atol=1e-5)
+        assert s.expected_joint_gain >= 0 and all(g >= 0 for g in s.realised_gains)
+
+
+def test_multi_episode_is_deterministic_for_a_seed(tiny_episode):
+    scene, cfg, r = tiny_episode
+    again = multi.run_multi_episode(scene, cfg, seed=1, progress=False)
+    np.testing.assert_array_equal(again.entropy_curves(), r.entropy_curves())
+    assert [s.candidate for s in again.steps] == [s.candidate for s in r.steps]
