@@ -19,7 +19,7 @@ import dataclasses
 import functools
 import platform as _platform
 import time
-from typing import Any
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -60,6 +60,13 @@ class EpisodeConfig:
         ``"ignore_stop"`` (assumes every action runs to its end: the gain of the
         never-stopping outcome alone).
       primitives: the primitives candidates may use (``nbpe.actions.PRIMITIVES``).
+      hand: ``"soft"`` (the SoftHand) or ``"rigid"``, the same hand made rigid for the
+        compliance ablation: in physics its finger joints cannot deflect under contact
+        (``nbpe.robot.stiffen_hand``: joint stiffness, damping, armature and the synergy motor
+        scaled by ``nbpe.robot.RIGID_HAND_FACTOR``, so the same synergy closure), and the
+        planner's fast model treats every hand sphere as rigid (``robot.sweep(...,
+        rigid_hand=True)``): a touch anywhere stops on the wrench threshold, like a rigid
+        gripper with an F/T sensor, and every swept cell before the stop is free space.
       success_position: position error (m) that counts as "pose known".
       success_rotation_deg: rotation error (degrees) that counts as "pose known".
     """
@@ -76,6 +83,7 @@ class EpisodeConfig:
     measurement: str = "free_space"
     planner: str = "information_gain"
     primitives: tuple[str, ...] = actions_mod.PRIMITIVES
+    hand: Literal["soft", "rigid"] = "soft"
     success_position: float = 0.01
     success_rotation_deg: float = 15.0
     sensor: occupancy.SensorModel = occupancy.SensorModel()
@@ -103,6 +111,9 @@ class EpisodeConfig:
         if bad or not self.primitives:
             raise ValueError(f"EpisodeConfig.primitives must be a non-empty subset of "
                              f"{actions_mod.PRIMITIVES}, got {self.primitives!r}")
+        if self.hand not in robot.HANDS:
+            raise ValueError(f"EpisodeConfig.hand must be one of {robot.HANDS}, got "
+                             f"{self.hand!r}")
 
     def prior_config(self) -> prior.PriorConfig:
         return prior.PriorConfig(n_chains=self.n_hypotheses, n_steps=self.prior_steps)
@@ -276,7 +287,8 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
         surface = objects.sample_surface(obj, config.n_points, seed=seed)
         collision = objects.scale_surface(surface, config.collision_scale)
         exec_cfg = config.exec_config()
-        model = execute.build_execution_model(scene, config=exec_cfg)
+        model = execute.build_execution_model(scene, config=exec_cfg,
+                                              extras=robot.hand_extras(config.hand))
         data = mujoco.MjData(model)
         mujoco.mj_forward(model, data)
         geom = robot.RobotGeometry.from_mjmodel(model)
@@ -304,7 +316,8 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
     # After execution the measured configuration is swept: every link's cells are free space.
     update_cfg = dataclasses.replace(gain_cfg, free_space_from="all")
     act_cfg = config.action_config()
-    sweep_fn = functools.partial(robot.sweep, geom, params)
+    rigid_hand = config.hand == "rigid"
+    sweep_fn = functools.partial(robot.sweep, geom, params, rigid_hand=rigid_hand)
     scorer = gain.make_scorer(spec, config.planner_config(), sweep_fn=sweep_fn,
                               q_weights=1.0 / np.square(exec_cfg.sigma_q(params)))
 
@@ -342,6 +355,8 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
         t0 = time.perf_counter()
         old_log_w = b.log_w
         measured = execute.executed_sweep(geom, params, one, ex)
+        if rigid_hand:  # the executor labels its sweep like the soft hand's nominal one
+            measured = robot.rigid_hand_sweep(measured)
         b, log_odds = gain.update_belief(b, log_odds, measured, ex.stop_time, spec, update_cfg,
                                          predicted_stop=res.stop_time[best])
         b = belief_mod.prune(b, threshold=config.prune_threshold)

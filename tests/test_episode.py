@@ -91,6 +91,9 @@ def test_config_rejects_bad_planner_and_primitives():
         episode.EpisodeConfig(planner="oracle")
     with pytest.raises(ValueError, match="primitives"):
         episode.EpisodeConfig(primitives=("spring", "kick"))
+    with pytest.raises(ValueError, match="hand"):
+        episode.EpisodeConfig(hand="metal")
+    assert episode.EpisodeConfig().hand == "soft"
     touch = episode.EpisodeConfig(planner="touch_only").planner_config()
     assert touch.measurement == "free_space_and_contact" and touch.sensor.beta == 0.5
 

@@ -1,0 +1,133 @@
+"""experiments/ablate_compliance.py: the --quick grid runs, resumes after a kill without losing
+or repeating a finished trial, and its metrics follow from the episode records.
+
+The --quick grid (mug, both hands) runs with one seed at the hidden tiny sizes (size flags), so
+the whole test is two short episodes plus one rerun.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import time
+import types
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+EXP = ROOT / "experiments"
+TINY_FLAGS = ["--hypotheses", "8", "--points", "40", "--candidates", "4", "--waypoints", "6",
+              "--prior-steps", "10", "--max-actions", "1"]
+
+
+def _load():
+    sys.path.insert(0, str(EXP))
+    try:
+        return importlib.import_module("ablate_compliance")
+    finally:
+        sys.path.remove(str(EXP))
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ, JAX_PLATFORMS="cpu", MPLBACKEND="Agg")
+    cache = os.environ.get("NBPE_JAX_CACHE", str(pathlib.Path.home() / ".cache" / "nbpe-jax"))
+    env["JAX_COMPILATION_CACHE_DIR"] = cache
+    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
+    return env
+
+
+def _lines(path: pathlib.Path) -> list[str]:
+    return path.read_text().splitlines() if path.exists() else []
+
+
+def test_grid_defaults_and_flags() -> None:
+    mod = _load()
+    from nbpe.objects import BUILTIN_OBJECTS
+    from nbpe.trials import trial_id
+
+    full = mod.trials_of(mod._parse([]))
+    assert len(full) == len(BUILTIN_OBJECTS) * 2 * 3
+    assert len({trial_id(t) for t in full}) == len(full)
+    quick = mod.trials_of(mod._parse(["--quick"]))
+    assert {t["object"] for t in quick} == {"mug"} and len(quick) == 2 * 2
+    # Matched pairs first: the two hands of a seed and object are adjacent.
+    assert [t["hand"] for t in quick[:2]] == ["soft", "rigid"]
+    for bad in (["--hands", "steel"], ["--seeds", "0"], ["--objects", "teapot"]):
+        with pytest.raises(SystemExit):
+            mod._parse(bad)
+
+
+def test_actions_to_threshold_and_record() -> None:
+    mod = _load()
+    assert mod.actions_to_threshold([2.0, 1.0, 0.2, 0.1], 0.3, 5) == (2, True)
+    assert mod.actions_to_threshold([0.1], 0.3, 5) == (0, True)
+    assert mod.actions_to_threshold([2.0, 1.0], 0.3, 5) == (5, False)
+
+    def step(d, r, reason):
+        return types.SimpleNamespace(object_displacement=d, object_rotation_deg=r,
+                                     stop_reason=reason, primitive="spring", timings={},
+                                     expected_gain=0.1, realised_gain=0.05)
+
+    def snap(e):
+        return types.SimpleNamespace(entropy=e, position_error=0.01, rotation_error_deg=5.0)
+
+    result = types.SimpleNamespace(
+        steps=[step(0.002, 1.0, "wrench"), step(0.004, 3.0, "joint_offset")],
+        snapshots=[snap(2.0), snap(1.0), snap(0.2)], termination="t",
+        config=types.SimpleNamespace(hand="rigid", max_actions=4), solved=lambda: True)
+    rec = mod.compliance_record(result, entropy_threshold=0.3)
+    assert rec["hand"] == "rigid"
+    assert rec["displacement_mean"] == pytest.approx(0.003)
+    assert rec["displacement_max"] == pytest.approx(0.004)
+    assert rec["rotation_deg_mean"] == pytest.approx(2.0) and rec["rotation_deg_max"] == 3.0
+    assert (rec["actions_to_threshold"], rec["reached_threshold"]) == (2, 1.0)
+    assert (rec["stops_wrench"], rec["stops_joint_offset"], rec["stops_completed"]) == (1, 1, 0)
+
+
+def test_quick_sweep_resumes_after_kill(tmp_path: pathlib.Path) -> None:
+    out = tmp_path / "sweep"
+    cmd = [sys.executable, str(EXP / "ablate_compliance.py"), "--quick", "--seeds", "1",
+           *TINY_FLAGS, "--out", str(out), "--no-progress"]
+    log = out / "trials.jsonl"
+    proc = subprocess.Popen(cmd + ["--no-figures"], cwd=ROOT, env=_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 300
+        while not _lines(log) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        first = _lines(log)
+    finally:
+        proc.kill()
+        stdout = proc.communicate()[0].decode(errors="replace")
+    assert len(first) >= 1, f"no trial finished; output:\n{stdout[-3000:]}"
+    if len(first) == 2:
+        pytest.skip("both trials finished before the kill; the resume was not exercised")
+
+    done = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    final = _lines(log)
+    assert len(final) == 2 and final[0] == first[0]  # kept byte for byte, not rerun
+    records = [json.loads(x) for x in final]
+    assert {r["params"]["hand"] for r in records} == {"soft", "rigid"}
+    assert all(r["hand"] == r["params"]["hand"] for r in records)
+    for r in records:
+        assert len(r["entropy"]) == r["n_actions"] + 1
+        assert len(r["displacement"]) == r["n_actions"]
+        assert r["displacement_max"] >= r["displacement_mean"] >= 0
+        assert r["stops_wrench"] + r["stops_joint_offset"] + r["stops_completed"] == \
+            r["n_actions"]
+    for suffix in ("", "_by_hand"):
+        summary = json.loads((out / f"summary{suffix}.json").read_text())
+        assert sum(row["n"] for row in summary["rows"]) == 2
+        assert {row["hand"] for row in summary["rows"]} == {"soft", "rigid"}
+        for name in ("curves", "displacement"):
+            assert (out / f"{name}{suffix}.png").stat().st_size > 1000
+    # A rerun with every trial done runs nothing and keeps the log as it is.
+    again = subprocess.run(cmd + ["--no-figures"], cwd=ROOT, env=_env(), capture_output=True,
+                           text=True, timeout=300)
+    assert again.returncode == 0 and _lines(log) == final
