@@ -10,7 +10,8 @@ a Gaussian position kernel times a von-Mises-Fisher-like kernel on the angle bet
 Kernels are unnormalised (each lies in ``[0, 1]``): eq. 1's normaliser ``N`` cancels in the
 Metropolis-Hastings ratios and in the weight normalisation, and dropping it keeps log-scores
 comparable while the bandwidth anneals. Hidden model points simply find no density (eq. 1 is
-not visibility-aware: that is the occupancy reweighting's job, eqs. 2-3).
+not visibility-aware: that is the occupancy reweighting's job, eqs. 2-3, which therefore counts
+only the observed free space: ``nbpe.belief.OccupancyEvidence``).
 
 The scene: the view's usable points (valid, finite and, for table scenes, above the table top:
 the known support plane is not the object) subsampled to a static size, with normals
@@ -805,5 +806,14 @@ def sample_prior(surface: SurfaceModel, view: DepthView, *, key: Array,
 
 def prior_log_weights(sample: PriorSample) -> Array:
     """Unnormalised log-weights ``[H]`` for a belief: ``p(x)`` of eq. 1 (the score) for
-    accepted chains, ``-inf`` for rejected ones (pass to ``nbpe.belief.make_belief``)."""
+    accepted chains, ``-inf`` for rejected ones (pass to ``nbpe.belief.make_belief``).
+
+    Calibration: ``log p(x)`` is the log of eq. 1's overlap itself (Detry & Piater's pose
+    density), not a sum of per-point log-likelihoods, so it is not sharpened by the number of
+    model or scene points. On the default mug scene its spread over the accepted chains is
+    ~0.5 nats (effective sample size ~210 of 256), and turning the mug about its axis with the
+    handle hidden changes it by < 0.5 nats (tests/test_prior.py): these weights do not pick a
+    handle angle the view cannot see. The over-confident beliefs seen after the occupancy
+    step came from counting the observed surface a second time there (fixed in
+    ``nbpe.belief.OccupancyEvidence``), not from this score."""
     return jnp.where(sample.accepted, sample.log_score, -jnp.inf)

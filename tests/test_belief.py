@@ -58,9 +58,16 @@ def _random_grid(seed: int):
     return lo
 
 
-def _ref_reweight(log_w, footprint, log_odds):
-    ll = np.array([sum(np.log(expit(log_odds[j]) / SENSOR.psi) for j in cells)
-                   for cells in footprint])
+def _ref_ratio(log_odds, cells="free"):
+    """Per-cell log p_j / psi in float64; 'free' keeps only the negative (free-space) part."""
+    r = np.log(expit(log_odds.astype(np.float64)) / SENSOR.psi)
+    r[log_odds == float(logit(SENSOR.psi))] = 0.0
+    return np.minimum(r, 0.0) if cells == "free" else r
+
+
+def _ref_reweight(log_w, footprint, log_odds, cells="free", ratio=None):
+    ratio = _ref_ratio(log_odds, cells) if ratio is None else ratio
+    ll = np.array([sum(ratio[j] for j in cells_i) for cells_i in footprint])
     lw = log_w.astype(np.float64) + ll
     return lw - logsumexp(lw)
 
@@ -81,20 +88,123 @@ def test_make_belief_matches_brute_force(seed):
         assert np.all(np.asarray(b.normals[i])[row < 0] == 0.0)
 
 
-@pytest.mark.parametrize("seed", [0, 3])
-def test_reweight_matches_brute_force_eager_and_jit(seed):
+@pytest.mark.parametrize("seed,cells", [(0, "free"), (3, "free"), (0, "all"), (3, "all")])
+def test_reweight_matches_brute_force_eager_and_jit(seed, cells):
     poses, log_w, surface = _inputs(seed)
     log_odds = _random_grid(seed)
+    ev = bm.OccupancyEvidence(cells=cells)
     b = bm.make_belief(poses, log_w, surface, SPEC)
-    expect = _ref_reweight(log_w, _ref_footprint(poses, surface), log_odds)
-    got = bm.reweight_by_occupancy(b, log_odds, SENSOR)
+    expect = _ref_reweight(log_w, _ref_footprint(poses, surface), log_odds, cells)
+    got = bm.reweight_by_occupancy(b, log_odds, SENSOR, evidence=ev)
     np.testing.assert_allclose(np.asarray(got.log_w), expect, **TOL)
     with jax.disable_jit():
-        eager = bm.reweight_by_occupancy(b, log_odds, SENSOR)
+        eager = bm.reweight_by_occupancy(b, log_odds, SENSOR, evidence=ev)
     np.testing.assert_allclose(np.asarray(eager.log_w), expect, **TOL)
     # Inside a caller's jit as well.
-    traced = jax.jit(lambda bb, lo: bm._reweight(bb, lo, SENSOR))(b, jnp.asarray(log_odds))
+    traced = jax.jit(lambda bb, lo: bm._reweight(bb, bm._log_ratio(lo, SENSOR, ev, None)))(
+        b, jnp.asarray(log_odds))
     np.testing.assert_allclose(np.asarray(traced.log_w), expect, **TOL)
+
+
+def test_default_evidence_is_free_space_only():
+    """Occupied cells no longer raise a weight: only cells seen free lower it."""
+    poses, log_w, surface = _inputs(2)
+    b = bm.make_belief(poses, log_w, surface, SPEC)
+    occupied = np.full(SPEC.num_cells, float(logit(0.97)), np.float32)
+    out = bm.reweight_by_occupancy(b, occupied, SENSOR)
+    np.testing.assert_allclose(np.asarray(out.log_w), np.asarray(b.log_w), **TOL)
+    paper = bm.reweight_by_occupancy(b, occupied, SENSOR, evidence=bm.OccupancyEvidence("all"))
+    assert not np.allclose(np.asarray(paper.log_w), np.asarray(b.log_w), atol=1e-3)
+
+
+@pytest.mark.parametrize("cells,sigma", [("free", 0.07), ("all", 0.05), ("free", 0.16)])
+def test_reweight_position_sigma_matches_scipy_blur(cells, sigma):
+    """The footprint's position uncertainty: the linear ratio p_j / psi Gaussian-averaged
+    (scipy.ndimage, edges repeated, same truncation) before the log."""
+    from scipy.ndimage import gaussian_filter
+
+    poses, log_w, surface = _inputs(5)
+    log_odds = _random_grid(5)
+    ev = bm.OccupancyEvidence(cells=cells, position_sigma=sigma)
+    s_cells = sigma / SPEC.cell
+    lin = np.exp(_ref_ratio(log_odds, cells)).reshape(SPEC.shape)
+    radius = max(1, int(np.ceil(3.0 * s_cells)))
+    blurred = gaussian_filter(lin, s_cells, mode="nearest", radius=radius)
+    ratio = np.log(blurred.reshape(-1))
+    np.testing.assert_allclose(np.asarray(bm.occupancy_log_ratio(log_odds, SENSOR, ev, SPEC)),
+                               ratio, rtol=1e-5, atol=1e-5)
+    b = bm.make_belief(poses, log_w, surface, SPEC)
+    expect = _ref_reweight(log_w, _ref_footprint(poses, surface), log_odds, ratio=ratio)
+    got = bm.reweight_by_occupancy(b, log_odds, SENSOR, evidence=ev, spec=SPEC)
+    np.testing.assert_allclose(np.asarray(got.log_w), expect, **TOL)
+    # An unknown grid stays exactly neutral under the blur.
+    flat = bm.reweight_by_occupancy(b, prior_log_odds(SPEC, SENSOR), SENSOR, evidence=ev,
+                                    spec=SPEC)
+    np.testing.assert_allclose(np.asarray(flat.log_w), np.asarray(b.log_w), **TOL)
+
+
+def test_occupancy_evidence_rejects_bad_input():
+    for kwargs in (dict(cells="occupied"), dict(position_sigma=-0.001),
+                   dict(position_sigma=float("nan")), dict(position_sigma=True)):
+        with pytest.raises(ValueError, match="OccupancyEvidence"):
+            bm.OccupancyEvidence(**kwargs)
+    poses, log_w, surface = _inputs(0)
+    b = bm.make_belief(poses, log_w, surface, SPEC)
+    lo = _random_grid(0)
+    with pytest.raises(ValueError, match="needs the grid's spec"):
+        bm.reweight_by_occupancy(b, lo, SENSOR, evidence=bm.OccupancyEvidence(position_sigma=0.01))
+    other = GridSpec(lower=(0.0, 0.0, 0.0), cell=0.1, shape=(2, 2, 2))
+    with pytest.raises(ValueError, match="cells"):
+        bm.reweight_by_occupancy(b, lo, SENSOR, evidence=bm.OccupancyEvidence(position_sigma=0.01),
+                                 spec=other)
+    with pytest.raises(ValueError, match="OccupancyEvidence"):
+        bm.reweight_by_occupancy(b, lo, SENSOR, evidence="free")
+
+
+@pytest.fixture(scope="module")
+def mug_view():
+    """The default scene's depth view (handle hidden) integrated into its grid, and the 95%
+    collision model of the mug."""
+    from nbpe import objects, occupancy, sensing
+    from nbpe import scene as scene_mod
+
+    sc = scene_mod.default_scene()
+    spec = sc.grid()
+    out = []
+    for k in (0, 3):
+        view = sensing.capture(sc, key=jax.random.key(k))
+        lo, _ = occupancy.integrate_view(prior_log_odds(spec, SENSOR), spec, view, SENSOR)
+        out.append(np.asarray(lo))
+    surface = objects.scale_surface(objects.sample_surface(sc.load_object(), 300, seed=0), 0.95)
+    return spec, out, surface
+
+
+_HIDDEN_YAWS = (-20.0, -10.0, 0.0, 10.0, 20.0)   # handle behind the mug, seen from -x
+_VISIBLE_YAWS = (90.0, 150.0, 180.0, 210.0, 270.0)
+
+
+@pytest.mark.parametrize("position_sigma,spread", [(0.0, 2.5), (0.0025, 1.5)])
+def test_hidden_handle_rotations_get_about_equal_weight(mug_view, position_sigma, spread):
+    """The view cannot tell handle angles that keep the handle hidden: those hypotheses keep
+    about equal weight, the true one (yaw 0) a fair share; handle angles the camera would see
+    lose weight to the free space the view observed."""
+    spec, grids, surface = mug_view
+    yaws = np.radians(np.array(_HIDDEN_YAWS + _VISIBLE_YAWS))
+    poses = np.array([[0, 0, 0, np.cos(y / 2), 0, 0, np.sin(y / 2)] for y in yaws], np.float32)
+    b = bm.make_belief(poses, np.zeros(len(poses), np.float32), surface, spec)
+    ev = bm.OccupancyEvidence(position_sigma=position_sigma)
+    n = len(_HIDDEN_YAWS)
+    for lo in grids:
+        lw = np.asarray(bm.reweight_by_occupancy(b, lo, SENSOR, evidence=ev, spec=spec).log_w)
+        assert np.all(np.isfinite(lw))
+        np.testing.assert_allclose(logsumexp(lw), 0.0, atol=1e-5)
+        assert np.ptp(lw[:n]) < spread, lw
+        assert lw[n:].max() < lw[:n].min() - 2.0, lw
+        assert np.exp(lw[_HIDDEN_YAWS.index(0.0)]) > 0.5 / n, lw
+        # The paper's form (every cell) spreads the hidden angles further apart.
+        paper = bm.reweight_by_occupancy(b, lo, SENSOR, evidence=bm.OccupancyEvidence(
+            "all", position_sigma), spec=spec)
+        assert np.ptp(np.asarray(paper.log_w)[:n]) > np.ptp(lw[:n])
 
 
 @pytest.mark.parametrize("seed", [0, 4])

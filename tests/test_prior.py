@@ -368,3 +368,30 @@ def test_default_scene_prior_contains_the_true_pose():
         if seed == 0:
             again = prior.sample_prior(surf, view, key=jax.random.key(seed), config=_DEFAULT)
             np.testing.assert_array_equal(np.asarray(again.poses), np.asarray(smp.poses))
+
+
+def test_default_scene_eq1_does_not_tell_hidden_handle_angles_apart():
+    """Eq. 1 scores only the visible surface: turning the mug about its axis while its handle
+    stays hidden changes the score little, and no handle angle scores far above the true one.
+    (Weights that tell hidden angles apart would be over-confident: the view has no evidence.)"""
+    from nbpe import objects, scene, sensing
+
+    sc = scene.default_scene()
+    model = scene.build_model(sc)
+    surf = objects.sample_surface(sc.load_object(), 300, seed=0)
+    cfg = prior.PriorConfig()
+    extent = float(prior.object_extent_of(surf.points))
+    yaws = np.radians(np.arange(-180.0, 180.0, 10.0))
+    poses = jnp.asarray([[0, 0, 0, np.cos(y / 2), 0, 0, np.sin(y / 2)] for y in yaws],
+                        jnp.float32)
+    hidden = np.abs(np.degrees(yaws)) <= 20.0
+    true = int(np.argmin(np.abs(yaws)))
+    for seed in (0, 1):
+        view = sensing.capture(sc, model, key=jax.random.key(seed))
+        pts, nrm, valid = prior.prepare_scene(view, key=jax.random.key(seed), config=cfg)
+        nrm = prior.smooth_normals(pts, nrm, valid, cfg.normal_radius * extent)
+        score = np.asarray(jax.vmap(prior.overlap_score, in_axes=(0,) + (None,) * 6)(
+            poses, surf.points, surf.normals, pts, nrm, valid, cfg))
+        assert np.all(np.isfinite(score))
+        assert np.ptp(score[hidden]) < 0.5, score[hidden]
+        assert score[true] > score.max() - 0.5, (score[true], score.max())
