@@ -59,6 +59,10 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--small-radius", type=float, default=0.01,
                     help="radius class for the small spheres (m; GainConfig.radius_classes via "
                          "radius_classes_for); 0: one 2 cm stencil for all")
+    ap.add_argument("--region", default="belief", choices=["belief", "grid"],
+                    help="cells the fields cover (GainConfig.region)")
+    ap.add_argument("--deflection-precision", default="float32", choices=["float32", "tf32x3"],
+                    help="matmul algorithm of the deflection on accelerators")
     ap.add_argument("--repeats", type=int, default=5, help="timed repeats (median)")
     ap.add_argument("--naive-actions", type=int, default=4,
                     help="actions the naive baseline is timed on (0: skip it)")
@@ -283,7 +287,8 @@ def main(args: argparse.Namespace) -> dict:
                if args.small_radius > 0 else ())
     config = gm.GainConfig(measurement=args.measurement, chunk_size=args.chunk, q_thres=3.0,
                            sensor=sensor, max_radius=0.02, field_dtype=args.field_dtype,
-                           keep_stop_time=True, radius_classes=classes)
+                           keep_stop_time=True, radius_classes=classes, region=args.region,
+                           deflection_precision=args.deflection_precision)
     q_weights = np.full(args.joints, 1.0 / 0.05**2, np.float32)  # sigma_q = 0.05 rad
     devices = jax.local_devices()[: args.devices]
     if len(devices) < args.devices:
@@ -318,10 +323,16 @@ def main(args: argparse.Namespace) -> dict:
                   "NJ": args.joints, "grid": list(spec.shape), "cell_m": cell,
                   "chunk": config.chunk_size, "devices": args.devices,
                   "measurement": args.measurement, "field_dtype": args.field_dtype,
+                  "region": args.region,
+                  "region_cells": list(gm._belief_region(belief.cells, spec)[0])
+                  if args.region == "belief" else list(spec.shape),
+                  "deflection_precision": args.deflection_precision,
                   "radius_classes": [list(c) for c in config.radius_classes]},
         "bytes_per_action": gm.bytes_per_action(
             spec, config, hypotheses=h_n, points=p_n, timesteps=t_n, spheres=args.spheres,
-            links=args.links, joints=args.joints),
+            links=args.links, joints=args.joints,
+            region=gm._belief_region(belief.cells, spec)[0] if args.region == "belief"
+            else None),
         "raster_cells_per_step": int(sum(
             (b - a) * len(gm._layout(spec, r).cols) * gm._layout(spec, r).width
             for a, b, r in gm._class_bounds(config, args.spheres))),
@@ -372,35 +383,41 @@ def main(args: argparse.Namespace) -> dict:
 
 
 def breakdown(spec, config, belief, log_odds, actions, q_weights, repeats) -> dict[str, float]:
-    """Cumulative stage times over all actions (``lax.map``, one action at a time): raster +
-    scatter of the fields; + the per-point row gathers and reductions; + the compliant
-    deflection and stop times; the full scorer is ``step_s``."""
-    ctx = gm._context(belief, log_odds, jnp.asarray(q_weights), spec, config)
+    """Cumulative stage times over all actions, chunked as the scorer chunks them (one device):
+    raster + scatter of the fields; + the per-point row gathers and their reductions; + the
+    compliant deflection and stop times; the full scorer is ``step_s``."""
+    chunk = config.chunk_size or (1 if jax.default_backend() == "cpu" else 32)
+    a_n = jax.tree.leaves(actions)[0].shape[0]
+    a_n -= a_n % chunk
+    chunks = jax.tree.map(lambda x: x[:a_n].reshape(a_n // chunk, chunk, *x.shape[1:]), actions)
+    region, origin = (gm._belief_region(belief.cells, spec) if config.region == "belief"
+                      else (None, np.zeros(3, np.int32)))
+    ctx = gm._context(belief, log_odds, jnp.asarray(q_weights), spec, config, region,
+                      jnp.asarray(origin))
 
     def fields_only(a):
-        return jnp.min(gm._fields(sweep_fn(a), spec, config)[:8])
+        sw = jax.vmap(sweep_fn)(a)
+        f = jax.vmap(lambda s: gm._fields(s, spec, config, region=region,
+                                          origin=ctx.origin))(sw)
+        return jnp.min(f[:, :8])
 
     def gathers(a):
-        pt = gm._point_times(ctx, sweep_fn(a), spec, config)
-        return jnp.min(pt, axis=(0, 1)).sum() + jnp.min(pt, axis=2).sum()
+        pt = gm._point_times_chunk(ctx, jax.vmap(sweep_fn)(a), spec, config, region)
+        return jnp.min(pt, axis=(0, 1)).sum() + jnp.min(pt, axis=3).sum()
 
     def stops(a):
-        sw = sweep_fn(a)
-        pt = gm._point_times(ctx, sw, spec, config)
-        s, r = gm._stop_times(pt, ctx.normals, sw, ctx.q_weights, config)
+        sw = jax.vmap(sweep_fn)(a)
+        pt = gm._point_times_chunk(ctx, sw, spec, config, region)
+        s, r = gm._stop_times_chunk(pt, ctx.normals, sw, ctx.q_weights, config)
         return s.sum() + r.sum()
 
     out = {}
     for name, f in (("fields", fields_only), ("fields+gathers", gathers),
                     ("fields+gathers+stops", stops)):
-        fn = jax.jit(lambda acts, f=f: lax_map(f, acts))
-        jax.block_until_ready(fn(actions))
-        out[name], _ = _timed(lambda fn=fn: fn(actions), repeats)
+        fn = jax.jit(lambda acts, f=f: jax.lax.map(f, acts))
+        jax.block_until_ready(fn(chunks))
+        out[name], _ = _timed(lambda fn=fn: fn(chunks), repeats)
     return out
-
-
-def lax_map(f, xs):
-    return jax.lax.map(f, xs)
 
 
 def _print_table(out: dict) -> None:

@@ -77,7 +77,11 @@ object); ``impact_weight = 0`` (default) is the paper's criterion.
 Scale
 -----
 The scorer maps over chunks of ``chunk_size`` actions (``lax.map`` over chunks, ``vmap`` within
-one), so memory grows with the chunk, not with ``A``. :func:`bytes_per_action` estimates one
+one), so memory grows with the chunk, not with ``A``. Within a chunk the fields are laid out
+action-minor, ``[R, C, NF]``: each model point gathers one contiguous row holding all ``C``
+actions' first times (one random access per point per chunk, coalesced on GPUs). The fields
+cover only the bounding box of the belief's cells (``GainConfig.region``), which is all any
+hypothesis reads: less memory to clear per action and a working set that stays in cache. :func:`bytes_per_action` estimates one
 action's working set; for the SoftHand-like robot (89 spheres, 65 of them in a 1 cm radius
 class, L = 15, NJ = 19), P = 500 and 5 mm cells: about 19 MB at H = 512, T = 32 on a 64^3 grid
 (fields 5.3, raster 5.4, gathered rows 3.9, deflection 4.0) and about 52 MB at H = 1024,
@@ -156,6 +160,17 @@ class GainConfig:
         the rest for ``max_radius``. A sphere larger than its class radius is clipped to it and
         flagged, so the counts must come from the robot (:func:`radius_classes_for`). The
         SoftHand's many ~9 mm phalanx spheres need ~1/4 of the 2 cm stencil's cells.
+      region: which cells the scorer's fields cover. ``"belief"`` (default): the bounding box
+        of the belief's cells (rounded up to 8 cells; it only grows between calls of one
+        scorer, so a shrinking belief does not recompile): no hypothesis reads a cell outside
+        it, so results are identical to ``"grid"`` (the whole grid) with less memory to clear
+        and fewer windows to write. A belief passed as a tracer (the scorer called inside
+        ``jit``) uses the whole grid.
+      deflection_precision: matmul algorithm of the deflection (eq. 12) on accelerators:
+        ``"float32"`` (exact float32 products) or ``"tf32x3"`` (three TF32 tensor-core passes,
+        about float32 accuracy, relative error ~1e-6, much faster on NVIDIA GPUs). The CPU
+        always computes in float32. A joint offset within that relative error of ``q_thres``
+        may then stop one timestep apart.
     """
 
     measurement: Literal["free_space", "free_space_and_contact"] = "free_space"
@@ -170,6 +185,8 @@ class GainConfig:
     keep_stop_time: bool = True
     free_space_from: Literal["rigid", "all"] = "rigid"
     radius_classes: tuple[tuple[float, int], ...] = ()
+    region: Literal["belief", "grid"] = "belief"
+    deflection_precision: Literal["float32", "tf32x3"] = "float32"
 
     def __post_init__(self) -> None:
         if self.measurement not in _MEASUREMENTS:
@@ -202,6 +219,12 @@ class GainConfig:
                 n < 0 for _, n in rc):
             raise ValueError(f"GainConfig.radius_classes must be ((radius, count), ...) with "
                              f"ascending radii in (0, max_radius] and counts >= 0, got {rc}")
+        if self.region not in ("belief", "grid"):
+            raise ValueError(f"GainConfig.region must be 'belief' or 'grid', got "
+                             f"{self.region!r}")
+        if self.deflection_precision not in ("float32", "tf32x3"):
+            raise ValueError(f"GainConfig.deflection_precision must be 'float32' or 'tf32x3', "
+                             f"got {self.deflection_precision!r}")
         if self.free_space_from not in ("rigid", "all"):
             raise ValueError(f"GainConfig.free_space_from must be 'rigid' or 'all', got "
                              f"{self.free_space_from!r}")
@@ -251,6 +274,7 @@ class _Context(NamedTuple):
 
     cells: Array  # [H, P] int32 J(x) as given (-1: none)
     rows: Array  # [H, P] int32 field rows of those cells (outside: the never-written row)
+    origin: Array  # [3] int32 grid cell at which the fields' region starts
     normals: Array  # [H, P, 3]
     log_w: Array  # [H] normalised prior log-weights
     llr: Array  # [H, P] log(p'_j / p_j) of each point's cell (0 outside the grid)
@@ -344,6 +368,7 @@ def _is_concrete(x: Any) -> bool:
 class _Layout(NamedTuple):
     """Static geometry of the rasterisation (see :func:`_layout`)."""
 
+    shape: tuple[int, int, int]  # cells of the region the fields cover (the grid or a sub-box)
     n: int  # largest |cell offset| per axis from a sphere centre's cell to a cell it covers
     width: int  # z-window length 2 n + 1
     pad: int  # z padding on each side of the field, 2 n
@@ -353,8 +378,10 @@ class _Layout(NamedTuple):
 
 
 @functools.lru_cache(maxsize=64)
-def _layout(spec: GridSpec, max_radius: float) -> _Layout:
-    """Rasterisation stencil and padded field layout for spheres up to ``max_radius``.
+def _layout(spec: GridSpec, max_radius: float,
+            region: tuple[int, int, int] | None = None) -> _Layout:
+    """Rasterisation stencil and padded field layout for spheres up to ``max_radius``, over
+    ``region`` cells (a sub-box of the grid, see :func:`_belief_region`; default the grid).
 
     A sphere is rasterised as C columns of ``width`` cells along z around its centre's cell.
     With the centre at fractional position ``f in [0, 1)^3`` of its cell, offset ``o``'s cell
@@ -362,7 +389,8 @@ def _layout(spec: GridSpec, max_radius: float) -> _Layout:
     the columns (in x, y) and the window (in z); the 1e-3-cell margin keeps cells that float
     rounding of ``floor`` could shift by one.
 
-    The fields are ``[nx + 1, ny, nz + 4 n, NF]`` (flattened to rows ``[R, NF]``): z is padded by
+    The fields are ``[nx + 1, ny, nz + 4 n, NF]`` (``(nx, ny, nz)`` the region; flattened to
+    rows ``[R, NF]``): z is padded by
     ``2 n`` on both sides so that every window that can touch the grid lies in bounds (XLA:CPU
     scatters in-bounds windows fastest; dropping out-of-bounds ones costs more), and the extra
     x-plane ``nx`` holds the dump window (``(nx, 0, 0)``) and the never-written row
@@ -373,25 +401,64 @@ def _layout(spec: GridSpec, max_radius: float) -> _Layout:
     d = np.stack(np.meshgrid(ax, ax, indexing="ij"), axis=-1).reshape(-1, 2)
     gap = np.maximum(np.abs(d) - 0.5, 0.0)
     cols = d[np.sum(gap**2, axis=1) <= (r + 1e-3) ** 2].astype(np.int32)
-    nx, ny, nz = spec.shape
+    shape = tuple(int(v) for v in (spec.shape if region is None else region))
+    nx, ny, nz = shape
     nzp = nz + 4 * n
-    return _Layout(n=n, width=2 * n + 1, pad=2 * n, nzp=nzp, cols=cols,
+    return _Layout(shape=shape, n=n, width=2 * n + 1, pad=2 * n, nzp=nzp, cols=cols,
                    rows=(nx + 1) * ny * nzp)
 
 
-def _never_row(spec: GridSpec, lay: _Layout) -> int:
-    nx, ny, _ = spec.shape
+def _never_row(lay: _Layout) -> int:
+    nx, ny, _ = lay.shape
     return (nx * ny + ny - 1) * lay.nzp + lay.nzp - 1
 
 
-def _cell_rows(spec: GridSpec, lay: _Layout, cells: Array) -> Array:
-    """Field rows of flat cell indices (any shape); -1 / out of range -> the never row."""
+def _cell_rows(spec: GridSpec, lay: _Layout, cells: Array, origin: Array) -> Array:
+    """Field rows of flat cell indices (any shape) for the region at grid cell ``origin [3]``;
+    -1, out of the grid or out of the region -> the never row."""
     g = spec.num_cells
     ok = (cells >= 0) & (cells < g)
-    ijk = spec.unravel(jnp.where(ok, cells, 0))
-    _, ny, _ = spec.shape
+    ijk = spec.unravel(jnp.where(ok, cells, 0)) - jnp.asarray(origin, jnp.int32)
+    ok &= jnp.all((ijk >= 0) & (ijk < jnp.asarray(lay.shape, jnp.int32)), axis=-1)
+    _, ny, _ = lay.shape
     rows = (ijk[..., 0] * ny + ijk[..., 1]) * lay.nzp + ijk[..., 2] + lay.pad
-    return jnp.where(ok, rows, _never_row(spec, lay)).astype(jnp.int32)
+    return jnp.where(ok, rows, _never_row(lay)).astype(jnp.int32)
+
+
+_REGION_STEP = 8  # region sizes are rounded up to this many cells (fewer distinct shapes)
+
+
+@jax.jit
+def _cell_bounds(cells: Array, shape: Array) -> Array:
+    """``[2, 3]`` int32 lowest and highest cell coordinate of the valid cells (``lo > hi`` if
+    none)."""
+    g = jnp.prod(shape)
+    ok = (cells >= 0) & (cells < g)
+    c = jnp.where(ok, cells, 0)
+    ijk = jnp.stack([c // (shape[1] * shape[2]), (c // shape[2]) % shape[1], c % shape[2]], -1)
+    big = jnp.iinfo(jnp.int32).max
+    lo = jnp.min(jnp.where(ok[..., None], ijk, big), axis=tuple(range(cells.ndim)))
+    hi = jnp.max(jnp.where(ok[..., None], ijk, -1), axis=tuple(range(cells.ndim)))
+    return jnp.stack([lo, hi])
+
+
+def _belief_region(cells: Any, spec: GridSpec, at_least: tuple[int, int, int] | None = None
+                   ) -> tuple[tuple[int, int, int], np.ndarray]:
+    """The sub-box of the grid the fields need: the bounding box of the belief's valid cells
+    (no hypothesis reads a cell outside it), its size rounded up to ``_REGION_STEP`` cells and at
+    least ``at_least`` (so a shrinking belief keeps its compiled shape). Returns ``(region
+    shape, origin [3] int32)`` with the region inside the grid."""
+    shape = np.asarray(spec.shape, np.int64)
+    lo, hi = np.asarray(_cell_bounds(jnp.asarray(cells, jnp.int32),
+                                     jnp.asarray(shape, jnp.int32)), np.int64)
+    if np.any(lo > hi):  # no valid cell: any region reads only the never row
+        lo, hi = np.zeros(3, np.int64), np.zeros(3, np.int64)
+    ext = -(-(hi - lo + 1) // _REGION_STEP) * _REGION_STEP
+    if at_least is not None:
+        ext = np.maximum(ext, np.asarray(at_least, np.int64))
+    ext = np.minimum(ext, shape)
+    origin = np.minimum(lo, shape - ext)
+    return tuple(int(v) for v in ext), origin.astype(np.int32)
 
 
 def _centre(spec: GridSpec, axis: int, i: Array) -> Array:
@@ -493,21 +560,26 @@ def _spheres(sweep: Sweep, n_links: int, config: GainConfig) -> _Spheres:
 
 
 def _fields(sweep: Sweep, spec: GridSpec, config: GainConfig, *,
-            elementwise: bool | None = None) -> Array:
+            elementwise: bool | None = None, region: tuple[int, int, int] | None = None,
+            origin: Array | None = None) -> Array:
     """First-occupancy fields of one action: ``[R, NF]`` rows of the padded layout of
-    :func:`_layout` (``R`` rows, field 0 rigid, ``1 + l`` compliant link ``l``; ``T`` = never).
+    :func:`_layout` (``R`` rows, field 0 rigid, ``1 + l`` compliant link ``l``; ``T`` = never),
+    over the ``region`` cells of the grid starting at grid cell ``origin [3]`` (default: the
+    whole grid). Cells outside the region are not written (nobody reads them).
 
     Each sphere at each timestep writes its C column windows with one scatter-min per radius
     class: on CPU whole windows (uncovered cells carry the neutral ``T``), elsewhere single cells
     with the uncovered ones dropped (``elementwise``; forced either way by the argument, for
-    tests). Cells the same sphere already covered at ``t - 1`` are left out: exact, since their
-    first time is already ``<= t - 1`` (same arithmetic at ``t - 1`` and ``t``, so no first
-    entry is lost), and on GPU it removes most atomics when spheres move less than a radius per
-    step."""
+    tests). In the elementwise scatter, cells the same sphere already covered at ``t - 1`` are
+    left out: exact, since their first time is already ``<= t - 1`` (same arithmetic at
+    ``t - 1`` and ``t``, so no first entry is lost), and on GPU it removes most atomics when
+    spheres move less than a radius per step (whole windows cost the same either way, so the
+    CPU path skips that test)."""
     t_n, _, n_links, _ = _sweep_sizes(sweep)
     nf = 1 + n_links
-    nx, ny, _ = spec.shape
-    big = _layout(spec, config.max_radius)
+    big = _layout(spec, config.max_radius, region)
+    nx, ny, _ = big.shape
+    origin = jnp.zeros(3, jnp.int32) if origin is None else jnp.asarray(origin, jnp.int32)
     dtype = _DTYPES[config.field_dtype]
     sph = _spheres(sweep, n_links, config)
     field = jnp.full((nx + 1, ny, big.nzp, nf), t_n, dtype)
@@ -515,24 +587,28 @@ def _fields(sweep: Sweep, spec: GridSpec, config: GainConfig, *,
         part = _Spheres(centers=sph.centers[:, start:stop], radius=sph.radius[start:stop],
                         slot=sph.slot[start:stop], active=sph.active[start:stop],
                         truncated=sph.truncated)
-        field = _scatter_class(field, part, _layout(spec, r), big, spec, t_n, elementwise)
+        field = _scatter_class(field, part, _layout(spec, r), big, spec, origin, t_n,
+                               elementwise)
     return field.reshape(big.rows, nf)
 
 
 def _scatter_class(field: Array, sph: _Spheres, lay: _Layout, big: _Layout, spec: GridSpec,
-                   t_n: int, elementwise: bool | None) -> Array:
+                   origin: Array, t_n: int, elementwise: bool | None) -> Array:
     """Scatter-min the column windows (stencil ``lay``) of some spheres into ``field``
-    (``[nx + 1, ny, nzp, NF]``, padded for the largest stencil ``big``)."""
-    nx, ny, nz = spec.shape
+    (``[nx + 1, ny, nzp, NF]`` over the region ``big.shape`` at grid cell ``origin``, padded for
+    the largest stencil ``big``). Intervals are computed in grid coordinates (the same float
+    arithmetic whatever the region), indices in region coordinates."""
+    nx, ny, nz = big.shape
     nf = field.shape[-1]
     dtype = field.dtype
     finite = jnp.all(jnp.isfinite(sph.centers), axis=-1) & sph.active  # [T, S]
     c = [jnp.where(finite, sph.centers[..., k], 0.0) for k in range(3)]  # 3 x [T, S]
     base = [jnp.floor((c[k] - spec.lower[k]) / spec.cell).astype(jnp.int32) for k in range(3)]
     r2 = (sph.radius * sph.radius)[None, :, None]  # [1, S, 1]
-    ix = base[0][..., None] + lay.cols[:, 0]  # [T, S, C]
-    iy = base[1][..., None] + lay.cols[:, 1]
-    cx, cy = _centre(spec, 0, ix), _centre(spec, 1, iy)
+    gx = base[0][..., None] + lay.cols[:, 0]  # [T, S, C] grid coordinates of the columns
+    gy = base[1][..., None] + lay.cols[:, 1]
+    cx, cy = _centre(spec, 0, gx), _centre(spec, 1, gy)
+    ix, iy = gx - origin[0], gy - origin[1]  # region coordinates
 
     def interval(k: int) -> tuple[Array, Array]:  # this (k = 0) or the previous (k = 1) step
         px, py, pz = (jnp.concatenate([v[:1], v[:-1]], axis=0) if k else v for v in c)
@@ -540,33 +616,31 @@ def _scatter_class(field: Array, sph: _Spheres, lay: _Layout, big: _Layout, spec
         return _z_interval(spec, dxy2, pz[..., None], r2)
 
     z_lo, z_hi = interval(0)
-    p_lo, p_hi = interval(1)
-    prev_ok = jnp.concatenate([jnp.zeros_like(finite[:1]), finite[:-1]], axis=0)
     col_ok = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny) & finite[..., None]
-    z0 = base[2] - lay.n  # [T, S] first z of the window
-    # Per column: window-relative range of new cells, [w_lo, w_hi] minus the range [p_lo, p_hi]
-    # covered at t - 1; small ints, so the per-cell work is four int8 compares.
+    z0 = base[2] - lay.n  # [T, S] first z of the window (grid coordinates)
     zz = z0[..., None]
-    w_lo = jnp.clip(jnp.maximum(z_lo, 0) - zz, -1, lay.width)
-    w_hi = jnp.where(col_ok, jnp.clip(jnp.minimum(z_hi, nz - 1) - zz, -1, lay.width), -1)
-    p_lo = jnp.clip(p_lo - zz, -1, lay.width + 1)
-    p_hi = jnp.where(prev_ok[..., None], jnp.clip(p_hi - zz, -2, lay.width), -2)
+    zr = zz - origin[2]  # the window's first z in region coordinates
+    # Per column: window-relative range of covered cells in the region; small ints, so the
+    # per-cell work is a few int8 compares.
+    w_lo = jnp.clip(jnp.maximum(z_lo, origin[2]) - zz, -1, lay.width)
+    w_hi = jnp.where(col_ok, jnp.clip(jnp.minimum(z_hi, origin[2] + nz - 1) - zz, -1,
+                                      lay.width), -1)
     # [N, W] with N = T S C columns: XLA:CPU emits 2-D broadcasts far better than 4-D ones.
     # The barrier keeps XLA from fusing the per-column interval arithmetic into the per-cell
     # loop (it would redo the square roots W times).
     w = jnp.arange(lay.width, dtype=jnp.int8)
-    w_lo, w_hi, p_lo, p_hi = lax.optimization_barrier(
-        tuple(v.astype(jnp.int8).reshape(-1, 1) for v in (w_lo, w_hi, p_lo, p_hi)))
-    keep = (w >= w_lo) & (w <= w_hi) & ((w < p_lo) | (w > p_hi))  # [N, W]
     t_col = jnp.broadcast_to(jnp.arange(t_n, dtype=dtype)[:, None, None], ix.shape)
-    val = jnp.where(keep, t_col.reshape(-1, 1), jnp.asarray(t_n, dtype))  # [N, W]
     sl = jnp.broadcast_to(sph.slot[None, :, None], ix.shape)
 
     def windows(f: Array) -> Array:
-        # Windows that cannot touch the grid go to the dump window (nx, 0, 0).
-        hit = col_ok & (z0[..., None] > -lay.width) & (z0[..., None] < nz)
+        lo, hi = lax.optimization_barrier(
+            tuple(v.astype(jnp.int8).reshape(-1, 1) for v in (w_lo, w_hi)))
+        keep = (w >= lo) & (w <= hi)  # [N, W]
+        val = jnp.where(keep, t_col.reshape(-1, 1), jnp.asarray(t_n, dtype))
+        # Windows that cannot touch the region go to the dump window (nx, 0, 0).
+        hit = col_ok & (zr > -lay.width) & (zr < nz)
         idx = jnp.stack([jnp.where(hit, ix, nx), jnp.where(hit, iy, 0),
-                         jnp.where(hit, zz + big.pad, 0), sl], axis=-1)
+                         jnp.where(hit, zr + big.pad, 0), sl], axis=-1)
         dn = lax.ScatterDimensionNumbers(update_window_dims=(1,), inserted_window_dims=(0, 1, 3),
                                          scatter_dims_to_operand_dims=(0, 1, 2, 3))
         return lax.scatter_min(f, idx.reshape(-1, 4), val, dn,
@@ -574,7 +648,16 @@ def _scatter_class(field: Array, sph: _Spheres, lay: _Layout, big: _Layout, spec
                                mode=lax.GatherScatterMode.PROMISE_IN_BOUNDS)
 
     def cells(f: Array) -> Array:
-        row = ((ix * ny + iy) * big.nzp + zz + big.pad).reshape(-1, 1) + w
+        # Minus the range [p_lo, p_hi] the same sphere covered at t - 1.
+        p_lo, p_hi = interval(1)
+        prev_ok = jnp.concatenate([jnp.zeros_like(finite[:1]), finite[:-1]], axis=0)
+        p_lo = jnp.clip(p_lo - zz, -1, lay.width + 1)
+        p_hi = jnp.where(prev_ok[..., None], jnp.clip(p_hi - zz, -2, lay.width), -2)
+        lo, hi, plo, phi = lax.optimization_barrier(
+            tuple(v.astype(jnp.int8).reshape(-1, 1) for v in (w_lo, w_hi, p_lo, p_hi)))
+        keep = (w >= lo) & (w <= hi) & ((w < plo) | (w > phi))  # [N, W]
+        val = jnp.where(keep, t_col.reshape(-1, 1), jnp.asarray(t_n, dtype))
+        row = ((ix * ny + iy) * big.nzp + zr + big.pad).reshape(-1, 1) + w
         idx = row * nf + sl.reshape(-1, 1)
         flat = jnp.concatenate([f.reshape(-1), jnp.full((1,), t_n, dtype)])  # + dump slot
         out = _masked_scatter(flat, idx, val, keep, "min")
@@ -640,38 +723,72 @@ def _first_free(fields: Array, spec: GridSpec, config: GainConfig) -> Array:
 # --------------------------------------------------------------------------------------------
 
 
+def _link_contacts(link_times: Array, normals: Array) -> tuple[Array, Array]:
+    """First compliant contact per link: ``link_times [H, P, C, L]`` (fields ``1 + l`` at each
+    point, ``C`` actions) -> ``(t_link [H, C, L] int32, n_l [H, C, L, 3])``, the first time
+    and the table normal at the first point attaining it."""
+    h_n, p_n, c_n, l_n = link_times.shape
+    t_n1 = int(jnp.iinfo(link_times.dtype).max) + 1
+    # min over p of (t P + p): the first contact time and the first point attaining it in
+    # one plain min-reduction (a variadic argmin is several times slower on CPU).
+    kd = jnp.int16 if t_n1 * p_n <= int(jnp.iinfo(jnp.int16).max) else jnp.int32
+    key = link_times.astype(kd) * kd(p_n) + jnp.arange(p_n, dtype=kd)[:, None, None]
+    kmin = jnp.min(key, axis=1).astype(jnp.int32)  # [H, C, L]
+    t_link, first_p = kmin // p_n, kmin % p_n
+    n_l = jnp.take_along_axis(normals, first_p.reshape(h_n, c_n * l_n, 1), axis=1)
+    return t_link, n_l.reshape(h_n, c_n, l_n, 3)
+
+
+def _deflection_stop(t_link: Array, n_l: Array, sweep: Sweep, q_weights: Array,
+                     config: GainConfig) -> Array:
+    """Eqs. 10 and 12 for one action: ``t_link [H, L]``, ``n_l [H, L, 3]`` -> ``[H]`` int32
+    first timestep at which the joint offset exceeds ``q_thres`` (``T`` = never)."""
+    t_n, _, n_links, nj = _sweep_sizes(sweep)
+    # K[t, l] = sqrt(M) C J_l(t)^T: joint offset (Mahalanobis-scaled) per unit force.
+    comp = jnp.asarray(sweep.compliance, jnp.float32)
+    jac = jnp.asarray(sweep.contact_jac, jnp.float32)  # [T, L, 3, NJ]
+    k = jnp.einsum("jk,tlmk->tlmj", comp, jac, precision=_HI)  # [T, L, 3, NJ]
+    k = (k * jnp.sqrt(jnp.maximum(q_weights, 0.0))).reshape(t_n, n_links * 3, nj)
+    on = t_link[None] <= jnp.arange(t_n)[:, None, None]  # [T, H, L]: contact persists
+    # Unit forces of the links in contact, flattened to [T, H, 3 L] (no size-3 minor axis).
+    u = jnp.where(jnp.repeat(on, 3, axis=-1), n_l.reshape(1, -1, n_links * 3), 0.0)
+
+    def deflect(prec: Any) -> Callable[[Array], Array]:
+        return lambda u: jnp.einsum("thk,tkj->thj", u, k, precision=prec)  # [T, H, NJ]
+
+    if config.deflection_precision == "float32":
+        dq = deflect(_HI)(u)
+    else:
+        dq = lax.platform_dependent(u, cpu=deflect(_HI),
+                                    default=deflect(lax.DotAlgorithmPreset.TF32_TF32_F32_X3))
+    exceed = jnp.sum(dq * dq, axis=-1) > config.q_thres**2  # [T, H]
+    return jnp.where(jnp.any(exceed, axis=0), jnp.argmax(exceed, axis=0), t_n).astype(jnp.int32)
+
+
+def _stop_times_chunk(times: Array, normals: Array, sweeps: Sweep, q_weights: Array,
+                      config: GainConfig) -> tuple[Array, Array]:
+    """Eqs. 10-13 for ``C`` actions. ``times [H, P, C, NF]``, ``sweeps`` batched over ``C`` ->
+    ``(stop [C, H] int32, rigid_stop [C, H] bool)``."""
+    t_n = int(sweeps.centers.shape[1])
+    n_links, nj = int(sweeps.contact_jac.shape[2]), int(sweeps.contact_jac.shape[4])
+    t_rigid = jnp.min(times[..., 0], axis=1).astype(jnp.int32).T  # [C, H]
+    if n_links == 0 or nj == 0:
+        t_q = jnp.full_like(t_rigid, t_n)
+    else:
+        t_link, n_l = _link_contacts(times[..., 1:], normals)
+        t_q = jax.vmap(_deflection_stop, in_axes=(1, 1, 0, None, None))(
+            t_link, n_l, sweeps, q_weights, config)  # [C, H]
+    stop = jnp.minimum(t_rigid, t_q)
+    return stop, (t_rigid <= t_q) & (t_rigid < t_n)
+
+
 def _stop_times(point_times: Array, normals: Array, sweep: Sweep, q_weights: Array,
                 config: GainConfig) -> tuple[Array, Array]:
     """Eqs. 10-13 for one action. ``point_times [H, P, NF]`` -> ``(stop [H] int32,
     rigid_stop [H] bool)``."""
-    t_n, _, n_links, nj = _sweep_sizes(sweep)
-    t_rigid = jnp.min(point_times[..., 0], axis=1).astype(jnp.int32)  # [H]
-    if n_links == 0 or nj == 0:
-        t_q = jnp.full_like(t_rigid, t_n)
-    else:
-        lt = point_times[..., 1:]  # [H, P, L]
-        p_n = lt.shape[1]
-        # min over p of (t P + p): the first contact time and the first point attaining it in
-        # one plain min-reduction (a variadic argmin is several times slower on CPU).
-        kd = jnp.int16 if (t_n + 1) * p_n <= int(jnp.iinfo(jnp.int16).max) else jnp.int32
-        key = lt.astype(kd) * kd(p_n) + jnp.arange(p_n, dtype=kd)[:, None]
-        kmin = jnp.min(key, axis=1).astype(jnp.int32)  # [H, L]
-        t_link, first_p = kmin // p_n, kmin % p_n
-        n_l = jnp.take_along_axis(normals, first_p[..., None], axis=1)  # [H, L, 3]
-        # K[t, l] = sqrt(M) C J_l(t)^T: joint offset (Mahalanobis-scaled) per unit force.
-        comp = jnp.asarray(sweep.compliance, jnp.float32)
-        jac = jnp.asarray(sweep.contact_jac, jnp.float32)  # [T, L, 3, NJ]
-        k = jnp.einsum("jk,tlmk->tlmj", comp, jac, precision=_HI)  # [T, L, 3, NJ]
-        k = (k * jnp.sqrt(jnp.maximum(q_weights, 0.0))).reshape(t_n, n_links * 3, nj)
-        on = t_link[None] <= jnp.arange(t_n)[:, None, None]  # [T, H, L]: contact persists
-        # Unit forces of the links in contact, flattened to [T, H, 3 L] (no size-3 minor axis).
-        u = jnp.where(jnp.repeat(on, 3, axis=-1), n_l.reshape(1, -1, n_links * 3), 0.0)
-        dq = jnp.einsum("thk,tkj->thj", u, k, precision=_HI)  # [T, H, NJ]
-        exceed = jnp.sum(dq * dq, axis=-1) > config.q_thres**2  # [T, H]
-        t_q = jnp.where(jnp.any(exceed, axis=0), jnp.argmax(exceed, axis=0), t_n)
-        t_q = t_q.astype(jnp.int32)
-    stop = jnp.minimum(t_rigid, t_q)
-    return stop, (t_rigid <= t_q) & (t_rigid < t_n)
+    one = jax.tree.map(lambda x: jnp.asarray(x)[None], sweep)
+    stop, rigid = _stop_times_chunk(point_times[:, :, None], normals, one, q_weights, config)
+    return stop[0], rigid[0]
 
 
 def _free_times(times: Array, config: GainConfig) -> Array:
@@ -705,27 +822,57 @@ def _normalize(log_w: Array) -> Array:
     return log_w - jnp.where(jnp.isfinite(lse), lse, 0.0)
 
 
-def _point_times(ctx: _Context, sweep: Sweep, spec: GridSpec, config: GainConfig) -> Array:
+def _point_times_chunk(ctx: _Context, sweeps: Sweep, spec: GridSpec, config: GainConfig,
+                       region: tuple[int, int, int] | None = None) -> Array:
+    """``[H, P, C, NF]`` first time each field occupies each model point's cell, for the ``C``
+    actions of ``sweeps``. The fields of the chunk are laid out action-minor, ``[R, C, NF]``,
+    so that each model point gathers one contiguous row of ``C NF`` values for all the chunk's
+    actions (one random access per point, not one per point and action)."""
     if config.occupancy == "direct":
-        return _direct_point_times(ctx, sweep, spec, config)
-    return _fields(sweep, spec, config)[ctx.rows]  # [H, P, NF] row gather
+        one = functools.partial(_direct_point_times, ctx, spec=spec, config=config)
+        return jax.vmap(one, out_axes=2)(sweeps)
+    fields = jax.vmap(lambda sw: _fields(sw, spec, config, region=region,
+                                         origin=ctx.origin))(sweeps)  # [C, R, NF]
+    return jnp.swapaxes(fields, 0, 1)[ctx.rows]  # [H, P, C, NF] row gather
 
 
-def _evaluate(ctx: _Context, sweep: Sweep, spec: GridSpec, config: GainConfig,
-              stop: Array | None = None) -> _Evaluation:
-    """Stop times and outcome log-likelihoods of one action (shared by the scorer and the real
-    update). ``stop`` overrides the stop model (e.g. predicted stops the caller already has)."""
-    t_n = _sweep_sizes(sweep)[0]
-    times = _point_times(ctx, sweep, spec, config)
+def _point_times(ctx: _Context, sweep: Sweep, spec: GridSpec, config: GainConfig,
+                 region: tuple[int, int, int] | None = None) -> Array:
+    """``[H, P, NF]``: :func:`_point_times_chunk` of one action."""
+    one = jax.tree.map(lambda x: jnp.asarray(x)[None], sweep)
+    return _point_times_chunk(ctx, one, spec, config, region)[:, :, 0]
+
+
+def _evaluate_chunk(ctx: _Context, sweeps: Sweep, spec: GridSpec, config: GainConfig,
+                    stop: Array | None = None, region: tuple[int, int, int] | None = None
+                    ) -> _Evaluation:
+    """Stop times and outcome log-likelihoods of ``C`` actions (``sweeps`` batched over ``C``;
+    every field of the result gets a leading ``C``). ``stop [C, H]`` overrides the stop model
+    (e.g. predicted stops the caller already has)."""
+    t_n = int(sweeps.centers.shape[1])
+    times = _point_times_chunk(ctx, sweeps, spec, config, region)
     if stop is None:
-        stop, rigid_stop = _stop_times(times, ctx.normals, sweep, ctx.q_weights, config)
+        stop, rigid_stop = _stop_times_chunk(times, ctx.normals, sweeps, ctx.q_weights, config)
     else:
         stop = jnp.asarray(stop, jnp.int32)
         rigid_stop = jnp.zeros(stop.shape, bool)
-    loglik = _swept_loglik(_free_times(times, config), ctx.llr, t_n)
+    free = _free_times(times, config)  # [H, P, C]
+    loglik = jax.vmap(_swept_loglik, in_axes=(2, None, None))(free, ctx.llr, t_n)
     if config.measurement == "free_space_and_contact":
-        loglik = loglik + _contact_loglik(stop, t_n, config.contact_noise)
+        loglik = loglik + jax.vmap(_contact_loglik, in_axes=(0, None, None))(
+            stop, t_n, config.contact_noise)
     return _Evaluation(stop=stop, rigid_stop=rigid_stop, loglik=loglik)
+
+
+def _evaluate(ctx: _Context, sweep: Sweep, spec: GridSpec, config: GainConfig,
+              stop: Array | None = None, region: tuple[int, int, int] | None = None
+              ) -> _Evaluation:
+    """:func:`_evaluate_chunk` of one action (shared by the scorer's tests and the real
+    update)."""
+    one = jax.tree.map(lambda x: jnp.asarray(x)[None], sweep)
+    ev = _evaluate_chunk(ctx, one, spec, config, None if stop is None else
+                         jnp.asarray(stop)[None], region)
+    return jax.tree.map(lambda x: x[0], ev)
 
 
 def _posterior(log_w: Array, loglik: Array) -> tuple[Array, Array]:
@@ -760,15 +907,20 @@ def _outcome_terms(log_w: Array, ev: _Evaluation, config: GainConfig) -> dict[st
 
 
 def _context(belief: Belief, log_odds: Array, q_weights: Array, spec: GridSpec,
-             config: GainConfig) -> _Context:
+             config: GainConfig, region: tuple[int, int, int] | None = None,
+             origin: Array | None = None) -> _Context:
+    """Shared per-call arrays; the fields cover ``region`` cells from grid cell ``origin``
+    (default: the whole grid)."""
     g = spec.num_cells
+    origin = jnp.zeros(3, jnp.int32) if origin is None else jnp.asarray(origin, jnp.int32)
     cells = jnp.asarray(belief.cells, jnp.int32)
     ok = (cells >= 0) & (cells < g)
     lo = jnp.asarray(log_odds, jnp.float32)
     llr_grid = jax.nn.log_sigmoid(swept_log_odds(lo, config.sensor)) - jax.nn.log_sigmoid(lo)
     return _Context(
         cells=jnp.where(ok, cells, -1),
-        rows=_cell_rows(spec, _layout(spec, config.max_radius), cells),
+        rows=_cell_rows(spec, _layout(spec, config.max_radius, region), cells, origin),
+        origin=origin,
         normals=jnp.asarray(belief.normals, jnp.float32),
         log_w=_normalize(belief.log_w),
         llr=jnp.where(ok, llr_grid[jnp.clip(cells, 0, g - 1)], 0.0),
@@ -785,34 +937,41 @@ def _truncated(sweep: Sweep, config: GainConfig) -> Array:
 # --------------------------------------------------------------------------------------------
 
 
-def _score_one(ctx: _Context, sweep: Sweep, spec: GridSpec, config: GainConfig,
-               q_dim: int) -> dict[str, Array]:
-    t_n, _, _, nj = _sweep_sizes(sweep)
+def _score_chunk(ctx: _Context, sweeps: Sweep, spec: GridSpec, config: GainConfig,
+                 q_dim: int, region: tuple[int, int, int] | None) -> dict[str, Array]:
+    """Scores of the ``C`` actions of ``sweeps`` (batched over ``C``)."""
+    t_n, _, _, nj = _sweep_sizes(jax.tree.map(lambda x: x[0], sweeps))
     _check_time_dtype(t_n, config)
     if nj != q_dim:
         raise ValueError(f"q_weights has {q_dim} entries but the sweep's hand has NJ = {nj} "
                          f"joints")
-    ev = _evaluate(ctx, sweep, spec, config)
-    out = _outcome_terms(ctx.log_w, ev, config)
+    ev = _evaluate_chunk(ctx, sweeps, spec, config, region=region)
+    out = jax.vmap(_outcome_terms, in_axes=(None, 0, None))(ctx.log_w, ev, config)
     del out["kl_raw"]
-    out["truncated"] = _truncated(sweep, config)
+    out["truncated"] = jax.vmap(_truncated, in_axes=(0, None))(sweeps, config)
     if config.keep_stop_time:
         out["stop_time"] = ev.stop
     return out
 
 
 def _map_actions(ctx: _Context, actions: Any, *, sweep_fn: Callable[[Any], Sweep],
-                 spec: GridSpec, config: GainConfig, chunk: int, q_dim: int) -> dict[str, Array]:
-    """Score a (local) batch of actions whose leading size is a multiple of ``chunk``."""
+                 spec: GridSpec, config: GainConfig, chunk: int, q_dim: int,
+                 region: tuple[int, int, int] | None) -> dict[str, Array]:
+    """Score a (local) batch of actions whose leading size is a multiple of ``chunk``: a
+    sequential map over chunks, each chunk's actions evaluated together."""
 
-    def one(a: Any) -> dict[str, Array]:
-        return _score_one(ctx, sweep_fn(a), spec, config, q_dim)
+    def one_chunk(a: Any) -> dict[str, Array]:
+        sweeps = jax.vmap(sweep_fn)(a)
+        if not isinstance(sweeps, Sweep):
+            raise ValueError(f"sweep_fn must return an nbpe.types.Sweep, got "
+                             f"{type(sweeps).__name__}")
+        return _score_chunk(ctx, sweeps, spec, config, q_dim, region)
 
-    if chunk == 1:
-        return lax.map(one, actions)
-    chunks = jax.tree.map(lambda x: x.reshape(-1, chunk, *x.shape[1:]), actions)
-    out = lax.map(jax.vmap(one), chunks)
-    return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), out)
+    # Explicit sizes: a -1 cannot be inferred when a leaf has a zero-size axis (L = 0).
+    chunks = jax.tree.map(lambda x: x.reshape(x.shape[0] // chunk, chunk, *x.shape[1:]),
+                          actions)
+    out = lax.map(one_chunk, chunks)
+    return jax.tree.map(lambda x: x.reshape(x.shape[0] * x.shape[1], *x.shape[2:]), out)
 
 
 def _leading_size(actions: Any) -> int:
@@ -886,20 +1045,23 @@ def make_scorer(spec: GridSpec, config: GainConfig = GainConfig(), *,
     q_dim = int(qw.shape[0])
     qw = jnp.asarray(qw)
 
-    body = functools.partial(_map_actions, sweep_fn=sweep_fn, spec=spec, config=config,
-                             chunk=chunk, q_dim=q_dim)
-    if mesh is not None:
-        body = jax.shard_map(body, mesh=mesh, in_specs=(P(), P("a")), out_specs=P("a"),
-                             check_vma=False)
+    def body(ctx: _Context, padded: Any, region: tuple[int, int, int] | None) -> Any:
+        fn = functools.partial(_map_actions, sweep_fn=sweep_fn, spec=spec, config=config,
+                               chunk=chunk, q_dim=q_dim, region=region)
+        if mesh is not None:
+            fn = jax.shard_map(fn, mesh=mesh, in_specs=(P(), P("a")), out_specs=P("a"),
+                               check_vma=False)
+        return fn(ctx, padded)
 
-    @jax.jit
+    @functools.partial(jax.jit, static_argnames="region")
     def _run(belief: Belief, log_odds: Array, actions: Any, valid: Array,
-             q_weights: Array) -> GainResult:
+             q_weights: Array, origin: Array, region: tuple[int, int, int] | None
+             ) -> GainResult:
         a = _leading_size(actions)
         a_pad = -(-a // (chunk * n_dev)) * chunk * n_dev
         padded = jax.tree.map(lambda x: _pad(jnp.asarray(x), a_pad), actions)
-        ctx = _context(belief, log_odds, q_weights, spec, config)
-        out = jax.tree.map(lambda x: x[:a], body(ctx, padded))
+        ctx = _context(belief, log_odds, q_weights, spec, config, region, origin)
+        out = jax.tree.map(lambda x: x[:a], body(ctx, padded, region))
         score = jnp.where(valid, out["gain"] - config.impact_weight * out["impact"], -jnp.inf)
         return GainResult(
             gain=out["gain"], score=score, kl=out["kl"], p_stop=out["p_stop"],
@@ -918,8 +1080,14 @@ def make_scorer(spec: GridSpec, config: GainConfig = GainConfig(), *,
             valid = actions.valid if isinstance(actions, Actions) else jnp.ones((a,), bool)
         if jnp.shape(valid) != (a,):
             raise ValueError(f"valid must be [A] = [{a}], got {jnp.shape(valid)}")
-        return _run(belief, log_odds, actions, jnp.asarray(valid, bool), qw)
+        region, origin = None, np.zeros(3, np.int32)
+        if config.region == "belief" and not isinstance(belief.cells, jax.core.Tracer):
+            region, origin = _belief_region(belief.cells, spec, at_least=sticky.get("region"))
+            sticky["region"] = region
+        return _run(belief, log_odds, actions, jnp.asarray(valid, bool), qw,
+                    jnp.asarray(origin), region=region)
 
+    sticky: dict[str, tuple[int, int, int]] = {}  # the largest region so far: no recompiles
     return scorer
 
 
@@ -1073,13 +1241,15 @@ def radius_classes_for(radii: Any, bounds: Sequence[float]) -> tuple[tuple[float
 
 
 def bytes_per_action(spec: GridSpec, config: GainConfig, *, hypotheses: int, points: int,
-                     timesteps: int, spheres: int, links: int, joints: int) -> dict[str, int]:
+                     timesteps: int, spheres: int, links: int, joints: int,
+                     region: tuple[int, int, int] | None = None) -> dict[str, int]:
     """Approximate peak working memory (bytes) of scoring one action, by buffer; the scorer holds
     ``chunk_size`` of these at once (plus the shared ``[H, P]`` context). XLA fuses some of the
-    raster temporaries, so ``raster`` is an upper bound."""
+    raster temporaries, so ``raster`` is an upper bound. ``region``: the cells the fields cover
+    (``GainConfig.region``; default the whole grid, the upper bound)."""
     nf = 1 + links
     item = int(np.dtype(_DTYPES[config.field_dtype]).itemsize)
-    lay = _layout(spec, config.max_radius)
+    lay = _layout(spec, config.max_radius, None if region is None else tuple(region))
     raster = 0
     for start, stop, r in _class_bounds(config, spheres):
         cl = _layout(spec, r)

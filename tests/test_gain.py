@@ -4,6 +4,7 @@ cell tested against every sphere), plus properties and the issue's analytic case
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -16,7 +17,7 @@ from hypothesis import strategies as st
 from nbpe import gain as gm
 from nbpe.belief import Belief
 from nbpe.occupancy import GridSpec, SensorModel, integrate_swept, swept_log_odds
-from nbpe.types import Actions, Sweep
+from nbpe.types import Actions, Sweep, replace
 
 # float32 scorer vs float64 reference: log-sum-exps over tens of nats lose ~1e-6 relative, so
 # KLs and gains (O(1) nats) agree to ~1e-5; 1e-4 leaves a margin without hiding model errors.
@@ -637,3 +638,89 @@ def test_errors_name_the_input():
     broken = Sweep(**dict({k: v[0] for k, v in actions.items()}, radii=jnp.ones(2)))
     with pytest.raises(ValueError, match="radii"):
         gm.first_occupancy(broken, SPEC)
+
+
+# --------------------------------------------------------------------------------------------
+# The fields' region (GainConfig.region)
+# --------------------------------------------------------------------------------------------
+
+BIG_SPEC = GridSpec(lower=(0.0, 0.0, 0.0), cell=0.01, shape=(24, 18, 14))
+
+
+def _boxed_problem(seed: int, lo: tuple[int, int, int], hi: tuple[int, int, int], **kw):
+    """make_problem on BIG_SPEC with every hypothesis cell inside the box ``[lo, hi]`` (cell
+    coordinates), so the belief's region is a proper sub-box with a non-zero origin."""
+    belief, log_odds, actions, qw = make_problem(seed, spec=BIG_SPEC, **kw)
+    rng = np.random.default_rng(seed + 1000)
+    ijk = rng.integers(lo, np.asarray(hi) + 1, size=(*belief.cells.shape, 3))
+    cells = np.array(BIG_SPEC.ravel(jnp.asarray(ijk)), np.int32)
+    cells[np.asarray(belief.cells) < 0] = -1
+    return replace(belief, cells=jnp.asarray(cells)), log_odds, actions, qw
+
+
+def test_region_of_the_belief_is_its_bounding_box():
+    belief, *_ = _boxed_problem(30, (5, 4, 3), (12, 10, 8))
+    region, origin = gm._belief_region(belief.cells, BIG_SPEC)
+    assert region == (8, 8, 8)  # extents 8, 7, 6 rounded up to the step of 8
+    np.testing.assert_array_equal(origin, [5, 4, 3])
+    # Near the far corner the region is shifted inward to stay inside the grid.
+    belief, *_ = _boxed_problem(31, (20, 15, 10), (23, 17, 13))
+    region, origin = gm._belief_region(belief.cells, BIG_SPEC)
+    assert np.all(origin + np.asarray(region) <= np.asarray(BIG_SPEC.shape))
+    assert np.all(origin <= [20, 15, 10])
+
+
+@pytest.mark.parametrize("elementwise", [False, True])
+def test_fields_of_a_region_equal_the_grid_fields_there(elementwise):
+    _, _, actions, _ = _boxed_problem(32, (5, 4, 3), (12, 10, 8))
+    cfg = config_for("free_space")
+    region, origin = (8, 8, 8), np.asarray([5, 4, 3], np.int32)
+    big, lay = gm._layout(BIG_SPEC, cfg.max_radius), gm._layout(BIG_SPEC, cfg.max_radius, region)
+    for a in range(actions["centers"].shape[0]):
+        sw = Sweep(**{k: v[a] for k, v in actions.items()})
+        full = gm._fields(sw, BIG_SPEC, cfg, elementwise=elementwise)
+        part = gm._fields(sw, BIG_SPEC, cfg, elementwise=elementwise, region=region,
+                          origin=origin)
+        nx, ny, nz = BIG_SPEC.shape
+        full = np.asarray(full).reshape(nx + 1, ny, big.nzp, -1)[:nx, :, big.pad:big.pad + nz]
+        part = np.asarray(part).reshape(9, 8, lay.nzp, -1)[:8, :, lay.pad:lay.pad + 8]
+        np.testing.assert_array_equal(part, full[5:13, 4:12, 3:11])
+
+
+@pytest.mark.parametrize("chunk", [1, 3])
+def test_scorer_region_equals_whole_grid(chunk):
+    belief, log_odds, actions, qw = _boxed_problem(33, (5, 4, 3), (12, 10, 8))
+    out = {}
+    for region in ("grid", "belief"):
+        cfg = config_for("free_space_and_contact", region=region, chunk_size=chunk)
+        sc = gm.make_scorer(BIG_SPEC, cfg, sweep_fn=_sweep_fn, q_weights=qw)
+        out[region] = sc(belief, log_odds, actions)
+    np.testing.assert_array_equal(np.asarray(out["grid"].stop_time),
+                                  np.asarray(out["belief"].stop_time))
+    np.testing.assert_array_equal(np.asarray(out["grid"].gain), np.asarray(out["belief"].gain))
+    assert np.asarray(out["grid"].stop_time).min() < SIZES["T"]  # contacts do happen
+
+
+def test_region_only_grows_so_a_shrinking_belief_does_not_recompile():
+    traces = []
+
+    def counting_sweep(a):
+        traces.append(1)  # runs only while tracing
+        return Sweep(**a)
+
+    cfg = config_for("free_space")
+    b0, g0, a0, qw = _boxed_problem(34, (3, 3, 2), (14, 12, 9))
+    sc = gm.make_scorer(BIG_SPEC, cfg, sweep_fn=counting_sweep, q_weights=qw)
+    jax.block_until_ready(sc(b0, g0, a0).gain)
+    n_first = len(traces)
+    b1, g1, a1, _ = _boxed_problem(35, (6, 5, 4), (10, 9, 7))  # inside a smaller box
+    r1 = sc(b1, g1, a1)
+    assert len(traces) == n_first
+    # A belief that outgrows the region recompiles once and is still exact.
+    b2, g2, a2, _ = _boxed_problem(36, (0, 0, 0), (23, 17, 13))
+    r2 = sc(b2, g2, a2)
+    ref = gm.make_scorer(BIG_SPEC, dataclasses.replace(cfg, region="grid"),
+                         sweep_fn=_sweep_fn, q_weights=qw)
+    for b, g, a, r in ((b1, g1, a1, r1), (b2, g2, a2, r2)):
+        np.testing.assert_array_equal(np.asarray(r.stop_time),
+                                      np.asarray(ref(b, g, a).stop_time))
