@@ -31,16 +31,34 @@ candidates by :func:`joint_gain`. Approximation shared with the single-object mo
 covered by two objects' hypotheses counts once per object (the per-object likelihoods are
 multiplied), which only matters where hypotheses of different objects overlap.
 
-**free_space_and_contact** does not factorise: the stop time is then evidence about which
-object stopped the hand (``p(tau | i_1, i_2) = 1 - eps`` iff ``min_k s_k = tau``), so the joint
-posterior couples the objects and needs the per-hypothesis outcome likelihoods ``[A, H, T + 1]``
-of every object, which the scorer does not return. Not implemented: :func:`joint_gain` and
-:func:`run_multi_episode` raise ``NotImplementedError`` for it. (The per-object update with a
-contact term would also be wrong: object k's hypotheses that predict no stop would be penalised
-for a stop another object caused.)
+**free_space_and_contact** (the stop time is evidence too, ``nbpe.gain``): the joint does not
+factorise, because the observed stop tells which object stopped the hand. With
+``c(tau; s) = 1 - eps`` if ``s = tau`` else ``eps / T`` and ``s = min_k s_k``,
+
+    [min_k s_k = tau] = prod_k [s_k >= tau] - prod_k [s_k > tau],
+
+so every joint sum reduces to per-object sums. With ``u_k(i) = w'_k(i | tau)`` the per-object
+free-space posterior (normalised), ``B_k = sum_i u_k [s_k >= tau]``, ``C_k = sum_i u_k [s_k >
+tau]``, ``Q = prod_k B_k - prod_k C_k`` and ``l_k = log u_k - log w_k``, the joint posterior
+``prod_k u_k c(tau; min_k s_k) / Z`` has ``Z = c_lo + (c_hi - c_lo) Q`` and
+
+    KL_joint(tau) = E[sum_k l_k + log c] - log Z,
+    E[l_k] = (c_lo M_k + (c_hi - c_lo) (M_k^B prod_{j!=k} B_j - M_k^C prod_{j!=k} C_j)) / Z,
+    E[log c] = (c_hi log c_hi Q + c_lo log c_lo (1 - Q)) / Z,
+
+(``M_k``, ``M_k^B``, ``M_k^C``: sums of ``u_k l_k`` over all, ``s_k >= tau``, ``s_k > tau``);
+the outcome distribution is ``p(tau) = c_lo + (c_hi - c_lo) p_min(tau)`` with ``p_min`` from the
+joint survival above, and the gain is ``sum_tau p(tau) KL_joint(tau)`` (the mutual information
+of the joint pose and the outcome), exact for any ``K``: :func:`joint_gain_contact`. It needs
+per-hypothesis posteriors ``[A, H, T + 1]`` per object, which the scorer does not return; they
+come from ``nbpe.gain.outcome_posteriors`` mapped over the candidates (about one more scoring
+pass per object). After the real stop, each belief becomes the exact *marginal* of the joint
+posterior (:func:`joint_contact_update`); the correlation between objects that the stop
+creates is dropped (the beliefs stay independent).
 
 **After execution** every belief is updated with the real stop (``nbpe.gain.update_belief`` per
-object on the same pre-action grid; the grid update is the same swept cells for every object).
+object on the same pre-action grid, free-space part; the grid update is the same swept cells for
+every object), then, under ``free_space_and_contact``, by the marginal stop evidence above.
 
 Planners (:data:`MULTI_PLANNERS`): ``"joint_gain"`` (argmax of ``G``), ``"own_gain"`` (the
 objects in turn, skipping those whose entropy is already below the threshold: step ``n`` plans
@@ -69,7 +87,7 @@ from nbpe import execute, gain, objects, occupancy, prior, robot, se3, sensing
 from nbpe import scene as scene_mod
 from nbpe.episode import EpisodeConfig, auto_config
 from nbpe.progress import Stages
-from nbpe.types import pytree_dataclass
+from nbpe.types import pytree_dataclass, replace
 
 Array = jax.Array
 
@@ -120,14 +138,15 @@ def joint_gain(results: Sequence[gain.GainResult], *,
 
     Raises:
       NotImplementedError: ``measurement = "free_space_and_contact"`` (the joint posterior does
-        not factorise; see the module docstring).
+        not factorise, GainResults are not enough: :func:`joint_gain_contact`).
       ValueError: no results, or results of different shapes.
     """
     if measurement == "free_space_and_contact":
         raise NotImplementedError(
             "joint gain under free_space_and_contact: the stop time couples the objects' "
             "posteriors (it tells which object stopped the hand), so the joint gain does not "
-            "factorise into per-object GainResults; use measurement='free_space'")
+            "factorise into per-object GainResults; use joint_gain_contact on per-hypothesis "
+            "posteriors (outcome_tables)")
     if measurement != "free_space":
         raise ValueError(f"measurement must be 'free_space' or 'free_space_and_contact', got "
                          f"{measurement!r}")
@@ -140,6 +159,97 @@ def joint_gain(results: Sequence[gain.GainResult], *,
                          f"[A, T + 1], got {sorted(shapes)}")
     return joint_gain_terms(jnp.stack([r.kl for r in results]),
                             jnp.stack([r.survival for r in results]))
+
+
+def _contact_probs(t_n: int, eps: float) -> tuple[float, float]:
+    """``(c_hi, c_lo)``: likelihood of the observed stop when it is / is not the predicted one."""
+    return 1.0 - eps, eps / t_n
+
+
+def _exclusive_products(x: Array) -> Array:
+    """``[K, ...]``: for each ``k`` the product of ``x`` over the other objects."""
+    k_n = x.shape[0]
+    return jnp.stack([jnp.prod(jnp.concatenate([x[:k], x[k + 1:]], axis=0), axis=0)
+                      for k in range(k_n)])
+
+
+@functools.partial(jax.jit, static_argnames=("eps",))
+def joint_gain_contact(log_post: Array, log_w: Array, stop: Array, *, eps: float) -> JointGain:
+    """Exact joint gain under ``free_space_and_contact`` (module docstring), any ``K``.
+
+    Args:
+      log_post: ``[K, A, H, T + 1]`` each object's normalised *free-space* posterior log-weights
+        per outcome (``nbpe.gain.outcome_posteriors`` with ``measurement="free_space"``).
+      log_w: ``[K, H]`` normalised prior log-weights (-inf: pruned).
+      stop: ``[K, A, H]`` int predicted stop times (``T`` = never).
+      eps: ``GainConfig.contact_noise``.
+    Returns: :class:`JointGain` (``p_outcome`` the noisy predictive).
+    """
+    log_post = jnp.asarray(log_post, jnp.float32)
+    t1 = log_post.shape[-1]
+    c_hi, c_lo = _contact_probs(t1 - 1, eps)
+    taus = jnp.arange(t1)
+    stop = jnp.asarray(stop, jnp.int32)[..., None]  # [K, A, H, 1]
+    ge, gt = stop >= taus, stop > taus  # [K, A, H, T + 1]
+    w = jnp.exp(jnp.asarray(log_w, jnp.float32))[:, None, :, None]  # [K, 1, H, 1]
+    lw = jnp.where(w > 0, jnp.log(jnp.maximum(w, 1e-38)), 0.0)
+    u = jnp.exp(log_post)
+    ell = jnp.where(u > 0, log_post - lw, 0.0)  # l_k = log u_k - log w_k
+    b, c = jnp.sum(u * ge, axis=2), jnp.sum(u * gt, axis=2)  # [K, A, T + 1]
+    m, m_b, m_c = (jnp.sum(u * ell, axis=2), jnp.sum(u * ell * ge, axis=2),
+                   jnp.sum(u * ell * gt, axis=2))
+    q = jnp.prod(b, axis=0) - jnp.prod(c, axis=0)  # [A, T + 1]
+    z = c_lo + (c_hi - c_lo) * q
+    e_ell = jnp.sum(c_lo * m + (c_hi - c_lo) * (m_b * _exclusive_products(b)
+                                                 - m_c * _exclusive_products(c)), axis=0) / z
+    e_logc = (c_hi * np.log(c_hi) * q + c_lo * np.log(c_lo) * (1.0 - q)) / z
+    kl = jnp.maximum(e_ell + e_logc - jnp.log(z), 0.0)
+    surv = jnp.prod(jnp.sum(w * gt, axis=2), axis=0)  # [A, T + 1] prior joint survival
+    before = jnp.concatenate([jnp.ones_like(surv[:, :1]), surv[:, :-1]], axis=1)
+    p_min = jnp.maximum(before - surv, 0.0)
+    p = c_lo + (c_hi - c_lo) * p_min
+    return JointGain(gain=jnp.sum(p * kl, axis=1), kl=kl, survival=surv, p_outcome=p)
+
+
+@functools.partial(jax.jit, static_argnames=("eps", "t_n"))
+def joint_contact_update(log_u: Array, stop: Array, stop_time: Array, *, eps: float,
+                         t_n: int) -> Array:
+    """Each object's exact marginal of the joint posterior after the observed stop.
+
+    Args:
+      log_u: ``[K, H]`` each belief after the free-space update for the observed stop
+        (normalised; ``nbpe.gain.update_belief`` with ``measurement="free_space"``).
+      stop: ``[K, H]`` predicted stop times of the executed action.
+      stop_time: ``[]`` observed stop; t_n: ``T``; eps: contact noise.
+    Returns: ``[K, H]`` normalised log-weights.
+    """
+    c_hi, c_lo = _contact_probs(t_n, eps)
+    u = jnp.exp(jnp.asarray(log_u, jnp.float32))
+    ge, gt = stop >= stop_time, stop > stop_time
+    b, c = jnp.sum(u * ge, axis=1), jnp.sum(u * gt, axis=1)  # [K]
+    # u_k(i) times the other objects' summed likelihood of the stop, per the decomposition of
+    # [min_k s_k = tau] (the other objects' u are normalised: their c_lo term sums to c_lo).
+    lik = (c_lo + (c_hi - c_lo) * (ge * _exclusive_products(b)[:, None]
+                                    - gt * _exclusive_products(c)[:, None]))
+    out = log_u + jnp.log(jnp.maximum(lik, 1e-38))
+    return out - jax.nn.logsumexp(out, axis=1, keepdims=True)
+
+
+def outcome_tables(scorer_config: gain.GainConfig, spec: Any, sweep_fn: Any, q_weights: Any):
+    """A jitted ``tables(belief, log_odds, actions) -> (log_post [A, H, T + 1], stop [A, H])``:
+    :func:`nbpe.gain.outcome_posteriors` with the *free-space* part of ``scorer_config``,
+    mapped over the candidates (one action at a time, like the CPU scorer)."""
+    fs_cfg = dataclasses.replace(scorer_config, measurement="free_space")
+    qw = jnp.asarray(q_weights, jnp.float32)
+
+    @jax.jit
+    def tables(belief: belief_mod.Belief, log_odds: Array, actions: Any) -> tuple[Array, Array]:
+        def one(a: Any) -> tuple[Array, Array]:
+            return gain.outcome_posteriors(belief, log_odds, sweep_fn(a), spec, fs_cfg,
+                                           q_weights=qw)
+        return jax.lax.map(one, actions)
+
+    return tables
 
 
 @dataclasses.dataclass(frozen=True)
@@ -173,10 +283,6 @@ class MultiConfig:
             raise ValueError(f"MultiConfig.episode.planner is not used by multi-object "
                              f"episodes (set MultiConfig.planner); got "
                              f"{self.episode.planner!r}")
-        if self.episode.measurement != "free_space":
-            raise NotImplementedError(
-                "multi-object episodes support measurement='free_space' only: under "
-                "free_space_and_contact the joint posterior does not factorise (see nbpe.multi)")
         if not self.link_radius > 0 or self.min_segment_points < 1:
             raise ValueError("MultiConfig: link_radius must be positive and "
                              "min_segment_points >= 1")
@@ -329,7 +435,6 @@ def run_multi_episode(scene: scene_mod.Scene, config: MultiConfig | EpisodeConfi
     deterministic for a seed. See the module docstring.
 
     Raises:
-      NotImplementedError: ``measurement = "free_space_and_contact"``.
       ValueError: an object has fewer than 3 points in its segment of the view.
     """
     if config is None:
@@ -390,6 +495,12 @@ def run_multi_episode(scene: scene_mod.Scene, config: MultiConfig | EpisodeConfi
     scorer = gain.make_scorer(spec, ep.planner_config(), sweep_fn=sweep_fn,
                               q_weights=1.0 / np.square(exec_cfg.sigma_q(params)))
     n_per = max(1, ep.n_candidates // k_n)
+    contact = ep.measurement == "free_space_and_contact"
+    planner_cfg = ep.planner_config()
+    eps = float(planner_cfg.contact_noise)
+    tables = outcome_tables(planner_cfg, spec, sweep_fn,
+                            1.0 / np.square(exec_cfg.sigma_q(params))) if contact else None
+    fs_update_cfg = dataclasses.replace(update_cfg, measurement="free_space")
 
     snapshots = [[_snapshot(b, true_poses[k]) for k, b in enumerate(beliefs)]]
     steps: list[MultiStepRecord] = []
@@ -416,7 +527,13 @@ def run_multi_episode(scene: scene_mod.Scene, config: MultiConfig | EpisodeConfi
             timings["candidates_s"] = time.perf_counter() - t0
             t0 = time.perf_counter()
             results = [scorer(b, log_odds, cands) for b in beliefs]
-            joint = joint_gain(results, measurement=ep.measurement)
+            if contact:
+                tabs = [tables(b, log_odds, cands) for b in beliefs]
+                joint = joint_gain_contact(jnp.stack([t[0] for t in tabs]),
+                                           jnp.stack([b.log_w for b in beliefs]),
+                                           jnp.stack([t[1] for t in tabs]), eps=eps)
+            else:
+                joint = joint_gain(results, measurement=ep.measurement)
             target = _next_target(step, ent, thr) if config.planner == "own_gain" else None
             best = choose(config.planner, joint, results, cands.valid, target=target,
                           key=jax.random.fold_in(k_choose, step))
@@ -440,7 +557,17 @@ def run_multi_episode(scene: scene_mod.Scene, config: MultiConfig | EpisodeConfi
             # The same pre-action grid for every object: its update (the swept cells) is the
             # same whichever belief it is computed with.
             nb, new_log_odds = gain.update_belief(b, log_odds, measured, ex.stop_time, spec,
-                                                  update_cfg)
+                                                  fs_update_cfg)
+            new_beliefs.append(nb)
+        if contact:
+            # The stop's evidence couples the objects: each belief gets its exact marginal.
+            log_w = joint_contact_update(
+                jnp.stack([nb.log_w for nb in new_beliefs]),
+                jnp.stack([r.stop_time[best] for r in results]),
+                jnp.asarray(ex.stop_time, jnp.int32), eps=eps, t_n=ep.n_waypoints)
+            new_beliefs = [replace(nb, log_w=log_w[k]) for k, nb in enumerate(new_beliefs)]
+        pruned = []
+        for b, nb in zip(beliefs, new_beliefs, strict=True):
             nb = belief_mod.prune(nb, threshold=ep.prune_threshold)
             try:
                 belief_mod.check_belief(nb)
@@ -449,7 +576,8 @@ def run_multi_episode(scene: scene_mod.Scene, config: MultiConfig | EpisodeConfi
             except belief_mod.BeliefCollapsed:
                 collapsed.append(True)
                 realised.append(0.0)
-            new_beliefs.append(nb)
+            pruned.append(nb)
+        new_beliefs = pruned
         log_odds = new_log_odds
         timings["update_s"] = time.perf_counter() - t0
         snap = [snapshots[-1][k] if collapsed[k] else _snapshot(nb, true_poses[k])

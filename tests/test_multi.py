@@ -3,6 +3,7 @@ joint hypotheses, its refusals, and the multi-object episode (tiny sizes)."""
 
 from __future__ import annotations
 
+import dataclasses
 import types
 
 import jax.numpy as jnp
@@ -155,14 +156,80 @@ def test_one_object_joint_gain_is_the_scorer_gain():
                                atol=1e-7)
 
 
-def test_contact_measurement_is_refused():
-    fake = types.SimpleNamespace(kl=np.zeros((2, 3)), survival=np.zeros((2, 3)))
-    with pytest.raises(NotImplementedError, match="free_space_and_contact"):
-        multi.joint_gain([fake, fake], measurement="free_space_and_contact")
-    from nbpe.episode import EpisodeConfig
+CONTACT = dataclasses.replace(CONFIG, measurement="free_space_and_contact", contact_noise=0.05)
 
-    with pytest.raises(NotImplementedError, match="free_space"):
-        multi.MultiConfig(episode=EpisodeConfig(measurement="free_space_and_contact"))
+
+def _contact_problem(seed: int, hs: tuple[int, ...]):
+    """Beliefs, grid, actions and each object's free-space tables (log_post, stop)."""
+    rng = np.random.default_rng(seed)
+    beliefs = [_belief(rng, h) for h in hs]
+    log_odds = jnp.asarray(rng.uniform(-2.0, 2.0, size=SPEC.num_cells), jnp.float32)
+    acts = _actions(rng)
+    tables = multi.outcome_tables(CONTACT, SPEC, _sweep_fn, Q_WEIGHTS)
+    return beliefs, log_odds, acts, [tables(b, log_odds, acts) for b in beliefs]
+
+
+def test_one_object_contact_joint_gain_is_the_scorer_gain():
+    """K = 1: the decomposition reduces to nbpe.gain's own free_space_and_contact gain."""
+    beliefs, log_odds, acts, tabs = _contact_problem(5, (6,))
+    res = gm.make_scorer(SPEC, CONTACT, sweep_fn=_sweep_fn, q_weights=Q_WEIGHTS)(
+        beliefs[0], log_odds, acts)
+    joint = multi.joint_gain_contact(tabs[0][0][None], beliefs[0].log_w[None],
+                                     tabs[0][1][None], eps=CONTACT.contact_noise)
+    np.testing.assert_array_equal(np.asarray(tabs[0][1]), np.asarray(res.stop_time))
+    np.testing.assert_allclose(np.asarray(joint.p_outcome), np.asarray(res.p_outcome),
+                               atol=1e-6)
+    np.testing.assert_allclose(np.asarray(joint.kl), np.asarray(res.kl), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(joint.gain), np.asarray(res.gain), atol=1e-4)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_contact_joint_gain_and_update_match_brute_force(seed):
+    """K = 2 under free_space_and_contact (5 hypotheses each: stacked beliefs share H):
+    enumeration over every pair with the joint stop likelihood c(tau; min(s_1, s_2)), and the
+    exact marginals after each possible stop."""
+    beliefs, log_odds, acts, tabs = _contact_problem(seed, (5, 5))
+    eps, t1 = CONTACT.contact_noise, T + 1
+    joint = multi.joint_gain_contact(jnp.stack([t[0] for t in tabs]),
+                                     jnp.stack([b.log_w for b in beliefs]),
+                                     jnp.stack([t[1] for t in tabs]), eps=eps)
+    w = [np.asarray(b.log_w, np.float64) for b in beliefs]
+    for a in range(A):
+        lp = [np.asarray(t[0][a], np.float64) for t in tabs]
+        st = [np.asarray(t[1][a]) for t in tabs]
+        pairs = [(i, j) for i in range(len(w[0])) for j in range(len(w[1]))
+                 if np.isfinite(w[0][i]) and np.isfinite(w[1][j])]
+        prior = np.asarray([w[0][i] + w[1][j] for i, j in pairs])
+        p, kl = np.zeros(t1), np.zeros(t1)
+        for tau in range(t1):
+            logc = np.asarray([np.log(1 - eps) if min(st[0][i], st[1][j]) == tau
+                               else np.log(eps / T) for i, j in pairs])
+            p[tau] = np.sum(np.exp(prior + logc))
+            # lp - w = L(tau) - log Z_k(tau): the per-object constants cancel below.
+            post = prior + logc + np.asarray([lp[0][i, tau] - w[0][i] + lp[1][j, tau] - w[1][j]
+                                              for i, j in pairs])
+            post -= np.logaddexp.reduce(post)
+            kl[tau] = np.sum(np.exp(post) * (post - prior))
+            if a == 0:  # the marginals after observing tau
+                got = multi.joint_contact_update(
+                    jnp.stack([jnp.asarray(x[:, tau], jnp.float32) for x in lp]),
+                    jnp.stack([jnp.asarray(x) for x in st]), jnp.int32(tau), eps=eps, t_n=T)
+                for k in range(2):
+                    marg = np.full(len(w[k]), -np.inf)
+                    for (i, j), v in zip(pairs, post, strict=True):
+                        idx = (i, j)[k]
+                        marg[idx] = np.logaddexp(marg[idx], v)
+                    np.testing.assert_allclose(np.exp(np.asarray(got[k])), np.exp(marg),
+                                               atol=1e-5)
+        np.testing.assert_allclose(np.asarray(joint.p_outcome[a]), p, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(joint.kl[a]), kl, atol=1e-4)
+        np.testing.assert_allclose(float(joint.gain[a]), float(np.sum(p * kl)), atol=1e-4)
+
+
+def test_contact_measurement_needs_the_tables():
+    fake = types.SimpleNamespace(kl=np.zeros((2, 3)), survival=np.zeros((2, 3)))
+    with pytest.raises(NotImplementedError, match="joint_gain_contact"):
+        multi.joint_gain([fake, fake], measurement="free_space_and_contact")
     with pytest.raises(ValueError, match="planner"):
         multi.MultiConfig(planner="greedy")
     with pytest.raises(ValueError, match="one shape"):
