@@ -1,0 +1,357 @@
+"""Evaluation of the default run over seeds (issue #6, "Checks").
+
+One trial = one closed-loop episode (``nbpe.episode.run_episode``) on the built-in default scene
+(``nbpe.scene.default_scene``: the mug upright with its handle hidden from the camera) with the
+CPU default sizes of ``nbpe run``, for one seed. Each finished trial is appended to
+``<out>/trials.jsonl`` at once (``nbpe.trials``: write then rename), so a killed run resumes
+without rerunning finished seeds.
+
+Writes next to the log:
+  * ``summary.md`` / ``summary.json``: the success rate (the estimate within ``1 cm`` and
+    ``15 deg`` of the true pose after the episode, which executes at most ``max_actions`` = 5
+    actions), actions to success, final errors, object displacement, entropy before and after,
+    the belief weight near the true pose, and the wall time per run (mean and 95% interval over
+    seeds), one row per seed, and the two checks of the issue stated with their numbers;
+  * ``curves.png``: entropy, position error, rotation error and the weight near the true pose
+    against the number of actions, one line per seed.
+
+Wall time: the trials of one process share JAX's compiled functions, so the first trial of a
+process includes compilation (``first_in_process``) and the others do not; both are reported.
+
+    python experiments/evaluate.py                 # 10 seeds, CPU default sizes (10-15 min)
+    python experiments/evaluate.py --quick         # 2 seeds, tiny sizes (numbers meaningless)
+    python experiments/evaluate.py --seeds 3 --out /tmp/eval
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import pathlib
+import subprocess
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import _sweep
+import numpy as np
+
+# Full: exactly the CPU defaults of ``nbpe run`` (``nbpe.episode.auto_config(backend="cpu")``).
+# Quick: small enough for a test (each episode takes seconds once compiled).
+SIZES: dict[str, dict[str, int]] = {
+    "full": dict(_sweep.SIZES["full"]),
+    "quick": dict(n_hypotheses=16, n_points=60, n_candidates=8, n_waypoints=8, prior_steps=20,
+                  max_actions=2),
+}
+_SIZE_FLAGS = {"n_hypotheses": "--hypotheses", "n_points": "--points",
+               "n_candidates": "--candidates", "n_waypoints": "--waypoints",
+               "prior_steps": "--prior-steps", "max_actions": "--max-actions"}
+RESULTS = pathlib.Path(__file__).resolve().parent / "results" / "evaluate"
+
+METRICS = ("success", "actions_to_success", "n_actions", "position_error_final",
+           "rotation_error_deg_final", "mean_displacement", "displacement_max",
+           "entropy_initial", "entropy_final", "ess_initial", "true_mass_initial",
+           "true_mass_final", "wall_s")
+
+# Set once per process: the first trial it runs compiles the jitted functions.
+_STATE = {"trials_run": 0}
+
+
+def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog=__doc__.split("\n\n", 1)[1])
+    ap.add_argument("--quick", action="store_true",
+                    help="2 seeds at tiny sizes (a check that the script works, in seconds)")
+    ap.add_argument("--seeds", type=int, default=None,
+                    help="number of seeds 0..N-1 (default 10; 2 with --quick)")
+    ap.add_argument("--first-seed", type=int, default=0, help="first seed (default 0)")
+    ap.add_argument("--out", default=None,
+                    help="results folder (default experiments/results/evaluate/<full|quick>)")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument("--no-figures", action="store_true", help="skip the figure")
+    for name, flag in _SIZE_FLAGS.items():
+        ap.add_argument(flag, type=int, default=None, dest=name,
+                        help=f"override {name} (full default {SIZES['full'][name]})")
+    ap.add_argument("--entropy-threshold", type=float, default=0.3,
+                    help="stop an episode below this belief entropy (nats; nbpe run's default)")
+    args = ap.parse_args(argv)
+    if args.seeds is None:
+        args.seeds = 2 if args.quick else 10
+    if args.seeds < 1:
+        ap.error(f"--seeds: must be >= 1, got {args.seeds}")
+    if args.first_seed < 0:
+        ap.error(f"--first-seed: must be >= 0, got {args.first_seed}")
+    for name, flag in _SIZE_FLAGS.items():
+        v = getattr(args, name)
+        if v is not None and v < 1:
+            ap.error(f"{flag}: must be a positive integer, got {v}")
+    if not (math.isfinite(args.entropy_threshold) and args.entropy_threshold >= 0):
+        ap.error(f"--entropy-threshold: must be finite and >= 0, got {args.entropy_threshold}")
+    return args
+
+
+def mode_of(args: argparse.Namespace) -> str:
+    return "quick" if args.quick else "full"
+
+
+def sizes_of(args: argparse.Namespace) -> dict[str, int]:
+    sizes = dict(SIZES[mode_of(args)])
+    for name in _SIZE_FLAGS:
+        if getattr(args, name) is not None:
+            sizes[name] = int(getattr(args, name))
+    return sizes
+
+
+def trials_of(args: argparse.Namespace) -> list[dict[str, Any]]:
+    return [dict(scene="default", seed=s)
+            for s in range(args.first_seed, args.first_seed + args.seeds)]
+
+
+def _true_mass(poses: np.ndarray, log_w: np.ndarray, true_pose: np.ndarray, *,
+               max_pos: float, max_rot_deg: float) -> float:
+    """Belief weight on hypotheses within ``max_pos`` (m) and ``max_rot_deg`` of the true pose.
+
+    ``poses [H, 7]`` (position + wxyz), ``log_w [H]`` normalised; ``true_pose [7]``.
+    """
+    w = np.exp(np.asarray(log_w, np.float64))
+    pos = np.linalg.norm(poses[:, :3] - true_pose[None, :3], axis=1)
+    q = poses[:, 3:] / np.linalg.norm(poses[:, 3:], axis=1, keepdims=True)
+    qt = true_pose[3:] / np.linalg.norm(true_pose[3:])
+    # Angle between unit quaternions: 2 acos |<q, q_t>| (q and -q are the same rotation).
+    rot = np.degrees(2.0 * np.arccos(np.clip(np.abs(q @ qt), 0.0, 1.0)))
+    near = (pos < max_pos) & (rot < max_rot_deg)
+    return float(np.sum(np.where(near, w, 0.0)))
+
+
+def actions_to_success(position_error: Sequence[float], rotation_error_deg: Sequence[float],
+                       *, max_pos: float, max_rot_deg: float) -> int | None:
+    """First number of executed actions from which the estimate stays within the success
+    bounds until the end of the episode (0: the prior already is and stays); None if the final
+    estimate is not within them."""
+    ok = [p < max_pos and r < max_rot_deg
+          for p, r in zip(position_error, rotation_error_deg, strict=True)]
+    if not ok or not ok[-1]:
+        return None
+    k = len(ok) - 1
+    while k > 0 and ok[k - 1]:
+        k -= 1
+    return k
+
+
+def evaluation_record(result: Any) -> dict[str, Any]:
+    """Flat, JSON-able record of one ``EpisodeResult`` (curves indexed by actions, 0 = prior)."""
+    rec = _sweep.episode_record(result)
+    cfg = result.config
+    true = np.asarray(result.true_pose, np.float64)
+    mass = [_true_mass(s.poses, s.log_w, true, max_pos=cfg.success_position,
+                       max_rot_deg=cfg.success_rotation_deg) for s in result.snapshots]
+    k = actions_to_success(rec["position_error"], rec["rotation_error_deg"],
+                           max_pos=cfg.success_position, max_rot_deg=cfg.success_rotation_deg)
+    disp = rec["displacement"]
+    rec.update({
+        "ess": [s.ess for s in result.snapshots],
+        "true_mass": mass,
+        "true_mass_initial": mass[0],
+        "true_mass_final": mass[-1],
+        "entropy_initial": rec["entropy"][0],
+        "ess_initial": result.snapshots[0].ess,
+        "success": float(result.solved() and len(result.steps) <= cfg.max_actions),
+        "actions_to_success": k,
+        "mean_displacement": float(np.mean(disp)) if disp else 0.0,
+        # The observed stop (waypoint index; T = the action completed) and the probability
+        # the planner gave that outcome: how often its model anticipated what happened.
+        "stop_times": [s.stop_time for s in result.steps],
+        "n_waypoints": cfg.n_waypoints,
+        "p_predicted_observed_stop": [
+            float(s.predicted_stop_distribution[s.stop_time])
+            if 0 <= s.stop_time < len(s.predicted_stop_distribution) else None
+            for s in result.steps],
+        "stage_timings": dict(result.timings),
+    })
+    return rec
+
+
+def run_one(params: Mapping[str, Any], sizes: Mapping[str, int], *,
+            entropy_threshold: float) -> dict[str, Any]:
+    """One trial: the default scene, the CPU configuration with ``sizes``, seed ``params``."""
+    from nbpe import episode
+    from nbpe import scene as scene_mod
+
+    first = _STATE["trials_run"] == 0
+    t0 = time.perf_counter()
+    cfg = episode.auto_config(backend="cpu", **sizes, entropy_threshold=entropy_threshold)
+    result = episode.run_episode(scene_mod.default_scene(), cfg, seed=int(params["seed"]),
+                                 progress=False)
+    rec = evaluation_record(result)
+    rec["wall_s"] = time.perf_counter() - t0
+    rec["first_in_process"] = first
+    _STATE["trials_run"] += 1
+    return rec
+
+
+def _git_commit() -> str:
+    root = pathlib.Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, text=True,
+                              capture_output=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=root, text=True, capture_output=True,
+                               timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    if not head:  # not a git checkout (e.g. an exported tree)
+        return "unknown"
+    return head + (" (uncommitted changes)" if dirty else "")
+
+
+def _fmt(v: Any, scale: float = 1.0, digits: int = 3) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return f"{v * scale:.{digits}g}"
+
+
+def summary_text(records: Sequence[Mapping[str, Any]], env: Mapping[str, Any]) -> str:
+    """``summary.md``: the checks, the aggregate table and one row per seed."""
+    from nbpe.trials import format_table, mean_ci95, summarize
+
+    n = len(records)
+    succ = [r for r in records if r["success"]]
+    disp = mean_ci95(r["mean_displacement"] for r in records)
+    max_actions = env["sizes"]["max_actions"]
+    lines = [
+        "# evaluate: the default run over seeds\n",
+        f"{n} seeds; sizes {env['sizes']}; entropy threshold {env['entropy_threshold']}; "
+        f"device {env['device']}, jax {env['jax']}, machine {env['machine']} "
+        f"({env['cpu_count']} CPUs); code {env['commit']}\n",
+        "## Checks (issue #6)\n",
+        f"- resolved (final estimate within 1 cm and 15 deg of the true pose, at most "
+        f"{max_actions} actions): **{len(succ)}/{n} seeds** "
+        f"({'most seeds' if len(succ) > n / 2 else 'NOT most seeds'})",
+        f"- mean object displacement per action: **{disp[0] * 1000:.2f} mm** "
+        f"[95% interval {disp[1] * 1000:.2f}, {disp[2] * 1000:.2f}] "
+        f"({'below' if disp[0] < 0.01 else 'NOT below'} 1 cm); largest single displacement "
+        f"{max(r['displacement_max'] for r in records) * 1000:.1f} mm",
+        "",
+        "## Mean [95% t interval] over seeds\n",
+        "Errors in m / deg, displacement in m, times in s; `actions_to_success` over the "
+        "resolved seeds only; `true_mass`: belief weight within 1 cm / 15 deg of the true "
+        "pose.\n",
+    ]
+    rows = summarize(records, (), METRICS)
+    lines.append(format_table(rows))
+    first = [r["wall_s"] for r in records if r.get("first_in_process")]
+    rest = [r["wall_s"] for r in records if not r.get("first_in_process")]
+    lines.append(f"Wall time per run: {len(first)} run(s) first in their process (with "
+                 f"compilation) {_fmt(np.mean(first) if first else None)} s, the other "
+                 f"{len(rest)} {_fmt(np.mean(rest) if rest else None)} s on average.\n")
+    lines.append("## Per seed\n")
+    lines.append("| seed | resolved | actions to success | actions | pos err (cm) | rot err (deg) "
+                 "| entropy | ESS prior | weight near truth | mean disp (mm) | max disp (mm) "
+                 "| rotation error per step (deg) | wall (s) | end |")
+    lines.append("|" + "---|" * 14)
+    for r in sorted(records, key=lambda r: r["params"]["seed"]):
+        ents = " → ".join(f"{e:.2f}" for e in r["entropy"])
+        mass = " → ".join(f"{m:.2f}" for m in r["true_mass"])
+        rots = ", ".join(f"{x:.0f}" for x in r["rotation_error_deg"])
+        lines.append(
+            f"| {r['params']['seed']} | {'yes' if r['success'] else 'no'} | "
+            f"{_fmt(r['actions_to_success'])} | {r['n_actions']} | "
+            f"{_fmt(r['position_error_final'], 100)} | {_fmt(r['rotation_error_deg_final'])} | "
+            f"{ents} | {_fmt(r['ess_initial'])} | {mass} | "
+            f"{_fmt(r['mean_displacement'], 1000)} | {_fmt(r['displacement_max'], 1000)} | "
+            f"{rots} | {_fmt(r['wall_s'])}{' (compile)' if r.get('first_in_process') else ''} "
+            f"| {r['termination']} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_curves(out: pathlib.Path, records: Sequence[Mapping[str, Any]]) -> pathlib.Path:
+    """``curves.png``: entropy, position error, rotation error and the weight near the true
+    pose against the number of executed actions, one line per seed."""
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import MaxNLocator
+
+    fig = Figure(figsize=(17, 4.2))
+    axes = fig.subplots(1, 4)
+    styles = [(m, ls) for ls in ("-", "--", ":") for m in "osv^Dx*P"]
+    keys = (("entropy", 1.0, "belief entropy (nats)"),
+            ("position_error", 100.0, "position error (cm)"),
+            ("rotation_error_deg", 1.0, "rotation error (deg)"),
+            ("true_mass", 1.0, "weight within 1 cm / 15 deg of truth"))
+    for i, r in enumerate(sorted(records, key=lambda r: r["params"]["seed"])):
+        marker, ls = styles[i % len(styles)]
+        for ax, (key, scale, _) in zip(axes, keys, strict=True):
+            c = np.asarray(r[key], np.float64) * scale
+            ax.plot(np.arange(c.size), c, marker=marker, ls=ls, alpha=0.8,
+                    label=f"seed {r['params']['seed']}")
+    for ax, (_, _, name) in zip(axes, keys, strict=True):
+        ax.set_xlabel("actions executed")
+        ax.set_ylabel(name)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.grid(alpha=0.3)
+    axes[1].axhline(1.0, color="k", lw=0.8, ls="--")
+    axes[2].axhline(15.0, color="k", lw=0.8, ls="--")
+    axes[0].legend(fontsize=7, loc="best", ncol=2)
+    fig.suptitle("evaluate: default scene, one line per seed (dashed: success bounds)")
+    fig.tight_layout()
+    path = out / "curves.png"
+    _sweep._save(fig, path)
+    return path
+
+
+def _enable_compile_cache() -> None:
+    """The persistent XLA cache ``nbpe run`` uses (``NBPE_JAX_CACHE``, default
+    ``~/.cache/nbpe-jax``), so the first trial's compile time is what a repeated run sees."""
+    import os
+
+    import jax
+
+    path = os.environ.get("NBPE_JAX_CACHE", str(pathlib.Path.home() / ".cache" / "nbpe-jax"))
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from nbpe.io import atomic_write_json, atomic_write_text
+    from nbpe.trials import TrialLog, run_trials, summarize
+
+    args = _parse(argv)
+    _enable_compile_cache()
+    sizes = sizes_of(args)
+    out = pathlib.Path(args.out) if args.out else RESULTS / mode_of(args)
+    out.mkdir(parents=True, exist_ok=True)
+    log = TrialLog(out / "trials.jsonl")
+    setting = {**sizes, "entropy_threshold": args.entropy_threshold}
+    other = [r["trial_id"] for r in log.load() if r.get("setting") != setting]
+    if other:
+        print(f"evaluate: --out {out}: its log holds {len(other)} trial(s) run with other "
+              f"settings than {setting} (e.g. {other[0]}); use another --out", file=sys.stderr)
+        return 2
+    commit = _git_commit()
+
+    def fn(params: Mapping[str, Any]) -> dict[str, Any]:
+        rec = run_one(params, sizes, entropy_threshold=args.entropy_threshold)
+        return {"setting": setting, "commit": commit, **rec}
+
+    records = run_trials(trials_of(args), fn, log, label="evaluate",
+                         progress=not args.no_progress)
+    env = {**_sweep.environment(sizes, mode_of(args)), "entropy_threshold":
+           args.entropy_threshold, "commit": ", ".join(sorted({r.get("commit", "?")
+                                                               for r in records}))}
+    text = summary_text(records, env)
+    atomic_write_text(out / "summary.md", text)
+    atomic_write_json(out / "summary.json", {
+        "environment": env, "metrics": list(METRICS),
+        "rows": summarize(records, (), METRICS),
+        "n_success": int(sum(r["success"] for r in records)), "n_seeds": len(records)})
+    if not args.no_figures and records:
+        plot_curves(out, records)
+    print(text)
+    print(f"wrote {out}/trials.jsonl, summary.md, summary.json"
+          + ("" if args.no_figures else ", curves.png"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

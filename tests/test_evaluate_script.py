@@ -1,0 +1,118 @@
+"""experiments/evaluate.py: its --quick run end to end (log, summary, figure, resume) and the
+success bookkeeping against hand-made curves."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+EXP = ROOT / "experiments"
+
+
+def _load():
+    sys.path.insert(0, str(EXP))
+    try:
+        import evaluate
+    finally:
+        sys.path.remove(str(EXP))
+    return evaluate
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["JAX_PLATFORMS"] = "cpu"
+    env["MPLBACKEND"] = "Agg"
+    return env
+
+
+def test_quick_run_writes_log_summary_and_figure_and_resumes(tmp_path: pathlib.Path) -> None:
+    out = tmp_path / "eval"
+    cmd = [sys.executable, str(EXP / "evaluate.py"), "--quick", "--out", str(out),
+           "--no-progress"]
+    done = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True,
+                          timeout=400)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    log = (out / "trials.jsonl").read_text().splitlines()
+    assert len(log) == 2
+    records = [json.loads(x) for x in log]
+    assert sorted(r["params"]["seed"] for r in records) == [0, 1]
+    for r in records:
+        k = r["n_actions"]
+        assert 1 <= k <= 2
+        for key in ("entropy", "position_error", "rotation_error_deg", "true_mass", "ess"):
+            assert len(r[key]) == k + 1 and all(np.isfinite(r[key])), key
+        assert all(0.0 <= m <= 1.0 + 1e-6 for m in r["true_mass"])
+        assert r["success"] in (0.0, 1.0) and r["wall_s"] > 0
+        assert r["success"] == float(r["position_error_final"] < 0.01
+                                     and r["rotation_error_deg_final"] < 15.0)
+        assert (r["actions_to_success"] is None) == (not r["success"])
+        assert r["mean_displacement"] == pytest.approx(np.mean(r["displacement"]))
+    assert [r["first_in_process"] for r in records] == [True, False]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["n_seeds"] == 2
+    assert summary["n_success"] == sum(int(r["success"]) for r in records)
+    text = (out / "summary.md").read_text()
+    assert f"**{summary['n_success']}/2 seeds**" in text
+    assert "mean object displacement per action" in text
+    assert text.count("\n| 0 |") == 1 and text.count("\n| 1 |") == 1
+    assert (out / "curves.png").stat().st_size > 0
+
+    # Rerun: both seeds are in the log, nothing is run again.
+    again = subprocess.run(cmd + ["--no-figures"], cwd=ROOT, env=_env(), capture_output=True,
+                           text=True, timeout=200)
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    assert (out / "trials.jsonl").read_text().splitlines() == log
+
+    # Other sizes into the same folder are refused (one line, exit 2).
+    other = subprocess.run(cmd + ["--hypotheses", "12"], cwd=ROOT, env=_env(),
+                           capture_output=True, text=True, timeout=200)
+    assert other.returncode == 2 and "other settings" in other.stderr
+
+
+def test_actions_to_success_is_the_first_step_that_stays_solved() -> None:
+    ev = _load()
+    bounds = dict(max_pos=0.01, max_rot_deg=15.0)
+    pos = [0.002, 0.002, 0.002, 0.002]
+    assert ev.actions_to_success(pos, [5.0, 40.0, 10.0, 12.0], **bounds) == 2
+    assert ev.actions_to_success(pos, [5.0, 5.0, 5.0, 5.0], **bounds) == 0
+    assert ev.actions_to_success(pos, [5.0, 5.0, 5.0, 20.0], **bounds) is None
+    assert ev.actions_to_success([0.002, 0.02, 0.002], [5.0, 5.0, 5.0], **bounds) == 2
+
+
+def test_true_mass_counts_weight_within_the_bounds() -> None:
+    ev = _load()
+    half = np.radians(20.0) / 2  # a 20 degree turn about z: outside 15 degrees
+    poses = np.array([[0, 0, 0, 1, 0, 0, 0],
+                      [0.005, 0, 0, 1, 0, 0, 0],
+                      [0.02, 0, 0, 1, 0, 0, 0],
+                      [0, 0, 0, np.cos(half), 0, 0, np.sin(half)],
+                      [0, 0, 0, -1, 0, 0, 0]], np.float64)  # -q: the identity again
+    w = np.array([0.1, 0.2, 0.3, 0.15, 0.25])
+    got = ev._true_mass(poses, np.log(w), np.array([0, 0, 0, 1.0, 0, 0, 0]), max_pos=0.01,
+                        max_rot_deg=15.0)
+    assert got == pytest.approx(0.1 + 0.2 + 0.25)
+
+
+@pytest.mark.parametrize("argv", [["--seeds", "0"], ["--first-seed", "-1"],
+                                  ["--hypotheses", "0"], ["--entropy-threshold", "-1"]])
+def test_bad_flags_are_rejected(argv: list[str]) -> None:
+    ev = _load()
+    with pytest.raises(SystemExit):
+        ev._parse(argv)
+
+
+def test_full_sizes_are_the_cpu_defaults_of_nbpe_run() -> None:
+    from nbpe import episode
+
+    ev = _load()
+    cfg = episode.auto_config(backend="cpu")
+    full = ev.SIZES["full"]
+    for name, value in full.items():
+        assert getattr(cfg, name) == value, name
