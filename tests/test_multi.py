@@ -290,3 +290,62 @@ def test_multi_episode_is_deterministic_for_a_seed(tiny_episode):
     again = multi.run_multi_episode(scene, cfg, seed=1, progress=False)
     np.testing.assert_array_equal(again.entropy_curves(), r.entropy_curves())
     assert [s.candidate for s in again.steps] == [s.candidate for s in r.steps]
+
+
+# --------------------------------------------------------------------------------------------
+# The sweep script: resumable, no trial lost or repeated
+# --------------------------------------------------------------------------------------------
+
+
+def test_multi_object_sweep_resumes_after_kill(tmp_path):
+    """``experiments/multi_object.py --tiny`` (mug + box, joint gain under both measurement
+    models: 2 trials) is killed once the first trial is logged, then rerun: the first line is
+    kept byte for byte and the second appended; summary and figures are written."""
+    import json
+    import os
+    import pathlib
+    import subprocess
+    import sys
+    import time
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    env = dict(os.environ, JAX_PLATFORMS="cpu", MPLBACKEND="Agg",
+               JAX_COMPILATION_CACHE_DIR=os.environ.get(
+                   "NBPE_JAX_CACHE", str(pathlib.Path.home() / ".cache" / "nbpe-jax")),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5")
+    out = tmp_path / "sweep"
+    log = out / "trials.jsonl"
+    cmd = [sys.executable, str(root / "experiments" / "multi_object.py"), "--tiny", "--out",
+           str(out), "--no-progress"]
+
+    def lines():
+        return log.read_text().splitlines() if log.exists() else []
+
+    proc = subprocess.Popen(cmd + ["--no-figures"], cwd=root, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 300
+        while not lines() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        first = lines()
+    finally:
+        proc.kill()
+        stdout = proc.communicate()[0].decode(errors="replace")
+    assert len(first) >= 1, f"no trial finished; output:\n{stdout[-3000:]}"
+    if len(first) == 2:
+        pytest.skip("both trials finished before the kill; the resume was not exercised")
+    done = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True, timeout=400)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    final = lines()
+    assert len(final) == 2 and final[0] == first[0]
+    records = [json.loads(x) for x in final]
+    assert {r["params"]["measurement"] for r in records} == {"free_space",
+                                                             "free_space_and_contact"}
+    for r in records:
+        assert r["objects"] == ["mug", "box"]
+        assert len(r["entropy"]) == r["n_actions"] + 1
+        assert np.allclose(r["entropy"], np.sum(r["entropy_per_object"], axis=0))
+    summary = json.loads((out / "summary.json").read_text())
+    assert sum(row["n"] for row in summary["rows"]) == 2
+    for name in ("curves.png", "displacement.png", "per_object.png"):
+        assert (out / name).stat().st_size > 0
