@@ -23,6 +23,7 @@ displacement per action, mean and max, per condition).
 
     python experiments/ablate_compliance.py --quick              # 4 episodes, a few CPU minutes
     python experiments/ablate_compliance.py --objects mug box --seeds 3
+    python experiments/ablate_compliance.py --objects mug box --primitives spring+grasp
     python experiments/ablate_compliance.py                      # 5 objects x 2 hands x 3 seeds
 """
 
@@ -40,6 +41,7 @@ import _sweep
 import numpy as np
 
 HANDS = ("soft", "rigid")
+ALL_PRIMITIVES = "spring+grasp+poke"
 METRICS = ("displacement_mean", "displacement_max", "rotation_deg_mean", "rotation_deg_max",
            "actions_to_threshold", "reached_threshold", "n_actions", "entropy_final",
            "position_error_final", "rotation_error_deg_final", "solved", "stops_wrench",
@@ -63,7 +65,15 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--occlusion", choices=tuple(_sweep.OCCLUSION_CAMERAS), default="full",
                     help="occlusion level (camera placement; default full: the mug's handle "
                          "hidden)")
+    ap.add_argument("--primitives", default=ALL_PRIMITIVES,
+                    help=f"primitives the planner may use, '+'-joined (default {ALL_PRIMITIVES}; "
+                         "poke locks the fist in both hands, so spring+grasp isolates the "
+                         "compliance)")
     args = ap.parse_args(argv)
+    bad = [p for p in args.primitives.split("+") if p not in ALL_PRIMITIVES.split("+")]
+    if bad or not args.primitives:
+        ap.error(f"--primitives: {args.primitives!r} is not a '+'-joined subset of "
+                 f"{ALL_PRIMITIVES}")
     mode = _sweep.mode_of(args)
     args.objects = args.objects or (["mug"] if mode != "full" else list(BUILTIN_OBJECTS))
     if args.seeds is None:
@@ -75,8 +85,10 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
 
 def trials_of(args: argparse.Namespace) -> list[dict[str, Any]]:
     """Every hand x object x seed; seeds outermost, hands innermost, so a partial sweep holds
-    matched soft/rigid pairs."""
-    return [dict(hand=hand, object=obj, occlusion=args.occlusion, seed=seed)
+    matched soft/rigid pairs. ``primitives`` is a trial parameter only when restricted (the
+    default's trial ids stay those of logs written before the flag existed)."""
+    extra = {} if args.primitives == ALL_PRIMITIVES else {"primitives": args.primitives}
+    return [dict(hand=hand, object=obj, occlusion=args.occlusion, seed=seed, **extra)
             for seed in range(args.seeds) for obj in args.objects for hand in args.hands]
 
 
@@ -94,22 +106,33 @@ def compliance_record(result, *, entropy_threshold: float) -> dict[str, Any]:
     """``_sweep.episode_record`` plus the compliance metrics of the module docstring."""
     rec = _sweep.episode_record(result)
     steps = result.steps
-    disp = np.asarray([s.object_displacement for s in steps], float)
-    rot = np.asarray([s.object_rotation_deg for s in steps], float)
+    rot = [float(s.object_rotation_deg) for s in steps]
     k, reached = actions_to_threshold(rec["entropy"], entropy_threshold,
                                       result.config.max_actions)
     reasons = [s.stop_reason for s in steps]
     rec.update(
         hand=result.config.hand,
-        rotation_deg=rot.tolist(),
-        displacement_mean=float(disp.mean()) if disp.size else 0.0,
-        rotation_deg_mean=float(rot.mean()) if rot.size else 0.0,
-        rotation_deg_max=float(rot.max()) if rot.size else 0.0,
+        rotation_deg=rot,
         actions_to_threshold=k, reached_threshold=float(reached),
         stops_wrench=reasons.count("wrench"), stops_joint_offset=reasons.count("joint_offset"),
         stops_completed=reasons.count("completed"),
     )
-    return rec
+    return _per_action(rec)
+
+
+_PER_ACTION = ("displacement_mean", "displacement_max", "rotation_deg_mean", "rotation_deg_max")
+
+
+def _per_action(rec: dict[str, Any]) -> dict[str, Any]:
+    """The per-action displacement metrics from the record's per-action lists; ``None`` (left
+    out of the summaries) for an episode that executed no action, whose displacement is not
+    a measurement of any action."""
+    disp = np.asarray(rec["displacement"], float)
+    rot = np.asarray(rec.get("rotation_deg", []), float)
+    if disp.size == 0:
+        return {**rec, **dict.fromkeys(_PER_ACTION)}
+    return {**rec, "displacement_mean": float(disp.mean()), "displacement_max": float(disp.max()),
+            "rotation_deg_mean": float(rot.mean()), "rotation_deg_max": float(rot.max())}
 
 
 def run_one(params: Mapping[str, Any], sizes: Mapping[str, int], *,
@@ -119,8 +142,9 @@ def run_one(params: Mapping[str, Any], sizes: Mapping[str, int], *,
 
     t0 = time.perf_counter()
     scene = _sweep.make_scene(object=params["object"], occlusion=params["occlusion"])
-    cfg = episode.auto_config(backend="cpu", **sizes, entropy_threshold=entropy_threshold,
-                              hand=params["hand"])
+    cfg = episode.auto_config(
+        backend="cpu", **sizes, entropy_threshold=entropy_threshold, hand=params["hand"],
+        primitives=tuple(params.get("primitives", ALL_PRIMITIVES).split("+")))
     result = episode.run_episode(scene, cfg, seed=int(params["seed"]), progress=False)
     rec = compliance_record(result, entropy_threshold=entropy_threshold)
     rec["wall_s"] = time.perf_counter() - t0
@@ -147,12 +171,14 @@ def plot_displacement(out: pathlib.Path, records: Sequence[Mapping[str, Any]],
     for ax, key, name in zip(axes, ("displacement_mean", "displacement_max"),
                              ("mean displacement per action (mm)",
                               "largest displacement of an action (mm)"), strict=True):
-        stats = [mean_ci95(r[key] * 1000 for r in groups[lab]) for lab in labels]
+        ys_of = {lab: [r[key] * 1000 for r in groups[lab] if r[key] is not None]
+                 for lab in labels}
+        stats = [mean_ci95(ys_of[lab]) for lab in labels]
         m = np.asarray([s[0] for s in stats])
         err = np.abs(np.asarray([[s[0] - s[1], s[2] - s[0]] for s in stats]).T)
         ax.bar(x, m, yerr=err, capsize=3, color=colors)
         for i, lab in enumerate(labels):  # the seeds themselves: intervals of 2-3 are wide
-            ys = [r[key] * 1000 for r in groups[lab]]
+            ys = ys_of[lab]
             ax.plot(np.full(len(ys), i), ys, "k.", alpha=0.6)
         ax.set_xticks(x, labels, rotation=45, ha="right", fontsize=8)
         ax.set_ylabel(name)
@@ -186,14 +212,17 @@ def run_sweep(trials: Sequence[Mapping[str, Any]], args: argparse.Namespace
                 **run_one(params, sizes, entropy_threshold=args.entropy_threshold)}
 
     title = "ablate_compliance"
-    records = run_trials(trials, fn, log, label=title, progress=not args.no_progress)
+    records = [_per_action(r) for r in run_trials(trials, fn, log, label=title,
+                                                  progress=not args.no_progress)]
     env = _sweep.environment(sizes, _sweep.mode_of(args))
     head = (f"# {title}: soft vs rigid hand\n\n{len(records)} trials; sizes {sizes}; entropy "
-            f"threshold {args.entropy_threshold} nats; occlusion {args.occlusion}; device "
+            f"threshold {args.entropy_threshold} nats; occlusion {args.occlusion}; primitives "
+            f"{args.primitives}; device "
             f"{env['device']}, jax {env['jax']}, machine {env['machine']} "
             f"({env['cpu_count']} CPUs)\n\n"
             "Cells: mean [95% t interval] over seeds. Displacement in m (per action: mean over "
-            "the episode's actions, max = its largest action), rotations and rotation errors "
+            "the episode's actions, max = its largest action; episodes without an action are "
+            "left out of these four columns), rotations and rotation errors "
             "in deg, position error in m, times in s; actions_to_threshold counts max_actions "
             "for episodes that never reached the threshold (reached_threshold = fraction that "
             "did); stops_* = actions per episode that stopped on each rule.\n\n")
@@ -207,8 +236,11 @@ def run_sweep(trials: Sequence[Mapping[str, Any]], args: argparse.Namespace
                           {"environment": env, "group_by": list(keys), "metrics": list(METRICS),
                            "entropy_threshold": args.entropy_threshold, "rows": rows})
         if not args.no_figures and records:
-            _sweep.plot_sweep(out, records, keys, title=f"{title} by {', '.join(keys)}",
-                              suffix=suffix)
+            # plot_sweep cannot skip a missing displacement; its displacement figure is
+            # redrawn below, so the placeholder 0 never shows.
+            _sweep.plot_sweep(out, [{**r, "displacement_max": r["displacement_max"] or 0.0}
+                                    for r in records],
+                              keys, title=f"{title} by {', '.join(keys)}", suffix=suffix)
             # Replaces plot_sweep's max-only displacement figure with mean and max per action.
             plot_displacement(out, records, keys, title=title, suffix=suffix)
     print("\n".join(tables))

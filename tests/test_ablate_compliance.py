@@ -86,6 +86,11 @@ def test_actions_to_threshold_and_record() -> None:
     assert rec["rotation_deg_mean"] == pytest.approx(2.0) and rec["rotation_deg_max"] == 3.0
     assert (rec["actions_to_threshold"], rec["reached_threshold"]) == (2, 1.0)
     assert (rec["stops_wrench"], rec["stops_joint_offset"], rec["stops_completed"]) == (1, 1, 0)
+    # An episode without actions has no per-action displacement (left out of the summary).
+    idle = types.SimpleNamespace(**{**vars(result), "steps": [], "snapshots": [snap(0.1)]})
+    rec = mod.compliance_record(idle, entropy_threshold=0.3)
+    assert rec["displacement_mean"] is None and rec["rotation_deg_max"] is None
+    assert (rec["actions_to_threshold"], rec["n_actions"]) == (0, 0)
 
 
 def test_quick_sweep_resumes_after_kill(tmp_path: pathlib.Path) -> None:
