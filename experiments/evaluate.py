@@ -168,6 +168,11 @@ def evaluation_record(result: Any) -> dict[str, Any]:
             float(s.predicted_stop_distribution[s.stop_time])
             if 0 <= s.stop_time < len(s.predicted_stop_distribution) else None
             for s in result.steps],
+        # Probability the planner gave to stopping at or before the observed stop: ~0 means
+        # the hand stopped earlier than every hypothesis predicted (no free-space evidence).
+        "p_predicted_stop_by_observed": [
+            float(np.sum(s.predicted_stop_distribution[:s.stop_time + 1]))
+            for s in result.steps],
         "stage_timings": dict(result.timings),
     })
     return rec
@@ -246,6 +251,18 @@ def summary_text(records: Sequence[Mapping[str, Any]], env: Mapping[str, Any]) -
     lines.append(f"Wall time per run: {len(first)} run(s) first in their process (with "
                  f"compilation) {_fmt(np.mean(first) if first else None)} s, the other "
                  f"{len(rest)} {_fmt(np.mean(rest) if rest else None)} s on average.\n")
+    steps = [(g, p, q) for r in records
+             for g, p, q in zip(r["realised_gain"], r.get("p_predicted_observed_stop", []),
+                                r.get("p_predicted_stop_by_observed", []), strict=False)]
+    if steps:
+        n_s = len(steps)
+        lines.append("## Actions\n")
+        lines.append(
+            f"{n_s} actions: {sum(g < 0.01 for g, _, _ in steps)} realised < 0.01 nats; the "
+            f"planner gave the observed stop time probability < 0.01 in "
+            f"{sum(p is not None and p < 0.01 for _, p, _ in steps)}, and stopping at or "
+            f"before it < 0.01 (the hand stopped earlier than every hypothesis predicted) in "
+            f"{sum(q < 0.01 for _, _, q in steps)}.\n")
     lines.append("## Per seed\n")
     lines.append("| seed | resolved | actions to success | actions | pos err (cm) | rot err (deg) "
                  "| entropy | ESS prior | weight near truth | mean disp (mm) | max disp (mm) "
