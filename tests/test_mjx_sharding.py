@@ -1,0 +1,83 @@
+"""MJX validation rollouts sharded over 2 (forced host) CPU devices give the same results as on
+one device (issue #8: the rollout axis is split with ``jax.sharding``).
+
+The device count must be fixed before JAX starts, and the pytest process has already imported
+JAX, so the comparison runs in a subprocess: this file, executed as a script. Scene and paths
+are the small ones of tests/test_execute.py (the 14 x 9 x 6 cm box, T = 6 waypoints).
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import subprocess
+import sys
+
+N_DEVICES = 2
+
+
+def test_sharded_rollout_equals_one_device():
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") +
+                        f" --xla_force_host_platform_device_count={N_DEVICES}").strip()
+    env["JAX_PLATFORMS"] = "cpu"
+    root = pathlib.Path(__file__).resolve().parents[1]
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(root), env.get("PYTHONPATH")]))
+    proc = subprocess.run([sys.executable, __file__], env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "sharded == one device" in proc.stdout
+
+
+def _main() -> None:
+    import jax
+
+    cache = os.environ.get("NBPE_JAX_CACHE", pathlib.Path.home() / ".cache" / "nbpe-jax")
+    jax.config.update("jax_compilation_cache_dir", str(cache))  # as tests/conftest.py does
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    import jax.numpy as jnp
+    import mujoco
+    import numpy as np
+
+    from nbpe import actions, execute, robot
+    from nbpe.scene import Scene
+
+    devices = jax.devices()
+    assert len(devices) == N_DEVICES, devices
+    t_n = 6
+    cfg = execute.ExecConfig(substeps=50, settle_steps=40, hold_steps=20)
+    acfg = actions.ActionConfig(n_waypoints=t_n, standoff=0.03, through=0.02)
+    model = execute.build_execution_model(Scene(object="box"), config=cfg)
+    geom = robot.RobotGeometry.from_mjmodel(model)
+    params = robot.SynergyParams.from_mjmodel(model)
+    rest = mujoco.MjData(model)
+    mujoco.mj_forward(model, rest)
+    for _ in range(200):  # let the box settle on the table
+        mujoco.mj_step(model, rest)
+    # A poke onto the box top (stops on the wrench) and a spring 30 cm away (completes).
+    scenarios = ((robot.POKE, (0.0, 0.0, 0.06), (0.0, 0.0, -1.0), -np.pi),
+                 (robot.SPRING, (0.3, 0.25, 0.1), (0.0, 0.0, -1.0), np.pi / 2))
+    acts = actions.build_actions(
+        geom, params, jnp.asarray([s[0] for s in scenarios]),
+        jnp.asarray([s[1] for s in scenarios], jnp.float32),
+        jnp.asarray([s[2] for s in scenarios], jnp.float32),
+        jnp.asarray([s[3] for s in scenarios], jnp.float32), config=acfg)
+    assert bool(jnp.all(acts.valid))
+    pose = np.tile(np.asarray(rest.qpos[:7], np.float32), (2, 1))
+    pairs = np.arange(2)
+    out = {}
+    for name, devs in (("one", devices[:1]), ("sharded", devices)):
+        rollout = execute.make_mjx_rollout(model, params, cfg, batch_size=2, devices=devs)
+        out[name] = jax.tree.map(np.asarray, rollout(acts, pairs, pose))
+    one, sharded = out["one"], out["sharded"]
+    assert one.stop_time[0] < t_n and one.stop_time[1] == t_n, one.stop_time  # both outcomes
+    np.testing.assert_array_equal(sharded.stop_time, one.stop_time)
+    np.testing.assert_array_equal(sharded.reason, one.reason)
+    for field in ("wrench_offset", "joint_offset", "disp_pos"):
+        np.testing.assert_allclose(getattr(sharded, field), getattr(one, field), atol=1e-6,
+                                   err_msg=field)
+    print("sharded == one device")
+
+
+if __name__ == "__main__":
+    _main()
