@@ -184,12 +184,14 @@ class OccupancyEvidence:
     the likelihood of the *same* depth points, so the occupied cells count that evidence a
     second time; and because J(x) is a set of 5 mm cells, the occupied term mostly measures
     how many distinct surface cells a hypothesis' points happen to fall into, not how well it
-    fits. On the default mug scene it varies by ~5 nats among hypotheses that all fit the
-    view to a few mm with the handle hidden, and concentrated the prior on 2-3 of ~20 such
-    hypotheses (effective sample size 2.5) at a wrong handle angle.
+    fits. On the default mug scene (seed 0) it varies by ~5 nats among the ~20 hypotheses
+    that fit the view to a few mm with the handle hidden, so the prior sat on 2-3 of them
+    (effective sample size 2.5) picked by that cell-counting noise, not by the fit; the first
+    action then ruled those out and left the weight on a handle 115 deg off.
 
     ``cells="free"`` (the default) keeps what eq. 1 cannot know, visibility: a cell observed
-    free (``p_j < psi``) contributes ``log(p_j / psi) < 0``, every other cell 1 (log 0), i.e.
+    free (``p_j < psi``) contributes ``log(p_j / psi) < 0``, every other cell a factor 1
+    (log-ratio 0), i.e.
     the likelihood of the free-space observations given that the object occupies J(x); the
     observed surface enters once, through eq. 1. ``cells="all"`` is eq. 3 as written.
 
