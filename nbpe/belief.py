@@ -187,7 +187,7 @@ class OccupancyEvidence:
     fits. On the default mug scene (seed 0) it varies by ~5 nats among the ~20 hypotheses
     that fit the view to a few mm with the handle hidden, so the prior sat on 2-3 of them
     (effective sample size 2.5) picked by that cell-counting noise, not by the fit; the first
-    action then ruled those out and left the weight on a handle 115 deg off.
+    action then ruled those out and left the largest weight on a handle 115 deg off.
 
     ``cells="free"`` (the default) keeps what eq. 1 cannot know, visibility: a cell observed
     free (``p_j < psi``) contributes ``log(p_j / psi) < 0``, every other cell a factor 1
