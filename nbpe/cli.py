@@ -48,6 +48,12 @@ def _parser() -> argparse.ArgumentParser:
                    "(nats) falls below this")
     r.add_argument("--measurement", choices=("free_space", "free_space_and_contact"),
                    help="measurement model of the planner and the update")
+    r.add_argument("--hand", choices=("soft", "rigid"),
+                   help="the SoftHand (default) or the same hand made rigid")
+    r.add_argument("--finger-stop", choices=("touch", "joint_offset"),
+                   help="planner's model of a finger contact's stop: at the first touch "
+                        "(default, as the calibrated executor does) or by the joint offset "
+                        "(the paper's eq. 10)")
     r.add_argument("--no-figures", action="store_true", help="write metrics only")
     r.add_argument("--quiet", action="store_true", help="no progress display")
 
@@ -68,7 +74,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         "n_hypotheses": args.hypotheses, "n_points": args.points,
         "n_candidates": args.candidates, "n_waypoints": args.waypoints,
         "max_actions": args.max_actions, "entropy_threshold": args.entropy_threshold,
-        "measurement": args.measurement,
+        "measurement": args.measurement, "hand": args.hand, "finger_stop": args.finger_stop,
     }
     config = episode.auto_config(**{k: v for k, v in overrides.items() if v is not None})
     seed = sc.seed if args.seed is None else args.seed

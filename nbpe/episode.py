@@ -36,6 +36,7 @@ Array = jax.Array
 
 
 PLANNERS = ("information_gain", "random", "touch_only", "ignore_stop")
+FINGER_STOPS = ("touch", "joint_offset")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,6 +68,18 @@ class EpisodeConfig:
         planner's fast model treats every hand sphere as rigid (``robot.sweep(...,
         rigid_hand=True)``): a touch anywhere stops on the wrench threshold, like a rigid
         gripper with an F/T sensor, and every swept cell before the stop is free space.
+      finger_stop: when the planner's fast model predicts that a compliant finger's contact
+        stops the action. ``"touch"`` (default): at its first touch, as for a rigid link. That
+        is what the executor does at the calibrated thresholds: a finger touch trips the 3 N
+        wrench rule (eq. 11) long before its joint offset (eq. 10) reaches ``q_thres = 8``
+        (experiments/results/calibrate_thresholds_cpu.md: no stop by joint offset at
+        ``q_thres >= 8``; ablate_compliance: 0 of 50 soft-hand actions). Predicting the later
+        joint-offset stop made every real stop "earlier than every hypothesis predicted", an
+        outcome that carries no information (experiments/results/evaluate/README.md).
+        ``"joint_offset"``: the paper's eqs. 10-13 (fingers touch, deflect by eq. 12 and stop
+        the action only once the offset exceeds ``q_thres``); only the rigid links' cells are
+        then free-space evidence (``GainConfig.free_space_from``). ``hand = "rigid"`` always
+        stops on touch.
       success_position: position error (m) that counts as "pose known".
       success_rotation_deg: rotation error (degrees) that counts as "pose known".
     """
@@ -84,6 +97,7 @@ class EpisodeConfig:
     planner: str = "information_gain"
     primitives: tuple[str, ...] = actions_mod.PRIMITIVES
     hand: Literal["soft", "rigid"] = "soft"
+    finger_stop: Literal["touch", "joint_offset"] = "touch"
     success_position: float = 0.01
     success_rotation_deg: float = 15.0
     sensor: occupancy.SensorModel = occupancy.SensorModel()
@@ -111,6 +125,9 @@ class EpisodeConfig:
         if bad or not self.primitives:
             raise ValueError(f"EpisodeConfig.primitives must be a non-empty subset of "
                              f"{actions_mod.PRIMITIVES}, got {self.primitives!r}")
+        if self.finger_stop not in FINGER_STOPS:
+            raise ValueError(f"EpisodeConfig.finger_stop must be one of {FINGER_STOPS}, got "
+                             f"{self.finger_stop!r}")
         if self.hand not in robot.HANDS:
             raise ValueError(f"EpisodeConfig.hand must be one of {robot.HANDS}, got "
                              f"{self.hand!r}")
@@ -317,7 +334,9 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
     update_cfg = dataclasses.replace(gain_cfg, free_space_from="all")
     act_cfg = config.action_config()
     rigid_hand = config.hand == "rigid"
-    sweep_fn = functools.partial(robot.sweep, geom, params, rigid_hand=rigid_hand)
+    # Stopping on a finger's first touch is the rigid-sphere model of the fast stop model.
+    sweep_fn = functools.partial(robot.sweep, geom, params,
+                                 rigid_hand=rigid_hand or config.finger_stop == "touch")
     scorer = gain.make_scorer(spec, config.planner_config(), sweep_fn=sweep_fn,
                               q_weights=1.0 / np.square(exec_cfg.sigma_q(params)))
 

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from nbpe import cli, episode, report
+from nbpe import cli, episode, report, se3
 from nbpe.scene import default_scene
 
 TINY = dict(n_hypotheses=32, n_points=120, n_candidates=16, n_waypoints=12, prior_steps=60,
@@ -29,6 +29,13 @@ def test_loop_runs_and_updates_consistently(result):
     for s in result.snapshots:
         w = np.exp(s.log_w)
         assert w.sum() == pytest.approx(1.0, abs=1e-4)
+    # Issue #6: the loop leaves the belief less uncertain than the prior, and the true pose
+    # keeps non-negligible weight (hypotheses within 2 cm / 30 deg of it).
+    assert ent[-1] < ent[0], ent
+    last = result.snapshots[-1]
+    pos_err, rot_err = (np.asarray(v) for v in se3.pose_error(last.poses, result.true_pose))
+    near = (pos_err < 0.02) & (np.degrees(rot_err) < 30.0)
+    assert np.exp(last.log_w)[near].sum() > 0.01
     for st in result.steps:
         assert st.stop_reason in ("wrench", "joint_offset", "completed")
         assert 0 <= st.stop_time <= st.n_waypoints
@@ -94,6 +101,8 @@ def test_config_rejects_bad_planner_and_primitives():
     with pytest.raises(ValueError, match="hand"):
         episode.EpisodeConfig(hand="metal")
     assert episode.EpisodeConfig().hand == "soft"
+    with pytest.raises(ValueError, match="finger_stop"):
+        episode.EpisodeConfig(finger_stop="never")
     touch = episode.EpisodeConfig(planner="touch_only").planner_config()
     assert touch.measurement == "free_space_and_contact" and touch.sensor.beta == 0.5
 
