@@ -8,11 +8,13 @@ The public API, by stage (each module's docstring has the details):
 - sensing: :func:`capture`, :func:`render_depth`, :func:`load_cloud`
 - occupancy: :class:`GridSpec`, :class:`SensorModel`, :func:`integrate_view`,
   :func:`integrate_cloud`, :func:`integrate_swept`
-- belief: :class:`Belief`, :func:`make_belief`, :func:`reweight_by_occupancy`,
+- belief: :class:`Belief`, :func:`make_belief`, :func:`reweight_by_occupancy`
+  (:class:`OccupancyEvidence`),
   :func:`occupancy_posterior`, :func:`cell_table`, :func:`entropy`, :func:`prune`,
   :class:`BeliefCollapsed`; prior: :class:`PriorConfig`, :func:`sample_prior`
 - robot and actions: :class:`RobotGeometry`, :class:`SynergyParams`, :func:`sweep`,
-  :func:`solve_ik`, :class:`ActionConfig`, :func:`sample_candidates`
+  :func:`solve_ik`, :func:`stiffen_hand` (the rigid-hand variant), :class:`ActionConfig`,
+  :func:`sample_candidates`
 - planning: :class:`GainConfig`, :func:`make_scorer`, :func:`update_belief`
 - the loop: :class:`EpisodeConfig`, :func:`run_episode`, :func:`write_run`
 """
@@ -23,6 +25,7 @@ from nbpe.belief import (
     Belief,
     BeliefCollapsed,
     CellTable,
+    OccupancyEvidence,
     best_pose,
     cell_table,
     check_belief,
@@ -30,6 +33,7 @@ from nbpe.belief import (
     entropy,
     make_belief,
     mean_pose,
+    occupancy_log_ratio,
     occupancy_posterior,
     prune,
     reweight_by_occupancy,
@@ -47,7 +51,16 @@ from nbpe.occupancy import (
 )
 from nbpe.prior import PriorConfig, PriorSample, overlap_score, prior_log_weights, sample_prior
 from nbpe.report import write_run
-from nbpe.robot import RobotGeometry, SynergyParams, solve_ik, sweep
+from nbpe.robot import (
+    HANDS,
+    RobotGeometry,
+    SynergyParams,
+    hand_extras,
+    rigid_hand_sweep,
+    solve_ik,
+    stiffen_hand,
+    sweep,
+)
 from nbpe.scene import Scene, build_model, default_scene, load_scene
 from nbpe.sensing import capture, load_cloud, render_depth
 from nbpe.types import Actions, DepthView, SurfaceModel, Sweep
@@ -66,4 +79,6 @@ __all__ = [
     "load_cloud", "load_object", "load_scene", "make_belief", "make_scorer", "occupancy_posterior",
     "prune", "render_depth", "reweight_by_occupancy", "sample_prior", "sample_surface",
     "scale_surface", "se3", "solve_ik", "sweep", "update_belief",
+    "HANDS", "OccupancyEvidence", "hand_extras", "occupancy_log_ratio", "rigid_hand_sweep",
+    "stiffen_hand",
 ]
