@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 import trimesh
 
+from nbpe.se3 import Symmetry
 from nbpe.types import SurfaceModel
 
 log = logging.getLogger(__name__)
@@ -297,3 +298,140 @@ def object_extent(obj: ObjectModel) -> float:
     """Radius (m) of the smallest sphere enclosing the object (a characteristic size)."""
     _, radius = trimesh.nsphere.minimum_nsphere(obj.mesh.convex_hull.vertices)
     return float(radius)
+
+
+SYMMETRY_REL_TOL = 0.01
+"""Default :func:`symmetries` tolerance: this fraction of :func:`object_extent` (the enclosing
+sphere's radius), e.g. 0.9 mm for the built-in box."""
+
+# Angles (rad) a body of revolution must map onto itself under: unrelated to each other and to
+# the n-fold rotations, so a prism with a few sides (or a mesh with few facets) fails some.
+_REVOLUTION_ANGLES = (0.37, 1.18, 2.29, 3.03, 4.41)
+_N_FOLD = (2, 3, 4, 5, 6, 8)  # n-fold rotations tried about each candidate axis
+_N_SAMPLES = 1000  # surface points per distance check (a 100-point pre-check rejects first)
+
+
+def symmetries(obj: ObjectModel, *, tol: float | None = None) -> Symmetry:
+    """The object's proper rotational symmetries, found numerically on its mesh (cached).
+
+    Symmetries are rotations about the mesh's volume centroid, not about the object-frame
+    origin: the origin is the centre of the base, which e.g. a box flipped upside down does not
+    keep in place, while every rigid symmetry of a solid fixes its centroid. The pose error
+    modulo a symmetry ``g`` compares ``T_true ∘ g`` with ``T_est``; ``g``'s rotation is all
+    :func:`nbpe.se3.rotation_error_sym` needs, and :func:`nbpe.se3.pose_error_sym` measures
+    position at the centroid (``Symmetry.center``), where it does not depend on ``g``.
+
+    Candidates (object frame, about the centroid): the 24 rotations mapping the principal axes
+    of inertia onto +-axes, the same 24 for the object-frame axes (the principal axes are
+    arbitrary when moments coincide, e.g. a cube), and 2-, 3-, 4-, 5-, 6- and 8-fold rotations
+    about each of those axes. A candidate ``S`` is accepted if the mean distance from the
+    surface samples moved by ``S`` (and by ``S^-1``) to the mesh surface is below ``tol``.
+    The object is a body of revolution about axis ``u`` (a candidate axis) if rotations by five
+    unrelated angles about ``u`` all pass the same test.
+
+    Args:
+      obj: the object.
+      tol: m; default :data:`SYMMETRY_REL_TOL` times :func:`object_extent`.
+    Returns:
+      :class:`nbpe.se3.Symmetry` (identity first). Built-ins: box 4 (identity and the three
+      180-degree flips), bottle and bowl continuous about z, mug and drill only the identity.
+    """
+    if tol is None:
+        tol = SYMMETRY_REL_TOL * object_extent(obj)
+    tol = float(tol)
+    if not (np.isfinite(tol) and tol > 0):
+        raise ValueError(f"symmetries: tol must be a positive distance (m), got {tol}")
+    return _symmetries(obj, tol)
+
+
+@functools.lru_cache(maxsize=64)
+def _symmetries(obj: ObjectModel, tol: float) -> Symmetry:
+    from scipy.spatial.transform import Rotation
+
+    mesh = obj.mesh
+    center = np.asarray(mesh.center_mass, np.float64)
+    pts, _ = trimesh.sample.sample_surface(mesh, _N_SAMPLES, seed=0)
+    pts = np.asarray(pts, np.float64) - center
+
+    def residual(rot: Rotation) -> float:
+        """Mean distance (m) of the samples moved by rot and by rot^-1 to the surface."""
+        worst = 0.0
+        for r in (rot, rot.inv()):
+            for n in (100, _N_SAMPLES):  # cheap rejection of the many non-symmetries first
+                _, d, _ = trimesh.proximity.closest_point(mesh, r.apply(pts[:n]) + center)
+                mean = float(np.mean(d))
+                if mean > (3.0 * tol if n < _N_SAMPLES else tol):
+                    return mean
+            worst = max(worst, mean)
+        return worst
+
+    # Candidate axes: object frame, then principal axes of inertia (right-handed frames).
+    principal = np.array(mesh.principal_inertia_vectors, np.float64)  # rows (a copy)
+    if np.linalg.det(principal) < 0:
+        principal[2] *= -1
+    frames = (np.eye(3), principal.T)  # columns are the axes
+    axes = _unique_axes(np.concatenate([f.T for f in frames]))
+
+    signed_perms = [m for m in _signed_permutations() if np.linalg.det(m) > 0]  # 24
+    cands = [f @ m @ f.T for f in frames for m in signed_perms]
+    for u in axes:
+        for n in _N_FOLD:
+            cands += list(Rotation.from_rotvec(np.outer(np.arange(1, n) * 2 * np.pi / n, u))
+                          .as_matrix())
+    quats = _unique_quats(Rotation.from_matrix(np.stack(cands)))
+
+    axis = None
+    for u in axes:
+        if all(residual(Rotation.from_rotvec(a * u)) < tol for a in _REVOLUTION_ANGLES):
+            axis = u / np.linalg.norm(u)
+            break
+
+    keep, res = [], []
+    for q in quats:
+        r = Rotation.from_quat(q[[1, 2, 3, 0]])
+        if axis is not None:
+            # Modulo the revolution only the image of the axis matters: identity or a flip.
+            image = r.apply(axis)
+            if any(np.dot(image, Rotation.from_quat(k[[1, 2, 3, 0]]).apply(axis)) > 0.999
+                   for k in keep):
+                continue
+        e = residual(r)
+        if e < tol:
+            keep.append(q)
+            res.append(e)
+    return Symmetry(quats=np.stack(keep), axis=axis, center=center, tol=tol,
+                    residuals=np.asarray(res))
+
+
+def _signed_permutations() -> list[np.ndarray]:
+    """The 48 signed 3x3 permutation matrices."""
+    import itertools
+
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            m = np.zeros((3, 3))
+            m[range(3), perm] = signs
+            out.append(m)
+    return out
+
+
+def _unique_axes(vectors: np.ndarray) -> list[np.ndarray]:
+    """Unit vectors with duplicates (up to sign, within 0.1 degree) removed, order kept."""
+    out: list[np.ndarray] = []
+    for v in vectors:
+        v = v / np.linalg.norm(v)
+        if all(abs(np.dot(v, w)) < np.cos(np.radians(0.1)) for w in out):
+            out.append(v)
+    return out
+
+
+def _unique_quats(rots) -> list[np.ndarray]:
+    """wxyz quaternions (w >= 0) of the rotations, duplicates removed, identity first."""
+    q = np.asarray(rots.as_quat())[:, [3, 0, 1, 2]]
+    q = np.where(q[:, :1] < 0, -q, q)
+    out: list[np.ndarray] = [np.array([1.0, 0.0, 0.0, 0.0])]
+    for v in q:
+        if all(abs(np.dot(v, w)) < 1.0 - 1e-9 for w in out):
+            out.append(v)
+    return out

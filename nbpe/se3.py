@@ -7,8 +7,12 @@ Every function broadcasts over leading batch dimensions and is safe under ``jit`
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
+import numpy as np
+from jax.typing import ArrayLike
 
 Array = jax.Array
 
@@ -221,3 +225,120 @@ def quat_average(q: Array, weights: Array) -> Array:
     m = jnp.einsum("n,ni,nj->ij", weights, q, q)
     _, vecs = jnp.linalg.eigh(m)
     return quat_normalize(vecs[:, -1])
+
+
+# --------------------------------------------------------------------------------------------
+# Symmetry-aware errors (BOP-style): the error between two poses of a symmetric object is the
+# smallest error over the poses that look identical.
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Symmetry:
+    """Proper rotational symmetries of a rigid object (see ``nbpe.objects.symmetries``).
+
+    A symmetry is a rotation ``S`` about the fixed point ``center`` (object frame) that maps the
+    object's surface onto itself: ``p -> S (p - c) + c``. Poses ``T`` and ``T ∘ g`` then show the
+    same surface; ``g`` has rotation ``S`` and translation ``c - S c``.
+
+    Attributes:
+      quats: ``[K, 4]`` wxyz (w >= 0), float64, the discrete symmetries, ``quats[0]`` the
+        identity. With a continuous symmetry (``axis`` set) only those that map the axis to a
+        different direction are kept (identity, and a flip ``S u = -u`` if the object has one):
+        rotations about the axis are already covered.
+      axis: ``[3]`` unit vector (object frame) the object is a body of revolution about, through
+        ``center``; None if it is not one.
+      center: ``[3]`` m, object frame, the point every symmetry fixes (the volume centroid).
+      tol: m, the surface-distance threshold the symmetries were accepted with.
+      residuals: ``[K]`` m, mean surface distance of each accepted discrete symmetry.
+    """
+
+    quats: np.ndarray
+    axis: np.ndarray | None
+    center: np.ndarray
+    tol: float = 0.0
+    residuals: np.ndarray | None = None
+
+    @property
+    def order(self) -> int:
+        """Number of discrete symmetries K (1 = only the identity)."""
+        return int(self.quats.shape[0])
+
+    @property
+    def is_trivial(self) -> bool:
+        """True if the object has no symmetry besides the identity."""
+        return self.order == 1 and self.axis is None
+
+
+def rotation_error_sym(q_true: Array, q_est: Array, symmetry: Symmetry) -> Array:
+    """Rotation error (rad, in [0, pi]) modulo the object's symmetries.
+
+    Discrete symmetries ``S_k``: ``min_k angle(q_true * s_k, q_est)``. With a continuous
+    symmetry about ``u`` (object frame): ``min_k angle(R_true S_k u, R_est u)``, the angle between
+    the object's axis under the two rotations, i.e. the error ignoring rotation about ``u``
+    (the geodesic distance to the nearest rotation of the set ``R_true S_k Rot(u, theta)``).
+
+    Args:
+      q_true, q_est: ``[..., 4]`` wxyz unit quaternions (broadcast against each other).
+      symmetry: from ``nbpe.objects.symmetries``.
+    Returns:
+      ``[...]`` angles, rad.
+    """
+    q_true, q_est = jnp.asarray(q_true), jnp.asarray(q_est)
+    dtype = jnp.result_type(q_true, q_est, jnp.float32)
+    s = jnp.asarray(symmetry.quats, dtype)  # [K, 4]
+    q_sym = quat_mul(q_true[..., None, :], s)  # [..., K, 4]
+    if symmetry.axis is None:
+        return jnp.min(quat_angle(q_sym, q_est[..., None, :]), axis=-1)
+    u = jnp.asarray(symmetry.axis, dtype)
+    a = quat_rotate(q_sym, u)  # [..., K, 3]
+    b = quat_rotate(q_est, u)[..., None, :]
+    # atan2(|a x b|, a . b): accurate near 0 and pi, unlike arccos.
+    ang = jnp.arctan2(jnp.linalg.norm(jnp.cross(a, b), axis=-1), jnp.sum(a * b, axis=-1))
+    return jnp.min(ang, axis=-1)
+
+
+def pose_error_sym(a: Array, b: Array, symmetry: Symmetry) -> tuple[Array, Array]:
+    """Symmetry-aware position error (m) and rotation error (rad) between poses ``[..., 7]``.
+
+    The position error is the distance between the two poses' images of the symmetry centre
+    (the volume centroid), which every symmetry fixes; the origin of the object frame (the base
+    centre) is not fixed by e.g. a box's upside-down flip, so ``pose_error``'s position term is
+    not symmetry-invariant. The rotation error is :func:`rotation_error_sym` with ``a`` the
+    truth. Returns two ``[...]`` arrays.
+    """
+    a, b = jnp.asarray(a), jnp.asarray(b)
+    c = jnp.asarray(symmetry.center, jnp.result_type(a, b, jnp.float32))
+    pa = position(a) + quat_rotate(quaternion(a), c)
+    pb = position(b) + quat_rotate(quaternion(b), c)
+    return (jnp.linalg.norm(pa - pb, axis=-1),
+            rotation_error_sym(quaternion(a), quaternion(b), symmetry))
+
+
+def adds(points: ArrayLike, pose_true: ArrayLike, pose_est: ArrayLike) -> float:
+    """ADD-S (Hinterstoisser et al. 2012; BOP): symmetric average closest-point distance, m.
+
+    ``mean_i min_j |T_est(x_i) - T_true(x_j)|`` over the model points ``x``: each point of the
+    model placed by the estimate is matched to the closest point of the model placed by the
+    truth, so an estimate that differs by a symmetry of the object scores ~0 (up to the point
+    spacing). Computed in float64 with a k-d tree (not jit-able).
+
+    Args:
+      points: ``[P, 3]`` model points, object frame, m (e.g. ``sample_surface(obj).points``).
+      pose_true, pose_est: ``[7]`` poses (position, wxyz).
+    Returns:
+      The distance in metres.
+    """
+    from scipy.spatial import cKDTree
+    from scipy.spatial.transform import Rotation
+
+    x = np.asarray(points, np.float64)
+    if x.ndim != 2 or x.shape[1] != 3 or len(x) == 0:
+        raise ValueError(f"adds: points must be [P, 3] with P >= 1, got {x.shape}")
+
+    def place(pose: ArrayLike) -> np.ndarray:
+        pose = np.asarray(pose, np.float64)
+        # scipy takes xyzw; float64 throughout (jnp here would be float32).
+        return Rotation.from_quat(pose[[4, 5, 6, 3]]).apply(x) + pose[:3]
+
+    dist, _ = cKDTree(place(pose_true)).query(place(pose_est), k=1)
+    return float(np.mean(dist))

@@ -224,3 +224,87 @@ def test_bad_meshes_raise_object_error_naming_the_file(tmp_path, case):
 def test_unknown_builtin_name_lists_the_builtins():
     with pytest.raises(ObjectError, match="mugg.*not a built-in.*mug, bottle"):
         load_object("mugg")
+
+
+# --- symmetries -------------------------------------------------------------------------------
+
+
+def _matrices(sym):
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_quat(sym.quats[:, [1, 2, 3, 0]]).as_matrix()
+
+
+def _maps_vertices_onto_vertices(mesh, sym):
+    """Independent check for polyhedra: each symmetry (about sym.center) permutes the vertices."""
+    from scipy.spatial import cKDTree
+
+    v = np.asarray(mesh.vertices, np.float64)
+    tree = cKDTree(v)
+    for m in _matrices(sym):
+        d, _ = tree.query((v - sym.center) @ m.T + sym.center)
+        assert d.max() < 1e-6
+
+
+def test_box_has_identity_and_the_three_half_turns():
+    box = load_object("box")
+    sym = objects.symmetries(box)
+    assert sym.axis is None and sym.order == 4
+    np.testing.assert_allclose(sym.quats[0], [1, 0, 0, 0])
+    # Half-turns about x, y, z: diagonal matrices with two -1 entries.
+    diags = sorted(tuple(np.round(np.diag(m)).astype(int)) for m in _matrices(sym)[1:])
+    assert diags == [(-1, -1, 1), (-1, 1, -1), (1, -1, -1)]
+    for m in _matrices(sym):
+        np.testing.assert_allclose(m, np.diag(np.diag(m)), atol=1e-9)
+    # The flips keep the centroid (mid-height), not the object-frame origin (base centre).
+    np.testing.assert_allclose(sym.center, [0, 0, 0.03], atol=1e-6)
+    _maps_vertices_onto_vertices(box.mesh, sym)
+    assert objects.symmetries(box) is sym  # cached
+
+
+@pytest.mark.parametrize("name", ["mug", "drill"])
+def test_mug_and_drill_have_only_the_identity(name):
+    sym = objects.symmetries(load_object(name))
+    assert sym.is_trivial
+    np.testing.assert_allclose(sym.quats, [[1, 0, 0, 0]])
+
+
+@pytest.mark.parametrize("name", ["bottle", "bowl"])
+def test_bottle_and_bowl_are_bodies_of_revolution_about_z(name):
+    sym = objects.symmetries(load_object(name))
+    assert sym.axis is not None and abs(sym.axis[2]) == pytest.approx(1.0, abs=1e-6)
+    assert sym.order == 1  # neither is the same upside down
+    np.testing.assert_allclose(sym.center[:2], 0.0, atol=1e-6)
+
+
+def test_user_cube_has_24_symmetries(tmp_path):
+    path = tmp_path / "cube.stl"
+    cube = trimesh.creation.box([0.1, 0.1, 0.1])
+    cube.apply_translation([0, 0, 0.05])  # object frame: base at z = 0
+    cube.export(path)
+    obj = load_object(path)
+    sym = objects.symmetries(obj)
+    assert sym.axis is None and sym.order == 24
+    mats = _matrices(sym)
+    # All distinct, all signed permutations with determinant +1.
+    assert len({tuple(np.round(m).astype(int).ravel()) for m in mats}) == 24
+    np.testing.assert_allclose(np.abs(mats).sum(axis=1), 1.0, atol=1e-9)
+    np.testing.assert_allclose(np.linalg.det(mats), 1.0, atol=1e-9)
+    _maps_vertices_onto_vertices(obj.mesh, sym)
+
+
+def test_plain_cylinder_is_a_revolution_with_an_upside_down_flip(tmp_path):
+    cyl = trimesh.creation.cylinder(radius=0.03, height=0.12, sections=64)
+    cyl.apply_translation([0, 0, 0.06])
+    path = tmp_path / "can.stl"
+    cyl.export(path)
+    sym = objects.symmetries(load_object(path))
+    assert sym.axis is not None and abs(sym.axis[2]) == pytest.approx(1.0, abs=1e-6)
+    assert sym.order == 2  # identity and one flip that maps the axis to -axis
+    flip = _matrices(sym)[1]
+    assert flip @ sym.axis @ sym.axis == pytest.approx(-1.0, abs=1e-6)
+
+
+def test_symmetries_rejects_bad_tolerance():
+    with pytest.raises(ValueError, match="tol"):
+        objects.symmetries(load_object("box"), tol=0.0)
