@@ -17,7 +17,8 @@ All draw from the same candidates (``n_candidates // K`` aimed at each object). 
 = one episode per scene, planner and seed, appended to ``<out>/trials.jsonl`` the moment it
 ends (write then rename); a rerun resumes. Writes ``summary.md`` / ``summary.json`` (mean and
 95% interval over seeds), ``curves.png`` (joint entropy = sum of the objects' entropies, mean
-position and rotation error over the objects, against actions), ``displacement.png`` (largest
+position and rotation error over the objects, modulo each object's symmetries, against
+actions), ``displacement.png`` (largest
 displacement of any object) and ``per_object.png`` (each object's entropy per planner).
 
     python experiments/multi_object.py --quick              # 10 episodes, a few CPU minutes
@@ -45,8 +46,8 @@ SCENES: dict[str, tuple[tuple[str, float, float], ...]] = {
 CONDITIONS = ("joint_gain/free_space", "own_gain/free_space", "random/free_space",
               "joint_gain/free_space_and_contact", "own_gain/free_space_and_contact")
 PLANNERS = ("joint_gain", "own_gain", "random")
-METRICS = ("n_actions", "entropy_final", "entropy_drop", "position_error_final",
-           "rotation_error_deg_final", "solved", "realised_gain_total", "displacement_max",
+METRICS = ("n_actions", "entropy_final", "entropy_drop", "position_error_sym_final",
+           "rotation_error_deg_sym_final", "solved", "realised_gain_total", "displacement_max",
            "scoring_s_mean", "wall_s")
 _GRID_MARGIN = 0.04  # m of free space around the objects' bounds inside the grid box
 
@@ -73,11 +74,13 @@ def make_scene(name: str):
 
 def multi_record(result) -> dict[str, Any]:
     """Flat, JSON-able record of one ``MultiEpisodeResult``: joint curves (entropy summed over
-    the objects = the joint entropy of independent beliefs; errors averaged), per-object
-    curves, and the step log."""
+    the objects = the joint entropy of independent beliefs; errors averaged, modulo each
+    object's symmetries), per-object curves, and the step log."""
     ent = result.entropy_curves()  # [K, n + 1]
     pos = result.position_error_curves()
     rot = result.rotation_error_curves()
+    pos_s = result.position_error_sym_curves()
+    rot_s = result.rotation_error_sym_curves()
     steps = result.steps
     disp = [max(s.displacements) for s in steps]
     scoring = [s.timings.get("scoring_s", float("nan")) for s in steps]
@@ -85,11 +88,17 @@ def multi_record(result) -> dict[str, Any]:
         "objects": list(result.names),
         "segment_sizes": list(result.segment_sizes),
         "entropy": ent.sum(axis=0).tolist(),
-        "position_error": pos.mean(axis=0).tolist(),
-        "rotation_error_deg": rot.mean(axis=0).tolist(),
+        # The figures' error curves: modulo each object's symmetries (a box turned by 180
+        # degrees, a bottle spun about its axis are not errors); the plain ones as *_plain.
+        "position_error": pos_s.mean(axis=0).tolist(),
+        "rotation_error_deg": rot_s.mean(axis=0).tolist(),
+        "position_error_plain": pos.mean(axis=0).tolist(),
+        "rotation_error_deg_plain": rot.mean(axis=0).tolist(),
         "entropy_per_object": ent.tolist(),
-        "position_error_per_object": pos.tolist(),
-        "rotation_error_deg_per_object": rot.tolist(),
+        "position_error_plain_per_object": pos.tolist(),
+        "rotation_error_deg_plain_per_object": rot.tolist(),
+        "position_error_sym_per_object": pos_s.tolist(),
+        "rotation_error_deg_sym_per_object": rot_s.tolist(),
         "primitives_executed": [s.primitive for s in steps],
         "aimed_at": [s.aimed_at for s in steps],
         "stop_times": [s.stop_time for s in steps],
@@ -102,9 +111,12 @@ def multi_record(result) -> dict[str, Any]:
         "n_actions": len(steps),
         "entropy_final": float(ent[:, -1].sum()),
         "entropy_drop": float(ent[:, 0].sum() - ent[:, -1].sum()),
-        "position_error_final": float(pos[:, -1].mean()),
-        "rotation_error_deg_final": float(rot[:, -1].mean()),
+        "position_error_plain_final": float(pos[:, -1].mean()),
+        "rotation_error_deg_plain_final": float(rot[:, -1].mean()),
+        "position_error_sym_final": float(pos_s[:, -1].mean()),
+        "rotation_error_deg_sym_final": float(rot_s[:, -1].mean()),
         "solved": float(np.mean(result.solved())),
+        "solved_plain": float(np.mean(result.solved(symmetric=False))),
         "realised_gain_total": float(sum(sum(s.realised_gains) for s in steps)),
         "displacement_max": float(max(disp)) if disp else 0.0,
         "scoring_s_mean": float(np.mean(scoring)) if scoring else None,
@@ -227,7 +239,8 @@ def main(argv: list[str] | None = None) -> int:
             f"total over the objects); device {env['device']}, jax {env['jax']}, machine "
             f"{env['machine']} ({env['cpu_count']} CPUs)\n\nCells: mean [95% t interval] "
             "over seeds. entropy = sum over the objects (nats); errors = mean over the "
-            "objects (m / deg); solved = fraction of objects within 1 cm / 15 deg; "
+            "objects (m / deg) modulo each object's symmetries (nbpe.se3.pose_error_sym); "
+            "solved = fraction of objects within 1 cm / 15 deg (same errors); "
             "displacement = largest of any object in any action (m); times in s.\n\n")
     atomic_write_text(out / "summary.md", head + table)
     atomic_write_json(out / "summary.json", {"environment": env, "group_by": list(group_by),

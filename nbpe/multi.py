@@ -297,6 +297,10 @@ class ObjectSnapshot:
     estimate: np.ndarray  # [7]
     position_error: float  # m, against the object's initial true pose
     rotation_error_deg: float
+    # Modulo the object's rotational symmetries (nbpe.se3.pose_error_sym; position at the
+    # volume centroid): a box turned by 180 degrees is not an error.
+    position_error_sym: float = float("nan")
+    rotation_error_deg_sym: float = float("nan")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -353,28 +357,48 @@ class MultiEpisodeResult:
         """``[K, steps + 1]`` rotation errors (degrees)."""
         return np.asarray([[s.rotation_error_deg for s in snap] for snap in self.snapshots]).T
 
-    def solved(self) -> list[bool]:
-        """Per object: the final estimate within the success bounds of its true pose."""
+    def position_error_sym_curves(self) -> np.ndarray:
+        """``[K, steps + 1]`` symmetry-aware position errors (m, at the volume centroid)."""
+        return np.asarray([[s.position_error_sym for s in snap] for snap in self.snapshots]).T
+
+    def rotation_error_sym_curves(self) -> np.ndarray:
+        """``[K, steps + 1]`` rotation errors modulo the objects' symmetries (degrees)."""
+        return np.asarray([[s.rotation_error_deg_sym for s in snap]
+                           for snap in self.snapshots]).T
+
+    def solved(self, *, symmetric: bool = True) -> list[bool]:
+        """Per object: the final estimate within the success bounds of its true pose (by
+        default modulo the object's symmetries)."""
         c = self.config.episode
-        return [bool(s.position_error < c.success_position
-                     and s.rotation_error_deg < c.success_rotation_deg)
-                for s in self.snapshots[-1]]
+        out = []
+        for s in self.snapshots[-1]:
+            pos, rot = ((s.position_error_sym, s.rotation_error_deg_sym) if symmetric
+                        else (s.position_error, s.rotation_error_deg))
+            out.append(bool(pos < c.success_position and rot < c.success_rotation_deg))
+        return out
 
     def summary(self) -> str:
-        parts = [f"{n}: {s0.entropy:.2f} -> {s.entropy:.2f} nats, {s.position_error * 100:.2f} "
-                 f"cm / {s.rotation_error_deg:.1f} deg"
+        parts = [f"{n}: {s0.entropy:.2f} -> {s.entropy:.2f} nats, "
+                 f"{s.position_error_sym * 100:.2f} cm / {s.rotation_error_deg_sym:.1f} deg "
+                 "(modulo symmetries)"
                  for n, s0, s in zip(self.names, self.snapshots[0], self.snapshots[-1],
                                      strict=True)]
         return f"{len(self.steps)} action(s); " + "; ".join(parts) + f" ({self.termination})"
 
 
-def _snapshot(b: belief_mod.Belief, true_pose: np.ndarray) -> ObjectSnapshot:
+def _snapshot(b: belief_mod.Belief, true_pose: np.ndarray,
+              symmetry: se3.Symmetry | None = None) -> ObjectSnapshot:
     est = np.asarray(belief_mod.best_pose(b))
-    pos_err, rot_err = se3.pose_error(jnp.asarray(est), jnp.asarray(true_pose, jnp.float32))
+    truth = jnp.asarray(true_pose, jnp.float32)
+    pos_err, rot_err = se3.pose_error(jnp.asarray(est), truth)
+    pos_sym, rot_sym = (np.nan, np.nan) if symmetry is None else \
+        se3.pose_error_sym(truth, jnp.asarray(est), symmetry)
     return ObjectSnapshot(entropy=float(belief_mod.entropy(b)),
                           ess=float(belief_mod.effective_sample_size(b)), estimate=est,
                           position_error=float(pos_err),
-                          rotation_error_deg=float(np.degrees(float(rot_err))))
+                          rotation_error_deg=float(np.degrees(float(rot_err))),
+                          position_error_sym=float(pos_sym),
+                          rotation_error_deg_sym=float(np.degrees(float(rot_sym))))
 
 
 def _kl(new_log_w: Array, old_log_w: Array) -> float:
@@ -461,6 +485,7 @@ def run_multi_episode(scene: scene_mod.Scene, config: MultiConfig | EpisodeConfi
         params = robot.SynergyParams.from_mjmodel(model)
         spec = scene.grid()
         true_poses = np.asarray([o.pose for o in scene.object_specs], np.float64)
+        syms = [objects.symmetries(o) for o in objs]
 
     with stages("depth view, segmentation and occupancy grid"):
         view, labels = sensing.capture_objects(
@@ -502,7 +527,7 @@ def run_multi_episode(scene: scene_mod.Scene, config: MultiConfig | EpisodeConfi
                             1.0 / np.square(exec_cfg.sigma_q(params))) if contact else None
     fs_update_cfg = dataclasses.replace(update_cfg, measurement="free_space")
 
-    snapshots = [[_snapshot(b, true_poses[k]) for k, b in enumerate(beliefs)]]
+    snapshots = [[_snapshot(b, true_poses[k], syms[k]) for k, b in enumerate(beliefs)]]
     steps: list[MultiStepRecord] = []
     thr = ep.entropy_threshold
     termination = f"max_actions ({ep.max_actions}) reached"
@@ -580,7 +605,7 @@ def run_multi_episode(scene: scene_mod.Scene, config: MultiConfig | EpisodeConfi
         new_beliefs = pruned
         log_odds = new_log_odds
         timings["update_s"] = time.perf_counter() - t0
-        snap = [snapshots[-1][k] if collapsed[k] else _snapshot(nb, true_poses[k])
+        snap = [snapshots[-1][k] if collapsed[k] else _snapshot(nb, true_poses[k], syms[k])
                 for k, nb in enumerate(new_beliefs)]
         disp = ex.displacements_pos if ex.displacements_pos is not None else \
             np.asarray([ex.displacement_pos])

@@ -278,6 +278,11 @@ def test_multi_episode_reports_every_object(tiny_episode):
     assert all(n > 100 for n in r.segment_sizes)
     assert r.entropy_curves().shape == (2, len(r.steps) + 1)
     assert r.final_object_poses.shape == (2, 7)
+    # Modulo symmetries (the identity is one) an error can only shrink; the box has four.
+    assert np.all(r.rotation_error_sym_curves() <= r.rotation_error_curves() + 1e-3)
+    assert np.all(np.isfinite(r.position_error_sym_curves()))
+    assert r.solved() == [bool(p < 0.01 and a < 15.0) for p, a in zip(
+        r.position_error_sym_curves()[:, -1], r.rotation_error_sym_curves()[:, -1], strict=True)]
     for s in r.steps:
         assert len(s.displacements) == len(s.realised_gains) == len(s.expected_own_gains) == 2
         assert 0 <= s.stop_time <= cfg.episode.n_waypoints
