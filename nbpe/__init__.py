@@ -2,7 +2,8 @@
 
 The public API, by stage (each module's docstring has the details):
 
-- poses: :mod:`nbpe.se3`
+- poses: :mod:`nbpe.se3`; errors modulo an object's symmetries: :func:`symmetries`,
+  :func:`pose_error_sym`, :func:`adds`
 - objects and scenes: :func:`load_object`, :func:`sample_surface`, :func:`scale_surface`,
   :class:`Scene`, :func:`default_scene`, :func:`load_scene`, :func:`build_model`
 - sensing: :func:`capture`, :func:`render_depth`, :func:`load_cloud`
@@ -41,7 +42,7 @@ from nbpe.belief import (
 from nbpe.episode import EpisodeConfig, EpisodeResult, auto_config, run_episode
 from nbpe.execute import ExecConfig, ExecutionResult, execute_action
 from nbpe.gain import GainConfig, GainResult, make_scorer, update_belief
-from nbpe.objects import ObjectModel, load_object, sample_surface, scale_surface
+from nbpe.objects import ObjectModel, load_object, sample_surface, scale_surface, symmetries
 from nbpe.occupancy import (
     GridSpec,
     SensorModel,
@@ -62,6 +63,7 @@ from nbpe.robot import (
     sweep,
 )
 from nbpe.scene import Scene, build_model, default_scene, load_scene
+from nbpe.se3 import Symmetry, adds, pose_error_sym, rotation_error_sym
 from nbpe.sensing import capture, load_cloud, render_depth
 from nbpe.types import Actions, DepthView, SurfaceModel, Sweep
 
@@ -80,5 +82,5 @@ __all__ = [
     "prune", "render_depth", "reweight_by_occupancy", "sample_prior", "sample_surface",
     "scale_surface", "se3", "solve_ik", "sweep", "update_belief",
     "HANDS", "OccupancyEvidence", "hand_extras", "occupancy_log_ratio", "rigid_hand_sweep",
-    "stiffen_hand",
+    "stiffen_hand", "Symmetry", "adds", "pose_error_sym", "rotation_error_sym", "symmetries",
 ]

@@ -196,7 +196,9 @@ class StepRecord:
 
 @dataclasses.dataclass(frozen=True)
 class BeliefSnapshot:
-    """The belief at one moment (numpy): poses ``[H, 7]``, normalised log-weights ``[H]``."""
+    """The belief at one moment (numpy): poses ``[H, 7]``, normalised log-weights ``[H]``; the
+    best hypothesis' error against the true pose modulo the object's symmetries (position at
+    the object's centroid, m; rotation in degrees)."""
 
     poses: np.ndarray
     log_w: np.ndarray
@@ -253,9 +255,13 @@ def _object_pose(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
     return np.concatenate([data.xpos[body], data.xquat[body]]).astype(np.float64)
 
 
-def _snapshot(b: belief_mod.Belief, true_pose: np.ndarray) -> BeliefSnapshot:
+def _snapshot(b: belief_mod.Belief, true_pose: np.ndarray, symmetry: se3.Symmetry
+              ) -> BeliefSnapshot:
+    """The belief now; the pose error is taken modulo the object's symmetries (a box turned
+    over, a bottle turned about its axis are the same pose), the position at the centroid."""
     est = np.asarray(belief_mod.best_pose(b))
-    pos_err, rot_err = se3.pose_error(jnp.asarray(est), jnp.asarray(true_pose, jnp.float32))
+    pos_err, rot_err = se3.pose_error_sym(jnp.asarray(true_pose, jnp.float32), jnp.asarray(est),
+                                          symmetry)
     return BeliefSnapshot(
         poses=np.asarray(b.poses), log_w=np.asarray(b.log_w),
         entropy=float(belief_mod.entropy(b)), ess=float(belief_mod.effective_sample_size(b)),
@@ -340,7 +346,8 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
     scorer = gain.make_scorer(spec, config.planner_config(), sweep_fn=sweep_fn,
                               q_weights=1.0 / np.square(exec_cfg.sigma_q(params)))
 
-    snapshots = [_snapshot(b, true_pose)]
+    symmetry = objects.symmetries(obj)
+    snapshots = [_snapshot(b, true_pose, symmetry)]
     steps: list[StepRecord] = []
     termination = f"max_actions ({config.max_actions}) reached"
     for k in range(config.max_actions):
@@ -385,7 +392,7 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
             belief_mod.check_belief(b)
         except belief_mod.BeliefCollapsed:
             collapsed = True
-        snap = snapshots[-1] if collapsed else _snapshot(b, true_pose)
+        snap = snapshots[-1] if collapsed else _snapshot(b, true_pose, symmetry)
         steps.append(StepRecord(
             index=k, primitive=actions_mod.PRIMITIVES[int(one.primitive)],
             expected_gain=float(res.gain[best]), n_valid_candidates=n_valid,

@@ -264,8 +264,9 @@ METRICS_SCHEMA: dict[str, tuple[type | tuple[type, ...], str]] = {
     "true_pose": (list, "initial true object pose [x, y, z, qw, qx, qy, qz]"),
     "final_object_pose": (list, "object pose after the last action (it may have been pushed)"),
     "estimated_pose": (list, "highest-weight hypothesis after the last update"),
-    "position_error": (float, "m, estimate vs initial true pose"),
-    "rotation_error_deg": (float, "degrees, estimate vs initial true pose"),
+    "position_error": (float, "m, estimate vs initial true pose, at the object's centroid"),
+    "rotation_error_deg": (float, "degrees, estimate vs initial true pose, modulo the "
+                                  "object's symmetries (nbpe.objects.symmetries)"),
     "solved": (bool, "errors below the success bounds of the config"),
     "entropy": (list, "nats, belief entropy before the first action and after each"),
     "effective_sample_size": (list, "ESS before the first action and after each"),
