@@ -62,7 +62,9 @@ not overlap what it touches).
 (beyond the paper) adds the stop time itself as evidence, with noise ``eps = contact_noise``:
 ``p(tau | i) = 1 - eps`` if ``s_i = tau`` and ``eps / T`` for each of the ``T`` other outcomes
 (a proper distribution over the ``T + 1`` outcomes). Hypotheses that predict no contact by
-``tau``, or an earlier one, lose about ``log(T / eps)`` nats.
+``tau``, or an earlier one, lose about ``log(T / eps)`` nats. With ``contact_window = k > 0``
+the ``1 - eps`` is spread over the ``n_i`` stops within ``k`` timesteps of ``s_i`` and
+``eps`` over the other ``T + 1 - n_i`` outcomes.
 
 **Gain (eqs. 16-19).** ``w'_i(tau) ∝ w_i exp(L_i(tau) [+ log p(tau | i)])`` and
 ``KL(tau) = sum_i w'_i (log w'_i - log w_i)``. The expected gain is
@@ -81,7 +83,8 @@ one), so memory grows with the chunk, not with ``A``. Within a chunk the fields 
 action-minor, ``[R, C, NF]``: each model point gathers one contiguous row holding all ``C``
 actions' first times (one random access per point per chunk, coalesced on GPUs). The fields
 cover only the bounding box of the belief's cells (``GainConfig.region``), which is all any
-hypothesis reads: less memory to clear per action and a working set that stays in cache. :func:`bytes_per_action` estimates one
+hypothesis reads: less memory to clear per action and a working set that stays in cache.
+:func:`bytes_per_action` estimates one
 action's working set; for the SoftHand-like robot (89 spheres, 65 of them in a 1 cm radius
 class, L = 15, NJ = 19), P = 500 and 5 mm cells: about 19 MB at H = 512, T = 32 on a 64^3 grid
 (fields 5.3, raster 5.4, gathered rows 3.9, deflection 4.0) and about 52 MB at H = 1024,
@@ -131,6 +134,11 @@ class GainConfig:
         observed stop time is not the one the stop model predicts for the true pose (a false or
         missed contact detection, or a stop model error), spread uniformly over the ``T`` other
         outcomes. Small values make the stop nearly decisive.
+      contact_window: tolerance (timesteps) of ``free_space_and_contact``'s stop evidence: the
+        probability ``1 - eps`` is spread evenly over the stops within this many timesteps of
+        the predicted one (0: that timestep only). A stop model that predicts contact a step or
+        two late (the 95 % collision model, the sphere model of the hand) then still credits
+        the hypotheses whose contact the real stop most likely was.
       q_thres: joint-offset threshold of eq. 13 on ``||dq||_M`` (dimensionless: ``M`` is
         ``diag(1 / sigma_q^2)``), e.g. 3 = three standard deviations of joint noise.
       chunk_size: actions per chunk (``vmap`` width). ``None``: 1 on CPU (per-action gathers
@@ -175,6 +183,7 @@ class GainConfig:
 
     measurement: Literal["free_space", "free_space_and_contact"] = "free_space"
     contact_noise: float = 0.01
+    contact_window: int = 0
     q_thres: float = 3.0
     chunk_size: int | None = None
     impact_weight: float = 0.0
@@ -198,6 +207,9 @@ class GainConfig:
         if self.field_dtype not in _DTYPES:
             raise ValueError(f"GainConfig.field_dtype must be one of {tuple(_DTYPES)}, got "
                              f"{self.field_dtype!r}")
+        if not (isinstance(self.contact_window, int | np.integer) and self.contact_window >= 0):
+            raise ValueError(f"GainConfig.contact_window must be an int >= 0, got "
+                             f"{self.contact_window!r}")
         if not 0.0 < self.contact_noise < 1.0:
             raise ValueError(f"GainConfig.contact_noise must lie in (0, 1), got "
                              f"{self.contact_noise}")
@@ -809,10 +821,16 @@ def _swept_loglik(f_all: Array, llr: Array, t_n: int) -> Array:
     return jnp.cumsum(bins[:-1].reshape(h, t_n + 2)[:, : t_n + 1], axis=1)
 
 
-def _contact_loglik(stop: Array, t_n: int, eps: float) -> Array:
-    """``[H, T + 1]`` ``log p(tau | i)`` of the noisy stop observation."""
-    hit = stop[:, None] == jnp.arange(t_n + 1)
-    return jnp.where(hit, np.float32(np.log1p(-eps)), np.float32(np.log(eps / t_n)))
+def _contact_loglik(stop: Array, t_n: int, eps: float, window: int = 0) -> Array:
+    """``[H, T + 1]`` ``log p(tau | i)`` of the noisy stop observation: probability ``1 - eps``
+    spread evenly over the outcomes within ``window`` timesteps of the predicted stop (only
+    ``T`` itself for a hypothesis that predicts no stop), ``eps`` over the others."""
+    taus = jnp.arange(t_n + 1)
+    s = stop[:, None]
+    hit = jnp.where(s < t_n, (jnp.abs(taus - s) <= window) & (taus < t_n), taus == t_n)
+    n_hit = jnp.sum(hit, axis=1, keepdims=True).astype(jnp.float32)
+    return jnp.where(hit, np.log1p(-eps) - jnp.log(n_hit),
+                     np.log(eps) - jnp.log(t_n + 1 - n_hit)).astype(jnp.float32)
 
 
 def _normalize(log_w: Array) -> Array:
@@ -859,8 +877,8 @@ def _evaluate_chunk(ctx: _Context, sweeps: Sweep, spec: GridSpec, config: GainCo
     free = _free_times(times, config)  # [H, P, C]
     loglik = jax.vmap(_swept_loglik, in_axes=(2, None, None))(free, ctx.llr, t_n)
     if config.measurement == "free_space_and_contact":
-        loglik = loglik + jax.vmap(_contact_loglik, in_axes=(0, None, None))(
-            stop, t_n, config.contact_noise)
+        loglik = loglik + jax.vmap(_contact_loglik, in_axes=(0, None, None, None))(
+            stop, t_n, config.contact_noise, config.contact_window)
     return _Evaluation(stop=stop, rigid_stop=rigid_stop, loglik=loglik)
 
 
@@ -895,7 +913,8 @@ def _outcome_terms(log_w: Array, ev: _Evaluation, config: GainConfig) -> dict[st
     p_stop = jnp.sum(jnp.where(ev.stop[:, None] == taus, w[:, None], 0.0), axis=0)
     survival = jnp.sum(jnp.where(ev.stop[:, None] > taus, w[:, None], 0.0), axis=0)
     if config.measurement == "free_space_and_contact":
-        lik = jnp.exp(_contact_loglik(ev.stop, t_n, config.contact_noise))
+        lik = jnp.exp(_contact_loglik(ev.stop, t_n, config.contact_noise,
+                                      config.contact_window))
         p_outcome = jnp.sum(w[:, None] * lik, axis=0)
     else:
         p_outcome = p_stop

@@ -183,7 +183,6 @@ class Reference:
         f_all = f[0] if self.config.free_space_from == "rigid" else f.min(axis=0)
         h_n, p_n = self.cells.shape
         out = np.zeros((h_n, t_n + 1))
-        eps = self.config.contact_noise
         for h in range(h_n):
             for tau in range(t_n + 1):
                 for p in range(p_n):
@@ -191,8 +190,15 @@ class Reference:
                     if c >= 0 and f_all[c] < tau:
                         out[h, tau] += self.llr_grid[c]
                 if self.config.measurement == "free_space_and_contact":
-                    out[h, tau] += np.log1p(-eps) if stop[h] == tau else np.log(eps / t_n)
+                    out[h, tau] += np.log(self.contact_lik(stop[h], t_n)[tau])
         return out
+
+    def contact_lik(self, s: int, t_n: int) -> np.ndarray:
+        """[T + 1] p(tau | stop s) of the noisy, windowed stop observation."""
+        eps, k = self.config.contact_noise, self.config.contact_window
+        hit = np.array([(abs(tau - s) <= k and tau < t_n) if s < t_n else tau == t_n
+                        for tau in range(t_n + 1)])
+        return np.where(hit, (1 - eps) / hit.sum(), eps / (t_n + 1 - hit.sum()))
 
     def score(self):
         a_n = self.actions["centers"].shape[0]
@@ -216,8 +222,7 @@ class Reference:
             p_stop = np.array([w[stop == tau].sum() for tau in range(t_n + 1)])
             survival = np.array([w[stop > tau].sum() for tau in range(t_n + 1)])
             if self.config.measurement == "free_space_and_contact":
-                eps = self.config.contact_noise
-                p_out = (1 - eps) * p_stop + eps / t_n * (1 - p_stop)
+                p_out = sum(w[h] * self.contact_lik(stop[h], t_n) for h in range(len(w)))
             else:
                 p_out = p_stop
             res["gain"].append(float(np.sum(p_out * kl)))
@@ -242,10 +247,13 @@ def _assert_unambiguous(ref: Reference) -> None:
 
 @pytest.mark.parametrize(("measurement", "seed", "free_space_from"), [
     (m, s, "rigid") for m in ("free_space", "free_space_and_contact") for s in (0, 1, 2)
-] + [("free_space", 0, "all"), ("free_space_and_contact", 1, "all")])
+] + [("free_space", 0, "all"), ("free_space_and_contact", 1, "all"),
+       ("free_space_and_contact_window", 2, "rigid")])
 def test_matches_brute_force(measurement, seed, free_space_from):
     belief, log_odds, actions, qw = make_problem(seed)
-    config = config_for(measurement, free_space_from=free_space_from)
+    window = 2 if measurement.endswith("_window") else 0
+    config = config_for(measurement.removesuffix("_window"), free_space_from=free_space_from,
+                        contact_window=window)
     res = score(config, belief, log_odds, actions, qw)
     ref = Reference(SPEC, belief, log_odds, actions, qw, config)
     want = ref.score()
@@ -602,7 +610,7 @@ def test_errors_name_the_input():
     belief, log_odds, actions, qw = make_problem(13)
     bad_configs = [dict(measurement="touch"), dict(contact_noise=0.0), dict(q_thres=-1.0),
                    dict(chunk_size=0), dict(impact_weight=-1.0), dict(max_radius=0.0),
-                   dict(field_dtype="float32"), dict(occupancy="mesh"),
+                   dict(field_dtype="float32"), dict(occupancy="mesh"), dict(contact_window=-1),
                    dict(radius_classes=((0.03, 2),))]
     for kw in bad_configs:
         with pytest.raises(ValueError, match=next(iter(kw))):
