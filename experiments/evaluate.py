@@ -74,6 +74,12 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     for name, flag in _SIZE_FLAGS.items():
         ap.add_argument(flag, type=int, default=None, dest=name,
                         help=f"override {name} (full default {SIZES['full'][name]})")
+    ap.add_argument("--measurement", choices=("free_space", "free_space_and_contact"),
+                    default=None, help="measurement model (default: nbpe run's, free_space)")
+    ap.add_argument("--contact-window", type=int, default=None,
+                    help="EpisodeConfig.contact_window (with free_space_and_contact)")
+    ap.add_argument("--finger-stop", choices=("touch", "joint_offset"), default=None,
+                    help="EpisodeConfig.finger_stop (default: nbpe run's, touch)")
     ap.add_argument("--entropy-threshold", type=float, default=0.3,
                     help="stop an episode below this belief entropy (nats; nbpe run's default)")
     args = ap.parse_args(argv)
@@ -101,6 +107,11 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
     for name in _SIZE_FLAGS:
         if getattr(args, name) is not None:
             sizes[name] = int(getattr(args, name))
+    # Model options other than nbpe run's defaults travel with the sizes: they are overrides
+    # of the same configuration, and a log made with other ones is refused like other sizes.
+    for name in ("measurement", "contact_window", "finger_stop"):
+        if getattr(args, name, None) is not None:
+            sizes[name] = getattr(args, name)
     return sizes
 
 

@@ -80,6 +80,9 @@ class EpisodeConfig:
         the action only once the offset exceeds ``q_thres``); only the rigid links' cells are
         then free-space evidence (``GainConfig.free_space_from``). ``hand = "rigid"`` always
         stops on touch.
+      contact_window: ``GainConfig.contact_window`` of ``free_space_and_contact``: how many
+        waypoints the observed stop may lie from a hypothesis' predicted one and still count
+        as its contact.
       success_position: position error (m) that counts as "pose known".
       success_rotation_deg: rotation error (degrees) that counts as "pose known".
     """
@@ -98,6 +101,7 @@ class EpisodeConfig:
     primitives: tuple[str, ...] = actions_mod.PRIMITIVES
     hand: Literal["soft", "rigid"] = "soft"
     finger_stop: Literal["touch", "joint_offset"] = "touch"
+    contact_window: int = 0
     success_position: float = 0.01
     success_rotation_deg: float = 15.0
     sensor: occupancy.SensorModel = occupancy.SensorModel()
@@ -117,7 +121,8 @@ class EpisodeConfig:
         if not 0.0 <= self.prune_threshold < 1.0:
             raise ValueError(f"EpisodeConfig.prune_threshold must lie in [0, 1), got "
                              f"{self.prune_threshold}")
-        gain.GainConfig(measurement=self.measurement)  # validates the name
+        gain.GainConfig(measurement=self.measurement,  # validates the name and window
+                        contact_window=self.contact_window)
         if self.planner not in PLANNERS:
             raise ValueError(f"EpisodeConfig.planner must be one of {PLANNERS}, got "
                              f"{self.planner!r}")
@@ -141,7 +146,8 @@ class EpisodeConfig:
     def gain_config(self) -> gain.GainConfig:
         """The planner's model; its joint-offset threshold is the executor's."""
         return gain.GainConfig(measurement=self.measurement, sensor=self.sensor,
-                               q_thres=self.exec_config().q_thres)
+                               q_thres=self.exec_config().q_thres,
+                               contact_window=self.contact_window)
 
     def action_config(self) -> actions_mod.ActionConfig:
         return actions_mod.ActionConfig(n_waypoints=self.n_waypoints,
