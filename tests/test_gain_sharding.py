@@ -6,23 +6,17 @@ JAX, so the comparison runs in a subprocess: this file, executed as a script.
 
 from __future__ import annotations
 
-import os
 import pathlib
-import subprocess
 import sys
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from _forced_devices import run_with_devices, use_test_cache  # noqa: E402
 
 N_DEVICES = 4
 
 
 def test_sharded_equals_unsharded():
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") +
-                        f" --xla_force_host_platform_device_count={N_DEVICES}").strip()
-    env["JAX_PLATFORMS"] = "cpu"
-    root = pathlib.Path(__file__).resolve().parents[1]
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(root), env.get("PYTHONPATH")]))
-    proc = subprocess.run([sys.executable, __file__], env=env, capture_output=True, text=True,
-                          timeout=300)
+    proc = run_with_devices(__file__, N_DEVICES, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "sharded == unsharded" in proc.stdout
 
@@ -33,10 +27,7 @@ def _main() -> None:
     import jax
     import numpy as np
 
-    cache = os.environ.get("NBPE_JAX_CACHE", pathlib.Path.home() / ".cache" / "nbpe-jax")
-    jax.config.update("jax_compilation_cache_dir", str(cache))  # as tests/conftest.py does
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-
+    use_test_cache()
     sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
     from test_gain import Q_WEIGHTS, SPEC, _sweep_fn, config_for, make_problem
 

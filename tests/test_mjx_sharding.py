@@ -8,23 +8,17 @@ are the small ones of tests/test_execute.py (the 14 x 9 x 6 cm box, T = 6 waypoi
 
 from __future__ import annotations
 
-import os
 import pathlib
-import subprocess
 import sys
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from _forced_devices import run_with_devices, use_test_cache  # noqa: E402
 
 N_DEVICES = 2
 
 
 def test_sharded_rollout_equals_one_device():
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") +
-                        f" --xla_force_host_platform_device_count={N_DEVICES}").strip()
-    env["JAX_PLATFORMS"] = "cpu"
-    root = pathlib.Path(__file__).resolve().parents[1]
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(root), env.get("PYTHONPATH")]))
-    proc = subprocess.run([sys.executable, __file__], env=env, capture_output=True, text=True,
-                          timeout=600)
+    proc = run_with_devices(__file__, N_DEVICES, timeout=600)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "sharded == one device" in proc.stdout
 
@@ -32,9 +26,7 @@ def test_sharded_rollout_equals_one_device():
 def _main() -> None:
     import jax
 
-    cache = os.environ.get("NBPE_JAX_CACHE", pathlib.Path.home() / ".cache" / "nbpe-jax")
-    jax.config.update("jax_compilation_cache_dir", str(cache))  # as tests/conftest.py does
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    use_test_cache()
     import jax.numpy as jnp
     import mujoco
     import numpy as np
