@@ -80,6 +80,8 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                     help="EpisodeConfig.contact_window (with free_space_and_contact)")
     ap.add_argument("--finger-stop", choices=("touch", "joint_offset"), default=None,
                     help="EpisodeConfig.finger_stop (default: nbpe run's, touch)")
+    ap.add_argument("--collision-scale", type=float, default=None,
+                    help="EpisodeConfig.collision_scale (default: nbpe run's, 0.95)")
     ap.add_argument("--entropy-threshold", type=float, default=0.3,
                     help="stop an episode below this belief entropy (nats; nbpe run's default)")
     args = ap.parse_args(argv)
@@ -109,7 +111,7 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
             sizes[name] = int(getattr(args, name))
     # Model options other than nbpe run's defaults travel with the sizes: they are overrides
     # of the same configuration, and a log made with other ones is refused like other sizes.
-    for name in ("measurement", "contact_window", "finger_stop"):
+    for name in ("measurement", "contact_window", "finger_stop", "collision_scale"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)
     return sizes
