@@ -18,6 +18,8 @@ The public API, by stage (each module's docstring has the details):
   :func:`sample_candidates`
 - planning: :class:`GainConfig`, :func:`make_scorer`, :func:`update_belief`
 - the loop: :class:`EpisodeConfig`, :func:`run_episode`, :func:`write_run`
+- several objects: :class:`ObjectSpec`, :func:`capture_objects`, :func:`run_multi_episode`,
+  :func:`joint_gain`, :func:`write_multi_run`
 """
 
 from nbpe import se3
@@ -42,6 +44,13 @@ from nbpe.belief import (
 from nbpe.episode import EpisodeConfig, EpisodeResult, auto_config, run_episode
 from nbpe.execute import ExecConfig, ExecutionResult, execute_action
 from nbpe.gain import GainConfig, GainResult, make_scorer, update_belief
+from nbpe.multi import (
+    MultiConfig,
+    MultiEpisodeResult,
+    joint_gain,
+    joint_gain_contact,
+    run_multi_episode,
+)
 from nbpe.objects import ObjectModel, load_object, sample_surface, scale_surface, symmetries
 from nbpe.occupancy import (
     GridSpec,
@@ -51,7 +60,7 @@ from nbpe.occupancy import (
     integrate_view,
 )
 from nbpe.prior import PriorConfig, PriorSample, overlap_score, prior_log_weights, sample_prior
-from nbpe.report import write_run
+from nbpe.report import write_multi_run, write_run
 from nbpe.robot import (
     HANDS,
     RobotGeometry,
@@ -62,9 +71,9 @@ from nbpe.robot import (
     stiffen_hand,
     sweep,
 )
-from nbpe.scene import Scene, build_model, default_scene, load_scene
+from nbpe.scene import ObjectSpec, Scene, build_model, default_scene, load_scene
 from nbpe.se3 import Symmetry, adds, pose_error_sym, rotation_error_sym
-from nbpe.sensing import capture, load_cloud, render_depth
+from nbpe.sensing import capture, capture_objects, load_cloud, render_depth, segment_view
 from nbpe.types import Actions, DepthView, SurfaceModel, Sweep
 
 __version__ = "0.1.0"
@@ -83,4 +92,6 @@ __all__ = [
     "scale_surface", "se3", "solve_ik", "sweep", "update_belief",
     "HANDS", "OccupancyEvidence", "hand_extras", "occupancy_log_ratio", "rigid_hand_sweep",
     "stiffen_hand", "Symmetry", "adds", "pose_error_sym", "rotation_error_sym", "symmetries",
+    "MultiConfig", "MultiEpisodeResult", "ObjectSpec", "capture_objects", "joint_gain",
+    "joint_gain_contact", "run_multi_episode", "segment_view", "write_multi_run",
 ]

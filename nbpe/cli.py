@@ -69,6 +69,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     sc = scene_mod.load_scene(args.scene) if args.scene else scene_mod.default_scene()
     if args.object:
+        if sc.n_objects > 1:
+            raise ValueError("--object replaces the scene's one object; this scene has "
+                             f"{sc.n_objects} ([[objects]]): edit the scene file instead")
         sc = dataclasses.replace(sc, object=args.object, mass=None)
     overrides = {
         "n_hypotheses": args.hypotheses, "n_points": args.points,
@@ -79,8 +82,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
     config = episode.auto_config(**{k: v for k, v in overrides.items() if v is not None})
     seed = sc.seed if args.seed is None else args.seed
     out = args.out or pathlib.Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-seed{seed}"
-    result = episode.run_episode(sc, config, seed=seed, progress=not args.quiet)
-    folder = report.write_run(out, result, figures=not args.no_figures)
+    if sc.n_objects > 1:  # one belief per object, actions on the joint gain
+        from nbpe import multi
+
+        result = multi.run_multi_episode(sc, multi.MultiConfig(episode=config), seed=seed,
+                                         progress=not args.quiet)
+        folder = report.write_multi_run(out, result, figures=not args.no_figures)
+    else:
+        result = episode.run_episode(sc, config, seed=seed, progress=not args.quiet)
+        folder = report.write_run(out, result, figures=not args.no_figures)
     summary = result.summary()
     print(f"nbpe: {summary}")
     print(f"nbpe: run folder {folder}")

@@ -518,3 +518,55 @@ def _report_md(m: dict, figs: list[tuple[str, str]]) -> str:
     lines += [f"![{caption}]({name})" for name, caption in figs]
     lines += ["", "Machine-readable results: [metrics.json](metrics.json).", ""]
     return "\n".join(lines)
+
+
+def write_multi_run(out: str | os.PathLike, result, *, figures: bool = True) -> pathlib.Path:
+    """Write the run folder of a multi-object episode (:func:`nbpe.multi.run_multi_episode`):
+    ``metrics.json`` (per object: name, true and final pose, entropy and errors modulo its
+    symmetries after 0, 1, ... actions; every step's record; termination, timings, versions,
+    seed, resolved config) and, with ``figures``, ``progress.png`` (entropy and rotation error
+    per object against the actions). Atomic writes; returns the folder."""
+    import dataclasses
+
+    from nbpe.episode import versions
+    from nbpe.io import atomic_write_json
+
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ent = result.entropy_curves()
+    pos, rot = result.position_error_sym_curves(), result.rotation_error_sym_curves()
+    solved = result.solved()
+    metrics = {
+        "schema_version": 1, "kind": "multi_object", "seed": int(result.seed),
+        "objects": [
+            {"name": n, "true_pose": np.asarray(result.true_poses[k]).tolist(),
+             "final_object_pose": np.asarray(result.final_object_poses[k]).tolist(),
+             "entropy": ent[k].tolist(), "position_error_per_step": pos[k].tolist(),
+             "rotation_error_deg_per_step": rot[k].tolist(), "solved": solved[k],
+             "segment_points": int(result.segment_sizes[k])}
+            for k, n in enumerate(result.names)],
+        "steps": [dataclasses.asdict(s) for s in result.steps],
+        "termination": result.termination, "timings": dict(result.timings),
+        "versions": versions(),
+        "config": {"planner": result.config.planner,
+                   "episode": dataclasses.asdict(result.config.episode)},
+    }
+    atomic_write_json(out / "metrics.json", metrics)
+    if figures:
+        x = np.arange(ent.shape[1])
+        fig = Figure(figsize=(10, 3.6))
+        ax1, ax2 = fig.subplots(1, 2)
+        for k, n in enumerate(result.names):
+            ax1.plot(x, ent[k], "o-", label=n)
+            ax2.plot(x, rot[k], "s-", label=n)
+        for ax, label in ((ax1, "belief entropy (nats)"),
+                          (ax2, "rotation error, modulo symmetries (deg)")):
+            ax.set_xlabel("actions executed")
+            ax.set_ylabel(label)
+            ax.set_xticks(x)
+            ax.grid(alpha=0.3)
+            ax.legend(loc="upper right")
+        fig.suptitle(f"multi-object episode, planner {result.config.planner}")
+        fig.tight_layout()
+        _save(fig, out / "progress.png")
+    return out

@@ -290,6 +290,23 @@ def test_multi_episode_reports_every_object(tiny_episode):
         assert s.expected_joint_gain >= 0 and all(g >= 0 for g in s.realised_gains)
 
 
+def test_multi_run_folder(tiny_episode, tmp_path):
+    import json
+
+    from nbpe import report
+
+    _, _, r = tiny_episode
+    out = report.write_multi_run(tmp_path / "run", r)
+    m = json.loads((out / "metrics.json").read_text())
+    assert [o["name"] for o in m["objects"]] == r.names
+    assert len(m["steps"]) == len(r.steps)
+    for k, o in enumerate(m["objects"]):
+        np.testing.assert_allclose(o["entropy"], r.entropy_curves()[k])
+        assert o["solved"] == r.solved()[k]
+    assert (out / "progress.png").stat().st_size > 1000
+    assert not list(out.glob(".*.tmp"))
+
+
 def test_multi_episode_is_deterministic_for_a_seed(tiny_episode):
     scene, cfg, r = tiny_episode
     again = multi.run_multi_episode(scene, cfg, seed=1, progress=False)
