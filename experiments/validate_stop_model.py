@@ -67,12 +67,15 @@ class Problem:
     belief: belief.Belief
     log_odds: object  # [G]
 
-    def fast_stops(self, q_thres: float) -> np.ndarray:
-        """``[A, H]`` the fast model's stop times with the gain's ``q_thres``."""
+    def fast_stops(self, q_thres: float, *, finger_touch: bool = False) -> np.ndarray:
+        """``[A, H]`` the fast model's stop times with the gain's ``q_thres``; with
+        ``finger_touch`` a finger's first touch stops (``EpisodeConfig.finger_stop =
+        "touch"``, the planner's default) instead of its joint offset (the paper's eq. 10)."""
         spec = self.scene.grid()
         scorer = gain.make_scorer(spec, gain.GainConfig(q_thres=q_thres),
                                   sweep_fn=functools.partial(robot.sweep, self.geom,
-                                                             self.params),
+                                                             self.params,
+                                                             rigid_hand=finger_touch),
                                   q_weights=self.config.q_weights(self.params))
         return np.asarray(scorer(self.belief, self.log_odds, self.actions).stop_time)
 
@@ -238,6 +241,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{qt:>8}" + "".join(f"{tab[n]['agreement']:>9.3f}"
                                        for n in ("all", *actions.PRIMITIVES)))
 
+    # The same physics against the planner's default fast model (a finger's first touch
+    # stops): only the fast side changes, so no rollout is repeated.
+    touch = prob.fast_stops(config.q_thres, finger_touch=True)[val.pairs[:, 0], val.pairs[:, 1]]
+    by_touch = execute.stop_agreement(val.physics_stop, touch, val.primitive, t_n,
+                                      window=args.window)
+    print("agreement with the finger-touch fast model (the planner's default):",
+          {n: round(by_touch[n]["agreement"], 3) for n in ("all", *actions.PRIMITIVES)})
+
     out = args.out or (pathlib.Path(__file__).resolve().parent / "results" /
                        f"validate_stop_model_{jax.devices()[0].platform}.json")
     atomic_write_json(out, dict(
@@ -249,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
         compile_s=compile_s, timing_includes_compile=not args.warmup, rollout=val.stats,
         agreement=val.table,
         agreement_where_either_stops=relevant, diagnostics=diag,
-        agreement_by_gain_q_thres=by_q,
+        agreement_by_gain_q_thres=by_q, agreement_finger_touch=by_touch,
         pairs_detail=dict(pairs=val.pairs, physics_stop=val.physics_stop,
                           fast_stop=val.fast_stop, reason=val.physics_reason,
                           first_contact=val.first_contact, primitive=val.primitive)))
