@@ -52,6 +52,11 @@ RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 
 def add_common_args(ap: argparse.ArgumentParser, *, name: str) -> None:
     """Flags every episode sweep has: mode, seeds, output folder and size overrides."""
+    # Every sweep script parses its arguments first: compiled programs then persist, so a
+    # resumed (or repeated) sweep does not compile again.
+    from nbpe.cli import enable_compile_cache
+
+    enable_compile_cache()
     ap.add_argument("--quick", action="store_true",
                     help="tiny sizes and a small slice of the conditions (a few CPU minutes)")
     ap.add_argument("--tiny", action="store_true", help=argparse.SUPPRESS)  # resume test only

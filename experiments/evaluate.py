@@ -330,24 +330,13 @@ def plot_curves(out: pathlib.Path, records: Sequence[Mapping[str, Any]]) -> path
     return path
 
 
-def _enable_compile_cache() -> None:
-    """The persistent XLA cache ``nbpe run`` uses (``NBPE_JAX_CACHE``, default
-    ``~/.cache/nbpe-jax``), so the first trial's compile time is what a repeated run sees."""
-    import os
-
-    import jax
-
-    path = os.environ.get("NBPE_JAX_CACHE", str(pathlib.Path.home() / ".cache" / "nbpe-jax"))
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
+    from nbpe.cli import enable_compile_cache
     from nbpe.io import atomic_write_json, atomic_write_text
     from nbpe.trials import TrialLog, run_trials, summarize
 
     args = _parse(argv)
-    _enable_compile_cache()
+    enable_compile_cache()
     sizes = sizes_of(args)
     out = pathlib.Path(args.out) if args.out else RESULTS / mode_of(args)
     out.mkdir(parents=True, exist_ok=True)

@@ -118,9 +118,9 @@ def _cmd_scene(args: argparse.Namespace) -> int:
     return 0
 
 
-def _enable_compile_cache() -> None:
+def enable_compile_cache() -> None:
     """Persistent XLA compilation cache (``NBPE_JAX_CACHE``, default ``~/.cache/nbpe-jax``):
-    a second ``nbpe run`` skips most compilation."""
+    a second ``nbpe run`` (or a resumed sweep script) skips most compilation."""
     import jax
 
     path = os.environ.get("NBPE_JAX_CACHE", str(pathlib.Path.home() / ".cache" / "nbpe-jax"))
@@ -135,7 +135,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``nbpe`` console script. Returns the exit status."""
     args = _parser().parse_args(argv)
     os.environ.setdefault("MPLBACKEND", "Agg")
-    _enable_compile_cache()
+    enable_compile_cache()
     commands = {"run": _cmd_run, "objects": _cmd_objects, "scene": _cmd_scene}
     try:
         return commands[args.command](args)
