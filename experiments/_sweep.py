@@ -16,7 +16,7 @@ import os
 import pathlib
 import platform
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -263,6 +263,36 @@ def plot_sweep(out: pathlib.Path, records: Sequence[Mapping[str, Any]],
     return [curves, disp]
 
 
+def run_logged(trials: Sequence[Mapping[str, Any]], run_one: Callable[..., dict[str, Any]], *,
+               out: pathlib.Path, sizes: Mapping[str, Any], entropy_threshold: float,
+               label: str, progress: bool, stamp: Mapping[str, Any] | None = None
+               ) -> list[dict[str, Any]]:
+    """Run (or resume) ``trials`` through ``out/trials.jsonl``: each finished trial's record
+    ``run_one(params, sizes, entropy_threshold=...)`` is appended the moment it ends, stamped
+    with its setting (``sizes`` and the threshold) and ``stamp``. Returns every record.
+
+    Raises:
+      ValueError: the log holds trials of another setting (trial ids name the condition and
+        seed, not the sizes: resuming would mix them silently).
+    """
+    from nbpe.trials import TrialLog, run_trials
+
+    out.mkdir(parents=True, exist_ok=True)
+    log = TrialLog(out / "trials.jsonl")
+    setting = {**sizes, "entropy_threshold": entropy_threshold}
+    other = [r["trial_id"] for r in log.load() if r.get("setting") != setting]
+    if other:
+        raise ValueError(f"--out {out}: its log holds {len(other)} trial(s) run with other "
+                         f"settings (other sizes or options) than {setting} (e.g. "
+                         f"{other[0]}); use another --out")
+
+    def fn(params: Mapping[str, Any]) -> dict[str, Any]:
+        rec = run_one(params, sizes, entropy_threshold=entropy_threshold)
+        return {"setting": setting, **(stamp or {}), **rec}
+
+    return run_trials(trials, fn, log, label=label, progress=progress)
+
+
 def run_sweep(trials: Sequence[Mapping[str, Any]], args: argparse.Namespace, *,
               group_by: Sequence[str], title: str,
               marginals: Sequence[Sequence[str]] = ()) -> list[dict[str, Any]]:
@@ -273,25 +303,13 @@ def run_sweep(trials: Sequence[Mapping[str, Any]], args: argparse.Namespace, *,
     ``displacement_by_<keys>.png``: readable where the full grid has too many conditions.
     """
     from nbpe.io import atomic_write_json, atomic_write_text
-    from nbpe.trials import TrialLog, format_table, run_trials, summarize
+    from nbpe.trials import format_table, summarize
 
     sizes = sizes_of(args)
     out = out_of(args)
-    out.mkdir(parents=True, exist_ok=True)
-    log = TrialLog(out / "trials.jsonl")
-    # Trial ids name the condition and seed, not the sizes: resuming a log written with other
-    # sizes would mix them silently.
-    setting = {**sizes, "entropy_threshold": args.entropy_threshold}
-    other = [r["trial_id"] for r in log.load() if r.get("setting") != setting]
-    if other:
-        raise ValueError(f"--out {out}: its log holds {len(other)} trial(s) run with other "
-                         f"sizes than {setting} (e.g. {other[0]}); use another --out")
-
-    def fn(params: Mapping[str, Any]) -> dict[str, Any]:
-        rec = run_one(params, sizes, entropy_threshold=args.entropy_threshold)
-        return {"setting": setting, **rec}
-
-    records = run_trials(trials, fn, log, label=title, progress=not args.no_progress)
+    records = run_logged(trials, run_one, out=out, sizes=sizes,
+                         entropy_threshold=args.entropy_threshold, label=title,
+                         progress=not args.no_progress)
     rows = summarize(records, group_by, METRICS)
     table = format_table(rows)
     env = environment(sizes, mode_of(args))

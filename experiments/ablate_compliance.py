@@ -195,25 +195,14 @@ def run_sweep(trials: Sequence[Mapping[str, Any]], args: argparse.Namespace
               ) -> list[dict[str, Any]]:
     """Run (or resume) ``trials``; write the summaries and figures; return all records."""
     from nbpe.io import atomic_write_json, atomic_write_text
-    from nbpe.trials import TrialLog, format_table, run_trials, summarize
+    from nbpe.trials import format_table, summarize
 
     sizes = _sweep.sizes_of(args)
     out = _sweep.out_of(args)
-    out.mkdir(parents=True, exist_ok=True)
-    log = TrialLog(out / "trials.jsonl")
-    setting = {**sizes, "entropy_threshold": args.entropy_threshold}
-    other = [r["trial_id"] for r in log.load() if r.get("setting") != setting]
-    if other:
-        raise ValueError(f"--out {out}: its log holds {len(other)} trial(s) run with other "
-                         f"sizes than {setting} (e.g. {other[0]}); use another --out")
-
-    def fn(params: Mapping[str, Any]) -> dict[str, Any]:
-        return {"setting": setting,
-                **run_one(params, sizes, entropy_threshold=args.entropy_threshold)}
-
     title = "ablate_compliance"
-    records = [_per_action(r) for r in run_trials(trials, fn, log, label=title,
-                                                  progress=not args.no_progress)]
+    records = [_per_action(r) for r in _sweep.run_logged(
+        trials, run_one, out=out, sizes=sizes, entropy_threshold=args.entropy_threshold,
+        label=title, progress=not args.no_progress)]
     env = _sweep.environment(sizes, _sweep.mode_of(args))
     head = (f"# {title}: soft vs rigid hand\n\n{len(records)} trials; sizes {sizes}; entropy "
             f"threshold {args.entropy_threshold} nats; occlusion {args.occlusion}; primitives "

@@ -333,28 +333,20 @@ def plot_curves(out: pathlib.Path, records: Sequence[Mapping[str, Any]]) -> path
 def main(argv: Sequence[str] | None = None) -> int:
     from nbpe.cli import enable_compile_cache
     from nbpe.io import atomic_write_json, atomic_write_text
-    from nbpe.trials import TrialLog, run_trials, summarize
+    from nbpe.trials import summarize
 
     args = _parse(argv)
     enable_compile_cache()
     sizes = sizes_of(args)
     out = pathlib.Path(args.out) if args.out else RESULTS / mode_of(args)
-    out.mkdir(parents=True, exist_ok=True)
-    log = TrialLog(out / "trials.jsonl")
-    setting = {**sizes, "entropy_threshold": args.entropy_threshold}
-    other = [r["trial_id"] for r in log.load() if r.get("setting") != setting]
-    if other:
-        print(f"evaluate: --out {out}: its log holds {len(other)} trial(s) run with other "
-              f"settings than {setting} (e.g. {other[0]}); use another --out", file=sys.stderr)
+    try:
+        records = _sweep.run_logged(trials_of(args), run_one, out=out, sizes=sizes,
+                                    entropy_threshold=args.entropy_threshold,
+                                    label="evaluate", progress=not args.no_progress,
+                                    stamp={"commit": _git_commit()})
+    except ValueError as e:  # a log of another setting
+        print(f"evaluate: {e}", file=sys.stderr)
         return 2
-    commit = _git_commit()
-
-    def fn(params: Mapping[str, Any]) -> dict[str, Any]:
-        rec = run_one(params, sizes, entropy_threshold=args.entropy_threshold)
-        return {"setting": setting, "commit": commit, **rec}
-
-    records = run_trials(trials_of(args), fn, log, label="evaluate",
-                         progress=not args.no_progress)
     env = {**_sweep.environment(sizes, mode_of(args)), "entropy_threshold":
            args.entropy_threshold, "commit": ", ".join(sorted({r.get("commit", "?")
                                                                for r in records}))}

@@ -211,26 +211,17 @@ def trials_of(args: argparse.Namespace) -> list[dict]:
 
 def main(argv: list[str] | None = None) -> int:
     from nbpe.io import atomic_write_json, atomic_write_text
-    from nbpe.trials import TrialLog, format_table, run_trials, summarize
+    from nbpe.trials import format_table, summarize
 
     args = _parse(argv)
     sizes = _sweep.sizes_of(args)
     out = _sweep.out_of(args)
-    out.mkdir(parents=True, exist_ok=True)
-    log = TrialLog(out / "trials.jsonl")
-    # Trial ids name the condition and seed, not the sizes: never mix sizes in one log.
-    setting = {**sizes, "entropy_threshold": args.entropy_threshold}
-    other = [r["trial_id"] for r in log.load() if r.get("setting") != setting]
-    if other:
-        raise SystemExit(f"--out {out}: its log holds {len(other)} trial(s) run with other "
-                         f"sizes than {setting} (e.g. {other[0]}); use another --out")
-
-    def fn(params: Mapping[str, Any]) -> dict[str, Any]:
-        return {"setting": setting, **run_one(params, sizes,
-                                              entropy_threshold=args.entropy_threshold)}
-
-    records = run_trials(trials_of(args), fn, log, label="multi_object",
-                         progress=not args.no_progress)
+    try:
+        records = _sweep.run_logged(trials_of(args), run_one, out=out, sizes=sizes,
+                                    entropy_threshold=args.entropy_threshold,
+                                    label="multi_object", progress=not args.no_progress)
+    except ValueError as e:  # a log of another setting: one line, no traceback
+        raise SystemExit(str(e)) from None
     group_by = ("scene", "planner", "measurement")
     rows = summarize(records, group_by, METRICS)
     table = format_table(rows)

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import io
 import math
 import os
@@ -106,7 +105,7 @@ def _setup(args: argparse.Namespace) -> _Setup:
     import jax
     import mujoco
 
-    from nbpe import episode, execute, gain, objects, occupancy, prior, robot, sensing
+    from nbpe import episode, gain, objects, occupancy, prior, robot, sensing
     from nbpe import scene as scene_mod
 
     cfg = episode.auto_config(backend="cpu", n_points=args.points, n_waypoints=args.waypoints,
@@ -116,7 +115,7 @@ def _setup(args: argparse.Namespace) -> _Setup:
     k_view, k_prior = jax.random.split(jax.random.key(args.seed))
     surface = objects.sample_surface(scene.load_object(), cfg.n_points, seed=args.seed)
     exec_cfg = cfg.exec_config()
-    model = execute.build_execution_model(scene, config=exec_cfg)
+    model = cfg.execution_model(scene)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     geom = robot.RobotGeometry.from_mjmodel(model)
@@ -127,7 +126,7 @@ def _setup(args: argparse.Namespace) -> _Setup:
                                            view, cfg.sensor)
     sample = prior.sample_prior(surface, view, key=k_prior, config=cfg.prior_config())
     scorer = gain.make_scorer(spec, cfg.planner_config(),
-                              sweep_fn=functools.partial(robot.sweep, geom, params),
+                              sweep_fn=cfg.planner_sweep_fn(geom, params),
                               q_weights=1.0 / np.square(exec_cfg.sigma_q(params)))
     return _Setup(geom=geom, params=params, spec=spec, log_odds=log_odds,
                   collision=objects.scale_surface(surface, cfg.collision_scale),

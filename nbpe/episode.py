@@ -149,6 +149,25 @@ class EpisodeConfig:
                                q_thres=self.exec_config().q_thres,
                                contact_window=self.contact_window)
 
+    def execution_model(self, scene: scene_mod.Scene) -> mujoco.MjModel:
+        """The physics model the executor runs (the hand made rigid for ``hand="rigid"``)."""
+        return execute.build_execution_model(scene, config=self.exec_config(),
+                                             extras=robot.hand_extras(self.hand))
+
+    def planner_sweep_fn(self, geom: robot.RobotGeometry, params: robot.SynergyParams
+                         ) -> Any:
+        """``action_one -> Sweep`` of the planner's fast model: every hand sphere counts as
+        rigid (a touch stops) for the rigid hand and for ``finger_stop="touch"``."""
+        return functools.partial(robot.sweep, geom, params,
+                                 rigid_hand=self.hand == "rigid" or self.finger_stop == "touch")
+
+    def measured_sweep(self, geom: robot.RobotGeometry, params: robot.SynergyParams,
+                       action_one: Any, result: execute.ExecutionResult) -> Any:
+        """The sweep of the executed (measured) configurations, labelled like the hand that
+        ran them (the executor labels it like the soft hand's nominal one)."""
+        measured = execute.executed_sweep(geom, params, action_one, result)
+        return robot.rigid_hand_sweep(measured) if self.hand == "rigid" else measured
+
     def action_config(self) -> actions_mod.ActionConfig:
         return actions_mod.ActionConfig(n_waypoints=self.n_waypoints,
                                         primitives=tuple(self.primitives))
@@ -316,8 +335,7 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
         surface = objects.sample_surface(obj, config.n_points, seed=seed)
         collision = objects.scale_surface(surface, config.collision_scale)
         exec_cfg = config.exec_config()
-        model = execute.build_execution_model(scene, config=exec_cfg,
-                                              extras=robot.hand_extras(config.hand))
+        model = config.execution_model(scene)
         data = mujoco.MjData(model)
         mujoco.mj_forward(model, data)
         geom = robot.RobotGeometry.from_mjmodel(model)
@@ -345,11 +363,8 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
     # After execution the measured configuration is swept: every link's cells are free space.
     update_cfg = dataclasses.replace(gain_cfg, free_space_from="all")
     act_cfg = config.action_config()
-    rigid_hand = config.hand == "rigid"
-    # Stopping on a finger's first touch is the rigid-sphere model of the fast stop model.
-    sweep_fn = functools.partial(robot.sweep, geom, params,
-                                 rigid_hand=rigid_hand or config.finger_stop == "touch")
-    scorer = gain.make_scorer(spec, config.planner_config(), sweep_fn=sweep_fn,
+    scorer = gain.make_scorer(spec, config.planner_config(),
+                              sweep_fn=config.planner_sweep_fn(geom, params),
                               q_weights=1.0 / np.square(exec_cfg.sigma_q(params)))
 
     symmetry = objects.symmetries(obj)
@@ -386,9 +401,7 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
             timings["execute_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         old_log_w = b.log_w
-        measured = execute.executed_sweep(geom, params, one, ex)
-        if rigid_hand:  # the executor labels its sweep like the soft hand's nominal one
-            measured = robot.rigid_hand_sweep(measured)
+        measured = config.measured_sweep(geom, params, one, ex)
         b, log_odds = gain.update_belief(b, log_odds, measured, ex.stop_time, spec, update_cfg,
                                          predicted_stop=res.stop_time[best])
         b = belief_mod.prune(b, threshold=config.prune_threshold)

@@ -478,7 +478,7 @@ def run_multi_episode(scene: scene_mod.Scene, config: MultiConfig | EpisodeConfi
         surfaces = [objects.sample_surface(o, ep.n_points, seed=seed) for o in objs]
         collisions = [objects.scale_surface(s, ep.collision_scale) for s in surfaces]
         exec_cfg = ep.exec_config()
-        model = execute.build_execution_model(scene, config=exec_cfg)
+        model = ep.execution_model(scene)
         data = mujoco.MjData(model)
         mujoco.mj_forward(model, data)
         geom = robot.RobotGeometry.from_mjmodel(model)
@@ -516,7 +516,7 @@ def run_multi_episode(scene: scene_mod.Scene, config: MultiConfig | EpisodeConfi
     gain_cfg = ep.gain_config()
     update_cfg = dataclasses.replace(gain_cfg, free_space_from="all")
     act_cfg = ep.action_config()
-    sweep_fn = functools.partial(robot.sweep, geom, params)
+    sweep_fn = ep.planner_sweep_fn(geom, params)
     scorer = gain.make_scorer(spec, ep.planner_config(), sweep_fn=sweep_fn,
                               q_weights=1.0 / np.square(exec_cfg.sigma_q(params)))
     n_per = max(1, ep.n_candidates // k_n)
@@ -575,7 +575,7 @@ def run_multi_episode(scene: scene_mod.Scene, config: MultiConfig | EpisodeConfi
             ex = execute.execute_action(model, data, geom, params, one, config=exec_cfg)
             timings["execute_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        measured = execute.executed_sweep(geom, params, one, ex)
+        measured = ep.measured_sweep(geom, params, one, ex)
         new_beliefs, realised, collapsed = [], [], []
         new_log_odds = log_odds
         for b in beliefs:

@@ -465,6 +465,16 @@ def _same(a: Any, b: Any) -> bool:
     return a == b
 
 
+def _resolve_mesh_path(kwargs: dict[str, Any], base_dir: Any) -> None:
+    """A relative mesh path under key ``"object"`` is relative to the scene file's folder
+    (``base_dir``); built-in names and absolute paths stay as they are. Edits ``kwargs``."""
+    obj = kwargs.get("object")
+    if isinstance(obj, str) and obj not in BUILTIN_OBJECTS and base_dir is not None:
+        path = pathlib.Path(obj).expanduser()
+        if not path.is_absolute():
+            kwargs["object"] = str((pathlib.Path(base_dir) / path).resolve())
+
+
 def _object_from_dict(data: Any, base_dir: str | os.PathLike | None, source: str) -> ObjectSpec:
     if not isinstance(data, Mapping):
         raise SceneError(f"{source}: each entry of 'objects' must be a table of keys, got "
@@ -475,11 +485,7 @@ def _object_from_dict(data: Any, base_dir: str | os.PathLike | None, source: str
             raise SceneError(f"{source}: unknown scene key 'objects[].{key}' (known: "
                              f"{', '.join(sorted(known))})")
     kwargs = dict(data)
-    obj = kwargs.get("object")
-    if isinstance(obj, str) and obj not in BUILTIN_OBJECTS and base_dir is not None:
-        path = pathlib.Path(obj).expanduser()
-        if not path.is_absolute():
-            kwargs["object"] = str((pathlib.Path(base_dir) / path).resolve())
+    _resolve_mesh_path(kwargs, base_dir)
     try:
         return ObjectSpec(**kwargs)
     except SceneError as exc:
@@ -535,11 +541,7 @@ def scene_from_dict(data: Mapping[str, Any], *, base_dir: str | os.PathLike | No
                                  "list every object under [[objects]] instead")
             value = tuple(_object_from_dict(v, base_dir, source) for v in value)
         kwargs[key] = value
-    obj = kwargs.get("object")
-    if isinstance(obj, str) and obj not in BUILTIN_OBJECTS and base_dir is not None:
-        path = pathlib.Path(obj).expanduser()
-        if not path.is_absolute():
-            kwargs["object"] = str((pathlib.Path(base_dir) / path).resolve())
+    _resolve_mesh_path(kwargs, base_dir)
     try:
         return Scene(**kwargs)
     except SceneError as exc:

@@ -13,10 +13,12 @@ import os
 import pathlib
 import subprocess
 import sys
-import time
 import types
 
 import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from _sweep_runs import log_lines, run_until_first_trial  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 EXP = ROOT / "experiments"
@@ -38,10 +40,6 @@ def _env() -> dict[str, str]:
     env["JAX_COMPILATION_CACHE_DIR"] = cache
     env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
     return env
-
-
-def _lines(path: pathlib.Path) -> list[str]:
-    return path.read_text().splitlines() if path.exists() else []
 
 
 def test_grid_defaults_and_flags() -> None:
@@ -98,16 +96,7 @@ def test_quick_sweep_resumes_after_kill(tmp_path: pathlib.Path) -> None:
     cmd = [sys.executable, str(EXP / "ablate_compliance.py"), "--quick", "--seeds", "1",
            *TINY_FLAGS, "--out", str(out), "--no-progress"]
     log = out / "trials.jsonl"
-    proc = subprocess.Popen(cmd + ["--no-figures"], cwd=ROOT, env=_env(),
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    try:
-        deadline = time.monotonic() + 300
-        while not _lines(log) and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.2)
-        first = _lines(log)
-    finally:
-        proc.kill()
-        stdout = proc.communicate()[0].decode(errors="replace")
+    first, stdout = run_until_first_trial(cmd + ["--no-figures"], log, cwd=ROOT, env=_env())
     assert len(first) >= 1, f"no trial finished; output:\n{stdout[-3000:]}"
     if len(first) == 2:
         pytest.skip("both trials finished before the kill; the resume was not exercised")
@@ -115,7 +104,7 @@ def test_quick_sweep_resumes_after_kill(tmp_path: pathlib.Path) -> None:
     done = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True,
                           timeout=300)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    final = _lines(log)
+    final = log_lines(log)
     assert len(final) == 2 and final[0] == first[0]  # kept byte for byte, not rerun
     records = [json.loads(x) for x in final]
     assert {r["params"]["hand"] for r in records} == {"soft", "rigid"}
@@ -135,4 +124,4 @@ def test_quick_sweep_resumes_after_kill(tmp_path: pathlib.Path) -> None:
     # A rerun with every trial done runs nothing and keeps the log as it is.
     again = subprocess.run(cmd + ["--no-figures"], cwd=ROOT, env=_env(), capture_output=True,
                            text=True, timeout=300)
-    assert again.returncode == 0 and _lines(log) == final
+    assert again.returncode == 0 and log_lines(log) == final

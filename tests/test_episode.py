@@ -120,3 +120,22 @@ def test_planners_choose_among_valid_candidates():
     assert episode._choose(res, cands, "ignore_stop", key=jax.random.key(0)) == 2
     picks = {episode._choose(res, cands, "random", key=jax.random.key(s)) for s in range(40)}
     assert picks == {1, 2, 3}
+
+
+def test_config_derives_the_planner_and_physics_models():
+    """One place decides what the hand and finger-stop switches mean, for single- and
+    multi-object episodes alike (nbpe.multi uses the same methods)."""
+    from nbpe import robot
+
+    soft = episode.EpisodeConfig()
+    paper = episode.EpisodeConfig(finger_stop="joint_offset")
+    rigid = episode.EpisodeConfig(hand="rigid", finger_stop="joint_offset")
+    rigid_of = {c: c.planner_sweep_fn(None, None).keywords["rigid_hand"]
+                for c in (soft, paper, rigid)}
+    assert rigid_of == {soft: True, paper: False, rigid: True}
+    scene = default_scene()
+    m_soft, m_rigid = soft.execution_model(scene), rigid.execution_model(scene)
+    joint = robot.PREFIX + robot.HAND_JOINTS[0]
+    k_soft = float(m_soft.jnt_stiffness[m_soft.joint(joint).id])
+    k_rigid = float(m_rigid.jnt_stiffness[m_rigid.joint(joint).id])
+    assert k_soft > 0 and k_rigid == pytest.approx(robot.RIGID_HAND_FACTOR * k_soft)

@@ -12,9 +12,11 @@ import os
 import pathlib
 import subprocess
 import sys
-import time
 
 import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from _sweep_runs import log_lines, run_until_first_trial  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 EXP = ROOT / "experiments"
@@ -31,25 +33,13 @@ def _env(tmp_path: pathlib.Path) -> dict[str, str]:
     return env
 
 
-def _lines(path: pathlib.Path) -> list[str]:
-    return path.read_text().splitlines() if path.exists() else []
-
-
 def test_planner_sweep_resumes_after_kill(tmp_path: pathlib.Path) -> None:
     out = tmp_path / "sweep"
     cmd = [sys.executable, str(EXP / "ablate_planners.py"), "--tiny", "--seeds", "1",
            "--out", str(out), "--no-progress"]
     log = out / "trials.jsonl"
-    proc = subprocess.Popen(cmd + ["--no-figures"], cwd=ROOT, env=_env(tmp_path),
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    try:
-        deadline = time.monotonic() + 240
-        while not _lines(log) and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.2)
-        first = _lines(log)
-    finally:
-        proc.kill()
-        stdout = proc.communicate()[0].decode(errors="replace")
+    first, stdout = run_until_first_trial(cmd + ["--no-figures"], log, cwd=ROOT,
+                                          env=_env(tmp_path), timeout=240)
     assert len(first) >= 1, f"no trial finished; output:\n{stdout[-3000:]}"
     if len(first) == 2:
         pytest.skip("both trials finished before the kill; the resume was not exercised")
@@ -58,7 +48,7 @@ def test_planner_sweep_resumes_after_kill(tmp_path: pathlib.Path) -> None:
     done = subprocess.run(cmd, cwd=ROOT, env=_env(tmp_path), capture_output=True, text=True,
                           timeout=300)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    final = _lines(log)
+    final = log_lines(log)
     assert len(final) == 2
     # The finished trial was kept byte for byte (not rerun, not rewritten), the other appended.
     assert final[0] == first[0]

@@ -328,7 +328,6 @@ def test_multi_object_sweep_resumes_after_kill(tmp_path):
     import pathlib
     import subprocess
     import sys
-    import time
 
     root = pathlib.Path(__file__).resolve().parents[1]
     env = dict(os.environ, JAX_PLATFORMS="cpu", MPLBACKEND="Agg",
@@ -340,19 +339,13 @@ def test_multi_object_sweep_resumes_after_kill(tmp_path):
     cmd = [sys.executable, str(root / "experiments" / "multi_object.py"), "--tiny", "--out",
            str(out), "--no-progress"]
 
-    def lines():
-        return log.read_text().splitlines() if log.exists() else []
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+    from _sweep_runs import log_lines, run_until_first_trial
 
-    proc = subprocess.Popen(cmd + ["--no-figures"], cwd=root, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    try:
-        deadline = time.monotonic() + 300
-        while not lines() and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.2)
-        first = lines()
-    finally:
-        proc.kill()
-        stdout = proc.communicate()[0].decode(errors="replace")
+    def lines():
+        return log_lines(log)
+
+    first, stdout = run_until_first_trial(cmd + ["--no-figures"], log, cwd=root, env=env)
     assert len(first) >= 1, f"no trial finished; output:\n{stdout[-3000:]}"
     if len(first) == 2:
         pytest.skip("both trials finished before the kill; the resume was not exercised")
