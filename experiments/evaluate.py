@@ -95,6 +95,10 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
         v = getattr(args, name)
         if v is not None and v < 1:
             ap.error(f"{flag}: must be a positive integer, got {v}")
+    if args.contact_window is not None and args.contact_window < 0:
+        ap.error(f"--contact-window: must be >= 0, got {args.contact_window}")
+    if args.collision_scale is not None and not 0.0 < args.collision_scale <= 1.0:
+        ap.error(f"--collision-scale: must lie in (0, 1], got {args.collision_scale}")
     if not (math.isfinite(args.entropy_threshold) and args.entropy_threshold >= 0):
         ap.error(f"--entropy-threshold: must be finite and >= 0, got {args.entropy_threshold}")
     return args

@@ -101,7 +101,9 @@ def test_true_mass_counts_weight_within_the_bounds() -> None:
 
 
 @pytest.mark.parametrize("argv", [["--seeds", "0"], ["--first-seed", "-1"],
-                                  ["--hypotheses", "0"], ["--entropy-threshold", "-1"]])
+                                  ["--hypotheses", "0"], ["--entropy-threshold", "-1"],
+                                  ["--contact-window", "-1"], ["--collision-scale", "1.5"],
+                                  ["--finger-stop", "never"]])
 def test_bad_flags_are_rejected(argv: list[str]) -> None:
     ev = _load()
     with pytest.raises(SystemExit):
