@@ -735,20 +735,46 @@ def _first_free(fields: Array, spec: GridSpec, config: GainConfig) -> Array:
 # --------------------------------------------------------------------------------------------
 
 
-def _link_contacts(link_times: Array, normals: Array) -> tuple[Array, Array]:
-    """First compliant contact per link: ``link_times [H, P, C, L]`` (fields ``1 + l`` at each
-    point, ``C`` actions) -> ``(t_link [H, C, L] int32, n_l [H, C, L, 3])``, the first time
-    and the table normal at the first point attaining it."""
-    h_n, p_n, c_n, l_n = link_times.shape
-    t_n1 = int(jnp.iinfo(link_times.dtype).max) + 1
-    # min over p of (t P + p): the first contact time and the first point attaining it in
-    # one plain min-reduction (a variadic argmin is several times slower on CPU).
-    kd = jnp.int16 if t_n1 * p_n <= int(jnp.iinfo(jnp.int16).max) else jnp.int32
-    key = link_times.astype(kd) * kd(p_n) + jnp.arange(p_n, dtype=kd)[:, None, None]
-    kmin = jnp.min(key, axis=1).astype(jnp.int32)  # [H, C, L]
-    t_link, first_p = kmin // p_n, kmin % p_n
-    n_l = jnp.take_along_axis(normals, first_p.reshape(h_n, c_n * l_n, 1), axis=1)
-    return t_link, n_l.reshape(h_n, c_n, l_n, 3)
+def _tree_min(x: Array, axis: int) -> Array:
+    """``min`` over ``axis``: on CPU, pairwise elementwise minimums of halves until 8 remain,
+    then a reduction. Exact; several times faster there than XLA's reduction of small ints over
+    a middle axis, which does not vectorise (about 3 GB/s). The final reduction matters too: a
+    consumer can inline elementwise levels (and redo them per element), not a reduction.
+    Elsewhere the native reduction is used."""
+
+    def tree(v: Array) -> Array:
+        while v.shape[axis] > 8:
+            n, half = v.shape[axis], v.shape[axis] // 2
+            m = jnp.minimum(lax.slice_in_dim(v, 0, half, axis=axis),
+                            lax.slice_in_dim(v, half, 2 * half, axis=axis))
+            if n % 2:
+                m = jnp.concatenate([m, lax.slice_in_dim(v, 2 * half, n, axis=axis)], axis)
+            v = lax.optimization_barrier(m)
+        return jnp.min(v, axis=axis)
+
+    return lax.platform_dependent(lax.optimization_barrier(x), cpu=tree,
+                                  default=lambda v: jnp.min(v, axis=axis))
+
+
+def _first_contacts(times: Array, normals: Array, t_n: int) -> tuple[Array, Array, Array]:
+    """First contact of every field: ``times [H, P, C, NF]`` (``t_n`` = never) ->
+    ``(t_rigid [H, C], t_link [H, C, L] int32, n_l [H, C, L, 3])``: the rigid field's first
+    time, and per compliant link (fields ``1 + l``) the first time and the table normal at the
+    first point attaining it."""
+    h_n, p_n, c_n, nf = times.shape
+    l_n = nf - 1
+    # min over p of (t P + p): the first contact time and the first point attaining it in one
+    # plain min (a variadic argmin is several times slower on CPU). Keys of all NF fields, so
+    # the minor axis stays NF wide; int16 whenever (T + 1) P fits, halving the bytes reduced.
+    kd = jnp.int16 if (t_n + 1) * p_n - 1 <= int(jnp.iinfo(jnp.int16).max) else jnp.int32
+    key = times.astype(kd) * kd(p_n) + jnp.arange(p_n, dtype=kd)[:, None, None]
+    kmin = _tree_min(key, 1).astype(jnp.int32)  # [H, C, NF]
+    t_first, first_p = kmin // p_n, kmin % p_n
+    n_l = jnp.take_along_axis(normals, first_p[..., 1:].reshape(h_n, c_n * l_n, 1), axis=1)
+    # The barrier keeps XLA from fusing these gathers into the deflection's per-timestep
+    # operands, which would redo them T times.
+    return lax.optimization_barrier((t_first[..., 0], t_first[..., 1:],
+                                     n_l.reshape(h_n, c_n, l_n, 3)))
 
 
 def _deflection_stop(t_link: Array, n_l: Array, sweep: Sweep, q_weights: Array,
@@ -783,11 +809,12 @@ def _stop_times_chunk(times: Array, normals: Array, sweeps: Sweep, q_weights: Ar
     ``(stop [C, H] int32, rigid_stop [C, H] bool)``."""
     t_n = int(sweeps.centers.shape[1])
     n_links, nj = int(sweeps.contact_jac.shape[2]), int(sweeps.contact_jac.shape[4])
-    t_rigid = jnp.min(times[..., 0], axis=1).astype(jnp.int32).T  # [C, H]
     if n_links == 0 or nj == 0:
+        t_rigid = jnp.min(times[..., 0], axis=1).astype(jnp.int32).T  # [C, H]
         t_q = jnp.full_like(t_rigid, t_n)
     else:
-        t_link, n_l = _link_contacts(times[..., 1:], normals)
+        t_rigid, t_link, n_l = _first_contacts(times, normals, t_n)
+        t_rigid = t_rigid.T  # [C, H]
         t_q = jax.vmap(_deflection_stop, in_axes=(1, 1, 0, None, None))(
             t_link, n_l, sweeps, q_weights, config)  # [C, H]
     stop = jnp.minimum(t_rigid, t_q)
