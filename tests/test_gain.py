@@ -732,3 +732,22 @@ def test_region_only_grows_so_a_shrinking_belief_does_not_recompile():
     for b, g, a, r in ((b1, g1, a1, r1), (b2, g2, a2, r2)):
         np.testing.assert_array_equal(np.asarray(r.stop_time),
                                       np.asarray(ref(b, g, a).stop_time))
+
+
+@pytest.mark.parametrize(("t_n", "p_n"), [(12, 40), (70, 500)])  # int16 keys; int32 keys
+def test_first_contacts_match_a_loop(t_n, p_n):
+    """First time per field and the normal at the lowest-index point attaining it, for both
+    key widths, against plain loops (ties are common: times are small integers)."""
+    rng = np.random.default_rng(t_n)
+    h_n, c_n, nf = 5, 2, 4
+    times = rng.integers(t_n // 2, t_n + 1, (h_n, p_n, c_n, nf)).astype(np.int8)
+    normals = rng.normal(size=(h_n, p_n, 3)).astype(np.float32)
+    t_rigid, t_link, n_l = jax.jit(gm._first_contacts, static_argnums=2)(
+        jnp.asarray(times), jnp.asarray(normals), t_n)
+    for h in range(h_n):
+        for c in range(c_n):
+            assert t_rigid[h, c] == times[h, :, c, 0].min()
+            for f in range(1, nf):
+                col = times[h, :, c, f]
+                assert t_link[h, c, f - 1] == col.min()
+                np.testing.assert_array_equal(n_l[h, c, f - 1], normals[h, np.argmin(col)])
