@@ -82,6 +82,8 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                     help="EpisodeConfig.finger_stop (default: nbpe run's, touch)")
     ap.add_argument("--collision-scale", type=float, default=None,
                     help="EpisodeConfig.collision_scale (default: nbpe run's, 0.95)")
+    ap.add_argument("--sphere-margin", type=float, default=None,
+                    help="EpisodeConfig.sphere_margin in m (default: nbpe run's, 0.005)")
     ap.add_argument("--entropy-threshold", type=float, default=0.3,
                     help="stop an episode below this belief entropy (nats; nbpe run's default)")
     args = ap.parse_args(argv)
@@ -99,6 +101,8 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
         ap.error(f"--contact-window: must be >= 0, got {args.contact_window}")
     if args.collision_scale is not None and not 0.0 < args.collision_scale <= 1.0:
         ap.error(f"--collision-scale: must lie in (0, 1], got {args.collision_scale}")
+    if args.sphere_margin is not None and not 0.0 <= args.sphere_margin <= 0.02:
+        ap.error(f"--sphere-margin: must lie in [0, 0.02] m, got {args.sphere_margin}")
     if not (math.isfinite(args.entropy_threshold) and args.entropy_threshold >= 0):
         ap.error(f"--entropy-threshold: must be finite and >= 0, got {args.entropy_threshold}")
     return args
@@ -115,7 +119,8 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
             sizes[name] = int(getattr(args, name))
     # Model options other than nbpe run's defaults travel with the sizes: they are overrides
     # of the same configuration, and a log made with other ones is refused like other sizes.
-    for name in ("measurement", "contact_window", "finger_stop", "collision_scale"):
+    for name in ("measurement", "contact_window", "finger_stop", "collision_scale",
+                 "sphere_margin"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)
     return sizes

@@ -47,6 +47,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 from nbpe import actions, belief, execute, gain, objects, occupancy, robot, se3, sensing  # noqa: E402
+from nbpe.episode import EpisodeConfig  # noqa: E402
 from nbpe.io import atomic_write_json  # noqa: E402
 from nbpe.scene import Scene  # noqa: E402
 
@@ -67,16 +68,18 @@ class Problem:
     belief: belief.Belief
     log_odds: object  # [G]
 
-    def fast_stops(self, q_thres: float, *, finger_touch: bool = False) -> np.ndarray:
+    def fast_stops(self, q_thres: float, *, finger_touch: bool = False,
+                   margin: float = 0.0) -> np.ndarray:
         """``[A, H]`` the fast model's stop times with the gain's ``q_thres``; with
         ``finger_touch`` a finger's first touch stops (``EpisodeConfig.finger_stop =
-        "touch"``, the planner's default) instead of its joint offset (the paper's eq. 10)."""
+        "touch"``, the planner's default) instead of its joint offset (the paper's eq. 10);
+        ``margin`` grows the hand's spheres (``EpisodeConfig.sphere_margin``)."""
         spec = self.scene.grid()
-        scorer = gain.make_scorer(spec, gain.GainConfig(q_thres=q_thres),
-                                  sweep_fn=functools.partial(robot.sweep, self.geom,
-                                                             self.params,
-                                                             rigid_hand=finger_touch),
-                                  q_weights=self.config.q_weights(self.params))
+        scorer = gain.make_scorer(spec, gain.GainConfig(
+            q_thres=q_thres, max_radius=gain.GainConfig.max_radius + margin),
+            sweep_fn=functools.partial(robot.sweep, self.geom, self.params,
+                                       rigid_hand=finger_touch, margin=margin),
+            q_weights=self.config.q_weights(self.params))
         return np.asarray(scorer(self.belief, self.log_odds, self.actions).stop_time)
 
 
@@ -95,8 +98,11 @@ def hypotheses(true_pose: np.ndarray, n: int, *, xy_noise: float, seed: int) -> 
 
 def build_problem(scene: Scene, config: execute.ExecConfig, *, n_hypotheses: int,
                   n_candidates: int, n_waypoints: int, xy_noise: float, seed: int,
-                  points: int = 300) -> Problem:
-    """Model, hypotheses, valid candidate actions and the fast model's stop times."""
+                  points: int = 300, finger_touch: bool = False, margin: float = 0.0
+                  ) -> Problem:
+    """Model, hypotheses, valid candidate actions and the fast model's stop times (the paper's
+    joint-offset model by default; ``finger_touch`` / ``margin`` as in
+    :meth:`Problem.fast_stops`)."""
     model = execute.build_execution_model(scene, config=config)
     geom = robot.RobotGeometry.from_mjmodel(model)
     params = robot.SynergyParams.from_mjmodel(model)
@@ -123,7 +129,8 @@ def build_problem(scene: Scene, config: execute.ExecConfig, *, n_hypotheses: int
     prob = Problem(scene=scene, model=model, geom=geom, params=params, poses=poses,
                    actions=acts, fast_stop=np.zeros((0, 0), np.int32),
                    n_candidates=n_candidates, config=config, belief=b, log_odds=log_odds)
-    return dataclasses.replace(prob, fast_stop=prob.fast_stops(config.q_thres))
+    return dataclasses.replace(prob, fast_stop=prob.fast_stops(
+        config.q_thres, finger_touch=finger_touch, margin=margin))
 
 
 def draw_pairs(n_actions: int, n_hyp: int, n_pairs: int, seed: int) -> np.ndarray:
@@ -153,6 +160,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--object", default="mug", help="built-in object or mesh path")
     ap.add_argument("--substeps", type=int, default=execute.ExecConfig.substeps)
     ap.add_argument("--reference", choices=("twin", "synergy"), default="twin")
+    ap.add_argument("--engine", choices=("auto", "mjx", "c"), default="auto",
+                    help="physics: MJX rollouts (batched; for GPUs) or MuJoCo's C executor one "
+                         "pair at a time (no compilation; for CPUs). auto: c on CPU")
+    ap.add_argument("--sphere-margin", type=float, default=EpisodeConfig.sphere_margin,
+                    help="the planner model's sphere margin (m; EpisodeConfig.sphere_margin)")
     ap.add_argument("--batch", type=int, default=64, help="lanes per compiled MJX call")
     ap.add_argument("--devices", type=int, default=1, help="local devices to shard pairs over")
     ap.add_argument("--window", type=int, default=2, help="agreement window (waypoints)")
@@ -173,19 +185,30 @@ def main(argv: list[str] | None = None) -> int:
     if args.devices > jax.local_device_count():
         ap.error(f"--devices {args.devices} but only {jax.local_device_count()} local devices")
 
+    if not 0.0 <= args.sphere_margin <= 0.02:
+        ap.error("--sphere-margin must lie in [0, 0.02] m")
+    engine = args.engine if args.engine != "auto" else (
+        "c" if jax.default_backend() == "cpu" else "mjx")
     config = execute.ExecConfig(substeps=args.substeps, reference=args.reference)
     scene = Scene(object=args.object)
     t0 = time.perf_counter()
+    # The validated fast model is the planner's default: a finger's first touch stops, spheres
+    # grown by the margin (EpisodeConfig.finger_stop, .sphere_margin).
     prob = build_problem(scene, config, n_hypotheses=args.hypotheses,
                          n_candidates=args.candidates, n_waypoints=args.waypoints,
-                         xy_noise=args.xy_noise, seed=args.seed)
+                         xy_noise=args.xy_noise, seed=args.seed, finger_touch=True,
+                         margin=args.sphere_margin)
     setup_s = time.perf_counter() - t0
     a_n = int(np.shape(prob.actions.q_arm)[0])
     pairs = draw_pairs(a_n, args.hypotheses, args.pairs, args.seed)
-    rollout = execute.make_mjx_rollout(prob.model, prob.params, config, batch_size=args.batch,
-                                       devices=jax.local_devices()[:args.devices])
+    if engine == "mjx":
+        rollout = execute.make_mjx_rollout(prob.model, prob.params, config,
+                                           batch_size=args.batch,
+                                           devices=jax.local_devices()[:args.devices])
+    else:
+        rollout = execute.make_c_rollout(prob.model, prob.geom, prob.params, config)
     compile_s = float("nan")
-    if args.warmup:  # compile (and run one chunk) first, so the timed call is pure rollout
+    if args.warmup and engine == "mjx":  # compile (and run one chunk) first: time pure rollouts
         t0 = time.perf_counter()
         execute.validate_stop_model(rollout, prob.actions, prob.poses, prob.fast_stop,
                                     pairs[:1], window=args.window)
@@ -214,9 +237,9 @@ def main(argv: list[str] | None = None) -> int:
         disp_at_stop_mm_max=float(np.max(np.asarray(val.rollout.disp_pos_at_stop)) * 1e3),
     )
 
-    print(f"device {jax.devices()[0]}  pairs {len(pairs)}  actions {a_n}  hypotheses "
-          f"{args.hypotheses}  T {t_n}  substeps {args.substeps}  batch {val.stats['chunk']}  "
-          f"devices {val.stats['devices']}")
+    print(f"engine {engine}  device {jax.devices()[0]}  pairs {len(pairs)}  actions {a_n}  "
+          f"hypotheses {args.hypotheses}  T {t_n}  substeps {args.substeps}  "
+          f"batch {val.stats['chunk']}  devices {val.stats['devices']}")
     print(f"setup {setup_s:.1f} s, warm-up (compile) {compile_s:.1f} s, rollouts "
           f"{val.stats['wall_s']:.1f} s ({'excl.' if args.warmup else 'incl.'} compilation), "
           f"{val.stats['steps_per_s']:.3g} physics steps/s (twin lanes included)")
@@ -229,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['physics_only']:>7}{r['fast_only']:>7}{r['neither']:>7}"
               f"{r['mean_abs_diff']:>7.2f}   {q['pairs']:>5} {q['agreement']:.3f}")
     print("diagnostics:", diag)
-    by_q = {}
+    by_q = {}  # the paper's joint-offset model (no margin) at several thresholds
     for qt in args.gain_q_thres:
         fs = prob.fast_stops(qt)[val.pairs[:, 0], val.pairs[:, 1]]
         by_q[str(qt)] = execute.stop_agreement(val.physics_stop, fs, val.primitive, t_n,
@@ -241,18 +264,34 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{qt:>8}" + "".join(f"{tab[n]['agreement']:>9.3f}"
                                        for n in ("all", *actions.PRIMITIVES)))
 
-    # The same physics against the planner's default fast model (a finger's first touch
-    # stops): only the fast side changes, so no rollout is repeated.
-    touch = prob.fast_stops(config.q_thres, finger_touch=True)[val.pairs[:, 0], val.pairs[:, 1]]
-    by_touch = execute.stop_agreement(val.physics_stop, touch, val.primitive, t_n,
-                                      window=args.window)
-    print("agreement with the finger-touch fast model (the planner's default):",
-          {n: round(by_touch[n]["agreement"], 3) for n in ("all", *actions.PRIMITIVES)})
+    # The same physics against other fast models: only the fast side changes, so no rollout
+    # is repeated.
+    variants = {"joint_offset_no_margin": dict(finger_touch=False)}  # the paper's model
+    for mm in (0.0, 2.5, 5.0, 7.5):
+        if abs(mm * 1e-3 - args.sphere_margin) > 1e-9:
+            variants[f"finger_touch_margin_{mm:g}mm"] = dict(finger_touch=True, margin=mm * 1e-3)
+    by_variant = {}
+    for name, kw in variants.items():
+        fs = prob.fast_stops(config.q_thres, **kw)[val.pairs[:, 0], val.pairs[:, 1]]
+        tab = execute.stop_agreement(val.physics_stop, fs, val.primitive, t_n,
+                                     window=args.window)
+        both = (fs < t_n) & (val.physics_stop < t_n)
+        tab["fast_minus_physics_mean"] = (float(np.mean((fs - val.physics_stop)[both]))
+                                          if both.any() else float("nan"))
+        by_variant[name] = tab
+    print("agreement of other fast models with the same physics:")
+    for name, tab in by_variant.items():
+        print(f"  {name:<28}" + "".join(f"{n} {tab[n]['agreement']:.3f}  "
+                                        for n in ("all", *actions.PRIMITIVES))
+              + f"late {tab['fast_minus_physics_mean']:+.2f}")
 
     out = args.out or (pathlib.Path(__file__).resolve().parent / "results" /
                        f"validate_stop_model_{jax.devices()[0].platform}.json")
     atomic_write_json(out, dict(
-        **machine_info(), sizes=dict(pairs=len(pairs), actions=a_n, candidates=args.candidates,
+        **machine_info(), engine=engine, sphere_margin=args.sphere_margin,
+        fast_model=(f"a finger's first touch stops; spheres grown by {args.sphere_margin} m "
+                    f"(EpisodeConfig default {EpisodeConfig.sphere_margin} m)"),
+        sizes=dict(pairs=len(pairs), actions=a_n, candidates=args.candidates,
                                      hypotheses=args.hypotheses, waypoints=t_n,
                                      substeps=args.substeps, batch=val.stats["chunk"],
                                      devices=val.stats["devices"], object=args.object),
@@ -260,7 +299,7 @@ def main(argv: list[str] | None = None) -> int:
         compile_s=compile_s, timing_includes_compile=not args.warmup, rollout=val.stats,
         agreement=val.table,
         agreement_where_either_stops=relevant, diagnostics=diag,
-        agreement_by_gain_q_thres=by_q, agreement_finger_touch=by_touch,
+        agreement_joint_offset_by_q_thres=by_q, agreement_variants=by_variant,
         pairs_detail=dict(pairs=val.pairs, physics_stop=val.physics_stop,
                           fast_stop=val.fast_stop, reason=val.physics_reason,
                           first_contact=val.first_contact, primitive=val.primitive)))

@@ -80,6 +80,19 @@ class EpisodeConfig:
         the action only once the offset exceeds ``q_thres``); only the rigid links' cells are
         then free-space evidence (``GainConfig.free_space_from``). ``hand = "rigid"`` always
         stops on touch.
+      sphere_margin: grows every sphere of the planner's hand model and of the measured sweep
+        the update reads by this much (m). The spheres are inscribed in the hand's collision
+        geoms, so they touch later than the hand does: without a margin the fast model's stop
+        comes 1.5-1.8 waypoints after the physics stop (which is the first physical contact),
+        with 5 mm within half a waypoint, and the stop agreement (+-2 waypoints) rises from
+        0.71/0.84/0.95 to 0.83/0.91/0.97 on three problems of 96-400 pairs
+        (``experiments/validate_stop_model.py``, experiments/results/validate_stop_model/).
+        In the closed loop (``experiments/evaluate.py``, 10 seeds) 5 mm made the actions more
+        informative (final entropy 1.76 vs 2.49 nats, 15 vs 33 of ~50 actions under 0.01
+        nats) but resolved 8/10 seeds against 9/10 and left one seed confident in the wrong
+        handle: the grown measured sweep can declare free the cells of the surface it stopped
+        at. So the default stays 0 (the paper's geometry) until the update guards against
+        that. The gain's stencil grows to ``GainConfig.max_radius + sphere_margin``.
       contact_window: ``GainConfig.contact_window`` of ``free_space_and_contact``: how many
         waypoints the observed stop may lie from a hypothesis' predicted one and still count
         as its contact.
@@ -102,6 +115,7 @@ class EpisodeConfig:
     hand: Literal["soft", "rigid"] = "soft"
     finger_stop: Literal["touch", "joint_offset"] = "touch"
     contact_window: int = 0
+    sphere_margin: float = 0.0
     success_position: float = 0.01
     success_rotation_deg: float = 15.0
     sensor: occupancy.SensorModel = occupancy.SensorModel()
@@ -115,6 +129,9 @@ class EpisodeConfig:
         if not 0.0 < self.collision_scale <= 1.0:
             raise ValueError(f"EpisodeConfig.collision_scale must lie in (0, 1], got "
                              f"{self.collision_scale}")
+        if not 0.0 <= self.sphere_margin <= 0.02:
+            raise ValueError(f"EpisodeConfig.sphere_margin must lie in [0, 0.02] m, got "
+                             f"{self.sphere_margin}")
         if not self.entropy_threshold >= 0:
             raise ValueError(f"EpisodeConfig.entropy_threshold must be >= 0, got "
                              f"{self.entropy_threshold}")
@@ -147,7 +164,8 @@ class EpisodeConfig:
         """The planner's model; its joint-offset threshold is the executor's."""
         return gain.GainConfig(measurement=self.measurement, sensor=self.sensor,
                                q_thres=self.exec_config().q_thres,
-                               contact_window=self.contact_window)
+                               contact_window=self.contact_window,
+                               max_radius=gain.GainConfig.max_radius + self.sphere_margin)
 
     def execution_model(self, scene: scene_mod.Scene) -> mujoco.MjModel:
         """The physics model the executor runs (the hand made rigid for ``hand="rigid"``)."""
@@ -159,13 +177,15 @@ class EpisodeConfig:
         """``action_one -> Sweep`` of the planner's fast model: every hand sphere counts as
         rigid (a touch stops) for the rigid hand and for ``finger_stop="touch"``."""
         return functools.partial(robot.sweep, geom, params,
-                                 rigid_hand=self.hand == "rigid" or self.finger_stop == "touch")
+                                 rigid_hand=self.hand == "rigid" or self.finger_stop == "touch",
+                                 margin=self.sphere_margin)
 
     def measured_sweep(self, geom: robot.RobotGeometry, params: robot.SynergyParams,
                        action_one: Any, result: execute.ExecutionResult) -> Any:
         """The sweep of the executed (measured) configurations, labelled like the hand that
         ran them (the executor labels it like the soft hand's nominal one)."""
-        measured = execute.executed_sweep(geom, params, action_one, result)
+        measured = robot.inflate_sweep(execute.executed_sweep(geom, params, action_one, result),
+                                       self.sphere_margin)
         return robot.rigid_hand_sweep(measured) if self.hand == "rigid" else measured
 
     def action_config(self) -> actions_mod.ActionConfig:

@@ -1087,6 +1087,65 @@ def make_mjx_rollout(model: mujoco.MjModel, params: SynergyParams,
     return rollout
 
 
+def make_c_rollout(model: mujoco.MjModel, geom: RobotGeometry, params: SynergyParams,
+                   config: ExecConfig = ExecConfig()) -> Callable[..., MjxRolloutResult]:
+    """The rollout of :func:`make_mjx_rollout`, one pair at a time in MuJoCo's C engine.
+
+    Each pair is :func:`execute_action` on a fresh ``MjData`` with the object's free joint at
+    the pair's pose, so it is exactly the executor of the closed loop (on the default scene its
+    stops equal the MJX rollouts' pair for pair:
+    experiments/results/validate_stop_model/README.md). On a CPU it needs no compilation,
+    which makes it the cheap reference there; MJX is for thousands of pairs on a GPU.
+
+    Returns:
+      ``rollout(actions, pair_action, poses) -> MjxRolloutResult`` (same arguments as the MJX
+      rollout, without per-pair thresholds). ``disp_pos`` / ``disp_angle`` per segment are not
+      recorded by the C executor and are NaN; everything else is filled.
+    """
+    stats: dict[str, Any] = {}
+    jnt = model.body("object").jntadr[0]
+    qadr, vadr = int(model.jnt_qposadr[jnt]), int(model.jnt_dofadr[jnt])
+
+    def rollout(actions: Actions, pair_action: Any, poses: Any) -> MjxRolloutResult:
+        sel = np.asarray(pair_action, np.int64)
+        poses = np.asarray(poses, np.float64)
+        if sel.ndim != 1 or poses.shape != (sel.shape[0], 7):
+            raise ValueError(f"pair_action must be [N] and poses [N, 7], got {sel.shape} and "
+                             f"{poses.shape}")
+        t0 = time.perf_counter()
+        rows, steps = [], 0
+        for a, pose in zip(sel, poses, strict=True):
+            data = mujoco.MjData(model)
+            data.qpos[qadr:qadr + 7] = pose
+            data.qvel[vadr:vadr + 6] = 0.0
+            mujoco.mj_forward(model, data)
+            one = jax.tree.map(lambda x, a=a: np.asarray(x)[a], actions)
+            res = execute_action(model, data, geom, params, one, config=config)
+            steps += res.steps
+            rows.append(res)
+        t_n = int(np.shape(actions.q_arm)[1])
+        nan = np.full((len(rows), t_n), np.nan, np.float32)
+        out = MjxRolloutResult(
+            stop_time=np.asarray([r.stop_time for r in rows], np.int32),
+            reason=np.asarray([REASONS.index(r.reason) for r in rows], np.int32),
+            wrench_offset=np.stack([r.wrench_offset for r in rows]).astype(np.float32),
+            joint_offset=np.stack([r.joint_offset for r in rows]).astype(np.float32),
+            contact=np.stack([r.contact for r in rows]).astype(bool),
+            disp_pos=nan, disp_angle=nan.copy(),
+            disp_pos_at_stop=np.asarray([r.displacement_pos_at_stop for r in rows], np.float32),
+            disp_angle_at_stop=np.asarray([r.displacement_angle_at_stop for r in rows],
+                                          np.float32),
+            finite=np.asarray([np.all(np.isfinite(r.object_after)) for r in rows]))
+        wall = time.perf_counter() - t0
+        stats.update(wall_s=wall, lanes=len(rows), physics_steps=steps,
+                     steps_per_s=steps / wall if wall > 0 else float("nan"), chunk=1,
+                     devices=1, platform="mujoco-c")
+        return out
+
+    rollout.stats = stats
+    return rollout
+
+
 # --------------------------------------------------------------------------------------------
 # Validation of the fast stop model
 # --------------------------------------------------------------------------------------------

@@ -961,7 +961,7 @@ def wrench_offset_norm(f: Array, tau: Array, f0: Array, tau0: Array, lam: float 
 
 
 def sweep(geom: RobotGeometry, params: SynergyParams, actions_one: Actions, *,
-          rigid_hand: bool = False) -> Sweep:
+          rigid_hand: bool = False, margin: float = 0.0) -> Sweep:
     """Sphere model, labels and contact Jacobians along one (unbatched) action.
 
     Args:
@@ -971,6 +971,7 @@ def sweep(geom: RobotGeometry, params: SynergyParams, actions_one: Actions, *,
       rigid_hand: the hand made rigid (:func:`stiffen_hand`): every sphere is rigid for every
         primitive (:func:`rigid_hand_sweep`), so a touch anywhere stops the action on the
         wrench threshold, like a rigid gripper with an F/T sensor.
+      margin: added to every sphere radius (m; :func:`inflate_sweep`).
     Returns: :class:`nbpe.types.Sweep`; for poke (or ``rigid_hand``) every sphere is rigid
       (the locked fist) and ``compliance`` is 0; otherwise ``compliance`` is ``E^-1``
       (spring) or ``A`` (grasp).
@@ -998,7 +999,21 @@ def sweep(geom: RobotGeometry, params: SynergyParams, actions_one: Actions, *,
         contact_jac=jac,
         compliance=hand_compliance(params, primitive),
     )
+    out = inflate_sweep(out, margin)
     return rigid_hand_sweep(out) if rigid_hand else out
+
+
+def inflate_sweep(sweep_one: Sweep, margin: float) -> Sweep:
+    """The same sweep with every active sphere's radius grown by ``margin`` (m; inactive
+    spheres, radius <= 0, stay inactive).
+
+    The sphere model is an inner approximation of the hand's collision geoms (spheres inscribed
+    in capsules and boxes, at 1.25 radii spacing), so in physics the hand touches an object
+    before any sphere does; the margin makes up for that (``EpisodeConfig.sphere_margin``)."""
+    if margin == 0:
+        return sweep_one
+    r = jnp.asarray(sweep_one.radii, jnp.float32)
+    return dataclasses.replace(sweep_one, radii=jnp.where(r > 0, r + margin, r))
 
 
 def rigid_hand_sweep(sweep_one: Sweep) -> Sweep:

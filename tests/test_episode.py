@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from nbpe import cli, episode, report, se3
+from nbpe import cli, episode, gain, report, se3
 from nbpe.scene import default_scene
 
 TINY = dict(n_hypotheses=32, n_points=120, n_candidates=16, n_waypoints=12, prior_steps=60,
@@ -103,6 +103,11 @@ def test_config_rejects_bad_planner_and_primitives():
     assert episode.EpisodeConfig().hand == "soft"
     with pytest.raises(ValueError, match="finger_stop"):
         episode.EpisodeConfig(finger_stop="never")
+    with pytest.raises(ValueError, match="sphere_margin"):
+        episode.EpisodeConfig(sphere_margin=-0.001)
+    grown = episode.EpisodeConfig(sphere_margin=0.004)
+    assert grown.planner_sweep_fn(None, None).keywords["margin"] == 0.004
+    assert grown.gain_config().max_radius == pytest.approx(gain.GainConfig.max_radius + 0.004)
     touch = episode.EpisodeConfig(planner="touch_only").planner_config()
     assert touch.measurement == "free_space_and_contact" and touch.sensor.beta == 0.5
 

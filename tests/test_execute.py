@@ -289,6 +289,25 @@ def test_validate_stop_model_reports_agreement(world, fast, mjx_run):
         execute.validate_stop_model(rollout, world["acts"], pose, stop[:2], pairs)
 
 
+def test_c_rollout_is_the_executor_pair_by_pair(world, results, mjx_run):
+    """The C-engine rollout runs :func:`execute_action` per pair: the same outcome as the
+    executor from the settled scene (the box placed at rest, not settled, so within 1
+    waypoint) and as MJX; it plugs into the validation unchanged."""
+    c_roll = execute.make_c_rollout(world["model"], world["geom"], world["params"], CFG)
+    pose = np.asarray(world["rest"].qpos[:7], np.float32)
+    res = c_roll(world["acts"], np.arange(3), np.tile(pose, (3, 1)))
+    _, mjx = mjx_run
+    for i, r in enumerate(results):
+        assert execute.REASONS[int(res.reason[i])] == r.reason
+        assert abs(int(res.stop_time[i]) - r.stop_time) <= 1
+        assert abs(int(res.stop_time[i]) - int(mjx.stop_time[i])) <= 1
+    assert res.contact.shape == (3, T) and bool(np.all(res.finite))
+    assert np.all(np.isnan(res.disp_pos))  # not recorded by the C executor, and says so
+    assert c_roll.stats["platform"] == "mujoco-c" and c_roll.stats["steps_per_s"] > 0
+    with pytest.raises(ValueError, match="pair_action"):
+        c_roll(world["acts"], np.arange(2), np.tile(pose, (3, 1)))
+
+
 def test_mjx_rejects_bad_input(world, mjx_run):
     rollout, _ = mjx_run
     pose = np.tile(np.asarray(world["rest"].qpos[:7], np.float32), (2, 1))

@@ -461,6 +461,23 @@ def test_rigid_sweep_marks_all_spheres_rigid(geom, params):
     np.testing.assert_array_equal(hard.radii, soft.radii)
 
 
+def test_sphere_margin_grows_active_spheres_only(geom, params):
+    """``margin`` adds to every active radius and to nothing else; inactive (radius <= 0)
+    spheres stay inactive; a zero margin is the identity."""
+    acts = _actions_for(geom)
+    one = jax.tree.map(lambda x: x[0], acts)
+    base = robot.sweep(geom, params, one)
+    grown = robot.sweep(geom, params, one, margin=0.004)
+    np.testing.assert_allclose(grown.radii, base.radii + 0.004, rtol=0, atol=1e-7)
+    for f in ("centers", "rigid", "link", "contact_jac", "compliance"):
+        np.testing.assert_array_equal(getattr(grown, f), getattr(base, f))
+    holes = dataclasses.replace(base, radii=base.radii.at[:3].set(0.0))
+    out = robot.inflate_sweep(holes, 0.004)
+    assert np.all(np.asarray(out.radii[:3]) == 0.0)
+    np.testing.assert_allclose(out.radii[3:], base.radii[3:] + 0.004, atol=1e-7)
+    assert robot.inflate_sweep(base, 0.0) is base
+
+
 # ------------------------------------------------------------------------------------------
 # Rigid hand (compliance ablation)
 # ------------------------------------------------------------------------------------------
