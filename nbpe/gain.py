@@ -867,6 +867,20 @@ def _normalize(log_w: Array) -> Array:
     return log_w - jnp.where(jnp.isfinite(lse), lse, 0.0)
 
 
+def _vmap_chunk(fn: Callable[[Any], Array], in_axis: int = 0) -> Callable[[Any], Array]:
+    """``jax.vmap(fn, in_axes=in_axis)``, except that a chunk of one action calls ``fn``
+    directly (the CPU default): a vmapped scatter carries the batch index in every one of its
+    index rows, which costs XLA:CPU measurable time for nothing."""
+
+    def run(x: Any) -> Array:
+        if jax.tree.leaves(x)[0].shape[in_axis] == 1:
+            one = jax.tree.map(lambda v: jnp.squeeze(v, in_axis), x)
+            return jax.tree.map(lambda v: v[None], fn(one))
+        return jax.vmap(fn, in_axes=in_axis)(x)
+
+    return run
+
+
 def _point_times_chunk(ctx: _Context, sweeps: Sweep, spec: GridSpec, config: GainConfig,
                        region: tuple[int, int, int] | None = None) -> Array:
     """``[H, P, C, NF]`` first time each field occupies each model point's cell, for the ``C``
@@ -876,8 +890,8 @@ def _point_times_chunk(ctx: _Context, sweeps: Sweep, spec: GridSpec, config: Gai
     if config.occupancy == "direct":
         one = functools.partial(_direct_point_times, ctx, spec=spec, config=config)
         return jax.vmap(one, out_axes=2)(sweeps)
-    fields = jax.vmap(lambda sw: _fields(sw, spec, config, region=region,
-                                         origin=ctx.origin))(sweeps)  # [C, R, NF]
+    fields = _vmap_chunk(lambda sw: _fields(sw, spec, config, region=region,
+                                            origin=ctx.origin))(sweeps)  # [C, R, NF]
     return jnp.swapaxes(fields, 0, 1)[ctx.rows]  # [H, P, C, NF] row gather
 
 
@@ -902,7 +916,7 @@ def _evaluate_chunk(ctx: _Context, sweeps: Sweep, spec: GridSpec, config: GainCo
         stop = jnp.asarray(stop, jnp.int32)
         rigid_stop = jnp.zeros(stop.shape, bool)
     free = _free_times(times, config)  # [H, P, C]
-    loglik = jax.vmap(_swept_loglik, in_axes=(2, None, None))(free, ctx.llr, t_n)
+    loglik = _vmap_chunk(lambda f: _swept_loglik(f, ctx.llr, t_n), in_axis=2)(free)
     if config.measurement == "free_space_and_contact":
         loglik = loglik + jax.vmap(_contact_loglik, in_axes=(0, None, None, None))(
             stop, t_n, config.contact_noise, config.contact_window)
