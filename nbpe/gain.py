@@ -788,8 +788,9 @@ def _deflection_stop(t_link: Array, n_l: Array, sweep: Sweep, q_weights: Array,
     k = jnp.einsum("jk,tlmk->tlmj", comp, jac, precision=_HI)  # [T, L, 3, NJ]
     k = (k * jnp.sqrt(jnp.maximum(q_weights, 0.0))).reshape(t_n, n_links * 3, nj)
     on = t_link[None] <= jnp.arange(t_n)[:, None, None]  # [T, H, L]: contact persists
-    # Unit forces of the links in contact, flattened to [T, H, 3 L] (no size-3 minor axis).
-    u = jnp.where(jnp.repeat(on, 3, axis=-1), n_l.reshape(1, -1, n_links * 3), 0.0)
+    # Unit forces of the links in contact, flattened to [T, H, 3 L] (no size-3 minor axis);
+    # broadcast from [T, H, L, 1], which XLA:CPU builds faster than a repeated mask.
+    u = jnp.where(on[..., None], n_l[None], 0.0).reshape(t_n, -1, n_links * 3)
 
     def deflect(prec: Any) -> Callable[[Array], Array]:
         return lambda u: jnp.einsum("thk,tkj->thj", u, k, precision=prec)  # [T, H, NJ]
