@@ -771,10 +771,7 @@ def _first_contacts(times: Array, normals: Array, t_n: int) -> tuple[Array, Arra
     kmin = _tree_min(key, 1).astype(jnp.int32)  # [H, C, NF]
     t_first, first_p = kmin // p_n, kmin % p_n
     n_l = jnp.take_along_axis(normals, first_p[..., 1:].reshape(h_n, c_n * l_n, 1), axis=1)
-    # The barrier keeps XLA from fusing these gathers into the deflection's per-timestep
-    # operands, which would redo them T times.
-    return lax.optimization_barrier((t_first[..., 0], t_first[..., 1:],
-                                     n_l.reshape(h_n, c_n, l_n, 3)))
+    return t_first[..., 0], t_first[..., 1:], n_l.reshape(h_n, c_n, l_n, 3)
 
 
 def _deflection_stop(t_link: Array, n_l: Array, sweep: Sweep, q_weights: Array,
