@@ -1,9 +1,13 @@
-"""Validate the fast stop model (``nbpe.gain``) against physics (``mujoco.mjx``).
+"""Validate the fast stop model (``nbpe.gain``) against physics (MJX or the C engine).
 
 For ``N`` (action, hypothesis) pairs on a scene (default: the paper's mug), the object's free
-joint is placed at the hypothesis pose and the action is rolled out in MJX with the executor's
-controller and stopping rule (``nbpe.execute``); the physics stop waypoint is compared with the
-fast model's ``s(a, i)``. Agreement = both stop within +-``--window`` waypoints, or neither
+joint is placed at the hypothesis pose and the action is rolled out with the executor's
+controller and stopping rule (``nbpe.execute``): batched in MJX (``--engine mjx``, for GPUs)
+or pair by pair in the C executor itself (``--engine c``, the default on CPU: no compilation,
+about 9,000 physics steps/s on one core); the physics stop waypoint is compared with the
+fast model's ``s(a, i)``: the planner's default (a finger's first touch stops; spheres grown by
+``--sphere-margin``), plus the paper's joint-offset model and other margins on the same
+physics. Agreement = both stop within +-``--window`` waypoints, or neither
 stops; reported per primitive with the stop / no-stop confusion.
 
 Hypotheses: the true pose, plus ``H - 1`` poses upright on the table with uniformly random yaw
@@ -12,8 +16,8 @@ Fig. 1). Candidates: ``nbpe.actions.sample_candidates`` around the hypotheses' o
 posterior with the camera's grid, valid ones only. Pairs are drawn uniformly over (valid
 action, hypothesis); the table also reports the pairs where either side stops.
 
-    python experiments/validate_stop_model.py --pairs 64 --hypotheses 16 --candidates 64  # CPU
-    python experiments/validate_stop_model.py --pairs 4096 --batch 1024 --warmup           # GPU
+    python experiments/validate_stop_model.py --pairs 400 --hypotheses 16 --candidates 64  # CPU
+    python experiments/validate_stop_model.py --pairs 4096 --batch 1024 --warmup    # GPU, MJX
 
 Prints a table and writes JSON (machine, device, versions, sizes, throughput, agreement) to
 ``experiments/results/validate_stop_model_<platform>.json`` (or ``--out``).
