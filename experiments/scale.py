@@ -125,7 +125,7 @@ def _setup(args: argparse.Namespace) -> _Setup:
     log_odds, _ = occupancy.integrate_view(occupancy.prior_log_odds(spec, cfg.sensor), spec,
                                            view, cfg.sensor)
     sample = prior.sample_prior(surface, view, key=k_prior, config=cfg.prior_config())
-    scorer = gain.make_scorer(spec, cfg.planner_config(),
+    scorer = gain.make_scorer(spec, cfg.planner_config(geom),
                               sweep_fn=cfg.planner_sweep_fn(geom, params),
                               q_weights=1.0 / np.square(exec_cfg.sigma_q(params)))
     return _Setup(geom=geom, params=params, spec=spec, log_odds=log_odds,

@@ -39,6 +39,9 @@ PLANNERS = ("information_gain", "random", "touch_only", "ignore_stop")
 FINGER_STOPS = ("touch", "joint_offset")
 
 
+_SMALL_SPHERE = 0.01  # m: the SoftHand's phalanx spheres are 8-10 mm, its palm and wrist 15-20 mm
+
+
 @dataclasses.dataclass(frozen=True)
 class EpisodeConfig:
     """Sizes and thresholds of one episode (hashable; every field has a working default).
@@ -160,12 +163,24 @@ class EpisodeConfig:
     def exec_config(self) -> execute.ExecConfig:
         return execute.ExecConfig()
 
-    def gain_config(self) -> gain.GainConfig:
-        """The planner's model; its joint-offset threshold is the executor's."""
+    def gain_config(self, geom: robot.RobotGeometry | None = None) -> gain.GainConfig:
+        """The planner's model; its joint-offset threshold is the executor's. Given the
+        robot's geometry, the spheres up to 1 cm (+ margin; the SoftHand's phalanges, 65 of
+        89) get their own smaller stencil (``GainConfig.radius_classes``): the same fields,
+        about half the raster work (the 2 cm stencil has 3x the cells)."""
+        max_radius = gain.GainConfig.max_radius + self.sphere_margin
+        classes: tuple[tuple[float, int], ...] = ()
+        if geom is not None:
+            radii = np.asarray(geom.sphere_radius, np.float64) + self.sphere_margin
+            # 1 um of slack: a float32 radius a rounding step above its bound is still inside.
+            classes = gain.radius_classes_for(radii, (_SMALL_SPHERE + self.sphere_margin + 1e-6,))
+            if radii.max() > max_radius + 1e-6:
+                raise ValueError(f"the robot's largest sphere ({radii.max():.4f} m with the "
+                                 f"margin) exceeds the gain's stencil ({max_radius:.4f} m)")
         return gain.GainConfig(measurement=self.measurement, sensor=self.sensor,
                                q_thres=self.exec_config().q_thres,
-                               contact_window=self.contact_window,
-                               max_radius=gain.GainConfig.max_radius + self.sphere_margin)
+                               contact_window=self.contact_window, max_radius=max_radius,
+                               radius_classes=classes)
 
     def execution_model(self, scene: scene_mod.Scene) -> mujoco.MjModel:
         """The physics model the executor runs (the hand made rigid for ``hand="rigid"``)."""
@@ -192,9 +207,9 @@ class EpisodeConfig:
         return actions_mod.ActionConfig(n_waypoints=self.n_waypoints,
                                         primitives=tuple(self.primitives))
 
-    def planner_config(self) -> gain.GainConfig:
-        """The scorer's model for the chosen planner."""
-        cfg = self.gain_config()
+    def planner_config(self, geom: robot.RobotGeometry | None = None) -> gain.GainConfig:
+        """The scorer's model for the chosen planner (``geom``: see :meth:`gain_config`)."""
+        cfg = self.gain_config(geom)
         if self.planner == "touch_only":
             return dataclasses.replace(cfg, measurement="free_space_and_contact",
                                        sensor=dataclasses.replace(cfg.sensor, beta=0.5))
@@ -379,11 +394,11 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
     posterior_initial = np.asarray(belief_mod.occupancy_posterior(b, log_odds))
     occupancy_initial = np.asarray(log_odds)
 
-    gain_cfg = config.gain_config()
+    gain_cfg = config.gain_config(geom)
     # After execution the measured configuration is swept: every link's cells are free space.
     update_cfg = dataclasses.replace(gain_cfg, free_space_from="all")
     act_cfg = config.action_config()
-    scorer = gain.make_scorer(spec, config.planner_config(),
+    scorer = gain.make_scorer(spec, config.planner_config(geom),
                               sweep_fn=config.planner_sweep_fn(geom, params),
                               q_weights=1.0 / np.square(exec_cfg.sigma_q(params)))
 

@@ -513,15 +513,15 @@ def run_multi_episode(scene: scene_mod.Scene, config: MultiConfig | EpisodeConfi
             belief_mod.check_belief(b)
             beliefs.append(b)
 
-    gain_cfg = ep.gain_config()
+    gain_cfg = ep.gain_config(geom)
     update_cfg = dataclasses.replace(gain_cfg, free_space_from="all")
     act_cfg = ep.action_config()
     sweep_fn = ep.planner_sweep_fn(geom, params)
-    scorer = gain.make_scorer(spec, ep.planner_config(), sweep_fn=sweep_fn,
+    scorer = gain.make_scorer(spec, ep.planner_config(geom), sweep_fn=sweep_fn,
                               q_weights=1.0 / np.square(exec_cfg.sigma_q(params)))
     n_per = max(1, ep.n_candidates // k_n)
     contact = ep.measurement == "free_space_and_contact"
-    planner_cfg = ep.planner_config()
+    planner_cfg = ep.planner_config(geom)
     eps = float(planner_cfg.contact_noise)
     tables = outcome_tables(planner_cfg, spec, sweep_fn,
                             1.0 / np.square(exec_cfg.sigma_q(params))) if contact else None

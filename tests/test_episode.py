@@ -144,3 +144,31 @@ def test_config_derives_the_planner_and_physics_models():
     k_soft = float(m_soft.jnt_stiffness[m_soft.joint(joint).id])
     k_rigid = float(m_rigid.jnt_stiffness[m_rigid.joint(joint).id])
     assert k_soft > 0 and k_rigid == pytest.approx(robot.RIGID_HAND_FACTOR * k_soft)
+
+
+@pytest.mark.parametrize("margin", [0.0, 0.005])
+def test_gain_config_gives_the_robot_small_stencils_that_cover_every_sphere(margin):
+    """With the geometry, the phalanx spheres get the 1 cm (+ margin) stencil and no sphere of
+    a real sweep exceeds its class (the classes are exact: tests/test_gain.py)."""
+    import jax
+
+    from nbpe import actions, robot
+
+    cfg = episode.EpisodeConfig(sphere_margin=margin)
+    scene = default_scene()
+    model = cfg.execution_model(scene)
+    geom = robot.RobotGeometry.from_mjmodel(model)
+    params = robot.SynergyParams.from_mjmodel(model)
+    gcfg = cfg.gain_config(geom)
+    ((r_small, n_small),) = gcfg.radius_classes
+    assert r_small == pytest.approx(0.01 + margin, abs=1e-5) and 0 < n_small < geom.num_spheres
+    assert cfg.planner_config(geom).radius_classes == gcfg.radius_classes
+    assert cfg.gain_config().radius_classes == ()
+    acts = actions.build_actions(geom, params, np.array([0, 1, 2]),
+                                 np.array([[0.0, 0.0, 0.06]] * 3, np.float32),
+                                 np.array([[0.0, 0.0, -1.0]] * 3, np.float32),
+                                 np.zeros(3, np.float32))
+    sweep_fn = cfg.planner_sweep_fn(geom, params)
+    for a in range(3):
+        one = jax.tree.map(lambda x, a=a: x[a], acts)
+        assert not bool(gain._truncated(sweep_fn(one), gcfg))
