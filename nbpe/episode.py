@@ -165,18 +165,19 @@ class EpisodeConfig:
 
     def gain_config(self, geom: robot.RobotGeometry | None = None) -> gain.GainConfig:
         """The planner's model; its joint-offset threshold is the executor's. Given the
-        robot's geometry, the spheres up to 1 cm (+ margin; the SoftHand's phalanges, 65 of
-        89) get their own smaller stencil (``GainConfig.radius_classes``): the same fields,
-        about half the raster work (the 2 cm stencil has 3x the cells)."""
+        robot's geometry, the stencil is sized to its largest sphere (+ margin), and the
+        spheres up to 1 cm (+ margin; the SoftHand's phalanges, 65 of 89) get their own
+        smaller one (``GainConfig.radius_classes``): the same fields, about half the raster
+        work (the 2 cm stencil has 3x the cells). Without it, the default 2 cm (+ margin)."""
         max_radius = gain.GainConfig.max_radius + self.sphere_margin
         classes: tuple[tuple[float, int], ...] = ()
         if geom is not None:
-            radii = np.asarray(geom.sphere_radius, np.float64) + self.sphere_margin
             # 1 um of slack: a float32 radius a rounding step above its bound is still inside.
-            classes = gain.radius_classes_for(radii, (_SMALL_SPHERE + self.sphere_margin + 1e-6,))
-            if radii.max() > max_radius + 1e-6:
-                raise ValueError(f"the robot's largest sphere ({radii.max():.4f} m with the "
-                                 f"margin) exceeds the gain's stencil ({max_radius:.4f} m)")
+            radii = np.asarray(geom.sphere_radius, np.float64) + self.sphere_margin
+            max_radius = float(radii.max()) + 1e-6
+            small = _SMALL_SPHERE + self.sphere_margin + 1e-6
+            if small < max_radius:
+                classes = gain.radius_classes_for(radii, (small,))
         return gain.GainConfig(measurement=self.measurement, sensor=self.sensor,
                                q_thres=self.exec_config().q_thres,
                                contact_window=self.contact_window, max_radius=max_radius,

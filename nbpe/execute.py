@@ -1113,13 +1113,14 @@ def make_c_rollout(model: mujoco.MjModel, geom: RobotGeometry, params: SynergyPa
             raise ValueError(f"pair_action must be [N] and poses [N, 7], got {sel.shape} and "
                              f"{poses.shape}")
         t0 = time.perf_counter()
+        acts = jax.tree.map(np.asarray, actions)  # once, not per pair
         rows, steps = [], 0
         for a, pose in zip(sel, poses, strict=True):
             data = mujoco.MjData(model)
             data.qpos[qadr:qadr + 7] = pose
             data.qvel[vadr:vadr + 6] = 0.0
             mujoco.mj_forward(model, data)
-            one = jax.tree.map(lambda x, a=a: np.asarray(x)[a], actions)
+            one = jax.tree.map(lambda x, a=a: x[a], acts)
             res = execute_action(model, data, geom, params, one, config=config)
             steps += res.steps
             rows.append(res)

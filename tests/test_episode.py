@@ -162,6 +162,7 @@ def test_gain_config_gives_the_robot_small_stencils_that_cover_every_sphere(marg
     gcfg = cfg.gain_config(geom)
     ((r_small, n_small),) = gcfg.radius_classes
     assert r_small == pytest.approx(0.01 + margin, abs=1e-5) and 0 < n_small < geom.num_spheres
+    assert gcfg.max_radius == pytest.approx(float(np.max(geom.sphere_radius)) + margin, abs=1e-5)
     assert cfg.planner_config(geom).radius_classes == gcfg.radius_classes
     assert cfg.gain_config().radius_classes == ()
     acts = actions.build_actions(geom, params, np.array([0, 1, 2]),
