@@ -39,9 +39,10 @@ import pathlib
 import sys
 import time
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")  # see nbpe.execute
-
-import jax  # noqa: E402
+# No process-wide XLA flags here: the CPU-only compile options MJX needs are applied per compile
+# by nbpe.execute.make_mjx_rollout, and only on the CPU backend (jaxlib 0.11 on a GPU machine
+# rejects CPU flags in XLA_FLAGS at start).
+import jax
 
 # MJX programs take minutes to compile: keep them across runs (the tests' cache folder).
 jax.config.update("jax_compilation_cache_dir", os.environ.get(
