@@ -18,6 +18,12 @@ action, hypothesis); the table also reports the pairs where either side stops.
 
     python experiments/validate_stop_model.py --pairs 400 --hypotheses 16 --candidates 64  # CPU
     python experiments/validate_stop_model.py --pairs 4096 --batch 1024 --warmup    # GPU, MJX
+    python experiments/validate_stop_model.py --engine mjx --pairs 4096 --c-workers 14  # + C
+
+With ``--c-workers N`` the same pairs are also rolled out in the C engine by ``N``
+spawned CPU processes while MJX compiles and runs, and the two engines are compared pair for
+pair (stop waypoint, reason, first contact). The MJX rollout's compile time is read from JAX's
+compile events, so the throughput excluding compilation is reported without a warm-up call.
 
 Prints a table and writes JSON (machine, device, versions, sizes, throughput, agreement) to
 ``experiments/results/validate_stop_model_<platform>.json`` (or ``--out``).
@@ -26,8 +32,10 @@ Prints a table and writes JSON (machine, device, versions, sizes, throughput, ag
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import dataclasses
 import functools
+import multiprocessing
 import os
 import pathlib
 import platform
@@ -145,6 +153,90 @@ def draw_pairs(n_actions: int, n_hyp: int, n_pairs: int, seed: int) -> np.ndarra
     return np.stack([flat // n_hyp, flat % n_hyp], axis=1)
 
 
+class _CompileClock:
+    """Sums JAX's compile-stage durations (trace, lowering, XLA compile) while active."""
+
+    def __init__(self) -> None:
+        self.total = 0.0
+        self.active = False
+        jax.monitoring.register_event_duration_secs_listener(self._on)
+
+    def _on(self, name: str, secs: float, **_: object) -> None:
+        if self.active and name.startswith("/jax/core/compile/"):
+            self.total += secs
+
+
+def _c_rollout_part(model: mujoco.MjModel, config: execute.ExecConfig, acts: object,
+                    pair_action: np.ndarray, poses: np.ndarray) -> dict:
+    """One worker's share of the C-engine rollouts (runs in a spawned CPU process)."""
+    geom = robot.RobotGeometry.from_mjmodel(model)
+    params = robot.SynergyParams.from_mjmodel(model)
+    rollout = execute.make_c_rollout(model, geom, params, config)
+    res = rollout(acts, pair_action, poses)
+    return dict(stop_time=np.asarray(res.stop_time), reason=np.asarray(res.reason),
+                contact=np.asarray(res.contact), steps=int(rollout.stats["physics_steps"]))
+
+
+def start_c_cross_check(prob: Problem, pairs: np.ndarray, workers: int
+                        ) -> tuple[concurrent.futures.ProcessPoolExecutor, list, float]:
+    """Submit the C-engine rollouts of ``pairs`` to ``workers`` spawned processes (JAX on the
+    CPU there, whatever the parent's backend); returns the pool, the futures (in pair order)
+    and the start time."""
+    acts = jax.tree.map(np.asarray, prob.actions)
+    poses = np.asarray(prob.poses, np.float64)[pairs[:, 1]]
+    parts = np.array_split(np.arange(len(pairs)), min(len(pairs), 4 * workers))
+    old = os.environ.get("JAX_PLATFORMS")
+    os.environ["JAX_PLATFORMS"] = "cpu"  # read by the children at spawn, not by this process
+    try:
+        pool = concurrent.futures.ProcessPoolExecutor(
+            max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+        t0 = time.perf_counter()
+        futures = [pool.submit(_c_rollout_part, prob.model, prob.config, acts,
+                               pairs[idx, 0], poses[idx]) for idx in parts]
+    finally:
+        if old is None:
+            os.environ.pop("JAX_PLATFORMS", None)
+        else:
+            os.environ["JAX_PLATFORMS"] = old
+    return pool, futures, t0
+
+
+def finish_c_cross_check(pool: concurrent.futures.ProcessPoolExecutor, futures: list,
+                         t0: float, val: execute.StopValidation, workers: int, window: int
+                         ) -> dict:
+    """Wait for the C rollouts and compare them with the MJX ones pair for pair."""
+    outs = [f.result() for f in futures]
+    wall = time.perf_counter() - t0
+    pool.shutdown()
+    t_n = int(np.shape(val.rollout.contact)[1])
+    c_stop = np.concatenate([o["stop_time"] for o in outs])
+    c_reason = np.concatenate([o["reason"] for o in outs])
+    contact = np.concatenate([o["contact"] for o in outs])
+    c_first = np.where(contact.any(axis=1), np.argmax(contact, axis=1), t_n)
+    steps = sum(o["steps"] for o in outs)
+    m_stop, m_reason, m_first = val.physics_stop, val.physics_reason, val.first_contact
+    equal = c_stop == m_stop
+    bad = np.flatnonzero(~equal)
+    by_prim = {}
+    for k, name in enumerate(actions.PRIMITIVES):
+        sel = val.primitive == k
+        by_prim[name] = dict(pairs=int(sel.sum()), stop_equal=int((equal & sel).sum()))
+    return dict(
+        workers=workers, wall_s=wall, physics_steps=steps,
+        steps_per_s=steps / wall if wall > 0 else float("nan"),
+        pairs=len(c_stop), stop_equal=int(equal.sum()), stop_equal_fraction=float(equal.mean()),
+        stop_within_window=int((np.abs(c_stop - m_stop) <= window).sum()),
+        reason_equal=int((c_reason == m_reason).sum()),
+        first_contact_equal=int((c_first == m_first).sum()), by_primitive=by_prim,
+        agreement_with_fast_model=execute.stop_agreement(c_stop, val.fast_stop, val.primitive,
+                                                         t_n, window=window),
+        mismatches=[dict(action=int(val.pairs[i, 0]), hypothesis=int(val.pairs[i, 1]),
+                         mjx_stop=int(m_stop[i]), c_stop=int(c_stop[i]),
+                         mjx_reason=execute.REASONS[int(m_reason[i])],
+                         c_reason=execute.REASONS[int(c_reason[i])]) for i in bad[:50]],
+        c_stop=c_stop, c_reason=c_reason)
+
+
 def machine_info() -> dict:
     dev = jax.devices()[0]
     return dict(machine=platform.node(), processor=platform.processor() or platform.machine(),
@@ -174,6 +266,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--xy-noise", type=float, default=0.005, help="hypothesis xy noise (m)")
     ap.add_argument("--gain-q-thres", type=float, nargs="*", default=[0.5, 1.0, 2.0, 3.0, 5.0, 8.0],
                     help="also report agreement for these fast-model q_thres values")
+    ap.add_argument("--c-workers", type=int, default=0,
+                    help="also roll the same pairs out in the C engine on this many CPU "
+                         "processes and compare with the engine's pair for pair (0: off)")
     ap.add_argument("--warmup", action="store_true",
                     help="one throwaway call first, so the timing excludes compilation")
     ap.add_argument("--seed", type=int, default=0)
@@ -185,6 +280,8 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"--{name} must be >= 1")
     if args.waypoints < 2:
         ap.error("--waypoints must be >= 2")
+    if args.c_workers < 0:
+        ap.error("--c-workers must be >= 0")
     if args.devices > jax.local_device_count():
         ap.error(f"--devices {args.devices} but only {jax.local_device_count()} local devices")
 
@@ -210,14 +307,23 @@ def main(argv: list[str] | None = None) -> int:
                                            devices=jax.local_devices()[:args.devices])
     else:
         rollout = execute.make_c_rollout(prob.model, prob.geom, prob.params, config)
+    cross = start_c_cross_check(prob, pairs, args.c_workers) if args.c_workers else None
     compile_s = float("nan")
     if args.warmup and engine == "mjx":  # compile (and run one chunk) first: time pure rollouts
         t0 = time.perf_counter()
         execute.validate_stop_model(rollout, prob.actions, prob.poses, prob.fast_stop,
                                     pairs[:1], window=args.window)
         compile_s = time.perf_counter() - t0
+    clock = _CompileClock()
+    clock.active = True
     val = execute.validate_stop_model(rollout, prob.actions, prob.poses, prob.fast_stop, pairs,
                                       window=args.window)
+    clock.active = False
+    rollout_compile_s = clock.total  # compilation inside the timed rollout call
+    run_s = val.stats["wall_s"] - rollout_compile_s
+    steps_excl = val.stats["physics_steps"] / run_s if run_s > 0 else float("nan")
+    c_check = (finish_c_cross_check(*cross, val, args.c_workers, args.window)
+               if cross is not None else None)
     t_n = args.waypoints
     either = (val.physics_stop < t_n) | (val.fast_stop < t_n)
     relevant = execute.stop_agreement(val.physics_stop[either], val.fast_stop[either],
@@ -245,7 +351,14 @@ def main(argv: list[str] | None = None) -> int:
           f"batch {val.stats['chunk']}  devices {val.stats['devices']}")
     print(f"setup {setup_s:.1f} s, warm-up (compile) {compile_s:.1f} s, rollouts "
           f"{val.stats['wall_s']:.1f} s ({'excl.' if args.warmup else 'incl.'} compilation), "
-          f"{val.stats['steps_per_s']:.3g} physics steps/s (twin lanes included)")
+          f"{val.stats['steps_per_s']:.3g} physics steps/s (twin lanes included); compile "
+          f"inside it {rollout_compile_s:.1f} s, {steps_excl:.3g} steps/s without it")
+    if c_check is not None:
+        print(f"C engine ({args.c_workers} processes, {c_check['wall_s']:.1f} s, "
+              f"{c_check['steps_per_s']:.3g} steps/s): stop waypoint equal to MJX in "
+              f"{c_check['stop_equal']}/{c_check['pairs']} pairs, within the window in "
+              f"{c_check['stop_within_window']}, reason equal in {c_check['reason_equal']}, "
+              f"first contact equal in {c_check['first_contact_equal']}")
     hdr = (f"{'primitive':<10}{'pairs':>7}{'agree':>8}{'both':>7}{'phys':>7}{'fast':>7}"
            f"{'none':>7}{'|dt|':>7}   (where either stops: pairs, agree)")
     print(hdr)
@@ -300,12 +413,21 @@ def main(argv: list[str] | None = None) -> int:
                                      devices=val.stats["devices"], object=args.object),
         config=dataclasses.asdict(config), window=args.window, setup_s=setup_s,
         compile_s=compile_s, timing_includes_compile=not args.warmup, rollout=val.stats,
+        throughput=dict(engine=engine, device=machine_info()["device"], batch=val.stats["chunk"],
+                        lanes=val.stats["lanes"], physics_steps=val.stats["physics_steps"],
+                        wall_s=val.stats["wall_s"], compile_in_call_s=rollout_compile_s,
+                        steps_per_s=val.stats["steps_per_s"],
+                        steps_per_s_excluding_compile=steps_excl),
         agreement=val.table,
         agreement_where_either_stops=relevant, diagnostics=diag,
         agreement_joint_offset_by_q_thres=by_q, agreement_variants=by_variant,
+        c_engine_cross_check=None if c_check is None else {
+            k: v for k, v in c_check.items() if k not in ("c_stop", "c_reason")},
         pairs_detail=dict(pairs=val.pairs, physics_stop=val.physics_stop,
                           fast_stop=val.fast_stop, reason=val.physics_reason,
-                          first_contact=val.first_contact, primitive=val.primitive)))
+                          first_contact=val.first_contact, primitive=val.primitive,
+                          **({} if c_check is None else dict(c_stop=c_check["c_stop"],
+                                                              c_reason=c_check["c_reason"])))))
     print(f"wrote {out}")
     return 0
 
