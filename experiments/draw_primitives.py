@@ -136,7 +136,7 @@ def main(argv=None) -> int:
     valid = np.asarray(acts.valid).reshape(3, len(rolls))
 
     sweeps = jax.jit(jax.vmap(lambda a: robot.sweep(geom, params, a)))
-    chain_fn = jax.jit(jax.vmap(robot._chain_poses, in_axes=(None, 0)))
+    chain_fn = jax.jit(jax.vmap(robot.chain_poses, in_axes=(None, 0)))
     tools = jax.vmap(lambda p: actions.tool_point(geom, params, p, config))(jnp.arange(3))
     out_dir = args.out_dir
     out_dir.mkdir(parents=True, exist_ok=True)

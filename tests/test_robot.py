@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -476,6 +477,58 @@ def test_sphere_margin_grows_active_spheres_only(geom, params):
     assert np.all(np.asarray(out.radii[:3]) == 0.0)
     np.testing.assert_allclose(out.radii[3:], base.radii[3:] + 0.004, atol=1e-7)
     assert robot.inflate_sweep(base, 0.0) is base
+
+
+@pytest.mark.parametrize("rigid_hand, margin", [(False, 0.0), (True, 0.004)])
+def test_sweep_model_equals_sweep(geom, params, rigid_hand, margin):
+    """``SweepModel(rigid_hand, margin)`` is ``robot.sweep`` with those options: bit for bit
+    when both are jitted with the geometry and parameters as arguments (all primitives), and
+    when both run eagerly."""
+    acts = _actions_for(geom)
+    model = robot.SweepModel(rigid_hand=rigid_hand, margin=margin)
+    got = jax.jit(jax.vmap(model, in_axes=(None, None, 0)))(geom, params, acts)
+    ref = jax.jit(jax.vmap(lambda g, p, a: robot.sweep(g, p, a, rigid_hand=rigid_hand,
+                                                        margin=margin),
+                           in_axes=(None, None, 0)))(geom, params, acts)
+    one = jax.tree.map(lambda x: x[1], acts)
+    got_one = model(geom, params, one)
+    ref_one = robot.sweep(geom, params, one, rigid_hand=rigid_hand, margin=margin)
+    for f in ("centers", "radii", "rigid", "link", "contact_jac", "compliance"):
+        np.testing.assert_array_equal(getattr(got, f), getattr(ref, f))
+        np.testing.assert_array_equal(getattr(got_one, f), getattr(ref_one, f))
+
+
+def test_sweep_model_hashes_by_value_and_shares_one_program(geom, params):
+    """Equal fields -> equal and equal hashes (whatever numeric type the margin came in), so a
+    jitted function taking the model as a static argument traces once for both; other fields
+    -> a different model and a new trace."""
+    a = robot.SweepModel(rigid_hand=True, margin=0.004)
+    b = robot.SweepModel(rigid_hand=np.bool_(True), margin=np.float64(0.004))
+    assert a == b and hash(a) == hash(b) and a is not b
+    assert type(b.margin) is float and type(b.rigid_hand) is bool
+    assert robot.SweepModel() == robot.SweepModel(False, 0) and robot.SweepModel() != a
+    assert len({a, b, robot.SweepModel(), robot.SweepModel(margin=0.004)}) == 3
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        a.margin = 0.0
+    with pytest.raises(ValueError, match="finite"):
+        robot.SweepModel(margin=float("nan"))
+    with pytest.raises(TypeError, match="bool"):
+        robot.SweepModel(rigid_hand=1)
+
+    traces = []
+
+    @partial(jax.jit, static_argnums=0)
+    def radii(sweep_fn, g, p, one):
+        traces.append(sweep_fn)
+        return sweep_fn(g, p, one).radii
+
+    one = jax.tree.map(lambda x: x[0], _actions_for(geom))
+    r_a = radii(a, geom, params, one)
+    r_b = radii(b, geom, params, one)
+    assert len(traces) == 1
+    np.testing.assert_array_equal(r_a, r_b)
+    radii(robot.SweepModel(), geom, params, one)
+    assert len(traces) == 2
 
 
 # ------------------------------------------------------------------------------------------
