@@ -402,3 +402,31 @@ def test_swept_unknown_cell_ends_at_beta():
     # A second sweep keeps it at beta (clamped below), not lower.
     again = np.asarray(swept_log_odds(logit(SENSOR.beta), SENSOR))
     np.testing.assert_allclose(again, float(logit(SENSOR.beta)), rtol=1e-6)
+
+
+@pytest.mark.parametrize("beta", [SENSOR.beta, 0.01, 0.3])
+def test_swept_transform_is_eq9_bayes_update(beta):
+    """Eq. 9 written out from the paper, in probabilities with numpy: a cell the robot
+    occupied is measured with the inverse sensor model ``p(m_j = 1 | z = x^R) = beta``,
+    ``p(m_j = 0 | z = x^R) = 1 - beta``. The binary Bayes filter of an independent cell with
+    prior ``psi = 1/2`` multiplies its odds by ``beta / (1 - beta)``:
+    ``p' = p beta / (p beta + (1 - p)(1 - beta))``. On top of the paper the grid clamps at
+    ``clamp_max`` above and never lets a swept cell fall below ``min(p, beta)`` (a cell at
+    ``beta`` stays there after more sweeps; one already below keeps its value)."""
+    sensor = SensorModel(beta=beta)
+    assert sensor.psi == 0.5
+    p = np.concatenate([np.linspace(0.001, 0.999, 199), [0.5, beta, beta / 2, 0.97]])
+    lo = np.log(p / (1 - p)).astype(np.float32)  # the grid stores log-odds
+    got = 1.0 / (1.0 + np.exp(-np.asarray(swept_log_odds(jnp.asarray(lo), sensor),
+                                          np.float64)))
+    bayes = p * beta / (p * beta + (1 - p) * (1 - beta))
+    want = np.maximum(np.minimum(bayes, sensor.clamp_max), np.minimum(p, beta))
+    np.testing.assert_allclose(got, want, rtol=2e-5, atol=1e-6)
+    # The paper's two cases for an unknown cell (p = psi = 1/2): occupied with beta, free with
+    # 1 - beta.
+    unknown = got[199]
+    np.testing.assert_allclose([unknown, 1 - unknown], [beta, 1 - beta], rtol=1e-5)
+    # The Bayes update is what happens in the interior, where no clamp applies.
+    interior = (bayes > beta) & (bayes < sensor.clamp_max)
+    assert interior.sum() > 50  # every p > 1/2 of the sweep above
+    np.testing.assert_allclose(got[interior], bayes[interior], rtol=2e-5)
