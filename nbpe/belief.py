@@ -484,3 +484,100 @@ def check_belief(belief: Belief) -> Belief:
             f"all {lw.size} hypotheses have zero weight; re-sample the prior with more chains "
             "or wider bandwidths, or relax the occupancy evidence (see BeliefCollapsed)")
     return belief
+
+
+@pytree_dataclass
+class PoseSpread:
+    """How far apart a belief's weighted hypotheses are, modulo the object's symmetries.
+
+    Attributes:
+      position: m, weighted RMS distance of the hypotheses' centroids (the symmetry centre in
+        the world, which every symmetry fixes) from their weighted mean.
+      rotation_deg: degrees, weighted RMS symmetric rotation distance between hypotheses,
+        ``sqrt(1/2 sum_ij w_i w_j d_ij^2)`` (for a Euclidean distance this is the RMS distance
+        to the mean; pairwise, it needs no mean rotation, which modulo symmetries is not
+        defined).
+    """
+
+    position: Array
+    rotation_deg: Array
+
+
+@dataclasses.dataclass(frozen=True)
+class SpreadCriterion:
+    """Stop rule "the pose is known": the belief's :class:`PoseSpread` is below both bounds.
+
+    The weight entropy does not say this: hypotheses that are near duplicates of one pose
+    share the weight and keep the entropy high although every one of them is right.
+
+    Attributes:
+      position: m, bound on :attr:`PoseSpread.position`.
+      rotation_deg: degrees, bound on :attr:`PoseSpread.rotation_deg`.
+    """
+
+    position: float = 0.0025
+    rotation_deg: float = 2.5
+
+    def __post_init__(self) -> None:
+        for name in ("position", "rotation_deg"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not (
+                    math.isfinite(v) and v > 0):
+                raise ValueError(f"SpreadCriterion.{name} must be a positive finite number, "
+                                 f"got {v!r}")
+
+    def met(self, spread: PoseSpread) -> bool:
+        """True when both spreads are below their bounds (Python level)."""
+        return bool(float(spread.position) < self.position
+                    and float(spread.rotation_deg) < self.rotation_deg)
+
+
+@jax.jit
+def _pose_spread(poses: Array, log_w: Array, quats: Array, axis: Array, has_axis: Array,
+                 center: Array) -> PoseSpread:
+    w = _weights(log_w)
+    w = jnp.where(jnp.sum(w) > 0, w, jnp.full_like(w, 1.0 / w.shape[0]))
+    q = se3.quat_normalize(se3.quaternion(poses))
+    c = se3.position(poses) + se3.quat_rotate(q, center)
+    mean = jnp.sum(w[:, None] * c, axis=0)
+    pos = jnp.sqrt(jnp.sum(w * jnp.sum(jnp.square(c - mean), axis=-1)))
+    # Pairwise symmetric distances [H, H] (as se3.rotation_error_sym, both forms at once).
+    q_sym = se3.quat_mul(q[:, None, :], quats[None])                 # [H, K, 4]
+    rel = se3.quat_mul(se3.quat_conj(q_sym)[:, None], q[None, :, None])  # [H, H, K, 4]
+    ang_discrete = 2.0 * jnp.arctan2(jnp.linalg.norm(rel[..., 1:], axis=-1),
+                                     jnp.abs(rel[..., 0]))
+    a = se3.quat_rotate(q_sym, axis)                                 # [H, K, 3]
+    b = se3.quat_rotate(q, axis)                                     # [H, 3]
+    ang_axis = jnp.arctan2(jnp.linalg.norm(jnp.cross(a[:, None], b[None, :, None]), axis=-1),
+                           jnp.sum(a[:, None] * b[None, :, None], axis=-1))
+    d = jnp.min(jnp.where(has_axis, ang_axis, ang_discrete), axis=-1)  # [H, H]
+    rot = jnp.sqrt(jnp.maximum(0.5 * jnp.einsum("i,j,ij->", w, w, jnp.square(d)), 0.0))
+    return PoseSpread(position=pos, rotation_deg=jnp.degrees(rot))
+
+
+def pose_spread(belief: Belief, symmetry: se3.Symmetry) -> PoseSpread:
+    """Weighted position and rotation spread of the hypotheses modulo ``symmetry``.
+
+    Position: the RMS distance of the hypotheses' world centroids ``t_i + R_i c`` (``c =
+    symmetry.center``) from their weighted mean, so a symmetric flip, which moves the
+    object-frame origin but not the centroid, adds nothing. Rotation: ``sqrt(1/2 sum_ij w_i
+    w_j d_ij^2)`` with ``d_ij`` = :func:`nbpe.se3.rotation_error_sym` between hypotheses ``i``
+    and ``j`` (e.g. zero for a bottle turned about its axis, for a box flipped end over end).
+    ``O(H^2 K)`` work; a collapsed belief is measured with equal weights.
+
+    Args:
+      belief: the belief (``H`` hypotheses).
+      symmetry: the object's symmetries (``nbpe.objects.symmetries``).
+    Returns:
+      :class:`PoseSpread` of scalars (m, degrees).
+    """
+    if not isinstance(belief, Belief):
+        raise ValueError(f"pose_spread: belief must be a Belief, got {type(belief).__name__}")
+    if not isinstance(symmetry, se3.Symmetry):
+        raise ValueError(f"pose_spread: symmetry must be an nbpe.se3.Symmetry, got "
+                         f"{type(symmetry).__name__}")
+    has_axis = symmetry.axis is not None
+    axis = symmetry.axis if has_axis else (0.0, 0.0, 1.0)
+    return _pose_spread(belief.poses, belief.log_w, jnp.asarray(symmetry.quats, jnp.float32),
+                        jnp.asarray(axis, jnp.float32), jnp.asarray(has_axis),
+                        jnp.asarray(symmetry.center, jnp.float32))
