@@ -49,6 +49,15 @@ from nbpe.occupancy import GridSpec, SensorModel, logit  # noqa: E402
 _HI = jax.lax.Precision.HIGHEST
 
 
+def _private(name: str):
+    """A private helper of the scorer, from ``nbpe.gain`` or (once it is a package) one of its
+    modules."""
+    for mod in (gm, *(getattr(gm, m, None) for m in ("raster", "measurement", "stop"))):
+        if mod is not None and hasattr(mod, name):
+            return getattr(mod, name)
+    raise AttributeError(f"nbpe.gain has no {name}")
+
+
 def _timed(fn, repeats: int) -> float:
     jax.block_until_ready(fn())
     times = []
@@ -119,27 +128,28 @@ def main(argv: list[str] | None = None) -> dict:
     config = gm.GainConfig(q_thres=3.0, sensor=SensorModel(), max_radius=0.02,
                            radius_classes=classes, keep_stop_time=True)
     q_weights = jnp.full(args.joints, 1.0 / 0.05**2, jnp.float32)
-    region, origin = gm._belief_region(belief.cells, spec)
-    ctx = gm._context(belief, log_odds, q_weights, spec, config, region, jnp.asarray(origin))
+    region, origin = _private("_belief_region")(belief.cells, spec)
+    ctx = _private("_context")(belief, log_odds, q_weights, spec, config, region,
+                               jnp.asarray(origin))
     sweeps = jax.tree.map(jnp.asarray, bg.sweep_fn(acts))
     scale = args.actions / c_n
 
     @jax.jit
     def fields(sw):
-        return jax.vmap(lambda s: gm._fields(s, spec, config, region=region,
+        return jax.vmap(lambda s: _private("_fields")(s, spec, config, region=region,
                                              origin=ctx.origin))(sw)
 
     @jax.jit
     def gather(sw):
-        return gm._point_times_chunk(ctx, sw, spec, config, region)
+        return _private("_point_times_chunk")(ctx, sw, spec, config, region)
 
     times = jax.block_until_ready(gather(sweeps))  # [H, P, C, NF]
-    fc = jax.jit(lambda tm: gm._first_contacts(tm, ctx.normals, t_n))
+    fc = jax.jit(lambda tm: _private("_first_contacts")(tm, ctx.normals, t_n))
     t_rigid, t_link, n_l = jax.block_until_ready(fc(times))
 
     def defl(precision: str):
         cfg = gm.GainConfig(q_thres=3.0, deflection_precision=precision)
-        return jax.jit(lambda tl, nl, sw: jax.vmap(gm._deflection_stop,
+        return jax.jit(lambda tl, nl, sw: jax.vmap(_private("_deflection_stop"),
                                                    in_axes=(1, 1, 0, None, None))(
             tl, nl, sw, ctx.q_weights, cfg))
 
@@ -148,13 +158,13 @@ def main(argv: list[str] | None = None) -> dict:
             lambda a, b, s: deflection_unrolled(a, b, s, ctx.q_weights, 3.0, fuse_norm=fuse),
             in_axes=(1, 1, 0))(tl, nl, sw))
 
-    free = gm._free_times(times, config)  # [H, P, C]
-    ll_ref = jax.jit(lambda f: jax.vmap(lambda x: gm._swept_loglik(x, ctx.llr, t_n),
+    free = _private("_free_times")(times, config)  # [H, P, C]
+    ll_ref = jax.jit(lambda f: jax.vmap(lambda x: _private("_swept_loglik")(x, ctx.llr, t_n),
                                         in_axes=2)(f))
     ll_dense = jax.jit(lambda f: jax.vmap(lambda x: loglik_dense(x, ctx.llr, t_n),
                                           in_axes=2)(f))
-    stop_ref = jax.jit(lambda tm, sw: gm._stop_times_chunk(tm, ctx.normals, sw, ctx.q_weights,
-                                                           config))
+    stop_chunk = _private("_stop_times_chunk")
+    stop_ref = jax.jit(lambda tm, sw: stop_chunk(tm, ctx.normals, sw, ctx.q_weights, config))
 
     res: dict[str, float] = {}
     res["fields"] = _timed(lambda: fields(sweeps), args.repeats)
