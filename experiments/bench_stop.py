@@ -12,7 +12,9 @@ compiled program) and scaled to ``A`` actions (``A / C`` chunks):
     from the first contacts: ``ref`` (the scorer's batched matmul, float32 ``HIGHEST``),
     ``tf32x3`` (``GainConfig.deflection_precision``), ``unrolled`` (the same sums as one
     elementwise loop over links and force components, no matmul and no ``[T, H, 3 L]``
-    operand) and ``norm_fused`` (``unrolled`` with the squared norm in the same fusion);
+    operand), ``norm_fused`` (``unrolled`` with the squared norm in the same fusion) and
+    ``pallas_<B>`` (one Pallas kernel per action and block of ``B`` hypotheses that builds the
+    force vector in registers; interpreted on CPU);
   * ``loglik_*``: the free-space log-likelihood of every outcome: ``ref`` (scatter-add into
     time bins + cumulative sum) and ``dense`` (a masked sum per outcome).
 
