@@ -324,18 +324,18 @@ def main(args: argparse.Namespace) -> dict:
                   "chunk": config.chunk_size, "devices": args.devices,
                   "measurement": args.measurement, "field_dtype": args.field_dtype,
                   "region": args.region,
-                  "region_cells": list(gm._belief_region(belief.cells, spec)[0])
+                  "region_cells": list(gm.raster._belief_region(belief.cells, spec)[0])
                   if args.region == "belief" else list(spec.shape),
                   "deflection_precision": args.deflection_precision,
                   "radius_classes": [list(c) for c in config.radius_classes]},
         "bytes_per_action": gm.bytes_per_action(
             spec, config, hypotheses=h_n, points=p_n, timesteps=t_n, spheres=args.spheres,
             links=args.links, joints=args.joints,
-            region=gm._belief_region(belief.cells, spec)[0] if args.region == "belief"
+            region=gm.raster._belief_region(belief.cells, spec)[0] if args.region == "belief"
             else None),
         "raster_cells_per_step": int(sum(
-            (b - a) * len(gm._layout(spec, r).cols) * gm._layout(spec, r).width
-            for a, b, r in gm._class_bounds(config, args.spheres))),
+            (b - a) * len(gm.raster._stencil(spec, r).cols) * gm.raster._stencil(spec, r).width
+            for a, b, r in gm.raster._class_bounds(config, args.spheres))),
         "compile_s": clock.total,
         "first_call_s": first_call,
         "step_s": step,
@@ -390,25 +390,25 @@ def breakdown(spec, config, belief, log_odds, actions, q_weights, repeats) -> di
     a_n = jax.tree.leaves(actions)[0].shape[0]
     a_n -= a_n % chunk
     chunks = jax.tree.map(lambda x: x[:a_n].reshape(a_n // chunk, chunk, *x.shape[1:]), actions)
-    region, origin = (gm._belief_region(belief.cells, spec) if config.region == "belief"
+    region, origin = (gm.raster._belief_region(belief.cells, spec) if config.region == "belief"
                       else (None, np.zeros(3, np.int32)))
-    ctx = gm._context(belief, log_odds, jnp.asarray(q_weights), spec, config, region,
+    ctx = gm.measurement._context(belief, log_odds, jnp.asarray(q_weights), spec, config, region,
                       jnp.asarray(origin))
 
     def fields_only(a):
         sw = jax.vmap(sweep_fn)(a)
-        f = jax.vmap(lambda s: gm._fields(s, spec, config, region=region,
+        f = jax.vmap(lambda s: gm.raster._fields(s, spec, config, region=region,
                                           origin=ctx.origin))(sw)
         return jnp.min(f[:, :8])
 
     def gathers(a):
-        pt = gm._point_times_chunk(ctx, jax.vmap(sweep_fn)(a), spec, config, region)
+        pt = gm.measurement._point_times_chunk(ctx, jax.vmap(sweep_fn)(a), spec, config, region)
         return jnp.min(pt, axis=(0, 1)).sum() + jnp.min(pt, axis=3).sum()
 
     def stops(a):
         sw = jax.vmap(sweep_fn)(a)
-        pt = gm._point_times_chunk(ctx, sw, spec, config, region)
-        s, r = gm._stop_times_chunk(pt, ctx.normals, sw, ctx.q_weights, config)
+        pt = gm.measurement._point_times_chunk(ctx, sw, spec, config, region)
+        s, r = gm.stop._stop_times_chunk(pt, ctx.normals, sw, ctx.q_weights, config)
         return s.sum() + r.sum()
 
     out = {}

@@ -172,4 +172,4 @@ def test_gain_config_gives_the_robot_small_stencils_that_cover_every_sphere(marg
     sweep_fn = cfg.planner_sweep_fn(geom, params)
     for a in range(3):
         one = jax.tree.map(lambda x, a=a: x[a], acts)
-        assert not bool(gain._truncated(sweep_fn(one), gcfg))
+        assert not bool(gain.raster._truncated(sweep_fn(one), gcfg))

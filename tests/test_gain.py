@@ -16,6 +16,8 @@ from hypothesis import strategies as st
 
 from nbpe import gain as gm
 from nbpe.belief import Belief
+from nbpe.gain import measurement, raster
+from nbpe.gain import stop as stop_model
 from nbpe.occupancy import GridSpec, SensorModel, integrate_swept, swept_log_odds
 from nbpe.types import Actions, Sweep, replace
 
@@ -312,7 +314,7 @@ def test_first_occupancy_matches_brute_force_at_max_radius():
         np.testing.assert_array_equal(
             np.asarray(_fields_jit(one, config, True)), np.asarray(_fields_jit(one, config,
                                                                                 False)))
-    truncated = [bool(gm._truncated(Sweep(**{k: v[a] for k, v in actions.items()}), config))
+    truncated = [bool(raster._truncated(Sweep(**{k: v[a] for k, v in actions.items()}), config))
                  for a in range(actions["centers"].shape[0])]
     assert truncated == [True, False, False, False, False]
 
@@ -337,7 +339,7 @@ def test_radius_classes_are_exact_and_flag_misfits():
                                   np.asarray(_fields_jit(one, cfg, False)))
     wrong = ((0.008, radii.shape[1]),)  # every sphere in the 8 mm class
     assert radii.max() > 0.008
-    assert bool(gm._truncated(one, config_for("free_space", radius_classes=wrong)))
+    assert bool(raster._truncated(one, config_for("free_space", radius_classes=wrong)))
 
 
 @pytest.mark.parametrize("combine", ["min", "add"])
@@ -354,14 +356,14 @@ def test_masked_scatter_variants_agree(combine):
         if k:
             want[i] = min(want[i], v) if combine == "min" else want[i] + v
     for drop in (False, True):
-        got = gm._masked_scatter(jnp.asarray(target), jnp.asarray(idx), jnp.asarray(val),
+        got = raster._masked_scatter(jnp.asarray(target), jnp.asarray(idx), jnp.asarray(val),
                                  jnp.asarray(keep), combine, drop=drop)
         np.testing.assert_array_equal(np.asarray(got)[:20], want)
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2))
 def _fields_jit(sweep, config, elementwise):
-    return gm._fields(sweep, SPEC, config, elementwise=elementwise)
+    return raster._fields(sweep, SPEC, config, elementwise=elementwise)
 
 
 # --------------------------------------------------------------------------------------------
@@ -393,9 +395,9 @@ def test_properties(seed, prune, measurement):
 
 @functools.partial(jax.jit, static_argnames="config")
 def _raw_kl_one(belief, log_odds, sweep, config):
-    ctx = gm._context(belief, log_odds, Q_WEIGHTS[:SIZES["NJ"]], SPEC, config)
-    ev = gm._evaluate(ctx, sweep, SPEC, config)
-    return gm._outcome_terms(ctx.log_w, ev, config)["kl_raw"]
+    ctx = measurement._context(belief, log_odds, Q_WEIGHTS[:SIZES["NJ"]], SPEC, config)
+    ev = measurement._evaluate(ctx, sweep, SPEC, config)
+    return measurement._outcome_terms(ctx.log_w, ev, config)["kl_raw"]
 
 
 def _raw_kl(belief, log_odds, actions, config):
@@ -600,7 +602,7 @@ def test_bytes_per_action_counts_the_fields():
     spec = GridSpec(lower=(0, 0, 0), cell=0.005, shape=(64, 64, 64))
     b = gm.bytes_per_action(spec, gm.GainConfig(), hypotheses=512, points=500, timesteps=32,
                             spheres=80, links=15, joints=19)
-    lay = gm._layout(spec, 0.02)
+    lay = raster._stencil(spec, 0.02)
     assert b["fields"] == lay.rows * 16 >= 64**3 * 16
     assert b["gathered"] == 512 * 500 * 16
     assert b["total"] == sum(v for k, v in b.items() if k != "total")
@@ -668,12 +670,12 @@ def _boxed_problem(seed: int, lo: tuple[int, int, int], hi: tuple[int, int, int]
 
 def test_region_of_the_belief_is_its_bounding_box():
     belief, *_ = _boxed_problem(30, (5, 4, 3), (12, 10, 8))
-    region, origin = gm._belief_region(belief.cells, BIG_SPEC)
+    region, origin = raster._belief_region(belief.cells, BIG_SPEC)
     assert region == (8, 8, 8)  # extents 8, 7, 6 rounded up to the step of 8
     np.testing.assert_array_equal(origin, [5, 4, 3])
     # Near the far corner the region is shifted inward to stay inside the grid.
     belief, *_ = _boxed_problem(31, (20, 15, 10), (23, 17, 13))
-    region, origin = gm._belief_region(belief.cells, BIG_SPEC)
+    region, origin = raster._belief_region(belief.cells, BIG_SPEC)
     assert np.all(origin + np.asarray(region) <= np.asarray(BIG_SPEC.shape))
     assert np.all(origin <= [20, 15, 10])
 
@@ -683,11 +685,12 @@ def test_fields_of_a_region_equal_the_grid_fields_there(elementwise):
     _, _, actions, _ = _boxed_problem(32, (5, 4, 3), (12, 10, 8))
     cfg = config_for("free_space")
     region, origin = (8, 8, 8), np.asarray([5, 4, 3], np.int32)
-    big, lay = gm._layout(BIG_SPEC, cfg.max_radius), gm._layout(BIG_SPEC, cfg.max_radius, region)
+    big = raster._stencil(BIG_SPEC, cfg.max_radius)
+    lay = raster._stencil(BIG_SPEC, cfg.max_radius, region)
     for a in range(actions["centers"].shape[0]):
         sw = Sweep(**{k: v[a] for k, v in actions.items()})
-        full = gm._fields(sw, BIG_SPEC, cfg, elementwise=elementwise)
-        part = gm._fields(sw, BIG_SPEC, cfg, elementwise=elementwise, region=region,
+        full = raster._fields(sw, BIG_SPEC, cfg, elementwise=elementwise)
+        part = raster._fields(sw, BIG_SPEC, cfg, elementwise=elementwise, region=region,
                           origin=origin)
         nx, ny, nz = BIG_SPEC.shape
         full = np.asarray(full).reshape(nx + 1, ny, big.nzp, -1)[:nx, :, big.pad:big.pad + nz]
@@ -742,7 +745,7 @@ def test_first_contacts_match_a_loop(t_n, p_n):
     h_n, c_n, nf = 5, 2, 4
     times = rng.integers(t_n // 2, t_n + 1, (h_n, p_n, c_n, nf)).astype(np.int8)
     normals = rng.normal(size=(h_n, p_n, 3)).astype(np.float32)
-    t_rigid, t_link, n_l = jax.jit(gm._first_contacts, static_argnums=2)(
+    t_rigid, t_link, n_l = jax.jit(stop_model._first_contacts, static_argnums=2)(
         jnp.asarray(times), jnp.asarray(normals), t_n)
     for h in range(h_n):
         for c in range(c_n):

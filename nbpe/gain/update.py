@@ -1,0 +1,156 @@
+"""One action: the real Bayes update after execution (eqs. 8-9), its outcome posteriors, and
+the swept cells and first-occupancy field for inspection.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from nbpe.belief import Belief
+from nbpe.gain.checks import (
+    _check_belief,
+    _check_log_odds,
+    _check_time_dtype,
+    _is_traced,
+    _sweep_sizes,
+)
+from nbpe.gain.config import _DEFAULT_CONFIG, GainConfig
+from nbpe.gain.measurement import _context, _evaluate, _normalize, _outcome_posterior
+from nbpe.gain.raster import _fields, _first_any, _first_free
+from nbpe.occupancy import GridSpec, integrate_swept
+from nbpe.types import Sweep, replace
+
+Array = jax.Array
+
+@functools.partial(jax.jit, static_argnames=("spec", "config"))
+def _first_occupancy_jit(sweep: Sweep, spec: GridSpec, config: GainConfig) -> Array:
+    return _first_any(_fields(sweep, spec, config), spec, config)
+
+
+def first_occupancy(sweep_one: Sweep, spec: GridSpec,
+                    config: GainConfig = _DEFAULT_CONFIG) -> Array:
+    """``[G]`` int32: first timestep at which any robot sphere of ``sweep_one`` occupies each cell
+    (``T`` = never). For figures and diagnostics."""
+    t_n = _sweep_sizes(sweep_one)[0]
+    _check_time_dtype(t_n, config)
+    return _first_occupancy_jit(sweep_one, spec, config)
+
+
+@functools.partial(jax.jit, static_argnames=("spec", "config"))
+def _swept_cells_jit(sweep: Sweep, until: Array, spec: GridSpec, config: GainConfig) -> Array:
+    f_all = _first_any(_fields(sweep, spec, config), spec, config)
+    g = spec.num_cells
+    return jnp.nonzero(f_all < until, size=g, fill_value=-1)[0].astype(jnp.int32)
+
+
+def swept_cells(sweep_one: Sweep, spec: GridSpec, until: int | Array,
+                config: GainConfig = _DEFAULT_CONFIG) -> Array:
+    """Cells occupied by any sphere of ``sweep_one`` at timesteps ``t < until``.
+
+    Args:
+      sweep_one: one action's sweep (``[T, S, 3]`` centres).
+      until: stop timestep in ``[0, T]`` (``T``: the whole path).
+    Returns:
+      ``[G]`` int32 flat indices, ascending, each swept cell once, then ``-1`` padding (the
+      format of :func:`nbpe.occupancy.integrate_swept`).
+    """
+    t_n = _sweep_sizes(sweep_one)[0]
+    _check_time_dtype(t_n, config)
+    if not _is_traced(until) and not 0 <= int(until) <= t_n:
+        raise ValueError(f"until must lie in [0, T] = [0, {t_n}], got {until}")
+    return _swept_cells_jit(sweep_one, jnp.asarray(until, jnp.int32), spec, config)
+
+
+@functools.partial(jax.jit, static_argnames=("spec", "config"))
+def _outcome_posteriors_jit(belief: Belief, log_odds: Array, sweep: Sweep, q_weights: Array,
+                            spec: GridSpec, config: GainConfig) -> tuple[Array, Array]:
+    ctx = _context(belief, log_odds, q_weights, spec, config)
+    ev = _evaluate(ctx, sweep, spec, config)
+    return _outcome_posterior(ctx.log_w, ev.loglik)[1], ev.stop
+
+
+def outcome_posteriors(belief: Belief, log_odds: Array, sweep_one: Sweep, spec: GridSpec,
+                       config: GainConfig = _DEFAULT_CONFIG, *, q_weights: Any
+                       ) -> tuple[Array, Array]:
+    """The scorer's hypothetical posteriors for one action.
+
+    Returns:
+      ``(log_post [H, T + 1], stop [H])``: normalised posterior log-weights for every outcome
+      ``tau`` (column ``T``: never stopped) and the predicted stop timestep per hypothesis.
+    """
+    _check_belief(belief, spec)
+    _check_log_odds(log_odds, spec)
+    t_n, _, _, nj = _sweep_sizes(sweep_one)
+    _check_time_dtype(t_n, config)
+    qw = jnp.asarray(q_weights, jnp.float32)
+    if qw.shape != (nj,):
+        raise ValueError(f"q_weights must be [NJ] = [{nj}], got {qw.shape}")
+    return _outcome_posteriors_jit(belief, log_odds, sweep_one, qw, spec, config)
+
+
+@functools.partial(jax.jit, static_argnames=("spec", "config"))
+def _update_jit(belief: Belief, log_odds: Array, sweep: Sweep, stop_time: Array,
+                predicted_stop: Array | None, q_weights: Array, spec: GridSpec,
+                config: GainConfig) -> tuple[Belief, Array]:
+    ctx = _context(belief, log_odds, q_weights, spec, config)
+    stop = predicted_stop
+    if config.measurement == "free_space":
+        stop = jnp.zeros(ctx.log_w.shape, jnp.int32)  # unused by the free-space likelihood
+    ev = _evaluate(ctx, sweep, spec, config, stop=stop)
+    d, _ = _outcome_posterior(ctx.log_w, ev.loglik)
+    log_w = _normalize(ctx.log_w + jnp.take(d, stop_time, axis=1))
+    f_all = _first_free(_fields(sweep, spec, config), spec, config)
+    cells = jnp.where(f_all < stop_time, jnp.arange(spec.num_cells, dtype=jnp.int32), -1)
+    grid = integrate_swept(jnp.asarray(log_odds, jnp.float32), cells, config.sensor)
+    return replace(belief, log_w=log_w), grid
+
+
+def update_belief(belief: Belief, log_odds: Array, sweep_one: Sweep, stop_time: int | Array,
+                  spec: GridSpec, config: GainConfig = _DEFAULT_CONFIG, *,
+                  predicted_stop: Array | None = None, q_weights: Any = None
+                  ) -> tuple[Belief, Array]:
+    """Bayes update (eqs. 8-9) after executing one action that stopped at ``stop_time``.
+
+    The same likelihood as the scorer's for that outcome: the cells occupied by any sphere at
+    ``t < stop_time`` are measured free (the grid gets :func:`nbpe.occupancy.integrate_swept` of
+    them) and each hypothesis is reweighted by the ratio of eq. 3 over its swept cells, plus the
+    stop evidence under ``free_space_and_contact``.
+
+    Args:
+      belief: prior belief (``H`` hypotheses).
+      log_odds: ``[G]`` grid before the action.
+      sweep_one: the robot's sweep along the executed path (``[T, S, 3]`` centres; the executor
+        may pass the measured configurations).
+      stop_time: observed stop timestep in ``[0, T]`` (``T``: the action completed).
+      predicted_stop: ``[H]`` stop times the scorer predicted (``GainResult.stop_time[a]``);
+        only used by ``free_space_and_contact``, which otherwise recomputes them and then needs
+        ``q_weights [NJ]``.
+    Returns:
+      ``(belief with updated log_w, log_odds [G])``; poses, cells and normals are unchanged.
+    """
+    h, _ = _check_belief(belief, spec)
+    _check_log_odds(log_odds, spec)
+    t_n, _, _, nj = _sweep_sizes(sweep_one)
+    _check_time_dtype(t_n, config)
+    if not _is_traced(stop_time) and not 0 <= int(stop_time) <= t_n:
+        raise ValueError(f"stop_time must lie in [0, T] = [0, {t_n}], got {stop_time}")
+    if predicted_stop is not None:
+        if jnp.shape(predicted_stop) != (h,):
+            raise ValueError(f"predicted_stop must be [H] = [{h}], got "
+                             f"{jnp.shape(predicted_stop)}")
+        predicted_stop = jnp.asarray(predicted_stop, jnp.int32)
+    if q_weights is None:
+        if config.measurement == "free_space_and_contact" and predicted_stop is None:
+            raise ValueError("free_space_and_contact needs predicted_stop or q_weights to know "
+                             "which hypotheses predict this stop")
+        q_weights = np.zeros((nj,), np.float32)
+    qw = jnp.asarray(q_weights, jnp.float32)
+    if qw.shape != (nj,):
+        raise ValueError(f"q_weights must be [NJ] = [{nj}], got {qw.shape}")
+    return _update_jit(belief, log_odds, sweep_one, jnp.asarray(stop_time, jnp.int32),
+                       predicted_stop, qw, spec, config)
