@@ -2,9 +2,9 @@
 # GPU call 1 on the lent device machine (one H100 or H200), from the project root, with the
 # wheels of ../shared/device/wheels.sh in .whl/. Everything lands in $OUT/call1.tar.gz.
 #   (a) bench_gain at A=4096 (with the stage breakdown), H=1024, P=500, T=64; bench_stop there
-#   (b) validate_stop_model in MJX, 4096 pairs, the same pairs in the C engine on 14 CPU procs
-#   (c) nbpe run at the accelerator defaults, cold compile cache, JAX's compile log on
-#   (d) bench_gain at A=65536 with the time left
+#   (b) validate_stop_model in MJX, 4096 pairs, the same pairs in the C engine on 14 CPU procs,
+#       CONCURRENTLY with (c) the GPU half of scale.py (both on the one GPU, memory split)
+#   (d) nbpe run at the accelerator defaults, alone, cold compile cache, JAX's compile log on
 # Each part runs under `timeout` so the whole command ends inside the 10-minute limit.
 set -u -o pipefail
 export PYTHONUNBUFFERED=1 XLA_FLAGS=
@@ -17,24 +17,28 @@ export PYTHONPATH=/tmp/site:$PWD
 R=$OUT/r; mkdir -p "$R"
 log() { echo "[call1 $(( $(date +%s) - T0 )) s] $*" | tee -a "$R/parts.log"; }
 nvidia-smi > "$R/nvidia_smi.txt" 2>&1
-git log -1 --format='%H %s' > "$R/code.txt" 2>/dev/null || true
 log "start"
-timeout "$(budget 100)" python3 experiments/bench_gain.py --actions 4096 --hypotheses 1024 \
+timeout "$(budget 90)" python3 experiments/bench_gain.py --actions 4096 --hypotheses 1024 \
   --timesteps 64 --grid 96 --breakdown --out "$R/bench_gain_a4096.json" 2>&1 \
   | tee "$R/bench_a4096.log"; log "bench a4096 rc=$?"
 timeout "$(budget 60)" python3 experiments/bench_stop.py --actions 4096 --hypotheses 1024 \
   --timesteps 64 --grid 96 --out "$R/bench_stop.json" 2>&1 | tee "$R/bench_stop.log"
 log "bench_stop rc=$?"
-NBPE_JAX_CACHE=/tmp/jc_val timeout "$(budget 240)" python3 experiments/validate_stop_model.py \
-  --engine mjx --pairs 4096 --hypotheses 64 --candidates 256 --seed 4 --batch 4096 \
-  --c-workers 14 --out "$R/validate_stop_model_mjx_4096.json" 2>&1 | tee "$R/validate.log"
-log "validate rc=$?"
+B=$(budget 250)
+( XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 NBPE_JAX_CACHE=/tmp/jc_val timeout "$B" python3 \
+  experiments/validate_stop_model.py --engine mjx --pairs 4096 --hypotheses 64 \
+  --candidates 256 --seed 4 --batch 4096 --c-workers 14 \
+  --out "$R/validate_stop_model_mjx_4096.json" > "$R/validate.log" 2>&1
+  log "validate rc=$?" ) &
+( XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 NBPE_JAX_CACHE=/tmp/jc_scale timeout "$B" python3 \
+  experiments/scale.py --hypotheses 128 1024 8192 --candidates 64 1024 4096 16384 65536 \
+  --batch 1024 --repeats 2 --budget 6 --no-progress --out "$R/scale" > "$R/scale.log" 2>&1
+  log "scale rc=$?" ) &
+wait
+tail -25 "$R/validate.log"; tail -30 "$R/scale.log"
 log "nbpe run start"
-NBPE_JAX_CACHE=/tmp/jc_run JAX_LOG_COMPILES=1 timeout "$(budget 180)" python3 -m nbpe.cli run --out "$R/run" > "$R/run_stdout.log" \
-  2> "$R/run_stderr.log"; log "nbpe run rc=$?"
+NBPE_JAX_CACHE=/tmp/jc_run JAX_LOG_COMPILES=1 timeout "$(budget 240)" python3 -m nbpe.cli run \
+  --out "$R/run" > "$R/run_stdout.log" 2> "$R/run_stderr.log"; log "nbpe run rc=$?"
 grep -h "nbpe\]" "$R/run_stderr.log" | tail -40
-timeout "$(budget 80)" python3 experiments/bench_gain.py --actions 65536 --hypotheses 1024 \
-  --timesteps 64 --grid 96 --repeats 3 --naive-actions 2 --out "$R/bench_gain_a65536.json" 2>&1 \
-  | tee "$R/bench_a65536.log"; log "bench a65536 rc=$?"
 log "end"
 tar czf "$OUT/call1.tar.gz" -C "$R" . && cp "$R/parts.log" "$OUT/parts.log"
