@@ -20,80 +20,83 @@ The public API, by stage (each module's docstring has the details):
 - the loop: :class:`EpisodeConfig`, :func:`run_episode`, :func:`write_run`
 - several objects: :class:`ObjectSpec`, :func:`capture_objects`, :func:`run_multi_episode`,
   :func:`joint_gain`, :func:`write_multi_run`
+
+Imports are lazy (PEP 562): ``import nbpe`` loads no submodule (so the command line answers
+``--help`` without importing JAX or MuJoCo); the first use of a name, ``nbpe.X`` or
+``from nbpe import X``, imports the module that defines it.
 """
 
-from nbpe import se3
-from nbpe.actions import PRIMITIVES, ActionConfig, sample_candidates
-from nbpe.belief import (
-    Belief,
-    BeliefCollapsed,
-    CellTable,
-    OccupancyEvidence,
-    best_pose,
-    cell_table,
-    check_belief,
-    effective_sample_size,
-    entropy,
-    make_belief,
-    mean_pose,
-    occupancy_log_ratio,
-    occupancy_posterior,
-    prune,
-    reweight_by_occupancy,
-)
-from nbpe.episode import EpisodeConfig, EpisodeResult, auto_config, run_episode
-from nbpe.execute import ExecConfig, ExecutionResult, execute_action
-from nbpe.gain import GainConfig, GainResult, make_scorer, update_belief
-from nbpe.multi import (
-    MultiConfig,
-    MultiEpisodeResult,
-    joint_gain,
-    joint_gain_contact,
-    run_multi_episode,
-)
-from nbpe.objects import ObjectModel, load_object, sample_surface, scale_surface, symmetries
-from nbpe.occupancy import (
-    GridSpec,
-    SensorModel,
-    integrate_cloud,
-    integrate_swept,
-    integrate_view,
-)
-from nbpe.prior import PriorConfig, PriorSample, overlap_score, prior_log_weights, sample_prior
-from nbpe.report import write_multi_run, write_run
-from nbpe.robot import (
-    HANDS,
-    RobotGeometry,
-    SynergyParams,
-    hand_extras,
-    inflate_sweep,
-    rigid_hand_sweep,
-    solve_ik,
-    stiffen_hand,
-    sweep,
-)
-from nbpe.scene import ObjectSpec, Scene, build_model, default_scene, load_scene
-from nbpe.se3 import Symmetry, adds, pose_error_sym, rotation_error_sym
-from nbpe.sensing import capture, capture_objects, load_cloud, render_depth, segment_view
-from nbpe.types import Actions, DepthView, SurfaceModel, Sweep
+from __future__ import annotations
+
+import importlib
+from typing import Any
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "PRIMITIVES", "ActionConfig", "CellTable", "EpisodeConfig", "EpisodeResult", "ExecConfig",
-    "ExecutionResult", "PriorSample", "auto_config", "best_pose", "check_belief",
-    "effective_sample_size", "execute_action", "mean_pose", "overlap_score", "prior_log_weights",
-    "run_episode", "sample_candidates", "write_run",
-    "Actions", "Belief", "BeliefCollapsed", "DepthView", "GainConfig", "GainResult", "GridSpec",
-    "ObjectModel", "PriorConfig", "RobotGeometry", "Scene", "SensorModel", "SurfaceModel",
-    "Sweep", "SynergyParams", "__version__", "build_model", "capture", "cell_table",
-    "default_scene", "entropy", "integrate_cloud", "integrate_swept", "integrate_view",
-    "load_cloud", "load_object", "load_scene", "make_belief", "make_scorer", "occupancy_posterior",
-    "prune", "render_depth", "reweight_by_occupancy", "sample_prior", "sample_surface",
-    "scale_surface", "se3", "solve_ik", "sweep", "update_belief",
-    "HANDS", "OccupancyEvidence", "hand_extras", "inflate_sweep", "occupancy_log_ratio",
-    "rigid_hand_sweep",
-    "stiffen_hand", "Symmetry", "adds", "pose_error_sym", "rotation_error_sym", "symmetries",
-    "MultiConfig", "MultiEpisodeResult", "ObjectSpec", "capture_objects", "joint_gain",
-    "joint_gain_contact", "run_multi_episode", "segment_view", "write_multi_run",
-]
+# Public name -> the module that defines it.
+_EXPORTS: dict[str, str] = {
+    name: module
+    for module, names in {
+        "nbpe.actions": ("PRIMITIVES", "ActionConfig", "sample_candidates"),
+        "nbpe.belief": (
+            "Belief", "BeliefCollapsed", "CellTable", "OccupancyEvidence", "best_pose",
+            "cell_table", "check_belief", "effective_sample_size", "entropy", "make_belief",
+            "mean_pose", "occupancy_log_ratio", "occupancy_posterior", "prune",
+            "reweight_by_occupancy",
+        ),
+        "nbpe.episode": ("EpisodeConfig", "EpisodeResult", "auto_config", "run_episode"),
+        "nbpe.execute": ("ExecConfig", "ExecutionResult", "execute_action"),
+        "nbpe.gain": ("GainConfig", "GainResult", "make_scorer", "update_belief"),
+        "nbpe.multi": (
+            "MultiConfig", "MultiEpisodeResult", "joint_gain", "joint_gain_contact",
+            "run_multi_episode",
+        ),
+        "nbpe.objects": (
+            "ObjectModel", "load_object", "sample_surface", "scale_surface", "symmetries",
+        ),
+        "nbpe.occupancy": (
+            "GridSpec", "SensorModel", "integrate_cloud", "integrate_swept", "integrate_view",
+        ),
+        "nbpe.prior": (
+            "PriorConfig", "PriorSample", "overlap_score", "prior_log_weights", "sample_prior",
+        ),
+        "nbpe.report": ("write_multi_run", "write_run"),
+        "nbpe.robot": (
+            "HANDS", "RobotGeometry", "SynergyParams", "hand_extras", "inflate_sweep",
+            "rigid_hand_sweep", "solve_ik", "stiffen_hand", "sweep",
+        ),
+        "nbpe.scene": ("ObjectSpec", "Scene", "build_model", "default_scene", "load_scene"),
+        "nbpe.se3": ("Symmetry", "adds", "pose_error_sym", "rotation_error_sym"),
+        "nbpe.sensing": (
+            "capture", "capture_objects", "load_cloud", "render_depth", "segment_view",
+        ),
+        "nbpe.types": ("Actions", "DepthView", "SurfaceModel", "Sweep"),
+    }.items()
+    for name in names
+}
+
+_SUBMODULES: tuple[str, ...] = ("se3",)
+"""Submodules exported under their own name."""
+
+__all__ = sorted([*_EXPORTS, *_SUBMODULES, "__version__"])
+
+
+def __getattr__(name: str) -> Any:
+    """Import the module of a public name (or a submodule, ``nbpe.episode``) on first use."""
+    module = _EXPORTS.get(name)
+    if module is not None:
+        value = getattr(importlib.import_module(module), name)
+        globals()[name] = value  # later lookups skip this function
+        return value
+    if name.startswith("_"):
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    try:  # a submodule: importing it also binds it as an attribute of the package
+        return importlib.import_module(f"{__name__}.{name}")
+    except ModuleNotFoundError as exc:
+        if exc.name != f"{__name__}.{name}":
+            raise
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_EXPORTS, *_SUBMODULES})

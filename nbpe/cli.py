@@ -4,48 +4,133 @@
     nbpe objects                 list the built-in objects
     nbpe scene [--write FILE]    print (or write) the default scene description
 
-User errors (bad arguments, unreadable files, invalid scenes) print one line on stderr and exit
-with status 2; an interrupted run exits with 130 and leaves only complete files behind.
+User errors (bad arguments, unreadable files, invalid or implausible scenes, a run too large
+for the machine) print one line on stderr that names the input and the fix, and exit with
+status 2, before anything is computed or written; an interrupted run exits with 130 and leaves
+only complete files behind. Any other exception is a bug: a traceback and status 1.
+
+Structure (for adding commands): each command is an entry of :data:`_COMMANDS` with a function
+that adds its arguments to the parser and a function that runs it. The parser checks every
+argument's range (the helpers below raise ``argparse.ArgumentTypeError``); a command first
+checks everything else (``_check_run``: files, the scene's physical plausibility, memory) and
+only then computes (``_execute_run``). This module imports only the standard library at import
+time, so ``--help`` and argument errors answer at once: JAX, MuJoCo and the nbpe modules are
+imported inside the commands. User errors are ``nbpe.limits.InputError`` (and ``OSError`` of
+the files named on the command line).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import logging
+import math
 import os
 import pathlib
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from nbpe import limits
 
 
-def _positive_int(text: str) -> int:
+class _Parser(argparse.ArgumentParser):
+    """``argparse`` with one-line errors: the message and where to find the usage."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _int_in(lo: int, hi: int | None = None) -> Callable[[str], int]:
+    """Argument type: an integer in ``[lo, hi]`` (``hi`` None: no upper bound)."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if v < lo or (hi is not None and v > hi):
+            bound = f"must be >= {lo}" if hi is None else f"must lie in [{lo}, {hi}]"
+            raise argparse.ArgumentTypeError(f"{bound}, got {v}")
+        return v
+
+    parse.__name__ = "integer"
+    return parse
+
+
+def _seed(text: str) -> int:
     try:
         v = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    if not 0 <= v <= limits.SEED_MAX:
+        raise argparse.ArgumentTypeError(
+            f"must lie in [0, {limits.SEED_MAX}] (the PRNG keeps 32 bits), got {v}")
     return v
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="nbpe", description=__doc__.split("\n\n")[0])
-    sub = p.add_subparsers(dest="command", required=True)
+def _float_at_least(lo: float) -> Callable[[str], float]:
+    """Argument type: a finite number >= ``lo``."""
 
-    r = sub.add_parser("run", help="run the closed loop: sense, believe, plan, act, repeat")
-    r.add_argument("--scene", type=pathlib.Path, help="scene file (TOML or JSON); default: "
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not (math.isfinite(v) and v >= lo):
+            raise argparse.ArgumentTypeError(f"must be a finite number >= {lo}, got {text}")
+        return v
+
+    parse.__name__ = "number"
+    return parse
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text}")
+    return v
+
+
+def _nonempty(text: str) -> str:
+    if not text.strip():
+        raise argparse.ArgumentTypeError("must not be empty")
+    return text
+
+
+def _path(text: str) -> pathlib.Path:
+    return pathlib.Path(_nonempty(text)).expanduser()
+
+
+def _add_run_arguments(r: argparse.ArgumentParser) -> None:
+    sizes = limits.EPISODE_SIZES
+    r.add_argument("--scene", type=_path, help="scene file (TOML or JSON); default: "
                    "the built-in mug scene")
-    r.add_argument("--object", help="built-in object name or mesh path (overrides the scene)")
-    r.add_argument("--seed", type=int, help="random seed (default: the scene's seed, 0)")
-    r.add_argument("--out", type=pathlib.Path, help="run folder (default runs/<time>-seed<N>)")
-    r.add_argument("--hypotheses", type=_positive_int, help="pose hypotheses H")
-    r.add_argument("--points", type=_positive_int, help="model points P")
-    r.add_argument("--candidates", type=_positive_int, help="candidate actions A per step")
-    r.add_argument("--waypoints", type=_positive_int, help="waypoints T per action")
-    r.add_argument("--max-actions", type=_positive_int, help="most actions to execute")
-    r.add_argument("--entropy-threshold", type=float, help="stop when the belief's entropy "
-                   "(nats) falls below this")
+    r.add_argument("--object", type=_nonempty,
+                   help="built-in object name or mesh path (overrides the scene)")
+    r.add_argument("--scale", type=_positive_float,
+                   help="uniform scale of the object's mesh (overrides the scene's; e.g. "
+                        "0.001 for a mesh in millimetres)")
+    r.add_argument("--repair", action="store_true",
+                   help="try to fill the holes of a mesh that is not watertight")
+    r.add_argument("--seed", type=_seed,
+                   help=f"random seed in [0, {limits.SEED_MAX}] (default: the scene's, 0)")
+    r.add_argument("--out", type=_path,
+                   help="run folder, new or empty (default runs/<time>-seed<N>)")
+    for flag, dest, what in (("hypotheses", "hypotheses", "pose hypotheses H"),
+                             ("points", "points", "model points P"),
+                             ("candidates", "candidates", "candidate actions A per step"),
+                             ("waypoints", "waypoints", "waypoints T per action"),
+                             ("max-actions", "max_actions", "most actions to execute")):
+        lo, hi = sizes[flag]
+        r.add_argument(f"--{flag}", dest=dest, type=_int_in(lo, hi),
+                       help=f"{what} ({lo} to {hi})")
+    r.add_argument("--entropy-threshold", type=_float_at_least(0.0),
+                   help="stop when the belief's entropy (nats) falls below this")
     r.add_argument("--measurement", choices=("free_space", "free_space_and_contact"),
                    help="measurement model of the planner and the update")
     r.add_argument("--hand", choices=("soft", "rigid"),
@@ -57,22 +142,78 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--no-figures", action="store_true", help="write metrics only")
     r.add_argument("--quiet", action="store_true", help="no progress display")
 
-    sub.add_parser("objects", help="list the built-in objects")
-    s = sub.add_parser("scene", help="print the default scene description (TOML)")
-    s.add_argument("--write", type=pathlib.Path, help="write it to this file instead")
-    return p
+
+def _add_scene_arguments(s: argparse.ArgumentParser) -> None:
+    s.add_argument("--write", type=_path, help="write it to this file instead")
 
 
-def _cmd_run(args: argparse.Namespace) -> int:
-    from nbpe import episode, report
+def _check_out_folder(out: pathlib.Path, flag: str = "--out") -> None:
+    """Refuse a run folder that is a file, already holds a run, or cannot be created: before
+    the run, not after it. Creates nothing (a probe file is removed at once)."""
+    where = f"{flag} {str(out)!r}"
+    if out.exists() and not out.is_dir():
+        raise limits.InputError(f"{where}: is an existing file; give a new or empty folder")
+    if (out / "metrics.json").exists():
+        raise limits.InputError(f"{where}: already holds a run (metrics.json); give a new or "
+                                "empty folder")
+    _check_writable(out, where)
+
+
+def _check_out_file(path: pathlib.Path, flag: str) -> None:
+    where = f"{flag} {str(path)!r}"
+    if path.is_dir():
+        raise limits.InputError(f"{where}: is a folder; give a file name")
+    _check_writable(path.parent, where)
+
+
+def _check_writable(folder: pathlib.Path, where: str) -> None:
+    """The nearest existing ancestor of ``folder`` (itself included) is a folder in which a
+    file can be created."""
+    probe_dir = folder.absolute()
+    while not probe_dir.exists():
+        probe_dir = probe_dir.parent
+    if not probe_dir.is_dir():
+        raise limits.InputError(f"{where}: {str(probe_dir)!r} is a file, not a folder; "
+                                "choose another path")
+    probe = probe_dir / f".nbpe-write-test-{os.getpid()}"
+    try:
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+        os.unlink(probe)
+    except OSError as exc:
+        raise limits.InputError(f"{where}: cannot write in {str(probe_dir)!r} "
+                                f"({exc.strerror}); choose another path") from None
+
+
+@dataclasses.dataclass(frozen=True)
+class _RunPlan:
+    """A checked ``nbpe run``: everything ``_execute_run`` needs."""
+
+    scene: Any
+    config: Any
+    seed: int
+    out: pathlib.Path
+    figures: bool
+    progress: bool
+
+
+def _check_run(args: argparse.Namespace) -> _RunPlan:
+    """Every check of ``nbpe run`` before any computation: the output folder, the scene file,
+    the object, the scene's physical plausibility and the memory the run needs."""
+    if args.out is not None:
+        _check_out_folder(args.out)
+    from nbpe import preflight
     from nbpe import scene as scene_mod
 
     sc = scene_mod.load_scene(args.scene) if args.scene else scene_mod.default_scene()
-    if args.object:
-        if sc.n_objects > 1:
-            raise ValueError("--object replaces the scene's one object; this scene has "
-                             f"{sc.n_objects} ([[objects]]): edit the scene file instead")
-        sc = dataclasses.replace(sc, object=args.object, mass=None)
+    seed = sc.seed if args.seed is None else args.seed
+    out = args.out or pathlib.Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-seed{seed}"
+    if args.out is None:
+        _check_out_folder(out, "the default run folder")
+    sc = _apply_object_flags(sc, args, scene_mod)
+    preflight.check_scene(sc)
+
+    from nbpe import episode
+
     overrides = {
         "n_hypotheses": args.hypotheses, "n_points": args.points,
         "n_candidates": args.candidates, "n_waypoints": args.waypoints,
@@ -80,21 +221,54 @@ def _cmd_run(args: argparse.Namespace) -> int:
         "measurement": args.measurement, "hand": args.hand, "finger_stop": args.finger_stop,
     }
     config = episode.auto_config(**{k: v for k, v in overrides.items() if v is not None})
-    seed = sc.seed if args.seed is None else args.seed
-    out = args.out or pathlib.Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-seed{seed}"
-    if sc.n_objects > 1:  # one belief per object, actions on the joint gain
+    preflight.check_memory(sc, config)
+    return _RunPlan(scene=sc, config=config, seed=seed, out=out, figures=not args.no_figures,
+                    progress=not args.quiet)
+
+
+def _apply_object_flags(sc: Any, args: argparse.Namespace, scene_mod: Any) -> Any:
+    """The scene with ``--object``, ``--scale`` and ``--repair`` applied."""
+    if sc.n_objects > 1:
+        for flag in ("object", "scale"):
+            if getattr(args, flag) is not None:
+                raise limits.InputError(
+                    f"--{flag} replaces the scene's one object; this scene has "
+                    f"{sc.n_objects} ([[objects]]): edit the scene file instead")
+        if args.repair:
+            sc = dataclasses.replace(sc, objects=tuple(
+                dataclasses.replace(o, repair=True) for o in sc.objects))
+        return sc
+    changes: dict[str, Any] = {}
+    if args.object is not None:
+        changes.update(object=args.object, mass=None)
+    if args.scale is not None:
+        changes["scale"] = args.scale
+    if args.repair:
+        changes["repair"] = True
+    return dataclasses.replace(sc, **changes) if changes else sc
+
+
+def _execute_run(plan: _RunPlan) -> int:
+    from nbpe import episode, report
+
+    enable_compile_cache()
+    if plan.scene.n_objects > 1:  # one belief per object, actions on the joint gain
         from nbpe import multi
 
-        result = multi.run_multi_episode(sc, multi.MultiConfig(episode=config), seed=seed,
-                                         progress=not args.quiet)
-        folder = report.write_multi_run(out, result, figures=not args.no_figures)
+        result = multi.run_multi_episode(plan.scene, multi.MultiConfig(episode=plan.config),
+                                         seed=plan.seed, progress=plan.progress)
+        folder = report.write_multi_run(plan.out, result, figures=plan.figures)
     else:
-        result = episode.run_episode(sc, config, seed=seed, progress=not args.quiet)
-        folder = report.write_run(out, result, figures=not args.no_figures)
-    summary = result.summary()
-    print(f"nbpe: {summary}")
+        result = episode.run_episode(plan.scene, plan.config, seed=plan.seed,
+                                     progress=plan.progress)
+        folder = report.write_run(plan.out, result, figures=plan.figures)
+    print(f"nbpe: {result.summary()}")
     print(f"nbpe: run folder {folder}")
     return 0
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    return _execute_run(_check_run(args))
 
 
 def _cmd_objects(args: argparse.Namespace) -> int:
@@ -107,6 +281,8 @@ def _cmd_objects(args: argparse.Namespace) -> int:
 
 
 def _cmd_scene(args: argparse.Namespace) -> int:
+    if args.write:
+        _check_out_file(args.write, "--write")
     from nbpe import io, scene
 
     text = scene.scene_to_toml(scene.default_scene())
@@ -116,6 +292,32 @@ def _cmd_scene(args: argparse.Namespace) -> int:
     else:
         sys.stdout.write(text)
     return 0
+
+
+@dataclasses.dataclass(frozen=True)
+class _Command:
+    help: str
+    add_arguments: Callable[[argparse.ArgumentParser], None] | None
+    run: Callable[[argparse.Namespace], int]
+
+
+_COMMANDS: dict[str, _Command] = {
+    "run": _Command("run the closed loop: sense, believe, plan, act, repeat",
+                    _add_run_arguments, _cmd_run),
+    "objects": _Command("list the built-in objects", None, _cmd_objects),
+    "scene": _Command("print the default scene description (TOML)", _add_scene_arguments,
+                      _cmd_scene),
+}
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="nbpe", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    for name, cmd in _COMMANDS.items():
+        s = sub.add_parser(name, help=cmd.help, description=cmd.help)
+        if cmd.add_arguments is not None:
+            cmd.add_arguments(s)
+    return p
 
 
 def enable_compile_cache() -> None:
@@ -131,19 +333,36 @@ def enable_compile_cache() -> None:
         print(f"nbpe: compilation cache disabled ({e})", file=sys.stderr)
 
 
+def _show_warnings() -> None:
+    """nbpe's logged warnings go to stderr as ``nbpe: warning: ...`` lines (once)."""
+    log = logging.getLogger("nbpe")
+    if not any(getattr(h, "_nbpe_cli", False) for h in log.handlers):
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter("nbpe: warning: %(message)s"))
+        handler.setLevel(logging.WARNING)
+        handler._nbpe_cli = True  # type: ignore[attr-defined]
+        log.addHandler(handler)
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``nbpe`` console script. Returns the exit status."""
     args = _parser().parse_args(argv)
     os.environ.setdefault("MPLBACKEND", "Agg")
-    enable_compile_cache()
-    commands = {"run": _cmd_run, "objects": _cmd_objects, "scene": _cmd_scene}
+    _show_warnings()
     try:
-        return commands[args.command](args)
+        return _COMMANDS[args.command].run(args)
     except KeyboardInterrupt:
         print("nbpe: interrupted; files already written are complete", file=sys.stderr)
         return 130
-    except (ValueError, OSError) as e:
-        print(f"nbpe: error: {e}", file=sys.stderr)
+    except limits.InputError as e:
+        print(f"nbpe: error: {_one_line(e)}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a file named on the command line (or the disk) refused
+        print(f"nbpe: error: {_one_line(e)}", file=sys.stderr)
         return 2
 
 

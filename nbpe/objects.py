@@ -20,14 +20,18 @@ import json
 import logging
 import os
 import pathlib
+from typing import TYPE_CHECKING
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import trimesh
 
-from nbpe.se3 import Symmetry
-from nbpe.types import SurfaceModel
+from nbpe import limits
+
+if TYPE_CHECKING:  # JAX is imported where it is used: reading a mesh does not need it
+    import jax
+
+    from nbpe.se3 import Symmetry
+    from nbpe.types import SurfaceModel
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +51,7 @@ MAX_PARTS = 16
 """Most convex parts a user mesh is decomposed into (MJX collision cost grows with it)."""
 
 
-class ObjectError(ValueError):
+class ObjectError(limits.InputError):
     """An object name or mesh file that cannot be used; the message names it and the problem."""
 
 
@@ -208,7 +212,8 @@ def _read_mesh(path: pathlib.Path, repair: bool) -> trimesh.Trimesh:
         open_edges = len(trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1))
         if not repair:
             raise ObjectError(f"{where}: mesh is not watertight ({open_edges} open edges); "
-                              "fix it or pass repair=True to try filling holes")
+                              "fix the mesh, or try filling its holes with nbpe run --repair "
+                              "(scene key repair = true, load_object(..., repair=True))")
         trimesh.repair.fill_holes(mesh)
         if not mesh.is_watertight:
             raise ObjectError(f"{where}: mesh is not watertight ({open_edges} open edges) and "
@@ -256,6 +261,11 @@ def sample_surface(obj: ObjectModel, n_points: int = 500, *, key: jax.Array | No
       ``SurfaceModel`` with ``points [P, 3]`` (m, object frame) and ``normals [P, 3]`` (unit,
       outward), float32. The same key/seed gives the same points.
     """
+    import jax
+    import jax.numpy as jnp
+
+    from nbpe.types import SurfaceModel
+
     n = int(n_points)
     if n < 1:
         raise ValueError(f"sample_surface: n_points must be >= 1, got {n_points}")
@@ -284,6 +294,10 @@ def scale_surface(surface: SurfaceModel, factor: float = 0.95, *,
       ``SurfaceModel`` with ``points = center + factor * (points - center)`` and the same
       normals (a uniform scaling does not change them).
     """
+    import jax.numpy as jnp
+
+    from nbpe.types import SurfaceModel
+
     if isinstance(factor, int | float) and not factor > 0:
         raise ValueError(f"scale_surface: factor must be positive, got {factor}")
     pts = surface.points
@@ -347,6 +361,8 @@ def symmetries(obj: ObjectModel, *, tol: float | None = None) -> Symmetry:
 @functools.lru_cache(maxsize=64)
 def _symmetries(obj: ObjectModel, tol: float) -> Symmetry:
     from scipy.spatial.transform import Rotation
+
+    from nbpe.se3 import Symmetry
 
     mesh = obj.mesh
     center = np.asarray(mesh.center_mass, np.float64)

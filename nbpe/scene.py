@@ -13,6 +13,7 @@ hides behind the body)::
                                 # a relative path is relative to the scene file
     mass = 0.35                 # kg; omit for the object's default mass
     scale = 1.0                 # uniform scale of the mesh
+    repair = false              # try to fill the holes of a mesh that is not watertight
     object_pose = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]   # true pose: x y z (m), qw qx qy qz
     robot_base = [0.0, -0.55, 0.0, 1.0, 0.0, 0.0, 0.0]  # pose of the arm's base, world frame
     grid_lower = [-0.15, -0.15, -0.02]  # occupancy grid box (m), world frame
@@ -65,7 +66,12 @@ whose position lies outside the grid box.
 Quaternions must be unit length to within 1e-3 (they are then normalised). A key that is not
 in the schema, a value of the wrong type, a non-unit quaternion, an empty grid box, a missing
 mesh file, both object forms at once, duplicate object names and overlapping objects raise
-:class:`SceneError` naming the key, file or objects.
+:class:`SceneError` naming the key, file or objects, as do values outside the ranges of
+:mod:`nbpe.limits`: ``seed`` in ``[0, SEED_MAX]``, ``grid_cell`` in ``GRID_CELL_RANGE`` with at
+most ``MAX_CELLS_PER_AXIS`` cells along an axis and ``MAX_GRID_CELLS`` in all, camera ``width``
+and ``height`` at most ``MAX_IMAGE_SIDE``. Whether the scene is physically plausible (the
+object's size, resting on the table, inside the view and the grid, its mass) needs the meshes
+and is checked by :func:`nbpe.preflight.check_scene`.
 """
 
 from __future__ import annotations
@@ -78,13 +84,16 @@ import os
 import pathlib
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import mujoco
 import numpy as np
 
+from nbpe import limits
 from nbpe.objects import BUILTIN_OBJECTS, ObjectError, ObjectModel, load_object
-from nbpe.occupancy import GridSpec
+
+if TYPE_CHECKING:
+    from nbpe.occupancy import GridSpec
 
 Pose = tuple[float, float, float, float, float, float, float]
 Vec3 = tuple[float, float, float]
@@ -114,7 +123,7 @@ def object_joint(k: int) -> str:
     return OBJECT_JOINT if k == 0 else f"{object_body(k)}_free"
 
 
-class SceneError(ValueError):
+class SceneError(limits.InputError):
     """A scene description that cannot be used; the message names the key or file."""
 
 
@@ -143,7 +152,7 @@ def _convert(value: Any, kind: str, key: str) -> Any:
             raise SceneError(f"scene key {key!r}: expected true/false, got {value!r}")
         return bool(value)
     if kind == "str":
-        if not isinstance(value, str | os.PathLike) or not str(value):
+        if not isinstance(value, str | os.PathLike) or not str(value).strip():
             raise SceneError(f"scene key {key!r}: expected a non-empty string, got {value!r}")
         return str(value)
     if kind == "int":
@@ -222,6 +231,11 @@ class CameraSpec:
         for name in ("width", "height", "downsample"):
             if getattr(self, name) < 1:
                 raise SceneError(f"scene key 'camera.{name}': must be >= 1")
+        for name in ("width", "height"):
+            if getattr(self, name) > limits.MAX_IMAGE_SIDE:
+                raise SceneError(f"scene key 'camera.{name}': {getattr(self, name)} px is more "
+                                 f"than the {limits.MAX_IMAGE_SIDE} px accepted; use a smaller "
+                                 "image (or camera.downsample)")
         if self.width // self.downsample < 1 or self.height // self.downsample < 1:
             raise SceneError("scene key 'camera.downsample': larger than the image")
         for name in ("fx", "fy", "max_range"):
@@ -271,6 +285,7 @@ class ObjectSpec:
       mass: mass (kg); None for the object's default.
       scale: uniform mesh scale.
       pose: true pose ``(x, y, z, qw, qx, qy, qz)`` (m, unit quaternion).
+      repair: try to fill the holes of a mesh that is not watertight (``load_object``).
     """
 
     object: str = _f("mug", "str")
@@ -278,6 +293,7 @@ class ObjectSpec:
     mass: float | None = _f(None, "optfloat")
     scale: float = _f(1.0, "float")
     pose: Pose = _f((0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0), "pose")
+    repair: bool = _f(False, "bool")
 
     def __post_init__(self) -> None:
         _check(self, "objects[].")
@@ -295,7 +311,8 @@ class ObjectSpec:
     def load(self) -> ObjectModel:
         """The object model (``nbpe.objects.load_object`` with mass and scale)."""
         try:
-            return load_object(self.object, mass=self.mass, scale=self.scale)
+            return load_object(self.object, mass=self.mass, scale=self.scale,
+                               repair=self.repair)
         except ObjectError as exc:
             raise SceneError(f"scene object {self.name or self.object!r}: {exc}") from exc
 
@@ -347,6 +364,7 @@ class Scene:
       object: built-in object name or mesh path.
       mass: object mass (kg); None for the object's default.
       scale: uniform mesh scale.
+      repair: try to fill the holes of a mesh that is not watertight (``load_object``).
       object_pose: true pose of the object, ``(x, y, z, qw, qx, qy, qz)``.
       table: the table.
       camera: the depth camera.
@@ -355,13 +373,14 @@ class Scene:
       robot_base: pose of the arm's base, world frame.
       seed: episode seed.
       objects: the scene's objects when there are several (``[[objects]]``); empty for the
-        single-object form. When given, ``object``, ``mass``, ``scale`` and ``object_pose``
-        mirror its first entry (left at their defaults or equal to it).
+        single-object form. When given, ``object``, ``mass``, ``scale``, ``repair`` and
+        ``object_pose`` mirror its first entry (left at their defaults or equal to it).
     """
 
     object: str = _f("mug", "str")
     mass: float | None = _f(None, "optfloat")
     scale: float = _f(1.0, "float")
+    repair: bool = _f(False, "bool")
     object_pose: Pose = _f((0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0), "pose")
     table: TableSpec = _f(TableSpec(), "sub")
     camera: CameraSpec = _f(CameraSpec(), "sub")
@@ -385,9 +404,23 @@ class Scene:
             raise SceneError(f"scene key 'scale': must be positive, got {self.scale}")
         if not self.grid_cell > 0:
             raise SceneError(f"scene key 'grid_cell': must be positive, got {self.grid_cell}")
+        lo_cell, hi_cell = limits.GRID_CELL_RANGE
+        if not lo_cell <= self.grid_cell <= hi_cell:
+            raise SceneError(f"scene key 'grid_cell': {self.grid_cell} m is outside the "
+                             f"accepted [{lo_cell}, {hi_cell}] m")
         if any(u <= lo for lo, u in zip(self.grid_lower, self.grid_upper, strict=True)):
             raise SceneError(f"scene keys 'grid_lower'/'grid_upper': the grid box has no cells "
                              f"(lower {self.grid_lower}, upper {self.grid_upper})")
+        cells = [max(1, round((u - lo) / self.grid_cell))  # as GridSpec.from_bounds
+                 for lo, u in zip(self.grid_lower, self.grid_upper, strict=True)]
+        if max(cells) > limits.MAX_CELLS_PER_AXIS or math.prod(cells) > limits.MAX_GRID_CELLS:
+            raise SceneError(f"scene keys 'grid_lower'/'grid_upper'/'grid_cell': {cells} cells "
+                             f"(at most {limits.MAX_CELLS_PER_AXIS} per axis and "
+                             f"{limits.MAX_GRID_CELLS} in all); use a larger grid_cell or a "
+                             "smaller grid box")
+        if not 0 <= self.seed <= limits.SEED_MAX:
+            raise SceneError(f"scene key 'seed': must lie in [0, {limits.SEED_MAX}] (the PRNG "
+                             f"keeps 32 bits), got {self.seed}")
         if self.object not in BUILTIN_OBJECTS and not pathlib.Path(self.object).is_file():
             raise SceneError(f"scene key 'object': {self.object!r} is neither a built-in object "
                              f"({', '.join(BUILTIN_OBJECTS)}) nor an existing mesh file")
@@ -405,7 +438,7 @@ class Scene:
         objs = _named(objs)
         first = objs[0]
         mirror = {"object": first.object, "mass": first.mass, "scale": first.scale,
-                  "object_pose": first.pose}
+                  "repair": first.repair, "object_pose": first.pose}
         defaults = {f.name: f.default for f in dataclasses.fields(Scene)}
         for key, value in mirror.items():
             mine = getattr(self, key)
@@ -435,7 +468,7 @@ class Scene:
         if self.objects:
             return self.objects
         return (ObjectSpec(object=self.object, name=_default_name(self.object), mass=self.mass,
-                           scale=self.scale, pose=self.object_pose),)
+                           scale=self.scale, pose=self.object_pose, repair=self.repair),)
 
     @property
     def n_objects(self) -> int:
@@ -444,12 +477,15 @@ class Scene:
 
     def grid(self) -> GridSpec:
         """The occupancy grid covering ``[grid_lower, grid_upper]`` with ``grid_cell`` cells."""
+        from nbpe.occupancy import GridSpec
+
         return GridSpec.from_bounds(self.grid_lower, self.grid_upper, self.grid_cell)
 
     def load_object(self) -> ObjectModel:
         """The scene's object model (``nbpe.objects.load_object`` with mass and scale)."""
         try:
-            return load_object(self.object, mass=self.mass, scale=self.scale)
+            return load_object(self.object, mass=self.mass, scale=self.scale,
+                               repair=self.repair)
         except ObjectError as exc:
             raise SceneError(f"scene key 'object': {exc}") from exc
 
@@ -469,7 +505,8 @@ def _resolve_mesh_path(kwargs: dict[str, Any], base_dir: Any) -> None:
     """A relative mesh path under key ``"object"`` is relative to the scene file's folder
     (``base_dir``); built-in names and absolute paths stay as they are. Edits ``kwargs``."""
     obj = kwargs.get("object")
-    if isinstance(obj, str) and obj not in BUILTIN_OBJECTS and base_dir is not None:
+    if isinstance(obj, str) and obj.strip() and obj not in BUILTIN_OBJECTS \
+            and base_dir is not None:
         path = pathlib.Path(obj).expanduser()
         if not path.is_absolute():
             kwargs["object"] = str((pathlib.Path(base_dir) / path).resolve())
@@ -535,7 +572,8 @@ def scene_from_dict(data: Mapping[str, Any], *, base_dir: str | os.PathLike | No
                     or not value:
                 raise SceneError(f"{source}: scene key 'objects' must be a non-empty list of "
                                  "tables ([[objects]])")
-            single = sorted(k for k in ("object", "mass", "scale", "object_pose") if k in data)
+            single = sorted(k for k in ("object", "mass", "scale", "repair", "object_pose")
+                            if k in data)
             if single:
                 raise SceneError(f"{source}: scene keys {single} and 'objects' both given; "
                                  "list every object under [[objects]] instead")
@@ -568,14 +606,14 @@ def load_scene(path: str | os.PathLike) -> Scene:
 
 
 def scene_to_dict(scene: Scene) -> dict[str, Any]:
-    """Plain dict (lists, numbers, strings; ``mass`` omitted when None) that
+    """Plain dict (lists, numbers, strings; ``mass`` omitted when None, ``repair`` when false) that
     :func:`scene_from_dict` / :func:`load_scene` turn back into an equal scene."""
 
     def plain(obj: Any, skip: tuple[str, ...] = ()) -> dict[str, Any]:
         out: dict[str, Any] = {}
         for fld in dataclasses.fields(obj):
             value = getattr(obj, fld.name)
-            if value is None or fld.name in skip:
+            if value is None or fld.name in skip or (fld.name == "repair" and not value):
                 continue
             if dataclasses.is_dataclass(value):
                 value = plain(value)
@@ -587,7 +625,7 @@ def scene_to_dict(scene: Scene) -> dict[str, Any]:
         return out
 
     if scene.objects:
-        return plain(scene, skip=("object", "mass", "scale", "object_pose"))
+        return plain(scene, skip=("object", "mass", "scale", "repair", "object_pose"))
     return plain(scene, skip=("objects",))
 
 

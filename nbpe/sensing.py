@@ -36,7 +36,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from nbpe import se3
+from nbpe import limits, se3
 from nbpe.scene import CameraSpec, Scene, build_model, camera_rotation, object_body
 from nbpe.types import DepthView
 
@@ -54,7 +54,7 @@ CLOUD_SUFFIXES: tuple[str, ...] = (".ply", ".pcd", ".xyz", ".txt")
 """File types :func:`load_cloud` reads."""
 
 
-class SensingError(ValueError):
+class SensingError(limits.InputError):
     """A point cloud or depth input that cannot be used; the message names it."""
 
 
@@ -468,11 +468,11 @@ def load_cloud(path: str | os.PathLike, *, origin, k: int = 12) -> DepthView:
         else:
             raise SensingError(f"{where}: unsupported type {suffix!r} "
                                f"(use one of {', '.join(CLOUD_SUFFIXES)})")
+        pts = np.asarray(pts, np.float64).reshape(-1, 3)  # ragged rows of a truncated file
     except SensingError:
         raise
     except Exception as exc:  # noqa: BLE001 - any parser failure means "unreadable"
         raise SensingError(f"{where}: cannot read ({exc})") from exc
-    pts = np.asarray(pts, np.float64).reshape(-1, 3)
     if len(pts) == 0:
         raise SensingError(f"{where}: contains no points")
     valid = np.all(np.isfinite(pts), axis=1)

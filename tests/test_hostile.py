@@ -1,0 +1,444 @@
+"""Hostile input, end to end: every malformed or implausible argument, mesh and scene file is
+refused by ``python -m nbpe.cli`` with exit status 2, exactly one line on stderr that names the
+input, no traceback, and nothing left behind; before any heavy computation (each case fails in
+the validation pass, seconds)."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import struct
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import trimesh
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
+LIMIT_S = 300  # a validation failure takes seconds; this bounds a loaded 2-core machine
+
+
+def _nbpe(args: list[str], cwd: pathlib.Path) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    try:
+        return subprocess.run([sys.executable, "-m", "nbpe.cli", *args], cwd=cwd, env=env,
+                              capture_output=True, text=True, timeout=LIMIT_S)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"nbpe {args} did not answer within the {LIMIT_S} s limit")
+
+
+def _tree(folder: pathlib.Path) -> set[str]:
+    return {str(p.relative_to(folder)) for p in folder.rglob("*")}
+
+
+def _refused(args: list[str], cwd: pathlib.Path, *names: str, warnings: int = 0) -> str:
+    """Run ``nbpe args`` in ``cwd``; assert the refusal contract (after ``warnings`` warning
+    lines); return the error line."""
+    before = _tree(cwd)
+    r = _nbpe(args, cwd)
+    lines = r.stderr.strip().splitlines()
+    assert all(w.startswith("nbpe: warning:") for w in lines[:warnings]), r.stderr
+    lines = lines[warnings:]
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    assert "Traceback" not in r.stderr, r.stderr
+    assert len(lines) == 1, r.stderr
+    assert "error" in lines[0], lines[0]
+    for name in names:
+        assert name in lines[0], (name, lines[0])
+    assert _tree(cwd) == before, "output left behind"
+    assert r.stdout == "", r.stdout
+    return lines[0]
+
+
+@pytest.fixture
+def work(tmp_path):
+    d = tmp_path / "work"
+    d.mkdir()
+    return d
+
+
+# --- arguments ----------------------------------------------------------------------------
+
+ARGS = {
+    "seed_negative": (["run", "--seed", "-1"], ["--seed", "4294967295"]),
+    "seed_overflow": (["run", "--seed", str(2**70)], ["--seed"]),
+    "seed_repeats_a_smaller_one": (["run", "--seed", str(2**32)], ["--seed"]),
+    "seed_not_integer": (["run", "--seed", "1.5"], ["--seed"]),
+    "waypoints_one": (["run", "--waypoints", "1"], ["--waypoints", "[2,"]),
+    "hypotheses_zero": (["run", "--hypotheses", "0"], ["--hypotheses"]),
+    "hypotheses_huge": (["run", "--hypotheses", "100000000"], ["--hypotheses"]),
+    "candidates_text": (["run", "--candidates", "many"], ["--candidates"]),
+    "points_negative": (["run", "--points", "-5"], ["--points"]),
+    "max_actions_zero": (["run", "--max-actions", "0"], ["--max-actions"]),
+    "entropy_nan": (["run", "--entropy-threshold", "nan"], ["--entropy-threshold"]),
+    "entropy_negative": (["run", "--entropy-threshold", "-1"], ["--entropy-threshold"]),
+    "scale_zero": (["run", "--scale", "0"], ["--scale"]),
+    "scale_inf": (["run", "--scale", "inf"], ["--scale"]),
+    "object_empty": (["run", "--object", ""], ["--object", "empty"]),
+    "object_blank": (["run", "--object", "  "], ["--object", "empty"]),
+    "scene_empty": (["run", "--scene", ""], ["--scene"]),
+    "out_empty": (["run", "--out", ""], ["--out"]),
+    "hand_unknown": (["run", "--hand", "claw"], ["--hand"]),
+    "unknown_flag": (["run", "--hypothesis", "5"], ["--hypothesis"]),
+    "unknown_command": (["fly"], ["fly"]),
+    "no_command": ([], ["command"]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(ARGS))
+def test_bad_argument_is_refused_by_the_parser(work, case):
+    args, names = ARGS[case]
+    _refused(args, work, *names)
+
+
+def test_out_is_checked_before_the_run(work):
+    (work / "file.txt").write_text("x")
+    _refused(["run", "--out", "file.txt"], work, "--out", "existing file")
+    _refused(["run", "--out", "file.txt/run"], work, "--out", "is a file")
+    (work / "old").mkdir()
+    (work / "old" / "metrics.json").write_text("{}")
+    _refused(["run", "--out", "old"], work, "--out", "already holds a run")
+    _refused(["run", "--out", "/proc/nbpe-run"], work, "--out", "cannot write")
+
+
+def test_scene_write_target_is_checked(work):
+    (work / "folder").mkdir()
+    _refused(["scene", "--write", "folder"], work, "--write", "is a folder")
+    (work / "file.txt").write_text("x")
+    _refused(["scene", "--write", "file.txt/s.toml"], work, "--write", "is a file")
+
+
+def test_flags_that_need_one_object_are_refused_for_several(work):
+    (work / "two.toml").write_text(
+        '[[objects]]\nobject = "mug"\npose = [0.0, 0.08, 0.0, 1.0, 0.0, 0.0, 0.0]\n'
+        '[[objects]]\nobject = "box"\npose = [0.0, -0.08, 0.0, 1.0, 0.0, 0.0, 0.0]\n')
+    _refused(["run", "--scene", "two.toml", "--object", "bowl"], work, "--object", "2")
+    _refused(["run", "--scene", "two.toml", "--scale", "2"], work, "--scale")
+
+
+# --- meshes -------------------------------------------------------------------------------
+
+def _box(size=(0.06, 0.05, 0.04)) -> trimesh.Trimesh:
+    m = trimesh.creation.box(size)
+    m.apply_translation((0.0, 0.0, size[2] / 2))
+    return m
+
+
+def _write_mesh(folder: pathlib.Path, name: str) -> str:
+    """A malformed or implausible mesh file ``name`` (its case) in ``folder``."""
+    path = folder / name
+    rng = np.random.default_rng(0)
+    stem, suffix = name.rsplit(".", 1)
+    if stem == "random":
+        path.write_bytes(rng.bytes(3000))  # not UTF-8: trimesh's text decoding path
+    elif stem == "lying_count":  # binary STL header claiming 1000 triangles, holding 3
+        path.write_bytes(b"\0" * 80 + struct.pack("<I", 1000) + rng.bytes(50 * 3))
+    elif stem == "truncated":
+        data = _box().export(file_type=suffix)
+        data = data.encode() if isinstance(data, str) else data
+        path.write_bytes(data[: len(data) // 3])
+    elif stem == "latin1":  # text with a non-UTF-8 byte and a short vertex
+        path.write_bytes(b"# caf\xe9\nv 0 0\nf 1 2 3\n" if suffix == "obj" else
+                         b"solid caf\xe9\n facet normal 0 0 1\n  outer loop\n   vertex 0 0\n")
+    elif stem == "empty":
+        path.write_bytes(b"")
+    elif stem == "nan":
+        path.write_text("v 0 0 0\nv 1 0 0\nv nan 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\nf 1 3 4\n"
+                        "f 2 3 4\n")
+    elif stem == "open":
+        m = _box()
+        m.update_faces(np.arange(1, len(m.faces)))
+        m.export(path)
+    elif stem == "huge":  # a mesh in millimetres: 60 mm read as 60 m
+        m = _box()
+        m.apply_scale(1000.0)
+        m.export(path)
+    elif stem == "tiny":  # 0.5 mm
+        m = _box((0.0005, 0.0005, 0.0005))
+        m.export(path)
+    else:
+        raise AssertionError(name)
+    return name
+
+
+MESHES = {
+    "random.stl": ["random.stl"], "random.obj": ["random.obj"], "random.ply": ["random.ply"],
+    "lying_count.stl": ["lying_count.stl"], "truncated.ply": ["truncated.ply"],
+    "truncated.stl": ["truncated.stl"], "latin1.obj": ["latin1.obj"],
+    "latin1.stl": ["latin1.stl"], "empty.obj": ["empty.obj", "empty"],
+    "nan.obj": ["nan.obj", "not finite"], "open.stl": ["open.stl", "--repair"],
+    "huge.stl": ["huge.stl", "scale = 0.001"], "tiny.stl": ["tiny.stl", "scale ="],
+}
+
+
+@pytest.mark.parametrize("name", sorted(MESHES))
+def test_bad_mesh_is_refused(work, name):
+    _write_mesh(work, name)
+    line = _refused(["run", "--object", name], work, *MESHES[name])
+    assert "No module named" not in line and "import of" not in line, line
+
+
+def test_unsupported_and_missing_mesh(work):
+    (work / "mesh.gltf").write_text("{}")
+    _refused(["run", "--object", "mesh.gltf"], work, "mesh.gltf")
+    _refused(["run", "--object", "missing.stl"], work, "missing.stl")
+    _refused(["run", "--object", "teapot"], work, "teapot")
+
+
+def test_repair_flag_reaches_the_mesh(work):
+    """``--repair`` fills the hole, so the (floating) repaired mesh reaches the next check."""
+    m = _box()
+    m.apply_translation((0.0, 0.0, 0.05))
+    m.update_faces(np.arange(1, len(m.faces)))
+    m.export(work / "open_floating.stl")
+    _refused(["run", "--object", "open_floating.stl"], work, "--repair")
+    _refused(["run", "--object", "open_floating.stl", "--repair"], work, "floats",
+             warnings=1)
+
+
+def test_scale_flag_reaches_the_mesh(work):
+    _write_mesh(work, "huge.stl")
+    # scaled to 6 cm it passes the size check and fails the next one: it floats 20 mm
+    m = _box()
+    m.apply_translation((0.0, 0.0, 0.02))
+    m.apply_scale(1000.0)
+    m.export(work / "huge_floating.stl")
+    _refused(["run", "--object", "huge_floating.stl", "--scale", "0.001"], work, "floats")
+
+
+# --- scene files --------------------------------------------------------------------------
+
+SCENES = {
+    "sunk": ("object_pose = [0.0, 0.0, -0.03, 1.0, 0.0, 0.0, 0.0]\n", ["sunk", "z = 0"]),
+    "floating": ("object_pose = [0.0, 0.0, 0.05, 1.0, 0.0, 0.0, 0.0]\n", ["floats"]),
+    "off_table": ("object_pose = [0.0, 0.7, 0.0, 1.0, 0.0, 0.0, 0.0]\n", ["table"]),
+    "outside_grid": ("object_pose = [1.5, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]\n"
+                     "[table]\nhalf_extents = [2.0, 2.0]\n", ["grid box", "grid_upper"]),
+    "behind_camera": ("[camera]\nlook_at = [-1.0, 0.0, 0.4]\n", ["behind the camera"]),
+    "beyond_range": ("[camera]\nmax_range = 0.3\n", ["max_range"]),
+    "outside_image": ("[camera]\nlook_at = [0.0, 0.6, 0.05]\n", ["image"]),
+    "camera_inside": ("object = \"bottle\"\n[camera]\nposition = [0.0, 0.0, 0.1]\n"
+                      "look_at = [1.0, 0.0, 0.1]\n", ["camera", "inside"]),
+    "cell_tiny": ("grid_cell = 1e-9\n", ["grid_cell"]),
+    "cells_per_axis": ("grid_cell = 0.001\ngrid_lower = [-1.5, -0.15, -0.02]\n"
+                       "grid_upper = [1.5, 0.15, 0.18]\n", ["grid_cell", "cells"]),
+    "cells_in_all": ("grid_cell = 0.001\ngrid_lower = [-0.5, -0.5, -0.02]\n"
+                     "grid_upper = [0.5, 0.5, 0.18]\n", ["grid_cell", "cells"]),
+    "camera_huge": ("[camera]\nwidth = 200000\nheight = 150000\n", ["camera.width"]),
+    "mass_tiny": ("object = \"box\"\nmass = 1e-9\n", ["mass", "density"]),
+    "mass_huge": ("object = \"box\"\nmass = 1e6\n", ["mass", "density"]),
+    "seed_large": ("seed = 4294967296\n", ["seed"]),
+    "seed_negative": ("seed = -1\n", ["seed"]),
+    "object_empty": ("object = \"\"\n", ["object", "non-empty"]),
+    "unknown_key": ("objekt = \"mug\"\n", ["objekt"]),
+    "bad_quaternion": ("object_pose = [0.0, 0.0, 0.0, 2.0, 0.0, 0.0, 0.0]\n", ["quaternion"]),
+    "toml_syntax": ("object = \n", ["cannot parse"]),
+    "wrong_type": ("grid_cell = \"fine\"\n", ["grid_cell"]),
+    "nan_pose": ("object_pose = [nan, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]\n", ["object_pose"]),
+    "objects_overlap": ("[[objects]]\nobject = \"mug\"\n[[objects]]\nobject = \"box\"\n",
+                        ["overlap"]),
+    "objects_one_sunk": ("[[objects]]\nobject = \"mug\"\npose = [0.0, 0.08, 0.0, 1.0, 0.0, "
+                         "0.0, 0.0]\n[[objects]]\nobject = \"box\"\npose = [0.0, -0.08, "
+                         "-0.02, 1.0, 0.0, 0.0, 0.0]\n", ["'box'", "sunk"]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(SCENES))
+def test_bad_scene_file_is_refused(work, case):
+    text, names = SCENES[case]
+    (work / f"{case}.toml").write_text(text)
+    _refused(["run", "--scene", f"{case}.toml"], work, *names)
+
+
+def test_unreadable_scene_files(work):
+    (work / "latin1.toml").write_bytes(b"object = \"caf\xe9\"\n")
+    _refused(["run", "--scene", "latin1.toml"], work, "latin1.toml")
+    (work / "list.json").write_text("[1, 2]")
+    _refused(["run", "--scene", "list.json"], work, "list.json")
+    (work / "scene.yaml").write_text("object: mug\n")
+    _refused(["run", "--scene", "scene.yaml"], work, "scene.yaml")
+    _refused(["run", "--scene", "missing.toml"], work, "missing.toml")
+    (work / "dir.toml").mkdir()
+    _refused(["run", "--scene", "dir.toml"], work, "dir.toml")
+
+
+# --- resources ----------------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_run_too_large_for_the_memory_is_refused(work):
+    """The estimate (belief and scorer) is refused before anything is allocated, naming the
+    number and the flags (imports JAX and compiles the robot model: slower than the rest)."""
+    line = _refused(["run", "--hypotheses", "1000000", "--points", "100000"], work,
+                    "GB", "--hypotheses")
+    assert "available" in line
+
+
+# --- the command line itself ------------------------------------------------------------
+
+def test_help_imports_no_heavy_module(tmp_path):
+    code = ("import sys, time\nt = time.process_time()\nfrom nbpe import cli\n"
+            "for argv in (['--help'], ['run', '--help'], ['run', '--seed', '-1']):\n"
+            "    try:\n        cli.main(argv)\n    except SystemExit:\n        pass\n"
+            "heavy = [m for m in ('jax', 'mujoco', 'trimesh', 'numpy', 'scipy', 'nbpe.scene')"
+            " if m in sys.modules]\n"
+            "print('HEAVY', heavy, 'CPU', time.process_time() - t, file=sys.stderr)\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+                       text=True, env=dict(os.environ, PYTHONPATH=str(REPO)), timeout=LIMIT_S)
+    line = [t for t in r.stderr.splitlines() if t.startswith("HEAVY")][0]
+    assert line.startswith("HEAVY []"), line
+    assert float(line.split()[-1]) < 1.0, line  # CPU seconds: what the load does not inflate
+
+
+def test_import_nbpe_is_lazy_and_complete(tmp_path):
+    code = ("import sys\nimport nbpe\nassert 'jax' not in sys.modules, 'jax imported'\n"
+            "from nbpe import gain, se3, make_scorer\nassert gain.make_scorer is make_scorer\n"
+            "assert nbpe.episode.run_episode is nbpe.run_episode\n"
+            "missing = [n for n in nbpe.__all__ if not hasattr(nbpe, n)]\n"
+            "assert not missing, missing\nassert nbpe.__all__ == sorted(nbpe.__all__)\n"
+            "assert set(nbpe.__all__) <= set(dir(nbpe))\n"
+            "try:\n    nbpe.no_such_name\nexcept AttributeError:\n    pass\n"
+            "else:\n    raise SystemExit('no AttributeError')\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+                       text=True, env=dict(os.environ, PYTHONPATH=str(REPO)), timeout=LIMIT_S)
+    assert r.returncode == 0, r.stderr[-3000:]
+
+
+# --- point clouds (nbpe.sensing.load_cloud) ---------------------------------------------
+
+CLOUDS = {
+    "random.ply": b"\x00\xff" * 500,
+    "truncated.ply": b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\n"
+                     b"property float y\nproperty float z\nend_header\n0 0 0\n1 1\n",
+    "empty.xyz": b"",
+    "two_columns.xyz": b"1 2\n3 4\n",
+    "words.txt": b"one two three\n",
+    "nan_only.xyz": b"nan nan nan\ninf 0 0\n",
+    "latin1.xyz": b"0 0 0\ncaf\xe9 1 2\n",
+    "binary.pcd": b"VERSION .7\nFIELDS x y z\nDATA binary\n" + b"\x01" * 64,
+    "cloud.las": b"LASF",
+}
+
+
+@pytest.mark.parametrize("name", sorted(CLOUDS))
+def test_bad_cloud_is_one_line_naming_the_file(tmp_path, name):
+    from nbpe import limits, sensing
+
+    path = tmp_path / name
+    path.write_bytes(CLOUDS[name])
+    with pytest.raises(limits.InputError) as info:
+        sensing.load_cloud(path, origin=(0.0, 0.0, 1.0))
+    message = str(info.value)
+    assert name in message and "\n" not in message, message
+
+
+def test_cloud_origin_and_neighbours_are_checked(tmp_path):
+    from nbpe import limits, sensing
+
+    path = tmp_path / "ok.xyz"
+    path.write_text("\n".join(f"{i * 0.01} {j * 0.01} 0" for i in range(5) for j in range(5)))
+    for origin in ((0.0, float("nan"), 1.0), (0.0, 1.0)):
+        with pytest.raises(limits.InputError, match="origin"):
+            sensing.load_cloud(path, origin=origin)
+    with pytest.raises(limits.InputError, match="k must be"):
+        sensing.load_cloud(path, origin=(0.0, 0.0, 1.0), k=2)
+
+
+# --- files written follow the umask ---------------------------------------------------------
+
+@pytest.mark.parametrize("umask", [0o022, 0o077, 0o002])
+def test_written_files_follow_the_umask(tmp_path, umask):
+    from nbpe import io
+
+    old = os.umask(umask)
+    try:
+        io.atomic_write_text(tmp_path / "a.txt", "x")
+        io.atomic_write_json(tmp_path / "sub" / "b.json", {"a": 1})
+        with open(tmp_path / "reference.txt", "w") as f:  # what any other file gets
+            f.write("x")
+    finally:
+        os.umask(old)
+    want = (tmp_path / "reference.txt").stat().st_mode & 0o777
+    assert want == 0o666 & ~umask
+    for p in (tmp_path / "a.txt", tmp_path / "sub" / "b.json"):
+        assert p.stat().st_mode & 0o777 == want, (p, oct(p.stat().st_mode))
+    assert not list(tmp_path.rglob("*.tmp"))
+
+
+# --- every mesh path runs on the declared dependencies --------------------------------------
+
+_BLOCKER = '''
+import importlib.abc, sys
+BLOCKED = set(sys.argv[1].split(","))
+class Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in BLOCKED:
+            raise ModuleNotFoundError(f"No module named {name!r} (undeclared)", name=name)
+        return None
+sys.meta_path.insert(0, Block())
+import pathlib
+from nbpe import objects
+bad = []
+for f in sorted(pathlib.Path(sys.argv[2]).iterdir()):
+    try:
+        objects.load_object(f, repair=True)
+    except objects.ObjectError as exc:
+        if "No module named" in str(exc) or "undeclared" in str(exc):
+            bad.append(f"{f.name}: {exc}")
+    except ModuleNotFoundError as exc:
+        bad.append(f"{f.name}: {exc}")
+print("BAD", bad)
+'''
+
+
+def _undeclared_modules() -> set[str]:
+    """Top-level modules installed here whose distribution is not nbpe's declared runtime
+    dependency, nor one of theirs (transitively)."""
+    import importlib.metadata as md
+    import re
+    import tomllib
+
+    def canon(name: str) -> str:
+        return re.sub(r"[-_.]+", "-", name).lower()
+
+    declared = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]
+    stack = [re.split(r"[ ;<>=!~\[(]", r, maxsplit=1)[0] for r in declared]
+    closure: set[str] = set()
+    while stack:
+        name = canon(stack.pop())
+        if name in closure:
+            continue
+        closure.add(name)
+        try:
+            reqs = md.requires(name) or []
+        except md.PackageNotFoundError:
+            continue
+        stack += [re.split(r"[ ;<>=!~\[(]", r, maxsplit=1)[0] for r in reqs if "extra" not in r]
+    return {mod for mod, dists in md.packages_distributions().items()
+            if not any(canon(d) in closure for d in dists) and mod.isidentifier()
+            and mod not in sys.stdlib_module_names and canon(mod) != "nbpe"}
+
+
+def test_every_mesh_path_needs_only_declared_dependencies(tmp_path):
+    """Each mesh format's load (good files, corrupt ones that take the text-decoding path, a
+    mesh with a hole to repair, a non-convex one to decompose) with every undeclared module
+    made unimportable: no error may be a missing module."""
+    meshes = tmp_path / "meshes"
+    meshes.mkdir()
+    box = _box()
+    for fmt in ("obj", "ply", "stl"):
+        box.export(meshes / f"box.{fmt}")
+    box.export(meshes / "box_ascii.stl", file_type="stl_ascii")
+    box.export(meshes / "box_ascii.ply", encoding="ascii")
+    ring = trimesh.creation.annulus(0.02, 0.04, 0.05)
+    ring.apply_translation((0.0, 0.0, 0.025))
+    ring.export(meshes / "ring.stl")
+    for name in ("random.stl", "random.obj", "random.ply", "lying_count.stl", "latin1.obj",
+                 "latin1.stl", "open.stl"):
+        _write_mesh(meshes, name)
+    blocked = _undeclared_modules()
+    r = subprocess.run([sys.executable, "-c", _BLOCKER, ",".join(sorted(blocked)), str(meshes)],
+                       capture_output=True, text=True, cwd=tmp_path, timeout=LIMIT_S,
+                       env=dict(os.environ, PYTHONPATH=str(REPO)))
+    out = [t for t in r.stdout.splitlines() if t.startswith("BAD")]
+    assert out == ["BAD []"], (r.stdout[-3000:], r.stderr[-3000:])
