@@ -114,7 +114,7 @@ def _setup(args: argparse.Namespace) -> _Setup:
     scene = scene_mod.default_scene()
     k_view, k_prior = jax.random.split(jax.random.key(args.seed))
     surface = objects.sample_surface(scene.load_object(), cfg.n_points, seed=args.seed)
-    exec_cfg = cfg.exec_config()
+    exec_cfg = cfg.execute
     model = cfg.execution_model(scene)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)

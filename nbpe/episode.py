@@ -28,14 +28,14 @@ import numpy as np
 
 from nbpe import actions as actions_mod
 from nbpe import belief as belief_mod
-from nbpe import execute, gain, objects, occupancy, prior, robot, se3, sensing
+from nbpe import execute, gain, occupancy, prior, robot, se3
 from nbpe import scene as scene_mod
+from nbpe.pipeline import PLANNERS, LoopState, Outcome, Pipeline, realised_gain
 from nbpe.progress import Stages
 
 Array = jax.Array
 
 
-PLANNERS = ("information_gain", "random", "touch_only", "ignore_stop")
 FINGER_STOPS = ("touch", "joint_offset")
 
 
@@ -72,35 +72,40 @@ class EpisodeConfig:
         rigid_hand=True)``): a touch anywhere stops on the wrench threshold, like a rigid
         gripper with an F/T sensor, and every swept cell before the stop is free space.
       finger_stop: when the planner's fast model predicts that a compliant finger's contact
-        stops the action. ``"touch"`` (default): at its first touch, as for a rigid link. That
-        is what the executor does at the calibrated thresholds: a finger touch trips the 3 N
-        wrench rule (eq. 11) long before its joint offset (eq. 10) reaches ``q_thres = 8``
-        (experiments/results/calibrate_thresholds_cpu.md: no stop by joint offset at
-        ``q_thres >= 8``; ablate_compliance: 0 of 50 soft-hand actions). Predicting the later
-        joint-offset stop made every real stop "earlier than every hypothesis predicted", an
-        outcome that carries no information (experiments/results/evaluate/README.md).
-        ``"joint_offset"``: the paper's eqs. 10-13 (fingers touch, deflect by eq. 12 and stop
-        the action only once the offset exceeds ``q_thres``); only the rigid links' cells are
-        then free-space evidence (``GainConfig.free_space_from``). ``hand = "rigid"`` always
-        stops on touch.
+        stops the action. ``"touch"`` (default): at its first touch, as for a rigid link,
+        which is what the executor does at its default thresholds: a finger touch trips the
+        wrench rule (eq. 11) before its joint offset (eq. 10) reaches ``q_thres``
+        (``experiments/calibrate_thresholds.py`` measures this). ``"joint_offset"``: the
+        paper's eqs. 10-13 (fingers touch, deflect by eq. 12 and stop the action only once the
+        offset exceeds ``q_thres``); only the rigid links' cells are then free-space evidence
+        (``GainConfig.free_space_from``). ``hand = "rigid"`` always stops on touch.
       sphere_margin: grows every sphere of the planner's hand model and of the measured sweep
         the update reads by this much (m). The spheres are inscribed in the hand's collision
-        geoms, so they touch later than the hand does: without a margin the fast model's stop
-        comes 1.5-1.8 waypoints after the physics stop (which is the first physical contact),
-        with 5 mm within half a waypoint, and the stop agreement (+-2 waypoints) rises from
-        0.71/0.84/0.95 to 0.83/0.91/0.97 on three problems of 96-400 pairs
-        (``experiments/validate_stop_model.py``, experiments/results/validate_stop_model/).
-        In the closed loop (``experiments/evaluate.py``, 10 seeds) 5 mm made the actions more
-        informative (final entropy 1.76 vs 2.49 nats, 15 vs 33 of ~50 actions under 0.01
-        nats) but resolved 8/10 seeds against 9/10 and left one seed confident in the wrong
-        handle: the grown measured sweep can declare free the cells of the surface it stopped
-        at. So the default stays 0 (the paper's geometry) until the update guards against
-        that. The gain's stencil grows to ``GainConfig.max_radius + sphere_margin``.
+        geoms, so without a margin they touch later than the hand does
+        (``experiments/validate_stop_model.py`` measures the lateness and the agreement per
+        margin). The gain's stencil grows to ``GainConfig.max_radius + sphere_margin``.
       contact_window: ``GainConfig.contact_window`` of ``free_space_and_contact``: how many
         waypoints the observed stop may lie from a hypothesis' predicted one and still count
         as its contact.
       success_position: position error (m) that counts as "pose known".
       success_rotation_deg: rotation error (degrees) that counts as "pose known".
+      sensor: the occupancy sensor model (eqs. 2-3, 9) of the view, the prior's reweighting,
+        the planner and the update.
+      prior: the prior sampler's hyperparameters (``nbpe.prior.PriorConfig``); its chain and
+        step counts come from ``n_hypotheses`` and ``prior_steps`` (leave them at their
+        defaults there). :meth:`prior_config` is the sampler's full configuration.
+      actions: the primitives' and the candidate sampler's settings
+        (``nbpe.actions.ActionConfig``); ``n_waypoints`` and ``primitives`` come from here.
+        :meth:`action_config`.
+      gain: the scorer's settings (``nbpe.gain.GainConfig``); ``measurement``,
+        ``contact_window``, ``sensor`` come from here, ``q_thres`` from ``execute`` and the
+        stencil from the robot's geometry. :meth:`gain_config`.
+      execute: the executor's controller and stopping-rule settings
+        (``nbpe.execute.ExecConfig``): the one source of the thresholds of eqs. 10-11, which
+        the planner's fast model uses too.
+
+    Each value has one source: a field of a sub-config that the episode sets (listed above)
+    must be left at its default there; ``ValueError`` otherwise.
     """
 
     n_hypotheses: int = 256
@@ -122,6 +127,10 @@ class EpisodeConfig:
     success_position: float = 0.01
     success_rotation_deg: float = 15.0
     sensor: occupancy.SensorModel = occupancy.SensorModel()
+    prior: prior.PriorConfig = prior.PriorConfig()
+    actions: actions_mod.ActionConfig = actions_mod.ActionConfig()
+    gain: gain.GainConfig = gain.GainConfig()
+    execute: execute.ExecConfig = execute.ExecConfig()
 
     def __post_init__(self) -> None:
         for name in ("n_hypotheses", "n_points", "n_candidates", "n_waypoints", "prior_steps",
@@ -156,12 +165,13 @@ class EpisodeConfig:
         if self.hand not in robot.HANDS:
             raise ValueError(f"EpisodeConfig.hand must be one of {robot.HANDS}, got "
                              f"{self.hand!r}")
+        for name, owned in _OWNED.items():
+            _check_defaults(getattr(self, name), name, owned)
 
     def prior_config(self) -> prior.PriorConfig:
-        return prior.PriorConfig(n_chains=self.n_hypotheses, n_steps=self.prior_steps)
-
-    def exec_config(self) -> execute.ExecConfig:
-        return execute.ExecConfig()
+        """The prior sampler's configuration: ``prior`` with this episode's sizes."""
+        return dataclasses.replace(self.prior, n_chains=self.n_hypotheses,
+                                   n_steps=self.prior_steps)
 
     def gain_config(self, geom: robot.RobotGeometry | None = None) -> gain.GainConfig:
         """The planner's model; its joint-offset threshold is the executor's. Given the
@@ -169,7 +179,7 @@ class EpisodeConfig:
         spheres up to 1 cm (+ margin; the SoftHand's phalanges, 65 of 89) get their own
         smaller one (``GainConfig.radius_classes``): the same fields, about half the raster
         work (the 2 cm stencil has 3x the cells). Without it, the default 2 cm (+ margin)."""
-        max_radius = gain.GainConfig.max_radius + self.sphere_margin
+        max_radius = self.gain.max_radius + self.sphere_margin
         classes: tuple[tuple[float, int], ...] = ()
         if geom is not None:
             # 1 um of slack: a float32 radius a rounding step above its bound is still inside.
@@ -178,14 +188,14 @@ class EpisodeConfig:
             small = _SMALL_SPHERE + self.sphere_margin + 1e-6
             if small < max_radius:
                 classes = gain.radius_classes_for(radii, (small,))
-        return gain.GainConfig(measurement=self.measurement, sensor=self.sensor,
-                               q_thres=self.exec_config().q_thres,
-                               contact_window=self.contact_window, max_radius=max_radius,
-                               radius_classes=classes)
+        return dataclasses.replace(self.gain, measurement=self.measurement, sensor=self.sensor,
+                                   q_thres=self.execute.q_thres,
+                                   contact_window=self.contact_window, max_radius=max_radius,
+                                   radius_classes=classes)
 
     def execution_model(self, scene: scene_mod.Scene) -> mujoco.MjModel:
         """The physics model the executor runs (the hand made rigid for ``hand="rigid"``)."""
-        return execute.build_execution_model(scene, config=self.exec_config(),
+        return execute.build_execution_model(scene, config=self.execute,
                                              extras=robot.hand_extras(self.hand))
 
     def planner_sweep_fn(self, geom: robot.RobotGeometry, params: robot.SynergyParams
@@ -205,8 +215,10 @@ class EpisodeConfig:
         return robot.rigid_hand_sweep(measured) if self.hand == "rigid" else measured
 
     def action_config(self) -> actions_mod.ActionConfig:
-        return actions_mod.ActionConfig(n_waypoints=self.n_waypoints,
-                                        primitives=tuple(self.primitives))
+        """The candidate sampler's configuration: ``actions`` with this episode's waypoints and
+        primitives."""
+        return dataclasses.replace(self.actions, n_waypoints=self.n_waypoints,
+                                   primitives=tuple(self.primitives))
 
     def planner_config(self, geom: robot.RobotGeometry | None = None) -> gain.GainConfig:
         """The scorer's model for the chosen planner (``geom``: see :meth:`gain_config`)."""
@@ -215,6 +227,24 @@ class EpisodeConfig:
             return dataclasses.replace(cfg, measurement="free_space_and_contact",
                                        sensor=dataclasses.replace(cfg.sensor, beta=0.5))
         return cfg
+
+
+# The fields of each sub-config that the episode sets itself (its one source of truth).
+_OWNED: dict[str, tuple[str, ...]] = {
+    "prior": ("n_chains", "n_steps"),
+    "actions": ("n_waypoints", "primitives"),
+    "gain": ("measurement", "contact_window", "sensor", "q_thres", "radius_classes"),
+    "execute": (),
+}
+
+
+def _check_defaults(sub: Any, name: str, owned: tuple[str, ...]) -> None:
+    """Refuse a sub-config that sets a value the episode owns (two sources of one value)."""
+    defaults = type(sub)()
+    for field in owned:
+        if getattr(sub, field) != getattr(defaults, field):
+            raise ValueError(f"EpisodeConfig.{name}.{field} is set by the episode; leave it at "
+                             f"its default there and set the episode's own field instead")
 
 
 # Sizes chosen by device: the CPU defaults finish ``nbpe run`` in minutes on 2 cores; on an
@@ -316,8 +346,8 @@ def _object_pose(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
     return np.concatenate([data.xpos[body], data.xquat[body]]).astype(np.float64)
 
 
-def _snapshot(b: belief_mod.Belief, true_pose: np.ndarray, symmetry: se3.Symmetry
-              ) -> BeliefSnapshot:
+def snapshot(b: belief_mod.Belief, true_pose: np.ndarray, symmetry: se3.Symmetry
+             ) -> BeliefSnapshot:
     """The belief now; the pose error is taken modulo the object's symmetries (a box turned
     over, a bottle turned about its axis are the same pose), the position at the centroid."""
     est = np.asarray(belief_mod.best_pose(b))
@@ -331,30 +361,12 @@ def _snapshot(b: belief_mod.Belief, true_pose: np.ndarray, symmetry: se3.Symmetr
     )
 
 
-def _choose(res: gain.GainResult, cands: Any, planner: str, *, key: Array) -> int:
-    """Index of the candidate the planner executes (see ``EpisodeConfig.planner``)."""
-    valid = np.asarray(cands.valid)
-    if planner == "random":
-        idx = np.flatnonzero(valid)
-        if idx.size == 0:
-            return 0
-        return int(idx[int(jax.random.randint(key, (), 0, idx.size))])
-    if planner == "ignore_stop":
-        never = np.where(valid, np.asarray(res.kl)[:, -1], -np.inf)
-        return int(np.argmax(never))
-    return int(res.best)
-
-
-def _take(x: Array, *, index: int) -> Array:
-    return x[index]
-
-
-def _kl(new_log_w: Array, old_log_w: Array) -> float:
-    """Realised information gain KL(new || old) in nats (eq. 16 for the observed outcome)."""
-    new, old = np.asarray(new_log_w, np.float64), np.asarray(old_log_w, np.float64)
-    w = np.exp(new)
-    keep = w > 0
-    return float(np.sum(w[keep] * (new[keep] - old[keep])))
+def episode_keys(seed: int) -> tuple[Array, Array, Array, Array]:
+    """The episode's four streams: the view's noise, the prior's chains, the candidates of
+    step ``k`` (``fold_in(k_plan, k)``) and the random planner's draw (``fold_in(k_choose,
+    k)``)."""
+    k_view, k_prior, k_plan, k_choose = jax.random.split(jax.random.key(seed), 4)
+    return k_view, k_prior, k_plan, k_choose
 
 
 def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, seed: int = 0,
@@ -362,105 +374,68 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
     """Run one episode on ``scene``; deterministic for a seed. See the module docstring."""
     config = config or auto_config()
     stages = Stages(enabled=progress)
-    key = jax.random.key(seed)
-    k_view, k_prior, k_plan, k_choose = jax.random.split(key, 4)
-    sensor = config.sensor
+    k_view, k_prior, k_plan, k_choose = episode_keys(seed)
 
     with stages("scene and models"):
-        obj = scene.load_object()
-        surface = objects.sample_surface(obj, config.n_points, seed=seed)
-        collision = objects.scale_surface(surface, config.collision_scale)
-        exec_cfg = config.exec_config()
-        model = config.execution_model(scene)
-        data = mujoco.MjData(model)
-        mujoco.mj_forward(model, data)
-        geom = robot.RobotGeometry.from_mjmodel(model)
-        params = robot.SynergyParams.from_mjmodel(model)
-        spec = scene.grid()
+        pipe = Pipeline.from_scene(scene, config, seed=seed)
+        world = pipe.world
+        data = world.new_data()
         true_pose = np.asarray(scene.object_pose, np.float64)
 
     with stages("depth view and occupancy grid"):
-        view = sensing.capture(scene, model, key=k_view, data=data)
-        log_odds, stats = occupancy.integrate_view(occupancy.prior_log_odds(spec, sensor), spec,
-                                                   view, sensor)
-        valid = np.asarray(view.valid)
-        cloud = np.asarray(view.points)[valid]
+        view = pipe.capture(data, key=k_view)
+        log_odds, stats = pipe.integrate(view)
+        cloud = np.asarray(view.points)[np.asarray(view.valid)]
 
     with stages(f"prior belief ({config.n_hypotheses} chains)"):
-        sample = prior.sample_prior(surface, view, key=k_prior, config=config.prior_config())
-        b = belief_mod.make_belief(sample.poses, prior.prior_log_weights(sample), collision, spec)
-        b = belief_mod.reweight_by_occupancy(b, log_odds, sensor)
-        b = belief_mod.prune(b, threshold=config.prune_threshold)
-        belief_mod.check_belief(b)
-    posterior_initial = np.asarray(belief_mod.occupancy_posterior(b, log_odds))
+        state = LoopState(belief=pipe.prior_belief(view, log_odds, key=k_prior),
+                          log_odds=log_odds)
+    posterior_initial = np.asarray(belief_mod.occupancy_posterior(state.belief, log_odds))
     occupancy_initial = np.asarray(log_odds)
 
-    gain_cfg = config.gain_config(geom)
-    # After execution the measured configuration is swept: every link's cells are free space.
-    update_cfg = dataclasses.replace(gain_cfg, free_space_from="all")
-    act_cfg = config.action_config()
-    scorer = gain.make_scorer(spec, config.planner_config(geom),
-                              sweep_fn=config.planner_sweep_fn(geom, params),
-                              q_weights=1.0 / np.square(exec_cfg.sigma_q(params)))
-
-    symmetry = objects.symmetries(obj)
-    snapshots = [_snapshot(b, true_pose, symmetry)]
+    symmetry = world.symmetries[0]
+    snapshots = [snapshot(state.belief, true_pose, symmetry)]
     steps: list[StepRecord] = []
     termination = f"max_actions ({config.max_actions}) reached"
     for k in range(config.max_actions):
         if snapshots[-1].entropy < config.entropy_threshold:
             termination = f"entropy below {config.entropy_threshold} nats"
             break
-        timings: dict[str, float] = {}
         with stages(f"action {k + 1}/{config.max_actions}: plan ({config.n_candidates} "
                     "candidates)"):
-            t0 = time.perf_counter()
-            post = belief_mod.occupancy_posterior(b, log_odds)
-            cands = actions_mod.sample_candidates(
-                geom, params, key=jax.random.fold_in(k_plan, k), n=config.n_candidates,
-                posterior=post, measured_log_odds=log_odds, spec=spec, config=act_cfg)
-            jax.block_until_ready(cands)
-            timings["candidates_s"] = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            res = scorer(b, log_odds, cands)
-            best = _choose(res, cands, config.planner, key=jax.random.fold_in(k_choose, k))
-            jax.block_until_ready(res)
-            timings["scoring_s"] = time.perf_counter() - t0
-            n_valid = int(np.sum(np.asarray(cands.valid)))
-        if n_valid == 0:
+            plan = pipe.plan(state, key=jax.random.fold_in(k_plan, k),
+                             choice_key=jax.random.fold_in(k_choose, k))
+        timings = dict(plan.timings)
+        if plan.n_valid == 0:
             termination = "no valid candidate action"
             break
-        one = jax.tree.map(functools.partial(_take, index=best), cands)
-        with stages(f"action {k + 1}: execute {actions_mod.PRIMITIVES[int(one.primitive)]}"):
+        with stages(f"action {k + 1}: execute {plan.primitive}"):
             t0 = time.perf_counter()
-            ex = execute.execute_action(model, data, geom, params, one, config=exec_cfg)
+            ex = pipe.execute(plan, data)
             timings["execute_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        old_log_w = b.log_w
-        measured = config.measured_sweep(geom, params, one, ex)
-        b, log_odds = gain.update_belief(b, log_odds, measured, ex.stop_time, spec, update_cfg,
-                                         predicted_stop=res.stop_time[best])
-        b = belief_mod.prune(b, threshold=config.prune_threshold)
+        old_log_w = state.belief.log_w
+        state = pipe.update(state, plan, Outcome.from_execution(ex))
         timings["update_s"] = time.perf_counter() - t0
         collapsed = False
         try:
-            belief_mod.check_belief(b)
+            belief_mod.check_belief(state.belief)
         except belief_mod.BeliefCollapsed:
             collapsed = True
-        snap = snapshots[-1] if collapsed else _snapshot(b, true_pose, symmetry)
+        snap = snapshots[-1] if collapsed else snapshot(state.belief, true_pose, symmetry)
         steps.append(StepRecord(
-            index=k, primitive=actions_mod.PRIMITIVES[int(one.primitive)],
-            expected_gain=float(res.gain[best]), n_valid_candidates=n_valid,
-            predicted_stop_distribution=np.asarray(res.p_outcome[best]).tolist(),
+            index=k, primitive=plan.primitive, expected_gain=plan.expected_gain,
+            n_valid_candidates=plan.n_valid,
+            predicted_stop_distribution=plan.stop_distribution.tolist(),
             stop_time=int(ex.stop_time), stop_reason=str(ex.reason),
             n_waypoints=config.n_waypoints,
-            realised_gain=0.0 if collapsed else _kl(b.log_w, old_log_w),
+            realised_gain=0.0 if collapsed else realised_gain(state.belief.log_w, old_log_w),
             entropy_before=snapshots[-1].entropy, entropy_after=snap.entropy,
             ess_after=snap.ess, position_error_after=snap.position_error,
             rotation_error_deg_after=snap.rotation_error_deg,
             object_displacement=float(ex.displacement_pos),
             object_rotation_deg=float(np.degrees(ex.displacement_angle)),
-            wrist_path=np.asarray(one.wrist), timings=timings,
+            wrist_path=np.asarray(plan.action.wrist), timings=timings,
         ))
         if collapsed:
             termination = "belief collapsed (every hypothesis contradicted by the measurement)"
@@ -472,11 +447,13 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
 
     return EpisodeResult(
         scene=scene, config=config, seed=seed, true_pose=true_pose,
-        final_object_pose=_object_pose(model, data), cloud=cloud,
-        camera_origin=np.asarray(view.origin), model_points=np.asarray(surface.points),
-        grid=spec, occupancy_initial=occupancy_initial, occupancy_final=np.asarray(log_odds),
+        final_object_pose=_object_pose(world.model, data), cloud=cloud,
+        camera_origin=np.asarray(view.origin), model_points=np.asarray(world.surfaces[0].points),
+        grid=world.spec, occupancy_initial=occupancy_initial,
+        occupancy_final=np.asarray(state.log_odds),
         posterior_initial=posterior_initial,
-        posterior_final=np.asarray(belief_mod.occupancy_posterior(b, log_odds)),
+        posterior_final=np.asarray(belief_mod.occupancy_posterior(state.belief,
+                                                                  state.log_odds)),
         snapshots=snapshots, steps=steps, termination=termination,
         timings=dict(stages.timings), integration_stats=stats.as_dict(),
     )

@@ -81,11 +81,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from nbpe import actions as actions_mod
 from nbpe import belief as belief_mod
-from nbpe import execute, gain, objects, occupancy, prior, robot, se3, sensing
+from nbpe import gain, se3, sensing
 from nbpe import scene as scene_mod
 from nbpe.episode import EpisodeConfig, auto_config
+from nbpe.pipeline import Outcome, Pipeline, Plan, realised_gain
 from nbpe.progress import Stages
 from nbpe.types import pytree_dataclass, replace
 
@@ -401,18 +401,6 @@ def _snapshot(b: belief_mod.Belief, true_pose: np.ndarray,
                           rotation_error_deg_sym=float(np.degrees(float(rot_sym))))
 
 
-def _kl(new_log_w: Array, old_log_w: Array) -> float:
-    """Realised information gain KL(new || old) (nats)."""
-    new, old = np.asarray(new_log_w, np.float64), np.asarray(old_log_w, np.float64)
-    w = np.exp(new)
-    keep = w > 0
-    return float(np.sum(w[keep] * (new[keep] - old[keep])))
-
-
-def _take(x: Array, *, index: int) -> Array:
-    return x[index]
-
-
 def _object_poses(model: mujoco.MjModel, data: mujoco.MjData, k_n: int) -> np.ndarray:
     ids = [model.body(scene_mod.object_body(k)).id for k in range(k_n)]
     return np.stack([np.concatenate([data.xpos[i], data.xquat[i]]) for i in ids])
@@ -471,28 +459,20 @@ def run_multi_episode(scene: scene_mod.Scene, config: MultiConfig | EpisodeConfi
     stages = Stages(enabled=progress)
     key = jax.random.key(seed)
     k_view, k_prior, k_plan, k_choose = jax.random.split(key, 4)
-    sensor = ep.sensor
 
     with stages(f"scene and models ({k_n} objects)"):
-        objs = scene.load_objects()
-        surfaces = [objects.sample_surface(o, ep.n_points, seed=seed) for o in objs]
-        collisions = [objects.scale_surface(s, ep.collision_scale) for s in surfaces]
-        exec_cfg = ep.exec_config()
-        model = ep.execution_model(scene)
-        data = mujoco.MjData(model)
-        mujoco.mj_forward(model, data)
-        geom = robot.RobotGeometry.from_mjmodel(model)
-        params = robot.SynergyParams.from_mjmodel(model)
-        spec = scene.grid()
+        pipe = Pipeline.from_scene(scene, ep, seed=seed)
+        world = pipe.world
+        data = world.new_data()
+        spec = world.spec
         true_poses = np.asarray([o.pose for o in scene.object_specs], np.float64)
-        syms = [objects.symmetries(o) for o in objs]
+        syms = world.symmetries
 
     with stages("depth view, segmentation and occupancy grid"):
         view, labels = sensing.capture_objects(
-            scene, model, key=k_view, data=data, table_crop=config.table_crop,
+            scene, world.model, key=k_view, data=data, table_crop=config.table_crop,
             link_radius=config.link_radius, min_points=config.min_segment_points)
-        log_odds, _ = occupancy.integrate_view(occupancy.prior_log_odds(spec, sensor), spec,
-                                               view, sensor)
+        log_odds, _ = pipe.integrate(view)
         sizes = [int(np.sum(labels == k)) for k in range(k_n)]
         for k, n in enumerate(sizes):
             if n < 3:
@@ -503,29 +483,16 @@ def run_multi_episode(scene: scene_mod.Scene, config: MultiConfig | EpisodeConfi
     beliefs = []
     for k in range(k_n):
         with stages(f"prior belief of {names[k]!r} ({ep.n_hypotheses} chains)"):
-            sample = prior.sample_prior(surfaces[k], sensing.object_view(view, labels, k),
-                                        key=jax.random.fold_in(k_prior, k),
-                                        config=ep.prior_config())
-            b = belief_mod.make_belief(sample.poses, prior.prior_log_weights(sample),
-                                       collisions[k], spec)
-            b = belief_mod.reweight_by_occupancy(b, log_odds, sensor)
-            b = belief_mod.prune(b, threshold=ep.prune_threshold)
-            belief_mod.check_belief(b)
-            beliefs.append(b)
+            beliefs.append(pipe.prior_belief(sensing.object_view(view, labels, k), log_odds,
+                                             key=jax.random.fold_in(k_prior, k), index=k))
 
-    gain_cfg = ep.gain_config(geom)
-    update_cfg = dataclasses.replace(gain_cfg, free_space_from="all")
-    act_cfg = ep.action_config()
-    sweep_fn = ep.planner_sweep_fn(geom, params)
-    scorer = gain.make_scorer(spec, ep.planner_config(geom), sweep_fn=sweep_fn,
-                              q_weights=1.0 / np.square(exec_cfg.sigma_q(params)))
     n_per = max(1, ep.n_candidates // k_n)
     contact = ep.measurement == "free_space_and_contact"
-    planner_cfg = ep.planner_config(geom)
+    planner_cfg = ep.planner_config(world.geom)
     eps = float(planner_cfg.contact_noise)
-    tables = outcome_tables(planner_cfg, spec, sweep_fn,
-                            1.0 / np.square(exec_cfg.sigma_q(params))) if contact else None
-    fs_update_cfg = dataclasses.replace(update_cfg, measurement="free_space")
+    tables = outcome_tables(planner_cfg, spec, ep.planner_sweep_fn(world.geom, world.params),
+                            world.q_weights) if contact else None
+    fs_update_cfg = dataclasses.replace(pipe.update_config, measurement="free_space")
 
     snapshots = [[_snapshot(b, true_poses[k], syms[k]) for k, b in enumerate(beliefs)]]
     steps: list[MultiStepRecord] = []
@@ -541,17 +508,13 @@ def run_multi_episode(scene: scene_mod.Scene, config: MultiConfig | EpisodeConfi
                     f"{k_n} beliefs)"):
             t0 = time.perf_counter()
             k_step = jax.random.fold_in(k_plan, step)
-            parts = []
-            for k, b in enumerate(beliefs):
-                post = belief_mod.occupancy_posterior(b, log_odds)
-                parts.append(actions_mod.sample_candidates(
-                    geom, params, key=jax.random.fold_in(k_step, k), n=n_per, posterior=post,
-                    measured_log_odds=log_odds, spec=spec, config=act_cfg))
+            parts = [pipe.candidates(b, log_odds, key=jax.random.fold_in(k_step, k), n=n_per)
+                     for k, b in enumerate(beliefs)]
             cands = jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=0), *parts)
             jax.block_until_ready(cands)
             timings["candidates_s"] = time.perf_counter() - t0
             t0 = time.perf_counter()
-            results = [scorer(b, log_odds, cands) for b in beliefs]
+            results = [pipe.score(b, log_odds, cands) for b in beliefs]
             if contact:
                 tabs = [tables(b, log_odds, cands) for b in beliefs]
                 joint = joint_gain_contact(jnp.stack([t[0] for t in tabs]),
@@ -568,14 +531,17 @@ def run_multi_episode(scene: scene_mod.Scene, config: MultiConfig | EpisodeConfi
         if n_valid == 0:
             termination = "no valid candidate action"
             break
-        one = jax.tree.map(functools.partial(_take, index=best), cands)
-        prim = actions_mod.PRIMITIVES[int(one.primitive)]
+        plan = Plan(candidates=cands, scores=results[0], index=best,
+                    action=jax.tree.map(lambda x, i=best: x[i], cands), n_valid=n_valid)
+        prim = plan.primitive
         with stages(f"action {step + 1}: execute {prim}"):
             t0 = time.perf_counter()
-            ex = execute.execute_action(model, data, geom, params, one, config=exec_cfg)
+            ex = pipe.execute(plan, data)
             timings["execute_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        measured = ep.measured_sweep(geom, params, one, ex)
+        outcome = Outcome.from_execution(ex)
+        outcome.check(plan.action, int(np.shape(world.params.E)[0]))
+        measured = pipe.measured_sweep(plan.action, outcome)
         new_beliefs, realised, collapsed = [], [], []
         new_log_odds = log_odds
         for b in beliefs:
@@ -597,7 +563,7 @@ def run_multi_episode(scene: scene_mod.Scene, config: MultiConfig | EpisodeConfi
             try:
                 belief_mod.check_belief(nb)
                 collapsed.append(False)
-                realised.append(_kl(nb.log_w, b.log_w))
+                realised.append(realised_gain(nb.log_w, b.log_w))
             except belief_mod.BeliefCollapsed:
                 collapsed.append(True)
                 realised.append(0.0)
@@ -637,6 +603,6 @@ def run_multi_episode(scene: scene_mod.Scene, config: MultiConfig | EpisodeConfi
 
     return MultiEpisodeResult(
         scene=scene, config=config, seed=seed, names=names, true_poses=true_poses,
-        final_object_poses=_object_poses(model, data, k_n), segment_sizes=sizes,
+        final_object_poses=_object_poses(world.model, data, k_n), segment_sizes=sizes,
         snapshots=snapshots, steps=steps, termination=termination,
         timings=dict(stages.timings))

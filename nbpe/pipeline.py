@@ -1,0 +1,347 @@
+"""The loop as one object: observe a view, plan an action, execute it, update the belief.
+
+    view --observe--> LoopState(belief, grid) --plan--> Plan --execute--> Outcome
+         <---------------------------update------------------------------'
+
+:class:`Pipeline` is built once per (scene, config, seed) from an :class:`nbpe.EpisodeConfig`;
+it holds the models that do not change during an episode (:class:`World`: object surface,
+collision model, physics model, robot geometry and synergy parameters, the grid) and the
+compiled scorer. The state that does change (the belief and the occupancy grid) is a
+:class:`LoopState` passed in and returned, never held: every step is a pure function of its
+arguments and keys, so the same seed gives the same episode.
+
+The same object drives :func:`nbpe.run_episode`, the multi-object episode, the experiment
+scripts, and a caller with a robot of their own: ``plan`` gives the action (wrist poses, joint
+paths and synergy values per waypoint, the predicted stop distribution), the caller executes
+it and hands back an :class:`Outcome` (the stop waypoint, the reason, the measured joint
+trajectory), and ``update`` folds it in. ``execute`` is MuJoCo's C engine standing in for that
+robot.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any
+
+import jax
+import mujoco
+import numpy as np
+
+from nbpe import actions as actions_mod
+from nbpe import belief as belief_mod
+from nbpe import execute, gain, objects, occupancy, prior, robot, sensing
+from nbpe import scene as scene_mod
+from nbpe.belief import Belief
+from nbpe.types import Actions, Sweep, pytree_dataclass
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class World:
+    """Everything one (scene, config, seed) fixes before the loop starts.
+
+    Attributes:
+      scene: the scene (object(s), camera, table, robot base).
+      config: the episode configuration (``nbpe.EpisodeConfig``).
+      seed: the seed the surface samples were drawn with.
+      shapes: ``[K]`` the object models (``nbpe.objects``), scene order.
+      surfaces: ``[K]`` surface samples (``P = config.n_points`` points + normals each) that
+        eq. 1 scores.
+      collisions: ``[K]`` the same samples scaled to the collision model (paper §IV), which the
+        belief's cells ``J(x)`` come from.
+      symmetries: ``[K]`` each object's rotational symmetries (for pose errors and spread).
+      model: the MuJoCo model the executor runs (scene + arm + hand).
+      geom, params: the robot's sphere model and synergy parameters (eq. 12), read from
+        ``model``.
+      spec: the occupancy grid.
+      q_weights: ``[NJ]`` eq. 10's ``diag(1 / sigma_q^2)``.
+    """
+
+    scene: scene_mod.Scene
+    config: Any
+    seed: int
+    shapes: tuple[Any, ...]
+    surfaces: tuple[Any, ...]
+    collisions: tuple[Any, ...]
+    symmetries: tuple[Any, ...]
+    model: mujoco.MjModel
+    geom: robot.RobotGeometry
+    params: robot.SynergyParams
+    spec: occupancy.GridSpec
+    q_weights: np.ndarray
+
+    @classmethod
+    def build(cls, scene: scene_mod.Scene, config: Any, *, seed: int = 0) -> World:
+        """Load the object(s), build the physics model, read the robot from it."""
+        shapes = tuple(scene.load_objects())
+        surfaces = tuple(objects.sample_surface(o, config.n_points, seed=seed) for o in shapes)
+        collisions = tuple(objects.scale_surface(s, config.collision_scale) for s in surfaces)
+        model = config.execution_model(scene)
+        params = robot.SynergyParams.from_mjmodel(model)
+        return cls(scene=scene, config=config, seed=seed, shapes=shapes, surfaces=surfaces,
+                   collisions=collisions, symmetries=tuple(objects.symmetries(o) for o in shapes),
+                   model=model, geom=robot.RobotGeometry.from_mjmodel(model), params=params,
+                   spec=scene.grid(), q_weights=config.execute.q_weights(params))
+
+    def new_data(self) -> mujoco.MjData:
+        """A fresh physics state at the scene's initial configuration (forwarded)."""
+        data = mujoco.MjData(self.model)
+        mujoco.mj_forward(self.model, data)
+        return data
+
+
+@pytree_dataclass
+class LoopState:
+    """The state the loop carries between steps.
+
+    Attributes:
+      belief: the particle belief over the object's pose (``H`` hypotheses).
+      log_odds: ``[G]`` the occupancy grid (the view and every swept free cell so far).
+    """
+
+    belief: Belief
+    log_odds: Array
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Plan:
+    """The planner's answer for one step.
+
+    Attributes:
+      candidates: ``[A, ...]`` the candidate actions that were scored.
+      scores: per-candidate gains, stop times and outcome distributions (``nbpe.GainResult``).
+      index: the chosen candidate.
+      action: that candidate, without the leading ``A`` axis: ``wrist [T, 7]``,
+        ``q_arm [T, 7]``, ``sigma [T]``, ``primitive []`` (``nbpe.types.Actions``).
+      n_valid: candidates that passed the IK and collision checks.
+      timings: wall seconds of ``candidates_s`` (sampling and IK) and ``scoring_s``.
+    """
+
+    candidates: Actions
+    scores: gain.GainResult
+    index: int
+    action: Actions
+    n_valid: int
+    timings: dict[str, float] = dataclasses.field(default_factory=dict)
+
+    @property
+    def primitive(self) -> str:
+        """The chosen action's primitive name."""
+        return actions_mod.PRIMITIVES[int(self.action.primitive)]
+
+    @property
+    def expected_gain(self) -> float:
+        """Eq. 18 of the chosen action (nats)."""
+        return float(self.scores.gain[self.index])
+
+    @property
+    def predicted_stop(self) -> Array:
+        """``[H]`` the waypoint at which each hypothesis predicts the chosen action stops."""
+        return self.scores.stop_time[self.index]
+
+    @property
+    def stop_distribution(self) -> np.ndarray:
+        """``[T + 1]`` the predicted probability of stopping at each waypoint (``T``: never)."""
+        return np.asarray(self.scores.p_outcome[self.index])
+
+
+@dataclasses.dataclass(frozen=True)
+class Outcome:
+    """What the robot measured while executing a planned action.
+
+    Attributes:
+      stop_time: the waypoint of the stop in ``[0, T]`` (``T``: the action completed).
+      reason: ``"completed"``, ``"wrench"`` or ``"joint_offset"``.
+      q_arm: ``[T, 7]`` measured arm joints (rad) per waypoint up to the stop (rows after the
+        stop are ignored; NaN allowed there).
+      q_hand: ``[T, NJ]`` measured hand joints (rad), same sampling.
+    """
+
+    stop_time: int
+    reason: str
+    q_arm: np.ndarray
+    q_hand: np.ndarray
+
+    @classmethod
+    def from_execution(cls, result: execute.ExecutionResult) -> Outcome:
+        """The outcome the executor measured (the C engine as a stand-in robot)."""
+        return cls(stop_time=int(result.stop_time), reason=str(result.reason),
+                   q_arm=np.asarray(result.q_arm), q_hand=np.asarray(result.q_hand))
+
+    def check(self, action: Actions, n_hand: int) -> None:
+        """Raise ``ValueError`` if this outcome cannot belong to ``action``."""
+        t_n = int(np.shape(action.q_arm)[0])
+        if not 0 <= int(self.stop_time) <= t_n:
+            raise ValueError(f"outcome stop_time must lie in [0, T] = [0, {t_n}], got "
+                             f"{self.stop_time}")
+        if self.reason not in execute.REASONS:
+            raise ValueError(f"outcome reason must be one of {execute.REASONS}, got "
+                             f"{self.reason!r}")
+        if (self.reason == "completed") != (int(self.stop_time) == t_n):
+            raise ValueError(f"outcome reason {self.reason!r} contradicts stop_time "
+                             f"{self.stop_time} (T = {t_n}: completed iff stop_time == T)")
+        for name, arr, width in (("q_arm", self.q_arm, 7), ("q_hand", self.q_hand, n_hand)):
+            if np.shape(arr) != (t_n, width):
+                raise ValueError(f"outcome {name} must be [T, {width}] = [{t_n}, {width}], got "
+                                 f"{np.shape(arr)}")
+            done = np.asarray(arr)[: min(int(self.stop_time), t_n - 1) + 1]
+            if not np.all(np.isfinite(done)):
+                raise ValueError(f"outcome {name} has non-finite values at or before the stop")
+
+
+def realised_gain(new_log_w: Any, old_log_w: Any) -> float:
+    """The information an update realised: ``KL(new || old)`` in nats (eq. 16 for the
+    outcome that was observed). ``[H]`` normalised log-weights each; pruned = -inf."""
+    new, old = np.asarray(new_log_w, np.float64), np.asarray(old_log_w, np.float64)
+    w = np.exp(new)
+    keep = w > 0
+    return float(np.sum(w[keep] * (new[keep] - old[keep])))
+
+
+class Pipeline:
+    """The loop of one episode: ``observe``, ``plan``, ``execute``, ``update``.
+
+    Build with :meth:`from_scene`; every method is a function of its arguments (the pipeline
+    itself does not change), so a caller may keep several states, replay a step, or drive the
+    loop with a robot of their own.
+    """
+
+    def __init__(self, world: World) -> None:
+        self.world = world
+        cfg = world.config
+        self.gain_config = cfg.gain_config(world.geom)
+        # After execution the measured configuration is swept: every link's cells are free.
+        self.update_config = dataclasses.replace(self.gain_config, free_space_from="all")
+        self.scorer = gain.make_scorer(world.spec, cfg.planner_config(world.geom),
+                                       sweep_fn=cfg.planner_sweep_fn(world.geom, world.params),
+                                       q_weights=world.q_weights)
+
+    @classmethod
+    def from_scene(cls, scene: scene_mod.Scene, config: Any = None, *,
+                   seed: int = 0) -> Pipeline:
+        """The pipeline for ``scene`` (default config: ``nbpe.auto_config()``)."""
+        if config is None:
+            from nbpe.episode import auto_config
+            config = auto_config()
+        return cls(World.build(scene, config, seed=seed))
+
+    @property
+    def config(self) -> Any:
+        return self.world.config
+
+    # ---------------------------------------------------------------- observe
+
+    def capture(self, data: mujoco.MjData, *, key: Array) -> sensing.DepthView:
+        """Render the simulated depth camera on the physics state ``data``."""
+        return sensing.capture(self.world.scene, self.world.model, key=key, data=data)
+
+    def integrate(self, view: sensing.DepthView, log_odds: Array | None = None
+                  ) -> tuple[Array, occupancy.IntegrationStats]:
+        """Integrate ``view`` into ``log_odds`` (default: the empty prior grid)."""
+        sensor = self.config.sensor
+        if log_odds is None:
+            log_odds = occupancy.prior_log_odds(self.world.spec, sensor)
+        return occupancy.integrate_view(log_odds, self.world.spec, view, sensor)
+
+    def prior_belief(self, view: sensing.DepthView, log_odds: Array, *, key: Array,
+                     index: int = 0) -> Belief:
+        """The prior belief of object ``index`` from its points in ``view``: eq. 1's chains,
+        weighted by their score, reweighted by the grid's occupancy (eqs. 2-3) and pruned."""
+        cfg = self.config
+        sample = prior.sample_prior(self.world.surfaces[index], view, key=key,
+                                    config=cfg.prior_config())
+        b = belief_mod.make_belief(sample.poses, prior.prior_log_weights(sample),
+                                   self.world.collisions[index], self.world.spec)
+        b = belief_mod.reweight_by_occupancy(b, log_odds, cfg.sensor)
+        b = belief_mod.prune(b, threshold=cfg.prune_threshold)
+        belief_mod.check_belief(b)
+        return b
+
+    def observe(self, view: sensing.DepthView, *, key: Array) -> LoopState:
+        """The loop's first state from one depth view: grid, then the prior belief."""
+        log_odds, _ = self.integrate(view)
+        return LoopState(belief=self.prior_belief(view, log_odds, key=key), log_odds=log_odds)
+
+    # ---------------------------------------------------------------- plan
+
+    def candidates(self, belief: Belief, log_odds: Array, *, key: Array,
+                   n: int | None = None) -> Actions:
+        """``[A, ...]`` candidate actions aimed where the belief's hypotheses disagree."""
+        w = self.world
+        post = belief_mod.occupancy_posterior(belief, log_odds)
+        return actions_mod.sample_candidates(
+            w.geom, w.params, key=key, n=self.config.n_candidates if n is None else n,
+            posterior=post, measured_log_odds=log_odds, spec=w.spec,
+            config=self.config.action_config())
+
+    def score(self, belief: Belief, log_odds: Array, candidates: Actions) -> gain.GainResult:
+        """Eqs. 8-19 for every candidate (one compiled, chunked call)."""
+        return self.scorer(belief, log_odds, candidates)
+
+    def plan(self, state: LoopState, *, key: Array, choice_key: Array | None = None) -> Plan:
+        """Sample candidates (``key``), score them and choose one by the configured planner
+        (``choice_key``: the random planner's draw)."""
+        t0 = time.perf_counter()
+        cands = self.candidates(state.belief, state.log_odds, key=key)
+        jax.block_until_ready(cands)
+        t1 = time.perf_counter()
+        res = self.score(state.belief, state.log_odds, cands)
+        index = choose(res, cands, self.config.planner,
+                       key=choice_key if choice_key is not None else key)
+        jax.block_until_ready(res)
+        timings = {"candidates_s": t1 - t0, "scoring_s": time.perf_counter() - t1}
+        return Plan(candidates=cands, scores=res, index=index,
+                    action=jax.tree.map(lambda x: x[index], cands),
+                    n_valid=int(np.sum(np.asarray(cands.valid))), timings=timings)
+
+    # ---------------------------------------------------------------- execute
+
+    def execute(self, plan: Plan, data: mujoco.MjData, *, key: Array | None = None
+                ) -> execute.ExecutionResult:
+        """Run the chosen action in MuJoCo (the stand-in robot) from the state ``data``, which
+        is advanced in place; ``Outcome.from_execution`` gives what ``update`` reads."""
+        w = self.world
+        return execute.execute_action(w.model, data, w.geom, w.params, plan.action,
+                                      config=self.config.execute, key=key)
+
+    # ---------------------------------------------------------------- update
+
+    def measured_sweep(self, action: Actions, outcome: Outcome) -> Sweep:
+        """The robot's sweep along the measured joints up to the stop, in the geometry of the
+        hand that ran them (``EpisodeConfig.measured_sweep``)."""
+        return self.config.measured_sweep(self.world.geom, self.world.params, action, outcome)
+
+    def update(self, state: LoopState, plan: Plan, outcome: Outcome) -> LoopState:
+        """Bayes update (eqs. 8-9) by the measured free space (and, with
+        ``free_space_and_contact``, the stop), then pruning. Raises ``ValueError`` for an
+        outcome that does not fit the plan; check the result with
+        ``nbpe.belief.check_belief`` (every hypothesis may be contradicted)."""
+        outcome.check(plan.action, int(np.shape(self.world.params.E)[0]))
+        sweep = self.measured_sweep(plan.action, outcome)
+        b, log_odds = gain.update_belief(state.belief, state.log_odds, sweep, outcome.stop_time,
+                                         self.world.spec, self.update_config,
+                                         predicted_stop=plan.predicted_stop)
+        b = belief_mod.prune(b, threshold=self.config.prune_threshold)
+        return LoopState(belief=b, log_odds=log_odds)
+
+
+PLANNERS = ("information_gain", "random", "touch_only", "ignore_stop")
+
+
+def choose(result: gain.GainResult, candidates: Actions, planner: str, *, key: Array) -> int:
+    """Index of the candidate a planner executes: ``"information_gain"`` and ``"touch_only"``
+    take eq. 19's argmax (the latter's scores come from its own measurement model),
+    ``"random"`` a uniform valid candidate (``key``), ``"ignore_stop"`` the largest gain of the
+    never-stopping outcome alone."""
+    valid = np.asarray(candidates.valid)
+    if planner == "random":
+        idx = np.flatnonzero(valid)
+        if idx.size == 0:
+            return 0
+        return int(idx[int(jax.random.randint(key, (), 0, idx.size))])
+    if planner == "ignore_stop":
+        never = np.where(valid, np.asarray(result.kl)[:, -1], -np.inf)
+        return int(np.argmax(never))
+    return int(result.best)

@@ -1,0 +1,149 @@
+"""The pipeline object: its step API reproduces run_episode, a second planning step does not
+retrace, outcomes are validated, and the episode's sub-configs have one source each."""
+
+import dataclasses
+import logging
+
+import jax
+import numpy as np
+import pytest
+
+from nbpe import episode, execute, gain, pipeline, prior
+from nbpe.scene import default_scene
+
+TINY = dict(n_hypotheses=16, n_points=80, n_candidates=8, n_waypoints=8, prior_steps=30,
+            max_actions=2, entropy_threshold=0.0)
+
+
+@pytest.fixture(scope="module")
+def config():
+    return episode.auto_config(backend="cpu", **TINY)
+
+
+@pytest.fixture(scope="module")
+def pipe(config):
+    return pipeline.Pipeline.from_scene(default_scene(), config, seed=0)
+
+
+def _drive(pipe, seed):
+    """The loop through the public step API only, with the episode's key streams."""
+    k_view, k_prior, k_plan, k_choose = episode.episode_keys(seed)
+    data = pipe.world.new_data()
+    state = pipe.observe(pipe.capture(data, key=k_view), key=k_prior)
+    states, plans, outcomes = [state], [], []
+    for k in range(pipe.config.max_actions):
+        plan = pipe.plan(state, key=jax.random.fold_in(k_plan, k),
+                         choice_key=jax.random.fold_in(k_choose, k))
+        outcome = pipeline.Outcome.from_execution(pipe.execute(plan, data))
+        state = pipe.update(state, plan, outcome)
+        states.append(state)
+        plans.append(plan)
+        outcomes.append(outcome)
+    return states, plans, outcomes
+
+
+def test_step_api_reproduces_run_episode(pipe, config):
+    states, plans, outcomes = _drive(pipe, seed=0)
+    result = episode.run_episode(default_scene(), config, seed=0, progress=False)
+    assert len(result.steps) == len(plans)
+    for snap, state in zip(result.snapshots, states, strict=False):
+        np.testing.assert_array_equal(snap.log_w, np.asarray(state.belief.log_w))
+        np.testing.assert_array_equal(snap.poses, np.asarray(state.belief.poses))
+    for step, plan, outcome in zip(result.steps, plans, outcomes, strict=True):
+        assert step.stop_time == outcome.stop_time
+        assert step.primitive == plan.primitive
+        assert step.expected_gain == pytest.approx(plan.expected_gain, abs=0)
+    np.testing.assert_array_equal(result.occupancy_final, np.asarray(states[-1].log_odds))
+
+
+def test_second_planning_step_does_not_retrace(pipe):
+    """Static shapes: after the first step, planning and updating compile nothing new
+    (the real robot's sweep, the real candidate sampler, the real scorer)."""
+    k_view, k_prior, k_plan, k_choose = episode.episode_keys(1)
+    data = pipe.world.new_data()
+    state = pipe.observe(pipe.capture(data, key=k_view), key=k_prior)
+
+    def step(state, k):
+        plan = pipe.plan(state, key=jax.random.fold_in(k_plan, k),
+                         choice_key=jax.random.fold_in(k_choose, k))
+        return pipe.update(state, plan, pipeline.Outcome.from_execution(pipe.execute(plan, data)))
+
+    state = step(state, 0)
+    records: list[logging.LogRecord] = []
+
+    class _Collect(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            records.append(record)
+
+    handler = _Collect(level=logging.DEBUG)
+    logger = logging.getLogger("jax")
+    logger.addHandler(handler)
+    try:
+        with jax.log_compiles():
+            step(state, 1)
+    finally:
+        logger.removeHandler(handler)
+    compiled = [r.getMessage() for r in records if "ompil" in r.getMessage()]
+    assert not compiled, compiled
+
+
+def test_log_compiles_sees_a_new_compilation():
+    """The no-retrace test's instrument works: a fresh jit is reported."""
+    records: list[str] = []
+
+    class _Collect(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            records.append(record.getMessage())
+
+    handler = _Collect(level=logging.DEBUG)
+    logging.getLogger("jax").addHandler(handler)
+    try:
+        with jax.log_compiles():
+            jax.jit(lambda x: x * 3.0 + 1.0)(np.arange(7.0)).block_until_ready()
+    finally:
+        logging.getLogger("jax").removeHandler(handler)
+    assert any("ompil" in m for m in records), records
+
+
+def test_outcome_is_checked_against_the_plan(pipe):
+    k_view, k_prior, k_plan, _ = episode.episode_keys(2)
+    data = pipe.world.new_data()
+    state = pipe.observe(pipe.capture(data, key=k_view), key=k_prior)
+    plan = pipe.plan(state, key=k_plan)
+    t_n = pipe.config.n_waypoints
+    nj = int(np.shape(pipe.world.params.E)[0])
+    good = pipeline.Outcome(stop_time=t_n, reason="completed", q_arm=np.asarray(plan.action.q_arm),
+                            q_hand=np.zeros((t_n, nj)))
+    pipe.update(state, plan, good)  # accepted
+    bad = [
+        dataclasses.replace(good, stop_time=t_n + 1),
+        dataclasses.replace(good, reason="wrench"),  # stop_time T means completed
+        dataclasses.replace(good, stop_time=2, reason="completed"),
+        dataclasses.replace(good, reason="bumped"),
+        dataclasses.replace(good, q_arm=np.zeros((t_n - 1, 7))),
+        dataclasses.replace(good, q_hand=np.full((t_n, nj), np.nan)),
+    ]
+    for outcome in bad:
+        with pytest.raises(ValueError, match="outcome"):
+            pipe.update(state, plan, outcome)
+
+
+def test_sub_configs_have_one_source():
+    cfg = episode.EpisodeConfig(execute=execute.ExecConfig(q_thres=5.0, wrench_threshold=2.0))
+    assert cfg.gain_config().q_thres == 5.0
+    assert cfg.execute.wrench_threshold == 2.0
+    cfg = episode.EpisodeConfig(n_hypotheses=64, prior_steps=7,
+                                prior=prior.PriorConfig(n_levels=3))
+    pc = cfg.prior_config()
+    assert (pc.n_chains, pc.n_steps, pc.n_levels) == (64, 7, 3)
+    cfg = episode.EpisodeConfig(n_waypoints=9, gain=gain.GainConfig(chunk_size=4))
+    assert cfg.action_config().n_waypoints == 9
+    assert cfg.gain_config().chunk_size == 4
+    for bad in (dict(prior=prior.PriorConfig(n_chains=7)),
+                dict(gain=gain.GainConfig(q_thres=1.0)),
+                dict(gain=gain.GainConfig(measurement="free_space_and_contact"))):
+        with pytest.raises(ValueError, match="set by the episode"):
+            episode.EpisodeConfig(**bad)
+    # replace keeps working on a composed config
+    again = dataclasses.replace(cfg, n_waypoints=11)
+    assert again.action_config().n_waypoints == 11
