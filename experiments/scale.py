@@ -247,17 +247,45 @@ def main(argv: list[str] | None = None) -> int:
                                                     "budget")},
            "measurement": args.measurement}
     table = format_table(rows)
+    model = cost_model([(r["params"]["H"], r["params"]["A"], r["score_s"]) for r in records
+                        if r.get("score_s") is not None])
     atomic_write_text(out / f"summary_{plat}.md",
                       f"# scale ({env['device']}, jax {env['jax']}, {env['machine']}, "
                       f"{env['cpu_count']} CPUs)\n\nsizes {env['sizes']}\n\nscore_s: median "
                       "scoring time of one planning step (s); best_gain: expected gain of the "
-                      "chosen action (nats)\n\n" + table)
-    atomic_write_json(out / f"summary_{plat}.json", {"environment": env, "rows": rows})
+                      "chosen action (nats)\n\n" + table + "\n\ncost model (least squares over the "
+                      f"sizes measured): {model['text']}\n")
+    atomic_write_json(out / f"summary_{plat}.json", {"environment": env, "rows": rows,
+                                                      "cost_model": model})
     if not args.no_figures:
         _plot(out / f"scale_{plat}.png", records, title=f"scale on {env['device']}")
     print(table)
     print(f"wrote {out}/trials_{plat}.jsonl, summary_{plat}.md/.json")
     return 0
+
+
+def cost_model(measured: list[tuple[int, int, float]]) -> dict[str, Any]:
+    """Least-squares fits of the scoring time (s) over the sizes measured ``(H, A, seconds)``:
+    ``t = a + b A H`` and ``t = a + c A + b A H`` (a per-action part: the sweep's fields),
+    each with its largest relative error; ``text`` states both."""
+    if len(measured) < 3:
+        return {"text": "fewer than 3 sizes measured: no fit", "sizes": len(measured)}
+    h, a, t = (np.asarray(v, np.float64) for v in zip(*measured, strict=True))
+    out: dict[str, Any] = {"sizes": len(measured)}
+    for name, cols in (("a+b*A*H", [np.ones_like(t), a * h]),
+                       ("a+c*A+b*A*H", [np.ones_like(t), a, a * h])):
+        x = np.stack(cols, axis=1)
+        coef = np.linalg.lstsq(x, t, rcond=None)[0]
+        rel = np.abs(x @ coef - t) / t
+        out[name] = {"coef": dict(zip(("a", "b") if len(cols) == 2 else ("a", "c", "b"),
+                                      coef.tolist(), strict=True)),
+                     "max_rel_err": float(rel.max())}
+    f2, f3 = out["a+b*A*H"], out["a+c*A+b*A*H"]
+    out["text"] = (f"t = {f2['coef']['a']:.3g} s + {f2['coef']['b']:.3g} s x A H (largest "
+                   f"relative error {f2['max_rel_err']:.0%}); t = {f3['coef']['a']:.3g} s + "
+                   f"{f3['coef']['c']:.3g} s x A + {f3['coef']['b']:.3g} s x A H (largest "
+                   f"relative error {f3['max_rel_err']:.0%})")
+    return out
 
 
 def _estimate(measured: list[tuple[int, int, float]], h: int, a: int) -> float:
