@@ -3,6 +3,9 @@
     nbpe run [--scene FILE] [--object NAME|MESH] [--seed N] [--out DIR] [sizes...]
     nbpe objects                 list the built-in objects
     nbpe scene [--write FILE]    print (or write) the default scene description
+    nbpe estimate (--cloud FILE | --depth FILE --intrinsics FX,FY,CX,CY) --out STATE [...]
+    nbpe plan STATE [--out FILE]           the next best action as JSON for a robot driver
+    nbpe update STATE OUTCOME [--cloud F]  fold the robot's measured outcome into the state
 
 User errors (bad arguments, unreadable files, invalid or implausible scenes, a run too large
 for the machine) print one line on stderr that names the input and the fix, and exit with
@@ -294,6 +297,81 @@ def _cmd_scene(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_estimate_arguments(e: argparse.ArgumentParser) -> None:
+    sizes = limits.EPISODE_SIZES
+    src = e.add_mutually_exclusive_group(required=True)
+    src.add_argument("--cloud", type=_path, help="point cloud (PLY, PCD, XYZ/TXT)")
+    src.add_argument("--depth", type=_path, help="depth image (.npy metres or 16-bit .png; "
+                     "needs --intrinsics)")
+    e.add_argument("--intrinsics", type=_nonempty, help="fx,fy,cx,cy (px) of the depth image")
+    e.add_argument("--depth-scale", type=_positive_float, help="metres per depth unit "
+                   "(default 0.001 for integer images, 1 for float)")
+    e.add_argument("--camera-pose", type=_nonempty,
+                   help="the camera's optical frame (z forward, y down) in the world: "
+                        "--camera-pose=x,y,z,qw,qx,qy,qz or a 4x4 matrix file "
+                        "(.npy/.txt/.json); default: the scene's camera")
+    e.add_argument("--cloud-frame", choices=("camera", "world"), help="frame of the cloud's "
+                   "points (default: camera with --camera-pose, else world)")
+    e.add_argument("--cloud-scale", type=_positive_float, default=1.0,
+                   help="multiply the cloud by this (0.001 for millimetres)")
+    e.add_argument("--table-plane", type=_nonempty, help="--table-plane=a,b,c,d of the table "
+                   "top a x + b y + c z + d = 0 (world frame); default: fitted by RANSAC")
+    e.add_argument("--scene", type=_path, help="scene file (object, grid box and robot base in "
+                   "the table frame); default: the built-in scene")
+    e.add_argument("--object", type=_nonempty,
+                   help="built-in object name or mesh path (overrides the scene)")
+    e.add_argument("--seed", type=_seed,
+                   help=f"random seed in [0, {limits.SEED_MAX}] (default: the scene's, 0)")
+    e.add_argument("--out", type=_path, required=True, help="new state folder")
+    for flag, dest, what in (("hypotheses", "hypotheses", "pose hypotheses H"),
+                             ("points", "points", "model points P"),
+                             ("candidates", "candidates", "candidate actions A per step"),
+                             ("waypoints", "waypoints", "waypoints T per action"),
+                             ("max-actions", "max_actions", "most actions (the plan counts "
+                                                            "down)")):
+        lo, hi = sizes[flag]
+        e.add_argument(f"--{flag}", dest=dest, type=_int_in(lo, hi),
+                       help=f"{what} ({lo} to {hi})")
+    e.add_argument("--prior-steps", type=_int_in(1, 100_000),
+                   help="annealing steps per prior chain")
+    e.add_argument("--entropy-threshold", type=_float_at_least(0.0),
+                   help="the belief counts as converged below this entropy (nats)")
+    e.add_argument("--measurement", choices=("free_space", "free_space_and_contact"),
+                   help="measurement model of the planner and the update")
+    e.add_argument("--no-figures", action="store_true", help="no belief.png")
+
+
+def _add_plan_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("state", type=_path, help="state folder (nbpe estimate)")
+    p.add_argument("--out", type=_path, help="also write the plan JSON here")
+
+
+def _add_update_arguments(u: argparse.ArgumentParser) -> None:
+    u.add_argument("state", type=_path, help="state folder")
+    u.add_argument("outcome", type=_path, help="outcome JSON (plan_id, stop_time, reason, "
+                   "q_arm[, q_hand, cloud])")
+    u.add_argument("--cloud", type=_path, help="a new cloud, same camera and frame as the "
+                   "estimate's")
+
+
+def _cmd_estimate(args: argparse.Namespace) -> int:
+    from nbpe import commands
+
+    return commands.cli_estimate(args)
+
+
+def _cmd_plan(args: argparse.Namespace) -> int:
+    from nbpe import commands
+
+    return commands.cli_plan(args)
+
+
+def _cmd_update(args: argparse.Namespace) -> int:
+    from nbpe import commands
+
+    return commands.cli_update(args)
+
+
 @dataclasses.dataclass(frozen=True)
 class _Command:
     help: str
@@ -307,6 +385,12 @@ _COMMANDS: dict[str, _Command] = {
     "objects": _Command("list the built-in objects", None, _cmd_objects),
     "scene": _Command("print the default scene description (TOML)", _add_scene_arguments,
                       _cmd_scene),
+    "estimate": _Command("pose belief from a measured cloud or depth image -> a state folder",
+                         _add_estimate_arguments, _cmd_estimate),
+    "plan": _Command("the next best action of a state folder, as JSON for a robot driver",
+                     _add_plan_arguments, _cmd_plan),
+    "update": _Command("fold the outcome a robot measured into a state folder",
+                       _add_update_arguments, _cmd_update),
 }
 
 

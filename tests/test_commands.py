@@ -1,0 +1,211 @@
+"""``nbpe estimate`` / ``plan`` / ``update`` on a simulated cloud written to disk, against
+``nbpe run`` (the same seed, tiny sizes), and their refusals of bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from nbpe import cli, commands, episode, execute, state
+from nbpe import scene as scene_mod
+from nbpe.pipeline import Outcome, Pipeline
+
+SEED = 3
+SIZES = dict(n_hypotheses=8, n_points=50, n_candidates=8, n_waypoints=8, prior_steps=20,
+             max_actions=2)
+FLAGS = ["--hypotheses", "8", "--points", "50", "--candidates", "8", "--waypoints", "8",
+         "--prior-steps", "20", "--max-actions", "2", "--seed", str(SEED)]
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    """The simulation's view written to PLY and NPY, the run of ``nbpe run`` for the seed,
+    and a state folder made by ``nbpe estimate`` from the PLY."""
+    root = tmp_path_factory.mktemp("realio")
+    sc = scene_mod.default_scene()
+    cfg = episode.auto_config(entropy_threshold=0.0, **SIZES)
+    pipe = Pipeline.from_scene(sc, cfg, seed=SEED)
+    k_view = episode.episode_keys(SEED)[0]
+    data = pipe.world.new_data()
+    from nbpe import sensing
+
+    depth = sensing.render_depth(pipe.world.model, data, sc.camera)
+    view = pipe.capture(data, key=k_view)
+    commands.write_cloud_ply(root / "cloud.ply", view)
+    np.save(root / "depth.npy", depth)
+    result = episode.run_episode(sc, cfg, seed=SEED, progress=False)
+    rc = cli.main(["estimate", "--cloud", str(root / "cloud.ply"), "--table-plane", "0,0,1,0",
+                   "--entropy-threshold", "0", "--out", str(root / "state"), *FLAGS])
+    assert rc == 0
+    return dict(root=root, scene=sc, config=cfg, pipe=pipe, view=view, result=result)
+
+
+def test_ply_round_trip_is_exact(sim):
+    back = commands.read_cloud_view(sim["root"] / "cloud.ply", camera_pose=np.eye(4),
+                                    frame="world")
+    for name in ("points", "normals", "valid"):
+        np.testing.assert_array_equal(np.asarray(getattr(back, name))[np.asarray(back.valid)],
+                                      np.asarray(getattr(sim["view"], name))[
+                                          np.asarray(sim["view"].valid)])
+    np.testing.assert_array_equal(np.asarray(back.valid), np.asarray(sim["view"].valid))
+
+
+def test_estimate_from_ply_gives_the_run_prior(sim):
+    s = state.load(sim["root"] / "state")
+    prior = sim["result"].snapshots[0]
+    np.testing.assert_array_equal(s.poses, prior.poses)
+    np.testing.assert_array_equal(s.log_w, prior.log_w)
+    np.testing.assert_array_equal(s.log_odds, sim["result"].occupancy_initial)
+    est = s.meta["estimate"]
+    np.testing.assert_allclose(est["best_pose_table"], est["best_pose_world"], atol=1e-6)
+    assert (s.folder / "belief.png").stat().st_size > 1000
+    assert s.meta["estimate"]["table"]["source"] == "given"
+
+
+def test_file_driven_loop_gives_the_run_belief(sim, tmp_path):
+    """plan -> MuJoCo executor standing in for the robot -> update, repeated: the same
+    beliefs as ``nbpe run`` for the seed."""
+    folder = tmp_path / "state"
+    shutil.copytree(sim["root"] / "state", folder)
+    pipe = sim["pipe"]
+    data = pipe.world.new_data()  # the stand-in robot's world, advanced across actions
+    res = sim["result"]
+    assert res.steps, res.termination
+    for k, step in enumerate(res.steps):
+        assert cli.main(["plan", str(folder), "--out", str(tmp_path / f"plan{k}.json")]) == 0
+        doc = json.loads((tmp_path / f"plan{k}.json").read_text())
+        assert doc["primitive"] == step.primitive
+        np.testing.assert_allclose(doc["predicted_stop"]["probability"],
+                                   step.predicted_stop_distribution, rtol=1e-6)
+        _, arrays = state.load_plan(state.load(folder))
+        ex = execute.execute_action(pipe.world.model, data, pipe.world.geom, pipe.world.params,
+                                    commands._actions(arrays), config=pipe.config.execute)
+        assert int(ex.stop_time) == step.stop_time
+        out = tmp_path / f"outcome{k}.json"
+        out.write_text(json.dumps(commands.outcome_document(doc, Outcome.from_execution(ex))))
+        assert cli.main(["update", str(folder), str(out)]) == 0
+        s = state.load(folder)
+        assert s.step == k + 1
+        assert s.meta["history"][-1]["entropy_nats"] == pytest.approx(step.entropy_after,
+                                                                      rel=1e-5)
+    np.testing.assert_array_equal(s.log_w, res.snapshots[-1].log_w)
+    np.testing.assert_array_equal(s.log_odds, res.occupancy_final)
+    # The outcome just applied is stale now.
+    assert cli.main(["update", str(folder), str(out)]) == 2
+
+
+def test_plan_document_and_a_stale_outcome(sim, tmp_path, capsys):
+    folder = tmp_path / "state"
+    shutil.copytree(sim["root"] / "state", folder)
+    doc = commands.plan_step(folder)
+    t = doc["n_waypoints"]
+    assert len(doc["waypoints"]) == t == SIZES["n_waypoints"]
+    assert sum(doc["predicted_stop"]["probability"]) == pytest.approx(1.0, abs=1e-5)
+    for w in doc["waypoints"]:
+        assert len(w["wrist_pose"]) == 7 and len(w["arm_joints"]) == 7
+        assert 0.0 <= w["synergy"] <= 1.0
+    bad = {"plan_id": "0" * 16, "stop_time": t, "reason": "completed",
+           "q_arm": [w["arm_joints"] for w in doc["waypoints"]]}
+    (tmp_path / "o.json").write_text(json.dumps(bad))
+    before = (folder / state.STATE_FILE).read_bytes()
+    capsys.readouterr()
+    assert cli.main(["update", str(folder), str(tmp_path / "o.json")]) == 2
+    err = capsys.readouterr().err
+    assert "stale" in err and len(err.strip().splitlines()) == 1
+    assert (folder / state.STATE_FILE).read_bytes() == before
+    # A contradictory outcome (completed at waypoint 2) is refused too, state unchanged.
+    bad.update(plan_id=doc["plan_id"], stop_time=2)
+    (tmp_path / "o.json").write_text(json.dumps(bad))
+    assert cli.main(["update", str(folder), str(tmp_path / "o.json")]) == 2
+    assert (folder / state.STATE_FILE).read_bytes() == before
+
+
+def test_interrupted_update_leaves_the_state(sim, tmp_path):
+    folder = tmp_path / "state"
+    shutil.copytree(sim["root"] / "state", folder)
+    doc = commands.plan_step(folder)
+    before = (folder / state.STATE_FILE).read_bytes()
+    outcome = {"plan_id": doc["plan_id"], "stop_time": doc["n_waypoints"],
+               "reason": "completed", "q_arm": [w["arm_joints"] for w in doc["waypoints"]]}
+
+    def crash():
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        commands.update_step(folder, outcome, _before_commit=crash)
+    assert (folder / state.STATE_FILE).read_bytes() == before
+    s = state.load(folder)
+    assert s.step == 0 and s.pending_plan["id"] == doc["plan_id"]
+    assert commands.update_step(folder, outcome).step == 1  # q_hand defaults to nominal
+
+
+def test_estimate_from_a_depth_image(sim, tmp_path):
+    """The depth image route: the same view up to rounding of the camera frame."""
+    from nbpe import sensing
+
+    sc = sim["scene"]
+    k = sensing.intrinsics(sc.camera)
+    p = np.asarray(sensing.camera_pose(sc.camera), np.float64)
+    depth = np.load(sim["root"] / "depth.npy")
+    assert depth.shape == (k.height, k.width)
+    view = commands.read_depth_view(sim["root"] / "depth.npy",
+                                    camera_pose=commands.pose_matrix(p),
+                                    intrinsics=(k.fx, k.fy, k.cx, k.cy))
+    ref = sensing.depth_to_view(depth, sc.camera)
+    np.testing.assert_array_equal(np.asarray(view.valid), np.asarray(ref.valid))
+    ok = np.asarray(ref.valid)
+    np.testing.assert_allclose(np.asarray(view.points)[ok], np.asarray(ref.points)[ok],
+                               atol=2e-6)
+    pose = ",".join(str(v) for v in p)
+    rc = cli.main(["estimate", "--depth", str(sim["root"] / "depth.npy"), "--intrinsics",
+                   f"{k.fx},{k.fy},{k.cx},{k.cy}", f"--camera-pose={pose}", "--no-figures",
+                   "--out", str(tmp_path / "d"), *FLAGS])
+    assert rc == 0
+    s = state.load(tmp_path / "d")
+    assert s.meta["estimate"]["table"]["source"] == "fitted (RANSAC)"
+    assert abs(s.meta["estimate"]["table"]["plane"][3]) < 0.003  # the table top is z = 0
+
+
+def _one_error(capsys, argv, match):
+    capsys.readouterr()
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and match in err, err
+
+
+def test_bad_inputs_exit_2_with_one_line(sim, tmp_path, capsys):
+    view = sim["view"]
+    base = ["estimate", "--out", str(tmp_path / "x"), *FLAGS]
+    ply = sim["root"] / "cloud.ply"
+    # Millimetres.
+    mm = commands.dataclasses.replace(view, points=view.points * 1000.0,
+                                      origin=view.origin * 1000.0)
+    commands.write_cloud_ply(tmp_path / "mm.ply", mm)
+    _one_error(capsys, [*base, "--cloud", str(tmp_path / "mm.ply"), "--camera-pose",
+                        "0,0,0,1,0,0,0", "--cloud-frame", "world"], "millimetres")
+    # Only NaN.
+    (tmp_path / "nan.xyz").write_text("nan nan nan\nnan nan nan\n")
+    _one_error(capsys, [*base, "--cloud", str(tmp_path / "nan.xyz")], "finite")
+    # A camera pose that is not rigid: a quaternion of norm 2, and a scaled matrix.
+    _one_error(capsys, [*base, "--cloud", str(ply), "--camera-pose", "0,0,0,2,0,0,0"],
+               "not a rotation")
+    np.savetxt(tmp_path / "m.txt", np.diag([2.0, 1, 1, 1]))
+    _one_error(capsys, [*base, "--cloud", str(ply), "--camera-pose", str(tmp_path / "m.txt")],
+               "not a rigid transform")
+    # NaN in the pose.
+    _one_error(capsys, [*base, "--cloud", str(ply), "--camera-pose", "0,0,nan,1,0,0,0"], "NaN")
+    # The cloud 1 m beside the work box: no points near the table.
+    _one_error(capsys, [*base, "--cloud", str(ply), "--camera-pose", "1,1,0,1,0,0,0",
+                        "--cloud-frame", "camera", "--table-plane", "0,0,1,0"],
+               "lie above the table inside the work box")
+    # No table: a cloud of random points.
+    rng = np.random.default_rng(0)
+    np.savetxt(tmp_path / "noise.xyz", rng.uniform(-0.2, 0.2, (500, 3)))
+    _one_error(capsys, [*base, "--cloud", str(tmp_path / "noise.xyz")], "no table")
+    # A missing state folder, a missing file.
+    _one_error(capsys, ["plan", str(tmp_path / "nothing")], "no state.json")
+    _one_error(capsys, [*base, "--cloud", str(tmp_path / "absent.ply")], "not found")
+    assert not (tmp_path / "x").exists()
