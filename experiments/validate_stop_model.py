@@ -57,7 +57,18 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from nbpe import actions, belief, execute, gain, objects, occupancy, robot, se3, sensing  # noqa: E402
+from nbpe import (  # noqa: E402
+    actions,
+    belief,
+    execute,
+    gain,
+    objects,
+    occupancy,
+    robot,
+    se3,
+    sensing,
+    validation,
+)
 from nbpe.episode import EpisodeConfig  # noqa: E402
 from nbpe.io import atomic_write_json  # noqa: E402
 from nbpe.scene import Scene  # noqa: E402
@@ -171,7 +182,7 @@ def _c_rollout_part(model: mujoco.MjModel, config: execute.ExecConfig, acts: obj
     """One worker's share of the C-engine rollouts (runs in a spawned CPU process)."""
     geom = robot.RobotGeometry.from_mjmodel(model)
     params = robot.SynergyParams.from_mjmodel(model)
-    rollout = execute.make_c_rollout(model, geom, params, config)
+    rollout = validation.make_c_rollout(model, geom, params, config)
     res = rollout(acts, pair_action, poses)
     return dict(stop_time=np.asarray(res.stop_time), reason=np.asarray(res.reason),
                 contact=np.asarray(res.contact), steps=int(rollout.stats["physics_steps"]))
@@ -202,7 +213,7 @@ def start_c_cross_check(prob: Problem, pairs: np.ndarray, workers: int
 
 
 def finish_c_cross_check(pool: concurrent.futures.ProcessPoolExecutor, futures: list,
-                         t0: float, val: execute.StopValidation, workers: int, window: int
+                         t0: float, val: validation.StopValidation, workers: int, window: int
                          ) -> dict:
     """Wait for the C rollouts and compare them with the MJX ones pair for pair."""
     outs = [f.result() for f in futures]
@@ -228,8 +239,8 @@ def finish_c_cross_check(pool: concurrent.futures.ProcessPoolExecutor, futures: 
         stop_within_window=int((np.abs(c_stop - m_stop) <= window).sum()),
         reason_equal=int((c_reason == m_reason).sum()),
         first_contact_equal=int((c_first == m_first).sum()), by_primitive=by_prim,
-        agreement_with_fast_model=execute.stop_agreement(c_stop, val.fast_stop, val.primitive,
-                                                         t_n, window=window),
+        agreement_with_fast_model=validation.stop_agreement(c_stop, val.fast_stop, val.primitive,
+                                                            t_n, window=window),
         mismatches=[dict(action=int(val.pairs[i, 0]), hypothesis=int(val.pairs[i, 1]),
                          mjx_stop=int(m_stop[i]), c_stop=int(c_stop[i]),
                          mjx_reason=execute.REASONS[int(m_reason[i])],
@@ -306,18 +317,18 @@ def main(argv: list[str] | None = None) -> int:
                                            batch_size=args.batch,
                                            devices=jax.local_devices()[:args.devices])
     else:
-        rollout = execute.make_c_rollout(prob.model, prob.geom, prob.params, config)
+        rollout = validation.make_c_rollout(prob.model, prob.geom, prob.params, config)
     cross = start_c_cross_check(prob, pairs, args.c_workers) if args.c_workers else None
     compile_s = float("nan")
     if args.warmup and engine == "mjx":  # compile (and run one chunk) first: time pure rollouts
         t0 = time.perf_counter()
-        execute.validate_stop_model(rollout, prob.actions, prob.poses, prob.fast_stop,
-                                    pairs[:1], window=args.window)
+        validation.validate_stop_model(rollout, prob.actions, prob.poses, prob.fast_stop,
+                                       pairs[:1], window=args.window)
         compile_s = time.perf_counter() - t0
     clock = _CompileClock()
     clock.active = True
-    val = execute.validate_stop_model(rollout, prob.actions, prob.poses, prob.fast_stop, pairs,
-                                      window=args.window)
+    val = validation.validate_stop_model(rollout, prob.actions, prob.poses, prob.fast_stop, pairs,
+                                         window=args.window)
     clock.active = False
     rollout_compile_s = clock.total  # compilation inside the timed rollout call
     run_s = val.stats["wall_s"] - rollout_compile_s
@@ -326,8 +337,8 @@ def main(argv: list[str] | None = None) -> int:
                if cross is not None else None)
     t_n = args.waypoints
     either = (val.physics_stop < t_n) | (val.fast_stop < t_n)
-    relevant = execute.stop_agreement(val.physics_stop[either], val.fast_stop[either],
-                                      val.primitive[either], t_n, window=args.window)
+    relevant = validation.stop_agreement(val.physics_stop[either], val.fast_stop[either],
+                                         val.primitive[either], t_n, window=args.window)
     touched = val.first_contact < t_n
     diag = dict(
         physics_stops=int((val.physics_stop < t_n).sum()),
@@ -371,8 +382,8 @@ def main(argv: list[str] | None = None) -> int:
     by_q = {}  # the paper's joint-offset model (no margin) at several thresholds
     for qt in args.gain_q_thres:
         fs = prob.fast_stops(qt)[val.pairs[:, 0], val.pairs[:, 1]]
-        by_q[str(qt)] = execute.stop_agreement(val.physics_stop, fs, val.primitive, t_n,
-                                               window=args.window)
+        by_q[str(qt)] = validation.stop_agreement(val.physics_stop, fs, val.primitive, t_n,
+                                                  window=args.window)
     if by_q:
         print("agreement vs the fast model's q_thres (physics fixed):")
         print(f"{'q_thres':>8}" + "".join(f"{n:>9}" for n in ("all", *actions.PRIMITIVES)))
@@ -389,8 +400,8 @@ def main(argv: list[str] | None = None) -> int:
     by_variant = {}
     for name, kw in variants.items():
         fs = prob.fast_stops(config.q_thres, **kw)[val.pairs[:, 0], val.pairs[:, 1]]
-        tab = execute.stop_agreement(val.physics_stop, fs, val.primitive, t_n,
-                                     window=args.window)
+        tab = validation.stop_agreement(val.physics_stop, fs, val.primitive, t_n,
+                                        window=args.window)
         both = (fs < t_n) & (val.physics_stop < t_n)
         tab["fast_minus_physics_mean"] = (float(np.mean((fs - val.physics_stop)[both]))
                                           if both.any() else float("nan"))

@@ -1,5 +1,6 @@
-"""Executor (MuJoCo C engine) and MJX rollouts: each stop reason, the state left behind, the
-fast model's agreement in a clear-cut case, and MJX against the C engine.
+"""Executor (MuJoCo C engine) and MJX rollouts: the stop rule against brute force, each stop
+reason, the state left behind, the fast model's agreement in a clear-cut case (nbpe.validation),
+and MJX against the C engine.
 
 Scene: the built-in 14 x 9 x 6 cm box (one convex part, so MJX compiles one mesh collision
 function) upright at the origin; short paths (T = 6 waypoints over 5 cm) so every test is a
@@ -17,7 +18,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from nbpe import actions, belief, execute, gain, objects, robot
+from nbpe import actions, belief, execute, gain, objects, robot, stop_rule, validation
+from nbpe.execute import c_engine, mjx_engine
+from nbpe.execute import model as exec_model
 from nbpe.scene import Scene
 
 T = 6
@@ -54,16 +57,27 @@ def _one(acts, i):
     return jax.tree.map(lambda x: x[i], acts)
 
 
-def _run(world, i, config=CFG, **kw):
+def _run_with_data(world, i, config=CFG, **kw):
+    """Execute scenario ``i`` from the settled scene: ``(result, the MjData it ran in)``."""
     data = mujoco.MjData(world["model"])
     mujoco.mj_copyData(data, world["model"], world["rest"])
-    return execute.execute_action(world["model"], data, world["geom"], world["params"],
-                                  _one(world["acts"], i), config=config, **kw)
+    res = execute.execute_action(world["model"], data, world["geom"], world["params"],
+                                 _one(world["acts"], i), config=config, **kw)
+    return res, data
+
+
+def _run(world, i, config=CFG, **kw):
+    return _run_with_data(world, i, config, **kw)[0]
 
 
 @pytest.fixture(scope="module")
-def results(world):
-    return [_run(world, i) for i in range(3)]
+def runs(world):
+    return [_run_with_data(world, i) for i in range(3)]
+
+
+@pytest.fixture(scope="module")
+def results(runs):
+    return [r for r, _ in runs]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -87,18 +101,66 @@ def test_q_weights_follow_sigma_q():
     np.testing.assert_allclose(cfg.q_weights(), np.full(robot.N_HAND, 2500.0), rtol=1e-6)
 
 
-def test_offset_formulas_match_robot_module():
-    """The C-engine loop's numpy offsets are eqs. 10-11 as nbpe.robot computes them (float32
-    there: relative tolerance 1e-5)."""
+def test_stop_rule_offsets_against_the_formulas_in_numpy_and_jax():
+    """Eqs. 10-11 written out per component in the test; numpy inputs stay float64 numpy (the
+    C engine's loop), JAX inputs give float32 JAX arrays (the MJX engine) of the same value."""
     rng = np.random.default_rng(3)
     for _ in range(20):
         f, tau, f0, tau0 = rng.normal(size=(4, 3)) * [[5.0], [0.5], [5.0], [0.5]]
         dq, sig = rng.normal(size=19) * 0.1, rng.uniform(0.01, 0.1, 19)
-        np.testing.assert_allclose(
-            execute._wrench_offset_np(f, tau, f0, tau0, 0.2),
-            float(robot.wrench_offset_norm(f, tau, f0, tau0, lam=0.2)), rtol=1e-5)
-        np.testing.assert_allclose(execute._joint_offset_np(dq, sig),
-                                   float(robot.joint_offset_norm(dq, sig)), rtol=1e-5)
+        w_ref = (sum((f[i] - f0[i]) ** 2 for i in range(3)) ** 0.5 +
+                 sum((tau[i] - tau0[i]) ** 2 for i in range(3)) ** 0.5 / 0.2)
+        q_ref = sum((dq[j] / sig[j]) ** 2 for j in range(19)) ** 0.5
+        w = stop_rule.wrench_offset_norm(f, tau, f0, tau0, 0.2)
+        q = stop_rule.joint_offset_norm(dq, sig)
+        assert isinstance(w, np.floating) and isinstance(q, np.floating)
+        np.testing.assert_allclose([w, q], [w_ref, q_ref], rtol=1e-12)
+        wj = stop_rule.wrench_offset_norm(*(jnp.asarray(x, jnp.float32) for x in
+                                            (f, tau, f0, tau0)), 0.2)
+        qj = stop_rule.joint_offset_norm(jnp.asarray(dq, jnp.float32), sig)
+        assert isinstance(wj, jax.Array) and wj.dtype == jnp.float32 == qj.dtype
+        np.testing.assert_allclose([float(wj), float(qj)], [w_ref, q_ref], rtol=1e-5)
+    with pytest.raises(ValueError, match="lam"):
+        stop_rule.wrench_offset_norm(f, tau, f0, tau0, 0.0)
+
+
+def test_first_stop_is_the_first_reading_over_a_threshold():
+    """Readings in time order through ``first_stop`` against a plain loop: the first reading
+    over either threshold sets (segment, reason), the wrench first when both pass; later
+    readings and unchecked ones change nothing. Also under ``jax.jit`` over the readings."""
+    rng = np.random.default_rng(1)
+    t_n, w_th, q_th = 7, 3.0, 8.0
+    for trial in range(200):
+        n = int(rng.integers(1, 30))
+        seg = np.sort(rng.integers(0, t_n, n))
+        w = rng.uniform(0.0, 3.3, n)
+        q = rng.uniform(0.0, 8.8, n)
+        check = rng.random(n) < 0.8
+        expect = (t_n, "completed")
+        for i in range(n):
+            if check[i] and (w[i] > w_th or q[i] > q_th):
+                expect = (int(seg[i]), "wrench" if w[i] > w_th else "joint_offset")
+                break
+        stop, reason = t_n, stop_rule.COMPLETED
+        for i in range(n):
+            stop, reason, _ = stop_rule.first_stop(stop, reason, seg[i], w[i], q[i], w_th, q_th,
+                                                   n_waypoints=t_n, check=check[i])
+        assert (int(stop), stop_rule.REASONS[int(reason)]) == expect, trial
+        if trial < 3:  # the same rule traced, as the MJX engine runs it inside lax.scan
+            s, r = jax.jit(_scan_first_stop, static_argnums=(4, 5, 6))(
+                jnp.asarray(seg, jnp.int32), jnp.asarray(w, jnp.float32),
+                jnp.asarray(q, jnp.float32), jnp.asarray(check), w_th, q_th, t_n)
+            assert (int(s), stop_rule.REASONS[int(r)]) == expect
+
+
+def _scan_first_stop(seg, w, q, check, w_th, q_th, t_n):
+    def body(carry, x):
+        stop, reason, _ = stop_rule.first_stop(*carry, *x[:3], w_th, q_th, n_waypoints=t_n,
+                                               check=x[3])
+        return (stop, reason), None
+
+    init = (jnp.int32(t_n), jnp.int32(stop_rule.COMPLETED))
+    return jax.lax.scan(body, init, (seg, w, q, check))[0]
 
 
 def test_execution_model_settings(world):
@@ -163,8 +225,9 @@ def test_far_action_completes_without_disturbing(results):
 
 
 def test_synergy_reference_sees_the_closing_lag(world):
-    """The brief's static references: far from everything, the closing grasp's viscous lag
-    behind eq. 12's posture already reads as a joint offset (why "twin" is the default)."""
+    """The static references of ``reference="synergy"``: far from everything, the closing
+    grasp's viscous lag behind eq. 12's posture already reads as a joint offset (why "twin" is
+    the default)."""
     off = dataclasses.replace(CFG, wrench_threshold=1e3, q_thres=1e3)
     twin = _run(world, 3, config=off)
     syn = _run(world, 3, config=dataclasses.replace(off, reference="synergy"))
@@ -173,17 +236,18 @@ def test_synergy_reference_sees_the_closing_lag(world):
     assert np.nanmax(syn.joint_offset) > 1.0
 
 
-def test_state_left_for_the_next_action(world, results):
+def test_state_left_for_the_next_action(world, runs):
     """The data passed in holds the final state: the object where it was pushed, the arm
-    backed out to the pre-action pose, no robot-object contact; a next action runs from it."""
-    m, r = world["model"], results[0]
-    assert r.data is not None
-    np.testing.assert_allclose(r.data.qpos[:7], r.object_after)
-    lay = execute._layout(m, CFG)
-    assert not execute._robot_object_contact(m, r.data, lay)
-    q_arm = r.data.qpos[list(lay.idx.arm_qpos)]
+    backed out to the pre-action pose, no robot-object contact; a next action runs from it.
+    The result itself holds plain arrays only."""
+    m, (r, data) = world["model"], runs[0]
+    assert all(not isinstance(v, mujoco.MjData) for v in vars(r).values())
+    np.testing.assert_allclose(data.qpos[:7], r.object_after)
+    lay = exec_model.model_addresses(m, CFG)
+    assert not c_engine.robot_object_contact(data, lay)
+    q_arm = data.qpos[list(lay.idx.arm_qpos)]
     np.testing.assert_allclose(q_arm, np.asarray(world["acts"].q_arm[0, 0]), atol=2e-3)
-    again = execute.execute_action(m, r.data, world["geom"], world["params"],
+    again = execute.execute_action(m, data, world["geom"], world["params"],
                                    _one(world["acts"], 2), config=CFG)
     assert again.reason == "completed"
 
@@ -249,6 +313,24 @@ def test_fast_model_matches_executor_when_object_is_at_the_hypothesis(results, f
 # ---------------------------------------------------------------------------------------------
 
 
+def test_mjx_contact_arrays_are_where_the_wrapper_reads_them(world):
+    """The one private MJX attribute the engine reads (``Data._impl.contact``): present, with
+    the fields the contact diagnostic uses, and a clear error if it ever moves."""
+    from mujoco import mjx
+
+    d = mjx.make_data(mjx.put_model(world["model"]))
+    c = mjx_engine.mjx_contact(d)  # raises "mujoco.mjx.Data._impl.contact not found" if moved
+    for name in ("geom1", "geom2", "dist"):
+        assert hasattr(c, name), f"MJX contact arrays lack {name!r}: update mjx_contact"
+    assert c.geom1.shape == c.geom2.shape == c.dist.shape
+
+    class Moved:  # a Data whose implementation part moved away
+        pass
+
+    with pytest.raises(AttributeError, match=r"_impl\.contact not found"):
+        mjx_engine.mjx_contact(Moved())
+
+
 @pytest.fixture(scope="module")
 def mjx_run(world):
     rollout = execute.make_mjx_rollout(world["model"], world["params"], CFG, batch_size=4)
@@ -279,21 +361,21 @@ def test_validate_stop_model_reports_agreement(world, fast, mjx_run):
     rollout, _ = mjx_run
     pose, stop = fast
     pairs = np.array([[0, 0], [1, 0], [2, 0]])
-    val = execute.validate_stop_model(rollout, world["acts"], pose, stop, pairs)
+    val = validation.validate_stop_model(rollout, world["acts"], pose, stop, pairs)
     assert val.physics_stop.shape == (3,) and val.table["all"]["pairs"] == 3
     assert val.agree[0] and val.agree[2]  # the clear-cut pairs
     row = val.table["all"]
     assert row["both_stop"] + row["physics_only"] + row["fast_only"] + row["neither"] == 3
     assert val.stats["steps_per_s"] > 0
     with pytest.raises(ValueError, match="fast_stop"):
-        execute.validate_stop_model(rollout, world["acts"], pose, stop[:2], pairs)
+        validation.validate_stop_model(rollout, world["acts"], pose, stop[:2], pairs)
 
 
 def test_c_rollout_is_the_executor_pair_by_pair(world, results, mjx_run):
     """The C-engine rollout runs :func:`execute_action` per pair: the same outcome as the
     executor from the settled scene (the box placed at rest, not settled, so within 1
     waypoint) and as MJX; it plugs into the validation unchanged."""
-    c_roll = execute.make_c_rollout(world["model"], world["geom"], world["params"], CFG)
+    c_roll = validation.make_c_rollout(world["model"], world["geom"], world["params"], CFG)
     pose = np.asarray(world["rest"].qpos[:7], np.float32)
     res = c_roll(world["acts"], np.arange(3), np.tile(pose, (3, 1)))
     _, mjx = mjx_run
@@ -327,7 +409,7 @@ def test_stop_agreement_against_brute_force():
                                                                                        n))
     fast = np.clip(fast, 0, t_n)
     prim = rng.integers(0, 3, n)
-    table = execute.stop_agreement(phys, fast, prim, t_n, window=2)
+    table = validation.stop_agreement(phys, fast, prim, t_n, window=2)
     for k, name in enumerate(["all", "spring", "grasp", "poke"]):
         sel = [i for i in range(n) if name == "all" or prim[i] == k - 1]
         agree = both = p_only = f_only = none = 0

@@ -1,0 +1,326 @@
+"""Executing one action in MuJoCo's C engine with the stopping rule of eqs. 10-11.
+
+See :mod:`nbpe.execute` for the sequence (placement, settling, segments, hold, retract) and the
+contact-free references; the plan is :mod:`nbpe.execute.plan`'s and the rule
+:mod:`nbpe.stop_rule`'s, the same as the MJX engine's. The loop runs in float64 numpy, one
+``mj_step`` at a time, and stops simulating the path at the first reading that stops.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from nbpe import robot, stop_rule
+from nbpe.execute.config import ExecConfig
+from nbpe.execute.model import TWIN_SHIFT, ModelAddresses, model_addresses
+from nbpe.execute.plan import check_action, plan_action
+from nbpe.robot import RobotGeometry, SynergyParams
+from nbpe.stop_rule import REASONS
+from nbpe.types import Actions, Sweep
+
+__all__ = ["ExecutionResult", "execute_action", "executed_sweep", "robot_object_contact"]
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ExecutionResult:
+    """Outcome of :func:`execute_action` (plain numpy values).
+
+    Attributes:
+      stop_time: waypoint index of the stop in ``[0, T]``; ``T`` = completed.
+      reason: ``"wrench"``, ``"joint_offset"`` or ``"completed"``.
+      wrench_offset: ``[T]`` eq. 11 (N): at waypoint 0 after settling, then the maximum over
+        each segment's checked steps; NaN after the stop.
+      joint_offset: ``[T]`` eq. 10 (dimensionless), same sampling; NaN after the stop.
+      contact: ``[T]`` bool, a robot geom penetrated an object geom during the segment (ground
+        truth for diagnostics; not used by the stopping rule).
+      q_arm: ``[T, 7]`` measured arm joints (rad) at the end of each segment (at the stop for
+        the stop waypoint); NaN after the stop.
+      q_hand: ``[T, 19]`` measured hand joints (rad), same sampling.
+      object_before, object_after: ``[7]`` object pose (position + wxyz) before the arm was
+        placed and at the end (after retract).
+      displacement_pos, displacement_angle: object motion (m, rad) between those poses.
+      displacement_pos_at_stop, displacement_angle_at_stop: the same, ``hold_steps`` after the
+        stop (before the retract; what the MJX rollouts measure).
+      steps: physics steps simulated (without the twin run).
+      objects_before, objects_after: ``[K, 7]`` every object's pose (scenes with several
+        objects: ``nbpe.scene.object_body`` order), before and at the end; row 0 is "the
+        object" of the fields above.
+      displacements_pos, displacements_angle: ``[K]`` each object's motion (m, rad) between
+        those poses; ``displacements_pos_at_stop``, ``displacements_angle_at_stop`` the same at
+        the stop. The stopping rule cannot tell which object the hand touched: these are ground
+        truth from the simulator.
+    """
+
+    stop_time: int
+    reason: str
+    wrench_offset: np.ndarray
+    joint_offset: np.ndarray
+    contact: np.ndarray
+    q_arm: np.ndarray
+    q_hand: np.ndarray
+    object_before: np.ndarray
+    object_after: np.ndarray
+    displacement_pos: float
+    displacement_angle: float
+    displacement_pos_at_stop: float
+    displacement_angle_at_stop: float
+    steps: int
+    objects_before: np.ndarray
+    objects_after: np.ndarray
+    displacements_pos: np.ndarray
+    displacements_angle: np.ndarray
+    displacements_pos_at_stop: np.ndarray
+    displacements_angle_at_stop: np.ndarray
+
+    @property
+    def stopped(self) -> bool:
+        """Whether the action stopped before completing."""
+        return self.reason != "completed"
+
+
+def _object_pose(data: mujoco.MjData, lay: ModelAddresses) -> np.ndarray:
+    return data.qpos[lay.obj_qpos:lay.obj_qpos + 7].copy()
+
+
+def _object_poses(data: mujoco.MjData, lay: ModelAddresses) -> np.ndarray:
+    """``[K, 7]`` every object's pose (the first is :func:`_object_pose`)."""
+    return np.stack([data.qpos[a:a + 7].copy() for a in lay.objects_qpos])
+
+
+def _pose_change(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """Distance (m) and rotation angle (rad) from pose ``a`` to pose ``b`` (``[7]`` each)."""
+    dot = abs(float(np.dot(a[3:] / np.linalg.norm(a[3:]), b[3:] / np.linalg.norm(b[3:]))))
+    return float(np.linalg.norm(b[:3] - a[:3])), 2.0 * math.acos(min(1.0, dot))
+
+
+def _sensors(data: mujoco.MjData, lay: ModelAddresses) -> tuple[np.ndarray, np.ndarray]:
+    """The wrist F/T reading ``(f [3] N, tau [3] N*m)``."""
+    i, j = lay.idx.force_adr, lay.idx.torque_adr
+    return data.sensordata[i:i + 3].copy(), data.sensordata[j:j + 3].copy()
+
+
+def robot_object_contact(data: mujoco.MjData, lay: ModelAddresses) -> bool:
+    """Whether a robot geom penetrates an object geom in ``data`` (ground truth for
+    diagnostics; the stopping rule never reads it)."""
+    if data.ncon == 0:
+        return False
+    g1, g2 = data.contact.geom1[:data.ncon], data.contact.geom2[:data.ncon]
+    pen = data.contact.dist[:data.ncon] < 0
+    ro = (lay.robot_geom[g1] & lay.object_geom[g2]) | (lay.object_geom[g1] & lay.robot_geom[g2])
+    return bool(np.any(ro & pen))
+
+
+def _place(model: mujoco.MjModel, data: mujoco.MjData, lay: ModelAddresses, plan: dict) -> None:
+    """The free-space segment: put the robot at the pre-action configuration, at rest."""
+    idx = lay.idx
+    data.qpos[list(idx.arm_qpos)] = plan["arm0"]
+    data.qpos[list(idx.hand_qpos)] = plan["hand0"]
+    data.qvel[list(lay.robot_dofs)] = 0.0
+    data.qacc_warmstart[list(lay.robot_dofs)] = 0.0
+    data.ctrl[list(idx.arm_actuators)] = plan["arm0"]
+    data.ctrl[idx.motor] = plan["motor0"]
+    data.eq_active[list(idx.poke_eq)] = bool(plan["poke"])
+    mujoco.mj_forward(model, data)
+
+
+def _step(model: mujoco.MjModel, data: mujoco.MjData, lay: ModelAddresses, arm: np.ndarray,
+          motor: float) -> None:
+    """One physics step with arm targets ``arm [7]`` (rad) and synergy motor ctrl ``motor``."""
+    data.ctrl[list(lay.idx.arm_actuators)] = arm
+    data.ctrl[lay.idx.motor] = motor
+    mujoco.mj_step(model, data)
+
+
+def _twin_reference(model: mujoco.MjModel, data: mujoco.MjData, lay: ModelAddresses,
+                    plan: dict, config: ExecConfig) -> dict:
+    """Run the plan with the object moved far away: contact-free sensor and hand references."""
+    twin = mujoco.MjData(model)
+    mujoco.mj_copyData(twin, model, data)
+    # Every object goes, by the same offset: their arrangement (and resting contacts) is kept.
+    for qa, da in zip(lay.objects_qpos, lay.objects_dof, strict=True):
+        twin.qpos[qa:qa + 3] += TWIN_SHIFT
+        twin.qvel[da:da + 6] = 0.0
+    mujoco.mj_forward(model, twin)
+    for _ in range(config.settle_steps):
+        _step(model, twin, lay, plan["arm0"], plan["motor0"])
+    n_seg, n_sub = plan["motor"].shape
+    f = np.zeros((n_seg, n_sub, 3))
+    tau = np.zeros((n_seg, n_sub, 3))
+    q = np.zeros((n_seg, n_sub, robot.N_HAND))
+    f0, tau0 = _sensors(twin, lay)
+    q0 = twin.qpos[list(lay.idx.hand_qpos)].copy()
+    hand = list(lay.idx.hand_qpos)
+    for t in range(n_seg):
+        for k in range(n_sub):
+            _step(model, twin, lay, plan["arm"][t, k], plan["motor"][t, k])
+            f[t, k], tau[t, k] = _sensors(twin, lay)
+            q[t, k] = twin.qpos[hand]
+    return dict(f0=f0, tau0=tau0, q0=q0, f=f, tau=tau, q=q)
+
+
+def execute_action(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeometry,
+                   params: SynergyParams, action_one: Actions, *,
+                   config: ExecConfig = ExecConfig(), key: Array | None = None
+                   ) -> ExecutionResult:
+    """Execute one action in MuJoCo's C engine with the stopping rules of eqs. 10-11.
+
+    Args:
+      model: a scene with the robot attached; :func:`build_execution_model` sets the
+        ``implicitfast`` integrator the robot is tuned for and the solver limits the MJX
+        rollouts use (a plain ``scene.build_model`` + ``robot.attach`` model integrates with
+        Euler; it runs, with slightly different contact timing).
+      data: its state; the object (free body ``"object"``) is wherever earlier actions left it.
+        Modified in place: it holds the final state (the object where it was pushed, the
+        robot backed out), from which the next action runs.
+      geom: the robot geometry (used to check the action's joint count; the sphere model of the
+        executed configurations is :func:`executed_sweep`).
+      params: synergy parameters of the same model.
+      action_one: one action (``primitive []``, ``wrist [T, 7]``, ``sigma [T]``,
+        ``q_arm [T, 7]``).
+      config: controller, thresholds and references.
+      key: PRNG key for the measurement noise (required iff ``config.noisy``).
+    Returns: :class:`ExecutionResult`.
+    """
+    t_n = check_action(action_one)
+    if config.noisy and key is None:
+        raise ValueError("config has measurement noise (ft_noise_*/joint_noise > 0): pass key=")
+    if int(np.shape(geom.arm_lower)[0]) != robot.N_ARM:
+        raise ValueError("geom does not describe the 7-joint arm")
+    lay = model_addresses(model, config)
+    planned = plan_action(params, action_one, lay.lead, lay.ctrl_lo, lay.ctrl_hi,
+                          substeps=config.substeps, dt=lay.timestep)
+    plan = {f.name: np.asarray(getattr(planned, f.name), np.float64)
+            for f in dataclasses.fields(planned)}
+    plan["poke"] = bool(planned.poke)
+    sigma_q = config.sigma_q(params).astype(np.float64)
+    hand, arm_q = list(lay.idx.hand_qpos), list(lay.idx.arm_qpos)
+    n_sub = config.substeps
+    check = np.ones(n_sub, bool) if config.monitor == "substep" else np.arange(n_sub) == n_sub - 1
+
+    # Measurement noise of every reading the stopping rule sees: waypoint 0, then each step.
+    noise = np.zeros((1 + (t_n - 1) * n_sub, 6 + robot.N_HAND))
+    if config.noisy:
+        noise = np.asarray(jax.random.normal(key, noise.shape)) * config.noise_scale()
+
+    def measured(i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        f, tau = _sensors(data, lay)
+        e = noise[i]
+        return f + e[:3], tau + e[3:6], data.qpos[hand] + e[6:]
+
+    def offsets(f, tau, qh, f_ref, tau_ref, q_ref) -> tuple[float, float]:  # eqs. 11, 10
+        return (float(stop_rule.wrench_offset_norm(f, tau, f_ref, tau_ref, config.lam)),
+                float(stop_rule.joint_offset_norm(qh - q_ref, sigma_q)))
+
+    def rule(stop: int, reason: int, t: int, w: float, dq: float) -> tuple[int, int]:
+        stop, reason, _ = stop_rule.first_stop(stop, reason, t, w, dq, config.wrench_threshold,
+                                               config.q_thres, n_waypoints=t_n)
+        return int(stop), int(reason)
+
+    before = _object_pose(data, lay)
+    all_before = _object_poses(data, lay)
+    _place(model, data, lay, plan)
+    ref = _twin_reference(model, data, lay, plan, config) if config.reference == "twin" else None
+    steps = 0
+    for _ in range(config.settle_steps):
+        _step(model, data, lay, plan["arm0"], plan["motor0"])
+        steps += 1
+
+    nan = np.full(t_n, np.nan)
+    w_off, q_off, contact = nan.copy(), nan.copy(), np.zeros(t_n, bool)
+    q_arm_m, q_hand_m = np.full((t_n, robot.N_ARM), np.nan), np.full((t_n, robot.N_HAND), np.nan)
+    f, tau, qh = measured(0)
+    if ref is None:
+        f0, tau0 = f.copy(), tau.copy()
+        ref_f0, ref_t0, ref_q0 = f0, tau0, plan["hand0"]
+    else:
+        ref_f0, ref_t0, ref_q0 = ref["f0"], ref["tau0"], ref["q0"]
+    w_off[0], q_off[0] = offsets(f, tau, qh, ref_f0, ref_t0, ref_q0)
+    contact[0] = robot_object_contact(data, lay)
+    q_arm_m[0], q_hand_m[0] = data.qpos[arm_q], data.qpos[hand]
+    stop, reason = rule(t_n, stop_rule.COMPLETED, 0, w_off[0], q_off[0])
+
+    t = 1
+    while stop == t_n and t < t_n:
+        w_max = q_max = -np.inf
+        for k in range(n_sub):
+            _step(model, data, lay, plan["arm"][t - 1, k], plan["motor"][t - 1, k])
+            steps += 1
+            contact[t] |= robot_object_contact(data, lay)
+            if not check[k]:
+                continue
+            f, tau, qh = measured(1 + (t - 1) * n_sub + k)
+            if ref is None:
+                fr, tr, qr = f0, tau0, plan["q_ref"][t - 1, k]
+            else:
+                fr, tr, qr = ref["f"][t - 1, k], ref["tau"][t - 1, k], ref["q"][t - 1, k]
+            w, dq = offsets(f, tau, qh, fr, tr, qr)
+            w_max, q_max = max(w_max, w), max(q_max, dq)
+            stop, reason = rule(stop, reason, t, w, dq)
+            if stop < t_n:
+                break
+        w_off[t], q_off[t] = w_max, q_max
+        q_arm_m[t], q_hand_m[t] = data.qpos[arm_q], data.qpos[hand]
+        t += 1
+
+    # Hold the measured configuration (the servo stops where the arm is), then measure.
+    hold_arm = data.qpos[arm_q].copy()
+    hold_motor = float(data.ctrl[lay.idx.motor])
+    for _ in range(config.hold_steps):
+        _step(model, data, lay, hold_arm, hold_motor)
+        steps += 1
+    at_stop = _object_pose(data, lay)
+    all_at_stop = _object_poses(data, lay)
+
+    if config.retract:
+        # Open the hand (tendon slack; poke stays locked) and back out along the executed path.
+        slack = float(params.ctrl_slack)
+        last = min(stop, t_n - 1)
+        path = np.concatenate([hold_arm[None], plan["arm0"][None] if last == 0 else
+                               np.asarray(action_one.q_arm, np.float64)[last - 1::-1]])
+        for a, b in zip(path[:-1], path[1:], strict=True):
+            for s in np.arange(1, n_sub + 1) / n_sub:
+                _step(model, data, lay, a + s * (b - a), slack)
+                steps += 1
+        for _ in range(config.settle_steps):
+            _step(model, data, lay, plan["arm0"], slack)
+            steps += 1
+    after = _object_pose(data, lay)
+    all_after = _object_poses(data, lay)
+    d_pos, d_ang = _pose_change(before, after)
+    s_pos, s_ang = _pose_change(before, at_stop)
+    d_all = np.asarray([_pose_change(a, b) for a, b in zip(all_before, all_after, strict=True)])
+    s_all = np.asarray([_pose_change(a, b) for a, b in zip(all_before, all_at_stop,
+                                                             strict=True)])
+    return ExecutionResult(
+        stop_time=stop, reason=REASONS[reason], wrench_offset=w_off, joint_offset=q_off,
+        contact=contact, q_arm=q_arm_m, q_hand=q_hand_m, object_before=before,
+        object_after=after, displacement_pos=d_pos, displacement_angle=d_ang,
+        displacement_pos_at_stop=s_pos, displacement_angle_at_stop=s_ang, steps=steps,
+        objects_before=all_before, objects_after=all_after,
+        displacements_pos=d_all[:, 0], displacements_angle=d_all[:, 1],
+        displacements_pos_at_stop=s_all[:, 0], displacements_angle_at_stop=s_all[:, 1])
+
+
+def executed_sweep(geom: RobotGeometry, params: SynergyParams, action_one: Actions,
+                   result: ExecutionResult) -> Sweep:
+    """The action's :class:`nbpe.types.Sweep` with the *measured* configurations: sphere centres
+    at waypoints ``t <= stop_time`` come from the executed arm and hand joints, later ones are the
+    nominal path's (never swept; ``gain.swept_cells(sweep, spec, until=stop_time)`` reads only
+    ``t < stop_time``). Labels, contact Jacobians and compliance are the nominal sweep's."""
+    nominal = robot.sweep(geom, params, action_one)
+    t_n = int(np.shape(action_one.q_arm)[0])
+    done = np.arange(t_n) <= min(result.stop_time, t_n - 1)
+    q_arm = np.where(done[:, None], np.nan_to_num(result.q_arm), np.asarray(action_one.q_arm))
+    q0 = np.asarray(robot.hand_posture(params, action_one.primitive, action_one.sigma))
+    q_hand = np.where(done[:, None], np.nan_to_num(result.q_hand), q0)
+    centers = jax.vmap(lambda qa, qh: robot.sphere_centers(geom, qa, qh))(
+        jnp.asarray(q_arm, jnp.float32), jnp.asarray(q_hand, jnp.float32))
+    return dataclasses.replace(nominal, centers=centers)

@@ -1,0 +1,450 @@
+"""Many (action, object pose) pairs at once in ``mujoco.mjx``: the executor of
+:mod:`nbpe.execute.c_engine` as a batched, sharded JAX program.
+
+Each pair is one lane: the same plan (:mod:`nbpe.execute.plan`), controller and stopping rule
+(:mod:`nbpe.stop_rule`) as the C engine, with the object's free joint placed at the pair's pose.
+A lane is a single ``lax.scan`` over all physics steps (settle, segments, hold), so the program
+holds one copy of ``mjx.step``; a "stopped" flag in the carry freezes the stop time and
+switches the controller to holding the measured configuration.
+
+MJX collides, for the geom types used here, plane/box/capsule/sphere/mesh pairs (capsule-mesh,
+box-mesh and mesh-mesh through its convex-convex routine, box-box, capsule-box): every pair in
+the scene (robot boxes and capsules, table plane, object convex mesh parts) is supported. Mesh
+collision functions are instantiated once per distinct mesh, so a 16-part object compiles 16
+copies of each; ``max_geom_pairs`` / ``max_contact_points`` (MuJoCo numerics that only MJX
+reads, set by :func:`nbpe.execute.build_execution_model`) bound the work per step.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from nbpe import robot, stop_rule
+from nbpe.execute.config import ExecConfig
+from nbpe.execute.model import TWIN_SHIFT, model_addresses
+from nbpe.execute.plan import Plan, plan_actions
+from nbpe.robot import SynergyParams
+from nbpe.types import Actions, pytree_dataclass
+
+__all__ = ["MjxRolloutResult", "make_mjx_rollout", "mjx_contact"]
+
+Array = jax.Array
+
+
+def mjx_contact(d: Any) -> Any:
+    """The contact arrays (``geom1``, ``geom2``, ``dist``, ...) of an ``mjx.Data`` of MJX's JAX
+    implementation.
+
+    MJX keeps them in the private ``Data._impl`` (the implementation-specific part of the
+    state; the public ``Data.contact`` is deprecated there and absent for other
+    implementations) and offers no public accessor, so this is the one place that reads the
+    private attribute; tests/test_execute.py fails with this message if it moves.
+    """
+    try:
+        return d._impl.contact
+    except AttributeError as e:
+        raise AttributeError(
+            f"mujoco.mjx.Data._impl.contact not found (mujoco {mujoco.__version__}): MJX moved "
+            f"its contact arrays; update nbpe.execute.mjx_engine.mjx_contact") from e
+
+
+@pytree_dataclass
+class MjxRolloutResult:
+    """Outcome of a batch of MJX rollouts (leading axis ``N`` pairs; ``T`` waypoints).
+
+    Attributes:
+      stop_time: ``[N]`` int32 waypoint of the stop, ``T`` = completed.
+      reason: ``[N]`` int32 index into :data:`nbpe.stop_rule.REASONS`.
+      wrench_offset: ``[N, T]`` eq. 11 (N) at waypoint 0 and the maximum over each segment's
+        checked steps; NaN after the stop.
+      joint_offset: ``[N, T]`` eq. 10, same sampling.
+      contact: ``[N, T]`` bool, a robot geom penetrated an object geom during the segment
+        (before the stop; ground truth for diagnostics).
+      disp_pos, disp_angle: ``[N, T]`` object displacement (m, rad) at the end of each segment
+        from its pose after settling (hypothesis poses need not rest exactly on the table).
+      disp_pos_at_stop, disp_angle_at_stop: ``[N]`` the same ``hold_steps`` after the stop (or
+        the end of the path).
+      finite: ``[N]`` bool, the state (and the pair's twin reference) stayed finite throughout.
+    """
+
+    stop_time: Array
+    reason: Array
+    wrench_offset: Array
+    joint_offset: Array
+    contact: Array
+    disp_pos: Array
+    disp_angle: Array
+    disp_pos_at_stop: Array
+    disp_angle_at_stop: Array
+    finite: Array
+
+
+@pytree_dataclass
+class _Reference:
+    """Contact-free sensor and hand readings of one plan (from its twin run).
+
+    ``f0, tau0 [3]``, ``q0 [19]`` at the end of settling; ``f, tau [T-1, n, 3]``,
+    ``q [T-1, n, 19]`` after every step of every segment."""
+
+    f0: Array
+    tau0: Array
+    q0: Array
+    f: Array
+    tau: Array
+    q: Array
+
+
+def _pose_change_jnp(a: Array, b: Array) -> tuple[Array, Array]:
+    qa = a[3:] / jnp.linalg.norm(a[3:])
+    qb = b[3:] / jnp.linalg.norm(b[3:])
+    dot = jnp.minimum(jnp.abs(jnp.dot(qa, qb)), 1.0)
+    return jnp.linalg.norm(b[:3] - a[:3]), 2.0 * jnp.arccos(dot)
+
+
+def _flat_controls(plan: Plan, ref: _Reference, config: ExecConfig) -> dict[str, Array]:
+    """Per-physics-step inputs of one rollout: ``settle_steps``, then ``T - 1`` segments of
+    ``substeps``, then ``hold_steps``; ``S`` steps in all."""
+    t_n = plan.arm.shape[0] + 1
+    n, ns, nh = config.substeps, config.settle_steps, config.hold_steps
+    nj = plan.hand0.shape[0]
+
+    def rows(first, seg, last):  # settle rows, segment rows [T-1, n, ...], hold rows
+        seg = seg.reshape(-1, *seg.shape[2:])
+        return jnp.concatenate([jnp.broadcast_to(first, (ns, *seg.shape[1:])), seg,
+                                jnp.broadcast_to(last, (nh, *seg.shape[1:]))])
+
+    synergy = config.reference == "synergy"
+    q_ref = plan.q_ref if synergy else ref.q
+    check_sub = (jnp.ones(n, bool) if config.monitor == "substep"
+                 else jnp.arange(n) == n - 1)
+    seg_id = jnp.broadcast_to(jnp.arange(1, t_n, dtype=jnp.int32)[:, None], (t_n - 1, n))
+    eval0 = jnp.zeros((ns,), bool).at[-1].set(True)
+    return dict(
+        arm=rows(plan.arm0, plan.arm, plan.arm[-1, -1]),
+        motor=rows(plan.motor0, plan.motor, plan.motor[-1, -1]),
+        f=rows(ref.f0, ref.f, jnp.zeros(3)), tau=rows(ref.tau0, ref.tau, jnp.zeros(3)),
+        q=rows(plan.hand0 if synergy else ref.q0, q_ref, jnp.zeros(nj)),
+        seg=jnp.concatenate([jnp.zeros((ns,), jnp.int32), seg_id.reshape(-1),
+                             jnp.full((nh,), t_n, jnp.int32)]),
+        check=jnp.concatenate([eval0, jnp.broadcast_to(check_sub, (t_n - 1, n)).reshape(-1),
+                               jnp.zeros((nh,), bool)]),
+        eval0=jnp.concatenate([eval0, jnp.zeros(((t_n - 1) * n + nh,), bool)]),
+        i=jnp.arange(ns + (t_n - 1) * n + nh, dtype=jnp.int32))
+
+
+def _lane(mx: Any, d0: Any, geoms: tuple[Array, Array], plan: Plan, pose: Array,
+          ref: _Reference, w_th: Array, q_th: Array, key: Array, *, idx: robot.RobotIndex,
+          obj_qpos: int, config: ExecConfig) -> tuple[dict, _Reference]:
+    """One rollout in MJX: a single ``lax.scan`` over all physics steps (one ``mjx.step`` in
+    the program), the stopping rule inside it with a "stopped" flag that freezes the stop time
+    and switches the controller to holding.
+
+    Args:
+      mx, d0: the ``mjx.Model`` and its initial ``mjx.Data``.
+      geoms: ``([ngeom], [ngeom])`` bool masks of the robot's and the objects' geoms.
+      plan: the pair's :class:`nbpe.execute.plan.Plan` (``T - 1`` segments of ``n`` steps).
+      pose: ``[7]`` the object's initial pose (position + wxyz).
+      ref: the plan's twin readings (zeros for ``reference="synergy"``).
+      w_th, q_th: ``[]`` the pair's thresholds (N; units of sigma_q).
+      key: the pair's PRNG key for measurement noise.
+      idx, obj_qpos: static addresses (:class:`nbpe.execute.model.ModelAddresses`).
+    Returns:
+      The pair's outcome (the fields of :class:`MjxRolloutResult`) and the lane's own per-step
+      sensor and hand readings (the reference when this lane is a twin run).
+    """
+    from mujoco import mjx
+
+    arm_q, hand_q = jnp.asarray(idx.arm_qpos), jnp.asarray(idx.hand_qpos)
+    arm_act = jnp.asarray(idx.arm_actuators)
+    oq = obj_qpos
+    fa, ta = idx.force_adr, idx.torque_adr
+    sigma_q = jnp.asarray(config.sigma_q(), jnp.float32)
+    robot_geom, object_geom = geoms
+    t_n = plan.arm.shape[0] + 1
+    synergy = config.reference == "synergy"
+    xs = _flat_controls(plan, ref, config)
+    scale = jnp.asarray(config.noise_scale())
+
+    qpos = d0.qpos.at[oq:oq + 7].set(pose).at[arm_q].set(plan.arm0).at[hand_q].set(plan.hand0)
+    ctrl = d0.ctrl.at[arm_act].set(plan.arm0).at[idx.motor].set(plan.motor0)
+    eq = d0.eq_active.at[jnp.asarray(idx.poke_eq)].set(plan.poke)
+    d = d0.replace(qpos=qpos, qvel=jnp.zeros_like(d0.qvel), ctrl=ctrl, eq_active=eq)
+
+    def touching(d: Any) -> Array:
+        c = mjx_contact(d)
+        ro = (robot_geom[c.geom1] & object_geom[c.geom2]) | (object_geom[c.geom1] &
+                                                              robot_geom[c.geom2])
+        return jnp.any(ro & (c.dist < 0))
+
+    zero3 = jnp.zeros(3, jnp.float32)
+    init = dict(d=d, stopped=jnp.zeros((), bool), stop=jnp.int32(t_n),
+                reason=jnp.int32(stop_rule.COMPLETED), hold_arm=plan.arm0, hold_motor=plan.motor0,
+                since=jnp.int32(0), captured=jnp.zeros((), bool), at_stop=pose,
+                start=pose, f0=zero3, tau0=zero3, finite=jnp.ones((), bool))
+
+    def step(s: dict, x: dict) -> tuple[dict, tuple]:
+        d = s["d"]
+        # The path ended without a stop: hold the measured configuration from here on.
+        done = ~s["stopped"] & (x["seg"] == t_n)
+        s = dict(s, stopped=s["stopped"] | done, since=jnp.where(done, 0, s["since"]),
+                 hold_arm=jnp.where(done, d.qpos[arm_q], s["hold_arm"]),
+                 hold_motor=jnp.where(done, x["motor"], s["hold_motor"]))
+        was = s["stopped"]
+        arm = jnp.where(was, s["hold_arm"], x["arm"])
+        motor = jnp.where(was, s["hold_motor"], x["motor"])
+        d = mjx.step(mx, d.replace(ctrl=d.ctrl.at[arm_act].set(arm).at[idx.motor].set(motor)))
+        f, tau, qh = d.sensordata[fa:fa + 3], d.sensordata[ta:ta + 3], d.qpos[hand_q]
+        obj = d.qpos[oq:oq + 7]
+        # Displacement is measured from the object's pose after settling (a hypothesis pose
+        # need not rest exactly on the table).
+        start = jnp.where(x["eval0"], obj, s["start"])
+        if config.noisy:  # measurement noise on what the stopping rule reads
+            e = jax.random.normal(jax.random.fold_in(key, x["i"]), scale.shape) * scale
+            fm, taum, qm = f + e[:3], tau + e[3:6], qh + e[6:]
+        else:
+            fm, taum, qm = f, tau, qh
+        f0 = jnp.where(x["eval0"], fm, s["f0"])
+        tau0 = jnp.where(x["eval0"], taum, s["tau0"])
+        fr, tr = (f0, tau0) if synergy else (x["f"], x["tau"])
+        w = stop_rule.wrench_offset_norm(fm, taum, fr, tr, config.lam)
+        dq = stop_rule.joint_offset_norm(qm - x["q"], sigma_q)
+        active = ~was & x["check"]
+        stop, reason, new = stop_rule.first_stop(s["stop"], s["reason"], x["seg"], w, dq, w_th,
+                                                 q_th, n_waypoints=t_n, check=active)
+        since = jnp.where(new, 0, jnp.where(was, s["since"] + 1, s["since"]))
+        stopped = was | new
+        take = stopped & ~s["captured"] & (since >= config.hold_steps)
+        s = dict(
+            d=d, stopped=stopped, stop=stop, reason=reason,
+            hold_arm=jnp.where(new, d.qpos[arm_q], s["hold_arm"]),
+            hold_motor=jnp.where(new, motor, s["hold_motor"]), since=since,
+            captured=s["captured"] | take, at_stop=jnp.where(take, obj, s["at_stop"]),
+            start=start, f0=f0, tau0=tau0, finite=s["finite"] & jnp.all(jnp.isfinite(d.qpos)))
+        nan = jnp.float32(jnp.nan)
+        dp, da = _pose_change_jnp(start, obj)
+        rec = (jnp.where(active, w, nan), jnp.where(active, dq, nan), ~was & touching(d), dp,
+               da, f, tau, qh)
+        return s, rec
+
+    s, (w, dq, touch, dp, da, f, tau, qh) = jax.lax.scan(step, init, xs)
+    ns, n = config.settle_steps, config.substeps
+    seg = slice(ns, ns + (t_n - 1) * n)
+
+    def per_segment(v, reduce):
+        return reduce(v[seg].reshape(t_n - 1, n), axis=1)
+
+    def first(v, reduce):
+        return jnp.concatenate([v[ns - 1:ns], per_segment(v, reduce)])
+
+    # A segment the lane never evaluated (it had stopped) stays NaN: nanmax of all-NaN is NaN.
+    wmax = jnp.where(jnp.all(jnp.isnan(w[seg].reshape(t_n - 1, n)), axis=1), jnp.nan,
+                     per_segment(jnp.nan_to_num(w, nan=-jnp.inf), jnp.max))
+    qmax = jnp.where(jnp.all(jnp.isnan(dq[seg].reshape(t_n - 1, n)), axis=1), jnp.nan,
+                     per_segment(jnp.nan_to_num(dq, nan=-jnp.inf), jnp.max))
+    w0, q0 = w[ns - 1], dq[ns - 1]
+    last = lambda v: v[seg].reshape(t_n - 1, n, *v.shape[1:])[:, -1]  # noqa: E731
+    sp, sa = _pose_change_jnp(s["start"], s["at_stop"])
+    out = dict(
+        stop_time=s["stop"], reason=s["reason"],
+        wrench_offset=jnp.concatenate([w0[None], wmax]),
+        joint_offset=jnp.concatenate([q0[None], qmax]),
+        contact=first(touch, jnp.any),
+        disp_pos=jnp.concatenate([jnp.zeros(1), last(dp)]),
+        disp_angle=jnp.concatenate([jnp.zeros(1), last(da)]),
+        disp_pos_at_stop=sp, disp_angle_at_stop=sa, finite=s["finite"])
+    i0 = ns - 1
+    shape = (t_n - 1, n)
+    own = _Reference(f0=f[i0], tau0=tau[i0], q0=qh[i0], f=f[seg].reshape(*shape, 3),
+                     tau=tau[seg].reshape(*shape, 3), q=qh[seg].reshape(*shape, -1))
+    return out, own
+
+
+def _lanes(mx: Any, d0: Any, geoms: tuple[Array, Array], plan: Plan, pose: Array,
+           ref: _Reference, w_th: Array, q_th: Array, keys: Array, *, idx: robot.RobotIndex,
+           obj_qpos: int, config: ExecConfig, sequential: bool) -> tuple[dict, _Reference]:
+    """:func:`_lane` over a chunk of ``L`` lanes (every argument after ``geoms`` has a leading
+    ``L``); ``mx``, ``d0`` and ``geoms`` are shared by all lanes."""
+    lane = functools.partial(_lane, mx, d0, geoms, idx=idx, obj_qpos=obj_qpos, config=config)
+    args = (plan, pose, ref, w_th, q_th, keys)
+    if sequential:
+        # One lane after another: vmapped, MJX's Newton solver makes a batched LAPACK Cholesky
+        # whose parallel split deadlocked XLA's CPU thread pool on 2 cores, and batching buys
+        # little on a CPU.
+        return jax.lax.map(lambda a: lane(*a), args)
+    return jax.vmap(lane)(*args)
+
+
+# The compiled chunk program, with the model, its data and the plans as arguments: one program
+# per (sizes, addresses, config), shared by every rollout built on an equal model. On XLA's CPU
+# backend (jaxlib 0.10) the fusion emitters make MJX's kinematics exponentially slow in the
+# kinematic tree's depth (an 8-link chain compiles in seconds, 12 links never finish), so CPU
+# compilations switch them off; the option is an XLA CPU flag only, other backends get none.
+_CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+_STATIC = ("idx", "obj_qpos", "config", "sequential")
+_run_lanes = jax.jit(_lanes, static_argnames=_STATIC)
+_run_lanes_cpu = jax.jit(_lanes, static_argnames=_STATIC, compiler_options=_CPU_OPTIONS)
+
+
+def _pad_to(x: Array, n: int) -> Array:
+    """Pad the leading axis to ``n`` by repeating the first row."""
+    extra = n - x.shape[0]
+    return x if extra == 0 else jnp.concatenate([x, jnp.repeat(x[:1], extra, axis=0)], axis=0)
+
+
+def make_mjx_rollout(model: mujoco.MjModel, params: SynergyParams,
+                     config: ExecConfig = ExecConfig(), *, batch_size: int = 64,
+                     devices: Sequence[jax.Device] | None = None
+                     ) -> Callable[..., MjxRolloutResult]:
+    """Build the batched MJX rollout of (action, object pose) pairs (optax-style factory).
+
+    Every pair runs the plan, controller and stopping rule of
+    :func:`nbpe.execute.execute_action` with the object's free joint placed at its pose
+    (``"twin"`` references come from one extra rollout per action with the object moved away,
+    through the same compiled program). Pairs are processed in chunks of ``batch_size`` lanes
+    (``vmap`` on accelerators, ``lax.map`` on CPU; one ``lax.scan`` over all physics steps
+    inside), each chunk sharded over ``devices`` along the pair axis (``jax.sharding``); the
+    ``mjx.Model`` and ``mjx.Data`` are placed replicated on the devices once and passed to the
+    compiled program as arguments.
+
+    Args:
+      model: :func:`build_execution_model` output (convex geoms only).
+      params: synergy parameters of the model.
+      config: as for :func:`nbpe.execute.execute_action`.
+      batch_size: lanes per compiled call (rounded up to a multiple of the device count).
+      devices: local devices to shard over (default: the default device only).
+
+    Returns:
+      ``rollout(actions, pair_action, poses, *, wrench_threshold=None, q_thres=None)
+      -> MjxRolloutResult`` with ``actions`` an :class:`nbpe.types.Actions` batch ``[A]``,
+      ``pair_action [N]`` int indices into it, ``poses [N, 7]`` object poses and optional
+      per-pair thresholds ``[N]`` (default ``config``'s; ``inf`` disables a rule, e.g. to record
+      the offsets of a whole path) and ``key`` (required iff ``config.noisy``; one stream per
+      pair). ``rollout.stats`` holds the last call's timing
+      (``wall_s``, ``physics_steps``, ``steps_per_s``, ``lanes``).
+    """
+    from mujoco import mjx
+
+    lay = model_addresses(model, config)
+    devices = list(devices) if devices is not None else [jax.devices()[0]]
+    if not devices:
+        raise ValueError("devices is empty")
+    if not isinstance(batch_size, int) or batch_size < 1:
+        raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
+    n_dev = len(devices)
+    chunk = -(-batch_size // n_dev) * n_dev
+    mesh = Mesh(np.asarray(devices), ("p",))
+    lanes = NamedSharding(mesh, P("p"))
+    replicated = NamedSharding(mesh, P())
+    mx = jax.device_put(mjx.put_model(model), replicated)
+    d0 = jax.device_put(mjx.make_data(mx), replicated)
+    geoms = jax.device_put((jnp.asarray(lay.robot_geom), jnp.asarray(lay.object_geom)),
+                           replicated)
+    platform = devices[0].platform
+    cpu = platform == "cpu"
+    run_lanes = functools.partial(_run_lanes_cpu if cpu else _run_lanes, mx, d0, geoms,
+                                  idx=lay.idx, obj_qpos=lay.obj_qpos, config=config,
+                                  sequential=cpu)
+    stats: dict[str, float] = {}
+
+    def run_chunks(plan: Plan, pose: Array, ref: _Reference, w_th: Array, q_th: Array,
+                   keys: Array):
+        n = pose.shape[0]
+        n_pad = -(-n // chunk) * chunk
+        args = jax.tree.map(lambda x: _pad_to(x, n_pad), (plan, pose, ref, w_th, q_th, keys))
+        outs, refs = [], []
+        for i in range(0, n_pad, chunk):
+            part = jax.tree.map(lambda x, i=i: jax.device_put(x[i:i + chunk], lanes), args)
+            o, r = run_lanes(*part)
+            outs.append(o)
+            refs.append(r)
+        cat = lambda *x: jnp.concatenate(x)[:n]  # noqa: E731
+        return jax.tree.map(cat, *outs), jax.tree.map(cat, *refs), n_pad
+
+    def rollout(actions: Actions, pair_action: Any, poses: Any, *,
+                wrench_threshold: Any = None, q_thres: Any = None,
+                key: Array | None = None) -> MjxRolloutResult:
+        if not isinstance(actions, Actions):
+            raise ValueError(f"actions must be an nbpe.types.Actions batch, got "
+                             f"{type(actions).__name__}")
+        q = np.shape(actions.q_arm)
+        if len(q) != 3 or q[2] != robot.N_ARM or q[1] < 2:
+            raise ValueError(f"actions.q_arm must be [A, T >= 2, {robot.N_ARM}], got {q}")
+        a_n, t_n = q[0], q[1]
+        pair_action = np.asarray(pair_action)
+        poses = np.asarray(poses, np.float32)
+        n = pair_action.shape[0] if pair_action.ndim == 1 else -1
+        if n < 1 or poses.shape != (n, 7):
+            raise ValueError(f"pair_action must be [N] and poses [N, 7]; got "
+                             f"{pair_action.shape}, {poses.shape}")
+        if not np.issubdtype(pair_action.dtype, np.integer) or np.any(pair_action < 0) or \
+                np.any(pair_action >= a_n):
+            raise ValueError(f"pair_action must hold action indices in [0, {a_n})")
+        if not np.all(np.isfinite(poses)):
+            raise ValueError("poses has non-finite entries")
+        poses = poses.copy()
+        poses[:, 3:] /= np.linalg.norm(poses[:, 3:], axis=1, keepdims=True)
+
+        def thresholds(v, default, name):
+            v = np.full((n,), default, np.float32) if v is None else np.broadcast_to(
+                np.asarray(v, np.float32), (n,))
+            if np.any(np.isnan(v)) or np.any(v <= 0):
+                raise ValueError(f"{name} must be positive (inf disables the rule)")
+            return jnp.asarray(v)
+
+        if config.noisy and key is None:
+            raise ValueError("config has measurement noise (ft_noise_*/joint_noise > 0): pass "
+                             "key=")
+        keys = jax.random.split(jax.random.PRNGKey(0) if key is None else key, n)
+        w_th = thresholds(wrench_threshold, config.wrench_threshold, "wrench_threshold")
+        q_th = thresholds(q_thres, config.q_thres, "q_thres")
+        t0 = time.perf_counter()
+        plan = plan_actions(params, actions, lay.lead, lay.ctrl_lo, lay.ctrl_hi,
+                            substeps=config.substeps, dt=lay.timestep)
+        nj = robot.N_HAND
+        shape = (a_n, t_n - 1, config.substeps)
+        ref = _Reference(f0=jnp.zeros((a_n, 3)), tau0=jnp.zeros((a_n, 3)),
+                         q0=jnp.zeros((a_n, nj)), f=jnp.zeros((*shape, 3)),
+                         tau=jnp.zeros((*shape, 3)), q=jnp.zeros((*shape, nj)))
+        lanes_run = 0
+        if config.reference == "twin":
+            # The twin object stands upright (the scene's pose) far away on the table plane.
+            far_pose = np.concatenate([lay.rest_pose[:3] + TWIN_SHIFT, lay.rest_pose[3:]])
+            far = jnp.broadcast_to(jnp.asarray(far_pose, jnp.float32), (a_n, 7))
+            inf = jnp.full((a_n,), jnp.inf, jnp.float32)
+            twin_out, ref, pad = run_chunks(plan, far, ref, inf, inf,
+                                            keys[:1].repeat(a_n, axis=0))
+            lanes_run += pad
+            ref_ok = twin_out["finite"] & jax.vmap(
+                lambda r: jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in
+                                             jax.tree.leaves(r)])))(ref)
+        else:
+            ref_ok = jnp.ones((a_n,), bool)
+        sel = jnp.asarray(pair_action, jnp.int32)
+        take = lambda x: x[sel]  # noqa: E731
+        out, _, pad = run_chunks(jax.tree.map(take, plan), jnp.asarray(poses),
+                                 jax.tree.map(take, ref), w_th, q_th, keys)
+        out = dict(out, finite=out["finite"] & ref_ok[sel])
+        out = jax.block_until_ready(out)
+        lanes_run += pad
+        wall = time.perf_counter() - t0
+        steps_per_lane = (config.settle_steps + (t_n - 1) * config.substeps +
+                          config.hold_steps)
+        stats.update(wall_s=wall, lanes=lanes_run, physics_steps=lanes_run * steps_per_lane,
+                     steps_per_s=lanes_run * steps_per_lane / wall, chunk=chunk,
+                     devices=n_dev, platform=platform)
+        return MjxRolloutResult(**out)
+
+    rollout.stats = stats
+    return rollout
+
+
