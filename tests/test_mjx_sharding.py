@@ -65,9 +65,11 @@ def _main() -> None:
     assert one.stop_time[0] < t_n and one.stop_time[1] == t_n, one.stop_time  # both outcomes
     np.testing.assert_array_equal(sharded.stop_time, one.stop_time)
     np.testing.assert_array_equal(sharded.reason, one.reason)
+    # The same per-device program; the float32 physics on two host devices differs from one
+    # device's by round-off (amplified at the contact spike), never in the outcome above.
     for field in ("wrench_offset", "joint_offset", "disp_pos"):
-        np.testing.assert_allclose(getattr(sharded, field), getattr(one, field), atol=1e-6,
-                                   err_msg=field)
+        np.testing.assert_allclose(getattr(sharded, field), getattr(one, field), rtol=1e-5,
+                                   atol=1e-5, err_msg=field)
     print("sharded == one device")
 
 

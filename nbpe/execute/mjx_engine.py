@@ -271,26 +271,41 @@ def _lane(mx: Any, d0: Any, geoms: tuple[Array, Array], plan: Plan, pose: Array,
 
 def _lanes(mx: Any, d0: Any, geoms: tuple[Array, Array], plan: Plan, pose: Array,
            ref: _Reference, w_th: Array, q_th: Array, keys: Array, *, idx: robot.RobotIndex,
-           obj_qpos: int, config: ExecConfig, sequential: bool) -> tuple[dict, _Reference]:
+           obj_qpos: int, config: ExecConfig, sequential: bool, mesh: Mesh
+           ) -> tuple[dict, _Reference]:
     """:func:`_lane` over a chunk of ``L`` lanes (every argument after ``geoms`` has a leading
-    ``L``); ``mx``, ``d0`` and ``geoms`` are shared by all lanes."""
-    lane = functools.partial(_lane, mx, d0, geoms, idx=idx, obj_qpos=obj_qpos, config=config)
-    args = (plan, pose, ref, w_th, q_th, keys)
-    if sequential:
-        # One lane after another: vmapped, MJX's Newton solver makes a batched LAPACK Cholesky
-        # whose parallel split deadlocked XLA's CPU thread pool on 2 cores, and batching buys
-        # little on a CPU.
-        return jax.lax.map(lambda a: lane(*a), args)
-    return jax.vmap(lane)(*args)
+    ``L``, a multiple of the device count); ``mx``, ``d0`` and ``geoms`` are shared by all.
+
+    The lanes are independent, so the chunk is split explicitly (``shard_map`` over the mesh's
+    axis ``"p"``): every device runs the one-device program on its ``L / n_dev`` lanes with the
+    replicated model and data, without communication (``lax.map`` over a sharded axis under
+    plain ``jit`` would leave the partitioner to slice it inside the loop)."""
+
+    def local(mx, d0, geoms, *args):
+        lane = functools.partial(_lane, mx, d0, geoms, idx=idx, obj_qpos=obj_qpos,
+                                 config=config)
+        if sequential:
+            # One lane after another: vmapped, MJX's Newton solver makes a batched LAPACK
+            # Cholesky whose parallel split deadlocked XLA's CPU thread pool on 2 cores, and
+            # batching buys little on a CPU.
+            return jax.lax.map(lambda a: lane(*a), args)
+        return jax.vmap(lane)(*args)
+
+    lanes = P("p")
+    # check_vma off: MJX's solver loops mix replicated model values and per-lane state in their
+    # carries, which the varying-axes check would reject; nothing here communicates.
+    split = jax.shard_map(local, mesh=mesh, in_specs=(P(), P(), P(), *(lanes,) * 6),
+                          out_specs=lanes, check_vma=False)
+    return split(mx, d0, geoms, plan, pose, ref, w_th, q_th, keys)
 
 
 # The compiled chunk program, with the model, its data and the plans as arguments: one program
-# per (sizes, addresses, config), shared by every rollout built on an equal model. On XLA's CPU
-# backend (jaxlib 0.10) the fusion emitters make MJX's kinematics exponentially slow in the
-# kinematic tree's depth (an 8-link chain compiles in seconds, 12 links never finish), so CPU
-# compilations switch them off; the option is an XLA CPU flag only, other backends get none.
+# per (sizes, addresses, config, mesh), shared by every rollout built on an equal model. On
+# XLA's CPU backend (jaxlib 0.10) the fusion emitters make MJX's kinematics exponentially slow
+# in the kinematic tree's depth (an 8-link chain compiles in seconds, 12 links never finish), so
+# CPU compilations switch them off; the option is an XLA CPU flag only, other backends get none.
 _CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
-_STATIC = ("idx", "obj_qpos", "config", "sequential")
+_STATIC = ("idx", "obj_qpos", "config", "sequential", "mesh")
 _run_lanes = jax.jit(_lanes, static_argnames=_STATIC)
 _run_lanes_cpu = jax.jit(_lanes, static_argnames=_STATIC, compiler_options=_CPU_OPTIONS)
 
@@ -312,9 +327,9 @@ def make_mjx_rollout(model: mujoco.MjModel, params: SynergyParams,
     (``"twin"`` references come from one extra rollout per action with the object moved away,
     through the same compiled program). Pairs are processed in chunks of ``batch_size`` lanes
     (``vmap`` on accelerators, ``lax.map`` on CPU; one ``lax.scan`` over all physics steps
-    inside), each chunk sharded over ``devices`` along the pair axis (``jax.sharding``); the
-    ``mjx.Model`` and ``mjx.Data`` are placed replicated on the devices once and passed to the
-    compiled program as arguments.
+    inside), each chunk split over ``devices`` along the pair axis (``jax.shard_map``: every
+    device runs the one-device program on its lanes); the ``mjx.Model`` and ``mjx.Data`` are
+    placed replicated on the devices once and passed to the compiled program as arguments.
 
     Args:
       model: :func:`build_execution_model` output (convex geoms only).
@@ -353,7 +368,7 @@ def make_mjx_rollout(model: mujoco.MjModel, params: SynergyParams,
     cpu = platform == "cpu"
     run_lanes = functools.partial(_run_lanes_cpu if cpu else _run_lanes, mx, d0, geoms,
                                   idx=lay.idx, obj_qpos=lay.obj_qpos, config=config,
-                                  sequential=cpu)
+                                  sequential=cpu, mesh=mesh)
     stats: dict[str, float] = {}
 
     def run_chunks(plan: Plan, pose: Array, ref: _Reference, w_th: Array, q_th: Array,
