@@ -34,6 +34,14 @@ DENSITY_RANGE = (10.0, 25_000.0)
 (about 30) and hollow objects modelled as solids (a 0.3 kg box of 0.76 litres: 400) to gold
 (19,300). Outside it the mass or the mesh's units are wrong."""
 
+MIN_VISIBLE_PIXELS = 20
+"""Fewest pixels of the (downsampled, noise-free) view an object must cover: the prior needs
+points of it, the multi-object segmentation keeps segments of at least 20."""
+
+TABLE_CROP = 0.005
+"""Height (m) above the table's top below which view points count as table (the default
+``table_crop`` of ``nbpe.prior.PriorConfig`` and ``nbpe.multi.MultiConfig``)."""
+
 _TYPICAL_RADIUS = 0.07  # m: the built-in objects' enclosing spheres are 7-14 cm in radius
 
 
@@ -86,7 +94,9 @@ def check_scene(scene: Scene) -> tuple[ObjectModel, ...]:
       are not estimated);
 
     then that MuJoCo accepts the scene without the robot (valid masses and inertias, meshes it
-    can collide). Raises :class:`nbpe.scene.SceneError` (one line: the object, the number, the
+    can collide), and that the camera sees at least :data:`MIN_VISIBLE_PIXELS` pixels of
+    every object above the table (ray casting the noise-free view; this imports JAX, so it
+    comes last). Raises :class:`nbpe.scene.SceneError` (one line: the object, the number, the
     fix).
     """
     models = tuple(scene.load_objects())
@@ -99,6 +109,7 @@ def check_scene(scene: Scene) -> tuple[ObjectModel, ...]:
         _check_view(scene, obj, spec, verts, where)
         _check_grid(scene, obj, spec, verts, where)
     _check_physics(scene)
+    _check_visible(scene)
     return models
 
 
@@ -208,6 +219,26 @@ def _check_physics(scene: Scene) -> None:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise SceneError(f"scene: MuJoCo cannot simulate it ({first}); check the objects' "
                          "mass and size (scale)") from None
+
+
+def _check_visible(scene: Scene) -> None:
+    """Each object covers at least :data:`MIN_VISIBLE_PIXELS` pixels of the noise-free view
+    above the table crop (the prior and the segmentation drop the points within
+    :data:`TABLE_CROP` of the table's top), after occlusion by the other objects."""
+    from nbpe import sensing
+
+    model = build_spec(scene).compile()
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    seen = sensing.object_pixels(model, data, scene.camera, scene.n_objects,
+                                 min_height=TABLE_CROP)
+    for k, (spec, n) in enumerate(zip(scene.object_specs, seen, strict=True)):
+        if n < MIN_VISIBLE_PIXELS:
+            raise SceneError(
+                f"{_where(scene, k, spec)}: the camera sees only {int(n)} pixels of it more "
+                f"than {TABLE_CROP * 1000:g} mm above the table (at least {MIN_VISIBLE_PIXELS} "
+                "needed: it is hidden, too flat or too small in the image); move the camera "
+                "(camera.position, camera.look_at) or the object")
 
 
 # --- memory ----------------------------------------------------------------------------------

@@ -142,6 +142,21 @@ def _cast(model: mujoco.MjModel, data: mujoco.MjData, camera: CameraSpec,
     return depth, incidence, np.where(hit, geomid, -1).reshape(h, w)
 
 
+def object_pixels(model: mujoco.MjModel, data: mujoco.MjData, camera: CameraSpec,
+                  n_objects: int, *, min_height: float = 0.0) -> np.ndarray:
+    """``[K]`` int: pixels of the noise-free view (:func:`render_depth`'s rays) whose first hit
+    is object ``k`` at a point higher than ``min_height`` (m) above the table's top (z = 0):
+    how much of each object the camera can see, after occlusion by the table and the other
+    objects. Used to refuse a scene whose object would leave the prior no points."""
+    depth, _, geomid = _cast(model, data, camera, (1, 1, 0, 0, 0, 0))
+    rays = pixel_rays(camera) @ camera_rotation(camera).T  # world directions, optical z = 1
+    flat = depth.reshape(-1)
+    z = camera.position[2] + np.where(np.isfinite(flat), flat, 0.0) * rays[:, 2]
+    owner = object_of_geom(model, n_objects)[geomid.reshape(-1)]  # -1 (no geom) -> -1
+    seen = (owner >= 0) & np.isfinite(flat) & (z > min_height)
+    return np.bincount(owner[seen], minlength=n_objects)[:n_objects]
+
+
 def kinect_sigma(depth: Array, incidence: Array | None = None) -> Array:
     """Axial noise standard deviation (m) of a Kinect v1 (Nguyen, Izadi & Lovell 2012).
 

@@ -1,32 +1,79 @@
-"""Kill-and-resume runs of the experiment scripts (their resume tests share this)."""
+"""Kill-and-resume runs of the experiment scripts (their resume tests share this).
+
+The tests wait on events (a trial line in the log, the process's exit), never on a fixed time;
+the limits only catch a hang, so they are generous: a cold compile cache on a loaded 2-core
+machine takes many minutes for the first trial. ``NBPE_TEST_WAIT_S`` overrides them. Hitting a
+limit fails the test with a message that says it was the limit.
+"""
 
 from __future__ import annotations
 
 import os
 import pathlib
 import subprocess
+import tempfile
 import time
 from collections.abc import Mapping, Sequence
 
+import pytest
+
+WAIT_S = float(os.environ.get("NBPE_TEST_WAIT_S", "1800"))
+"""Default limit (s) of each wait: for the first trial, and for a rerun to finish."""
+
+_POLL_S = 0.05  # the kill follows the first trial line within this: the next trial is mid-run
+
 
 def log_lines(path: pathlib.Path) -> list[str]:
-    """The JSON lines of a trial log (none if it does not exist yet)."""
-    return path.read_text().splitlines() if path.exists() else []
+    """The complete JSON lines of a trial log (none if it does not exist yet)."""
+    if not path.exists():
+        return []
+    text = path.read_text()
+    return text.splitlines() if text.endswith("\n") else text.splitlines()[:-1]
 
 
 def run_until_first_trial(cmd: Sequence[str], log: pathlib.Path, *, cwd: os.PathLike,
-                          env: Mapping[str, str], timeout: float = 300.0
+                          env: Mapping[str, str], timeout: float | None = None
                           ) -> tuple[list[str], str]:
-    """Start ``cmd``, kill it as soon as ``log`` holds a finished trial (or after
-    ``timeout`` s, or when it exits); returns ``(the log's lines then, its output)``."""
-    proc = subprocess.Popen(list(cmd), cwd=cwd, env=dict(env), stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT)
-    try:
-        deadline = time.monotonic() + timeout
-        while not log_lines(log) and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.2)
-        first = log_lines(log)
-    finally:
-        proc.kill()
-        stdout = proc.communicate()[0].decode(errors="replace")
+    """Start ``cmd``, kill it (SIGKILL) as soon as ``log`` holds a finished trial, so the next
+    trial is killed mid-run; returns ``(the log's lines then, the process's output)``.
+
+    If the process exits first, returns what the log holds then (the caller's assertion shows
+    the output). If no trial is logged within ``timeout`` s (default :data:`WAIT_S`) while the
+    process still runs, the test fails saying the limit was reached.
+    """
+    limit = WAIT_S if timeout is None else timeout
+    with tempfile.TemporaryFile() as output:  # a pipe could fill and stall the child
+        proc = subprocess.Popen(list(cmd), cwd=cwd, env=dict(env), stdout=output,
+                                stderr=subprocess.STDOUT)
+        start = time.monotonic()
+        try:
+            while not log_lines(log) and proc.poll() is None \
+                    and time.monotonic() - start < limit:
+                time.sleep(_POLL_S)
+            first = log_lines(log)
+            running = proc.poll() is None
+        finally:
+            proc.kill()
+            proc.wait()
+        output.seek(0)
+        stdout = output.read().decode(errors="replace")
+    if not first and running:
+        pytest.fail(f"no trial line in {log} within the {limit:.0f} s limit (the process was "
+                    "still running: a loaded machine or a cold compile cache; raise "
+                    f"NBPE_TEST_WAIT_S); output:\n{stdout[-3000:]}")
     return first, stdout
+
+
+def run_to_end(cmd: Sequence[str], *, cwd: os.PathLike, env: Mapping[str, str],
+               timeout: float | None = None) -> subprocess.CompletedProcess:
+    """Run ``cmd`` to its end (text output captured); fails the test, saying it was the limit,
+    if it takes longer than ``timeout`` s (default :data:`WAIT_S`)."""
+    limit = WAIT_S if timeout is None else timeout
+    try:
+        return subprocess.run(list(cmd), cwd=cwd, env=dict(env), capture_output=True,
+                              text=True, timeout=limit)
+    except subprocess.TimeoutExpired as exc:
+        out = exc.stdout.decode(errors="replace") if isinstance(exc.stdout, bytes) else ""
+        pytest.fail(f"{' '.join(map(str, cmd[:3]))} ... did not finish within the {limit:.0f} s "
+                    f"limit (a loaded machine or a cold compile cache; raise "
+                    f"NBPE_TEST_WAIT_S); output:\n{out[-3000:]}")

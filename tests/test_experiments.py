@@ -10,13 +10,12 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-import subprocess
 import sys
 
 import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from _sweep_runs import log_lines, run_until_first_trial  # noqa: E402
+from _sweep_runs import log_lines, run_to_end, run_until_first_trial  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 EXP = ROOT / "experiments"
@@ -39,14 +38,13 @@ def test_planner_sweep_resumes_after_kill(tmp_path: pathlib.Path) -> None:
            "--out", str(out), "--no-progress"]
     log = out / "trials.jsonl"
     first, stdout = run_until_first_trial(cmd + ["--no-figures"], log, cwd=ROOT,
-                                          env=_env(tmp_path), timeout=240)
-    assert len(first) >= 1, f"no trial finished; output:\n{stdout[-3000:]}"
+                                          env=_env(tmp_path))
+    assert len(first) >= 1, f"the sweep exited before a trial finished; output:\n{stdout[-3000:]}"
     if len(first) == 2:
         pytest.skip("both trials finished before the kill; the resume was not exercised")
     assert len(first) == 1
 
-    done = subprocess.run(cmd, cwd=ROOT, env=_env(tmp_path), capture_output=True, text=True,
-                          timeout=300)
+    done = run_to_end(cmd, cwd=ROOT, env=_env(tmp_path))
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     final = log_lines(log)
     assert len(final) == 2
@@ -168,3 +166,37 @@ def test_scale_estimate_recovers_a_linear_cost_model() -> None:
     assert est([], 8192, 65536) == 0.0
     # One H measured: per-action time taken proportional to H above it (an upper bound).
     assert est(cost[:2], 1024, 64) == pytest.approx(1.2 * 64 * (alpha + beta * 128) * 8)
+
+
+def _fake_sweep(tmp_path: pathlib.Path, body: str) -> list[str]:
+    script = tmp_path / "fake.py"
+    script.write_text("import pathlib, sys, time\nlog = pathlib.Path(sys.argv[1])\n" + body)
+    return [sys.executable, str(script), str(tmp_path / "trials.jsonl")]
+
+
+def test_wait_kills_right_after_the_first_trial(tmp_path: pathlib.Path) -> None:
+    """The kill comes mid-way through the second trial (which would take 60 s), not after."""
+    import time
+
+    cmd = _fake_sweep(tmp_path, 'log.write_text("{}\\n")\ntime.sleep(60)\n'
+                                'log.write_text("{}\\n{}\\n")\n')
+    t0 = time.monotonic()
+    first, _ = run_until_first_trial(cmd, tmp_path / "trials.jsonl", cwd=tmp_path,
+                                     env=os.environ)
+    assert first == ["{}"] and time.monotonic() - t0 < 50
+
+
+def test_wait_limit_fails_saying_it_was_the_limit(tmp_path: pathlib.Path) -> None:
+    cmd = _fake_sweep(tmp_path, "time.sleep(60)\n")
+    with pytest.raises(pytest.fail.Exception, match="within the 1 s limit"):
+        run_until_first_trial(cmd, tmp_path / "trials.jsonl", cwd=tmp_path, env=os.environ,
+                              timeout=1)
+    with pytest.raises(pytest.fail.Exception, match="within the 1 s limit"):
+        run_to_end(cmd, cwd=tmp_path, env=os.environ, timeout=1)
+
+
+def test_wait_returns_when_the_process_exits_first(tmp_path: pathlib.Path) -> None:
+    cmd = _fake_sweep(tmp_path, "print('broken'); sys.exit(3)\n")
+    first, out = run_until_first_trial(cmd, tmp_path / "trials.jsonl", cwd=tmp_path,
+                                       env=os.environ)
+    assert first == [] and "broken" in out

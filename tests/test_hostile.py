@@ -154,6 +154,9 @@ def _write_mesh(folder: pathlib.Path, name: str) -> str:
         m = _box()
         m.apply_scale(1000.0)
         m.export(path)
+    elif stem == "flat":  # a 5 cm plate 10 um thick: no point of it above the table crop
+        m = _box((0.05, 0.05, 1e-5))
+        m.export(path)
     elif stem == "tiny":  # 0.5 mm
         m = _box((0.0005, 0.0005, 0.0005))
         m.export(path)
@@ -169,6 +172,7 @@ MESHES = {
     "latin1.stl": ["latin1.stl"], "empty.obj": ["empty.obj", "empty"],
     "nan.obj": ["nan.obj", "not finite"], "open.stl": ["open.stl", "--repair"],
     "huge.stl": ["huge.stl", "scale = 0.001"], "tiny.stl": ["tiny.stl", "scale ="],
+    "flat.stl": ["flat.stl", "pixels"],
 }
 
 
@@ -442,3 +446,59 @@ def test_every_mesh_path_needs_only_declared_dependencies(tmp_path):
                        env=dict(os.environ, PYTHONPATH=str(REPO)))
     out = [t for t in r.stdout.splitlines() if t.startswith("BAD")]
     assert out == ["BAD []"], (r.stdout[-3000:], r.stderr[-3000:])
+
+
+# --- plausible scenes pass -------------------------------------------------------------------
+
+def test_plausible_scenes_pass_the_checks():
+    """What the experiments and the shipped scene use is accepted: every built-in in the
+    default scene and the experiments' grid of objects x masses x sizes x camera placements,
+    the multi-object scenes, the shipped default scene file."""
+    import dataclasses
+    import itertools
+
+    sys.path.insert(0, str(REPO / "experiments"))
+    try:
+        import _sweep
+        import ablate_primitives
+        import multi_object
+    finally:
+        sys.path.remove(str(REPO / "experiments"))
+    from nbpe import objects, preflight
+    from nbpe import scene as sc
+
+    for name in objects.BUILTIN_OBJECTS:
+        preflight.check_scene(dataclasses.replace(sc.default_scene(), object=name))
+    for name, mass, scale, occ in itertools.product(
+            objects.BUILTIN_OBJECTS, ablate_primitives.MASSES, ablate_primitives.SCALES,
+            _sweep.OCCLUSION_CAMERAS):
+        preflight.check_scene(_sweep.make_scene(object=name, mass=mass, scale=scale,
+                                                occlusion=occ))
+    for name in multi_object.SCENES:
+        preflight.check_scene(multi_object.make_scene(name))
+    preflight.check_scene(sc.load_scene(REPO / "assets" / "scenes" / "default.toml"))
+
+
+def test_memory_estimate_of_the_default_run_fits_and_grows_with_the_sizes():
+    from nbpe import episode, preflight
+    from nbpe import scene as sc
+
+    scene = sc.default_scene()
+    small = preflight.check_memory(scene, episode.auto_config())
+    assert small["total"] < 2**30  # the default run: well under a gigabyte
+    big = preflight.check_memory(scene, episode.auto_config(n_hypotheses=4096), host=2**50)
+    assert big["belief"] == 16 * small["belief"] and big["scorer"] > small["scorer"]
+    assert big["grid"] == small["grid"] and big["camera"] == small["camera"]
+    from nbpe import limits
+
+    with pytest.raises(limits.InputError, match="--hypotheses"):
+        preflight.check_memory(scene, episode.auto_config(n_hypotheses=4096),
+                               host=small["total"])
+
+
+def test_table_crop_is_the_priors_and_the_segmentations():
+    from nbpe import multi, preflight, prior
+
+    assert preflight.TABLE_CROP == prior.PriorConfig().table_crop == multi.MultiConfig(
+    ).table_crop
+    assert preflight.MIN_VISIBLE_PIXELS >= multi.MultiConfig().min_segment_points
