@@ -63,6 +63,8 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
                     help="cells the fields cover (GainConfig.region)")
     ap.add_argument("--deflection-precision", default="float32", choices=["float32", "tf32x3"],
                     help="matmul algorithm of the deflection on accelerators")
+    ap.add_argument("--deflection-kernel", default="matmul", choices=["matmul", "pallas"],
+                    help="the deflection stop on NVIDIA GPUs (GainConfig.deflection_kernel)")
     ap.add_argument("--repeats", type=int, default=5, help="timed repeats (median)")
     ap.add_argument("--naive-actions", type=int, default=4,
                     help="actions the naive baseline is timed on (0: skip it)")
@@ -288,7 +290,8 @@ def main(args: argparse.Namespace) -> dict:
     config = gm.GainConfig(measurement=args.measurement, chunk_size=args.chunk, q_thres=3.0,
                            sensor=sensor, max_radius=0.02, field_dtype=args.field_dtype,
                            keep_stop_time=True, radius_classes=classes, region=args.region,
-                           deflection_precision=args.deflection_precision)
+                           deflection_precision=args.deflection_precision,
+                           deflection_kernel=args.deflection_kernel)
     q_weights = np.full(args.joints, 1.0 / 0.05**2, np.float32)  # sigma_q = 0.05 rad
     devices = jax.local_devices()[: args.devices]
     if len(devices) < args.devices:
@@ -327,6 +330,7 @@ def main(args: argparse.Namespace) -> dict:
                   "region_cells": list(gm.raster._belief_region(belief.cells, spec)[0])
                   if args.region == "belief" else list(spec.shape),
                   "deflection_precision": args.deflection_precision,
+                  "deflection_kernel": args.deflection_kernel,
                   "radius_classes": [list(c) for c in config.radius_classes]},
         "bytes_per_action": gm.bytes_per_action(
             spec, config, hypotheses=h_n, points=p_n, timesteps=t_n, spheres=args.spheres,

@@ -96,54 +96,13 @@ def deflection_unrolled(t_link, n_l, sweep, q_weights, q_thres: float, *, fuse_n
     return jnp.where(jnp.any(exceed, axis=0), jnp.argmax(exceed, axis=0), t_n).astype(jnp.int32)
 
 
-def _pad_to(x, axis: int, n: int, value=0):
-    pad = [(0, 0)] * x.ndim
-    pad[axis] = (0, n - x.shape[axis])
-    return jnp.pad(x, pad, constant_values=value)
-
-
 def deflection_pallas(t_link, n_l, sweeps, q_weights, q_thres: float, *, block: int = 128,
                       interpret: bool = False):
-    """``[C, H]`` the deflection stop of ``C`` actions in one Pallas kernel: a program per
-    (action, block of hypotheses) walks the timesteps, building the unit-force vector of the
-    links in contact in registers and multiplying it with ``K[t]`` (float32, ``HIGHEST``), so
-    neither ``[T, H, 3 L]`` nor ``[T, H, NJ]`` is written to memory. ``t_link [H, C, L]``,
-    ``n_l [H, C, L, 3]``."""
-    from jax.experimental import pallas as pl
+    """``[C, H]`` the deflection stop of ``C`` actions by ``nbpe.gain.stop_kernel``."""
+    from nbpe.gain.stop_kernel import deflection_stops
 
     k = jax.vmap(lambda sw: _gain_matrix(sw, q_weights))(sweeps)  # [C, T, L, 3, NJ]
-    c_n, t_n, l_n, _, nj = k.shape
-    h_n = t_link.shape[0]
-    kp, jp = pl.next_power_of_2(3 * l_n), pl.next_power_of_2(max(nj, 16))
-    kp = max(kp, 16)
-    hp = -(-h_n // block) * block
-    k = _pad_to(_pad_to(k.reshape(c_n, t_n, 3 * l_n, nj), 2, kp), 3, jp)
-    tk = jnp.repeat(jnp.swapaxes(t_link, 0, 1), 3, axis=2)  # [C, H, 3 L] (l-major, m minor)
-    tk = _pad_to(_pad_to(tk.astype(jnp.int32), 2, kp, t_n), 1, hp, t_n)
-    nf = jnp.swapaxes(n_l, 0, 1).reshape(c_n, h_n, 3 * l_n)
-    nf = _pad_to(_pad_to(nf.astype(jnp.float32), 2, kp), 1, hp)
-    thr2 = float(q_thres) ** 2
-
-    def kernel(tk_ref, n_ref, k_ref, o_ref):
-        tks, ns = tk_ref[0], n_ref[0]  # [B, KP]
-
-        def body(t, first):
-            u = jnp.where(tks <= t, ns, 0.0)
-            dq = jnp.dot(u, k_ref[0, t], precision=_HI)  # [B, JP]
-            ex = jnp.sum(dq * dq, axis=1) > thr2
-            return jnp.where(ex & (first == t_n), t, first)
-
-        o_ref[0] = jax.lax.fori_loop(0, t_n, body, jnp.full((block,), t_n, jnp.int32))
-
-    out = pl.pallas_call(
-        kernel, out_shape=jax.ShapeDtypeStruct((c_n, hp), jnp.int32),
-        grid=(c_n, hp // block),
-        in_specs=[pl.BlockSpec((1, block, kp), lambda c, i: (c, i, 0)),
-                  pl.BlockSpec((1, block, kp), lambda c, i: (c, i, 0)),
-                  pl.BlockSpec((1, t_n, kp, jp), lambda c, i: (c, 0, 0, 0))],
-        out_specs=pl.BlockSpec((1, block), lambda c, i: (c, i)),
-        interpret=interpret)(tk, nf, k)
-    return out[:, :h_n]
+    return deflection_stops(t_link, n_l, k, q_thres, block=block, interpret=interpret)
 
 
 def loglik_dense(f_all, llr, t_n: int):

@@ -81,6 +81,11 @@ class GainConfig:
         about float32 accuracy, relative error ~1e-6, much faster on NVIDIA GPUs). The CPU
         always computes in float32. A joint offset within that relative error of ``q_thres``
         may then stop one timestep apart.
+      deflection_kernel: how the deflection stop is computed on NVIDIA GPUs: ``"matmul"``
+        (batched matmuls over ``[T, H, 3 L]`` force arrays) or ``"pallas"`` (one Pallas kernel
+        per chunk that keeps those arrays in registers, ``nbpe.gain.stop_kernel``; float32
+        products summed in another order, so an offset within rounding of ``q_thres`` may stop
+        one timestep apart). Other backends always use ``"matmul"``.
     """
 
     measurement: Literal["free_space", "free_space_and_contact"] = "free_space"
@@ -98,6 +103,7 @@ class GainConfig:
     radius_classes: tuple[tuple[float, int], ...] = ()
     region: Literal["belief", "grid"] = "belief"
     deflection_precision: Literal["float32", "tf32x3"] = "float32"
+    deflection_kernel: Literal["matmul", "pallas"] = "matmul"
 
     def __post_init__(self) -> None:
         if self.measurement not in _MEASUREMENTS:
@@ -139,6 +145,9 @@ class GainConfig:
         if self.deflection_precision not in ("float32", "tf32x3"):
             raise ValueError(f"GainConfig.deflection_precision must be 'float32' or 'tf32x3', "
                              f"got {self.deflection_precision!r}")
+        if self.deflection_kernel not in ("matmul", "pallas"):
+            raise ValueError(f"GainConfig.deflection_kernel must be 'matmul' or 'pallas', got "
+                             f"{self.deflection_kernel!r}")
         if self.free_space_from not in ("rigid", "all"):
             raise ValueError(f"GainConfig.free_space_from must be 'rigid' or 'all', got "
                              f"{self.free_space_from!r}")

@@ -13,6 +13,7 @@ from jax import lax
 
 from nbpe.gain.checks import _sweep_sizes
 from nbpe.gain.config import GainConfig
+from nbpe.gain.stop_kernel import deflection_stops
 from nbpe.types import Sweep
 
 Array = jax.Array
@@ -59,16 +60,21 @@ def _first_contacts(times: Array, normals: Array, t_n: int) -> tuple[Array, Arra
     return t_first[..., 0], t_first[..., 1:], n_l.reshape(h_n, c_n, l_n, 3)
 
 
+def _offset_per_force(sweep: Sweep, q_weights: Array) -> Array:
+    """``K [T, L, 3, NJ]`` with ``K[t, l] = sqrt(M) C J_l(t)^T``: the joint offset
+    (Mahalanobis-scaled) per unit force on each compliant link."""
+    comp = jnp.asarray(sweep.compliance, jnp.float32)
+    jac = jnp.asarray(sweep.contact_jac, jnp.float32)  # [T, L, 3, NJ]
+    k = jnp.einsum("jk,tlmk->tlmj", comp, jac, precision=_HI)
+    return k * jnp.sqrt(jnp.maximum(q_weights, 0.0))
+
+
 def _deflection_stop(t_link: Array, n_l: Array, sweep: Sweep, q_weights: Array,
                      config: GainConfig) -> Array:
     """Eqs. 10 and 12 for one action: ``t_link [H, L]``, ``n_l [H, L, 3]`` -> ``[H]`` int32
     first timestep at which the joint offset exceeds ``q_thres`` (``T`` = never)."""
     t_n, _, n_links, nj = _sweep_sizes(sweep)
-    # K[t, l] = sqrt(M) C J_l(t)^T: joint offset (Mahalanobis-scaled) per unit force.
-    comp = jnp.asarray(sweep.compliance, jnp.float32)
-    jac = jnp.asarray(sweep.contact_jac, jnp.float32)  # [T, L, 3, NJ]
-    k = jnp.einsum("jk,tlmk->tlmj", comp, jac, precision=_HI)  # [T, L, 3, NJ]
-    k = (k * jnp.sqrt(jnp.maximum(q_weights, 0.0))).reshape(t_n, n_links * 3, nj)
+    k = _offset_per_force(sweep, q_weights).reshape(t_n, n_links * 3, nj)
     on = t_link[None] <= jnp.arange(t_n)[:, None, None]  # [T, H, L]: contact persists
     # Unit forces of the links in contact, flattened to [T, H, 3 L] (no size-3 minor axis);
     # broadcast from [T, H, L, 1], which XLA:CPU builds faster than a repeated mask.
@@ -98,7 +104,18 @@ def _stop_times_chunk(times: Array, normals: Array, sweeps: Sweep, q_weights: Ar
     else:
         t_rigid, t_link, n_l = _first_contacts(times, normals, t_n)
         t_rigid = t_rigid.T  # [C, H]
-        t_q = jax.vmap(_deflection_stop, in_axes=(1, 1, 0, None, None))(
-            t_link, n_l, sweeps, q_weights, config)  # [C, H]
+
+        def matmul(args: tuple[Array, Array]) -> Array:
+            return jax.vmap(_deflection_stop, in_axes=(1, 1, 0, None, None))(
+                *args, sweeps, q_weights, config)  # [C, H]
+
+        if config.deflection_kernel == "pallas":
+            def kernel(args: tuple[Array, Array]) -> Array:
+                k = jax.vmap(_offset_per_force, in_axes=(0, None))(sweeps, q_weights)
+                return deflection_stops(*args, k, config.q_thres)
+
+            t_q = lax.platform_dependent((t_link, n_l), cuda=kernel, default=matmul)
+        else:
+            t_q = matmul((t_link, n_l))
     stop = jnp.minimum(t_rigid, t_q)
     return stop, (t_rigid <= t_q) & (t_rigid < t_n)

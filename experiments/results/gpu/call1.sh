@@ -24,7 +24,11 @@ timeout "$(budget 90)" python3 experiments/bench_gain.py --actions 4096 --hypoth
 timeout "$(budget 60)" python3 experiments/bench_stop.py --actions 4096 --hypotheses 1024 \
   --timesteps 64 --grid 96 --out "$R/bench_stop.json" 2>&1 | tee "$R/bench_stop.log"
 log "bench_stop rc=$?"
-B=$(budget 250)
+timeout "$(budget 60)" python3 experiments/bench_gain.py --actions 4096 --hypotheses 1024 \
+  --timesteps 64 --grid 96 --deflection-kernel pallas --naive-actions 0 \
+  --out "$R/bench_gain_a4096_pallas.json" 2>&1 | tee "$R/bench_a4096_pallas.log"
+log "bench a4096 pallas rc=$?"
+B=$(budget 220)
 ( XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 NBPE_JAX_CACHE=/tmp/jc_val timeout "$B" python3 \
   experiments/validate_stop_model.py --engine mjx --pairs 4096 --hypotheses 64 \
   --candidates 256 --seed 4 --batch 4096 --c-workers 14 \
