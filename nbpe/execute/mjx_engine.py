@@ -32,7 +32,7 @@ from jax.sharding import PartitionSpec as P
 from nbpe import robot, stop_rule
 from nbpe.execute.config import ExecConfig
 from nbpe.execute.model import TWIN_SHIFT, model_addresses
-from nbpe.execute.plan import Plan, plan_actions
+from nbpe.execute.plan import ControlPlan, plan_actions
 from nbpe.robot import SynergyParams
 from nbpe.types import Actions, pytree_dataclass
 
@@ -111,7 +111,7 @@ def _pose_change_jnp(a: Array, b: Array) -> tuple[Array, Array]:
     return jnp.linalg.norm(b[:3] - a[:3]), 2.0 * jnp.arccos(dot)
 
 
-def _flat_controls(plan: Plan, ref: _Reference, config: ExecConfig) -> dict[str, Array]:
+def _flat_controls(plan: ControlPlan, ref: _Reference, config: ExecConfig) -> dict[str, Array]:
     """Per-physics-step inputs of one rollout: ``settle_steps``, then ``T - 1`` segments of
     ``substeps``, then ``hold_steps``; ``S`` steps in all."""
     t_n = plan.arm.shape[0] + 1
@@ -142,7 +142,7 @@ def _flat_controls(plan: Plan, ref: _Reference, config: ExecConfig) -> dict[str,
         i=jnp.arange(ns + (t_n - 1) * n + nh, dtype=jnp.int32))
 
 
-def _lane(mx: Any, d0: Any, geoms: tuple[Array, Array], plan: Plan, pose: Array,
+def _lane(mx: Any, d0: Any, geoms: tuple[Array, Array], plan: ControlPlan, pose: Array,
           ref: _Reference, w_th: Array, q_th: Array, key: Array, *, idx: robot.RobotIndex,
           obj_qpos: int, config: ExecConfig) -> tuple[dict, _Reference]:
     """One rollout in MJX: a single ``lax.scan`` over all physics steps (one ``mjx.step`` in
@@ -152,7 +152,7 @@ def _lane(mx: Any, d0: Any, geoms: tuple[Array, Array], plan: Plan, pose: Array,
     Args:
       mx, d0: the ``mjx.Model`` and its initial ``mjx.Data``.
       geoms: ``([ngeom], [ngeom])`` bool masks of the robot's and the objects' geoms.
-      plan: the pair's :class:`nbpe.execute.plan.Plan` (``T - 1`` segments of ``n`` steps).
+      plan: the pair's :class:`nbpe.execute.plan.ControlPlan` (``T - 1`` segments of ``n`` steps).
       pose: ``[7]`` the object's initial pose (position + wxyz).
       ref: the plan's twin readings (zeros for ``reference="synergy"``).
       w_th, q_th: ``[]`` the pair's thresholds (N; units of sigma_q).
@@ -269,7 +269,7 @@ def _lane(mx: Any, d0: Any, geoms: tuple[Array, Array], plan: Plan, pose: Array,
     return out, own
 
 
-def _lanes(mx: Any, d0: Any, geoms: tuple[Array, Array], plan: Plan, pose: Array,
+def _lanes(mx: Any, d0: Any, geoms: tuple[Array, Array], plan: ControlPlan, pose: Array,
            ref: _Reference, w_th: Array, q_th: Array, keys: Array, *, idx: robot.RobotIndex,
            obj_qpos: int, config: ExecConfig, sequential: bool, mesh: Mesh
            ) -> tuple[dict, _Reference]:
@@ -371,7 +371,7 @@ def make_mjx_rollout(model: mujoco.MjModel, params: SynergyParams,
                                   sequential=cpu, mesh=mesh)
     stats: dict[str, float] = {}
 
-    def run_chunks(plan: Plan, pose: Array, ref: _Reference, w_th: Array, q_th: Array,
+    def run_chunks(plan: ControlPlan, pose: Array, ref: _Reference, w_th: Array, q_th: Array,
                    keys: Array):
         n = pose.shape[0]
         n_pad = -(-n // chunk) * chunk

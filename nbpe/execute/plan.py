@@ -24,13 +24,13 @@ from nbpe import robot
 from nbpe.robot import SynergyParams
 from nbpe.types import Actions, pytree_dataclass
 
-__all__ = ["Plan", "check_action", "plan_action", "plan_actions"]
+__all__ = ["ControlPlan", "check_action", "plan_action", "plan_actions"]
 
 Array = jax.Array
 
 
 @pytree_dataclass
-class Plan:
+class ControlPlan:
     """Controls of one action, per segment ``t = 1..T-1`` and substep ``k = 1..n``.
 
     Attributes:
@@ -53,7 +53,7 @@ class Plan:
 
 
 def _plan(params: SynergyParams, action: Actions, lead: Array, lo: Array, hi: Array,
-          substeps: int, dt: float) -> Plan:
+          substeps: int, dt: float) -> ControlPlan:
     q = jnp.asarray(action.q_arm, jnp.float32)
     sigma = jnp.asarray(action.sigma, jnp.float32)
     prim = jnp.asarray(action.primitive, jnp.int32)
@@ -68,7 +68,7 @@ def _plan(params: SynergyParams, action: Actions, lead: Array, lo: Array, hi: Ar
     arm = jnp.clip(arm + jnp.asarray(lead, jnp.float32) * rate[..., None] * dq[:, None],
                    jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32))
     sig = sigma[:-1, None] + alpha * (sigma[1:] - sigma[:-1])[:, None]  # [T-1, n]
-    return Plan(
+    return ControlPlan(
         arm0=q[0], motor0=robot.tendon_ctrl(params, prim, sigma[0]),
         hand0=robot.hand_posture(params, prim, sigma[0]), arm=arm,
         motor=robot.tendon_ctrl(params, prim, sig), q_ref=robot.hand_posture(params, prim, sig),
@@ -77,8 +77,8 @@ def _plan(params: SynergyParams, action: Actions, lead: Array, lo: Array, hi: Ar
 
 @functools.partial(jax.jit, static_argnames=("substeps", "dt"))
 def plan_action(params: SynergyParams, action: Actions, lead: Array, lo: Array, hi: Array, *,
-                substeps: int, dt: float) -> Plan:
-    """The :class:`Plan` of one unbatched action (``q_arm [T, 7]``, ``sigma [T]``,
+                substeps: int, dt: float) -> ControlPlan:
+    """The :class:`ControlPlan` of one unbatched action (``q_arm [T, 7]``, ``sigma [T]``,
     ``primitive []``). ``lead``, ``lo``, ``hi``: ``[7]`` velocity lead (s) and control range
     (rad) of the arm servos (``nbpe.execute.model.ModelAddresses``); ``substeps`` physics steps
     of ``dt`` seconds per segment."""
@@ -87,7 +87,7 @@ def plan_action(params: SynergyParams, action: Actions, lead: Array, lo: Array, 
 
 @functools.partial(jax.jit, static_argnames=("substeps", "dt"))
 def plan_actions(params: SynergyParams, actions: Actions, lead: Array, lo: Array, hi: Array, *,
-                 substeps: int, dt: float) -> Plan:
+                 substeps: int, dt: float) -> ControlPlan:
     """:func:`plan_action` over a batch ``[A]`` of actions: every field gets a leading ``A``."""
     return jax.vmap(lambda a: _plan(params, a, lead, lo, hi, substeps, dt))(actions)
 

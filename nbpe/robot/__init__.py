@@ -66,12 +66,11 @@ from nbpe.robot.synergy import (
     hand_compliance,
     hand_configuration,
     hand_posture,
-    joint_offset_norm,
     slack_hand_configuration,
     synergy_matrices,
     tendon_ctrl,
-    wrench_offset_norm,
 )
+from nbpe.stop_rule import joint_offset_norm, wrench_offset_norm  # eqs. 10-11, defined once
 
 __all__ = [
     "ARM_JOINTS", "BASE_BODY", "COMPLIANT_GROUP", "FINGER_TIPS", "FT_SITE", "GRASP", "HANDS",

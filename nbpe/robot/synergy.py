@@ -1,4 +1,4 @@
-"""The adaptive-synergy model of the SoftHand (paper eq. 12) and the offset norms of eqs. 10-11.
+"""The adaptive-synergy model of the SoftHand (paper eq. 12).
 
 Synergy model (Catalano et al. 2014): with joint stiffness ``E`` (diagonal), tendon
 transmission ``R`` (tendon length ``l = R q``) and joint torques ``tau = J^T f_c``, the
@@ -130,22 +130,3 @@ def tendon_ctrl(params: SynergyParams, primitive: Array, sigma: Array) -> Array:
     slack value for spring and poke (poke locks the hand with the poke equalities instead)."""
     held = jnp.dot(params.R, params.q_open) + params.sigma_scale * jnp.asarray(sigma, jnp.float32)
     return jnp.where(jnp.asarray(primitive) == GRASP, held, params.ctrl_slack)
-
-
-def joint_offset_norm(dq: Array, sigma_q: Array) -> Array:
-    """Eq. 10: ``||dq||_M`` with ``M = diag(1 / sigma_q^2)``. ``dq [..., NJ]`` -> ``[...]``."""
-    sigma_q = jnp.asarray(sigma_q, jnp.float32)
-    return jnp.sqrt(jnp.sum(jnp.square(jnp.asarray(dq) / sigma_q), axis=-1))
-
-
-def wrench_offset_norm(f: Array, tau: Array, f0: Array, tau0: Array, lam: float = 0.2) -> Array:
-    """Eq. 11: ``||f - f0|| + ||tau - tau0|| / lam`` (N). ``[..., 3]`` each -> ``[...]``.
-
-    ``lam`` (m) trades torque for force: about the distance from the F/T sensor to the
-    expected contact points on the hand.
-    """
-    if not lam > 0:
-        raise ValueError(f"lam must be positive, got {lam}")
-    df = jnp.linalg.norm(jnp.asarray(f) - jnp.asarray(f0), axis=-1)
-    dt = jnp.linalg.norm(jnp.asarray(tau) - jnp.asarray(tau0), axis=-1)
-    return df + dt / lam
