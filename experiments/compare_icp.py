@@ -47,7 +47,7 @@ from scipy.spatial.transform import Rotation
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 from nbpe import belief as bm  # noqa: E402
-from nbpe import objects, occupancy, prior, scene, se3, sensing  # noqa: E402
+from nbpe import episode, objects, pipeline, scene, se3  # noqa: E402
 from nbpe.io import atomic_write_json  # noqa: E402
 
 POS_TOL = 0.01                 # m
@@ -133,14 +133,13 @@ def main(argv: list[str] | None = None) -> dict:
         ap.error("--views, --chains, --steps and --points must be positive")
 
     base = scene.default_scene()
+    config = episode.EpisodeConfig(n_hypotheses=args.chains, prior_steps=args.steps,
+                                   n_points=args.points, prune_threshold=args.prune)
     obj = base.load_object()
     surface = objects.sample_surface(obj, args.points, seed=args.seed)
-    collision = objects.scale_surface(surface, 0.95)
     dense = np.asarray(trimesh.sample.sample_surface(obj.mesh, 5000, seed=args.seed)[0])
     handle_pts = np.asarray(surface.points)[np.asarray(surface.points)[:, 0] > 0.045]
-    spec = base.grid()
-    sensor = occupancy.SensorModel()
-    config = prior.PriorConfig(n_chains=args.chains, n_steps=args.steps)
+    prior_config = config.prior_config()
     rng = np.random.default_rng(args.seed)
     yaws = rng.uniform(-args.yaw_range, args.yaw_range, args.views)
 
@@ -149,26 +148,22 @@ def main(argv: list[str] | None = None) -> dict:
         sc = dataclasses.replace(base, object_pose=_yaw_pose(math.radians(yaw_deg)),
                                  seed=args.seed + v)
         true = np.asarray(sc.object_pose, np.float32)
-        model = scene.build_model(sc)
+        pipe = pipeline.Pipeline.from_scene(sc, config, seed=args.seed)
         key_view, key_prior = jax.random.split(jax.random.key(args.seed * 1000 + v))
-        view = sensing.capture(sc, model, key=key_view)
+        view = pipe.capture(pipe.world.new_data(), key=key_view)
         pts, valid = np.asarray(view.points), np.asarray(view.valid)
-        cloud = pts[valid & (pts[:, 2] > config.table_z + config.table_crop)]
+        cloud = pts[valid & (pts[:, 2] > prior_config.table_z + prior_config.table_crop)]
         # How much of the handle the camera sees (scene points within 3 mm of it).
         hw = np.asarray(se3.pose_apply(jnp.asarray(true), jnp.asarray(handle_pts)))
         d = np.linalg.norm(cloud[:, None, :] - hw[None], axis=-1)
         handle_seen = int((d.min(axis=1) < 0.003).sum())
 
         t0 = time.perf_counter()
-        smp = prior.sample_prior(surface, view, key=key_prior, config=config)
-        jax.block_until_ready(smp)
-        t_prior = time.perf_counter() - t0
-        log_odds, _ = occupancy.integrate_view(occupancy.prior_log_odds(spec, sensor), spec,
-                                               view, sensor)
-        b0 = bm.make_belief(smp.poses, prior.prior_log_weights(smp), collision, spec)
-        b1r = bm.reweight_by_occupancy(b0, log_odds, sensor)
-        b1 = bm.prune(b1r, threshold=args.prune)
+        log_odds, _ = pipe.integrate(view)
+        stages = pipe.prior_stages(view, log_odds, key=key_prior)
+        jax.block_until_ready(stages)
         t_nbpe = time.perf_counter() - t0
+        smp, b0, b1r, b1 = stages
 
         t0 = time.perf_counter()
         icp = run_icp(cloud, dense, starts=args.starts, seed=args.seed + v,
@@ -204,7 +199,7 @@ def main(argv: list[str] | None = None) -> dict:
             "icp_tied_starts": int(tie.sum()),
             "icp_tied_handle_std_deg": circular_std_deg(handle_yaw(icp["poses"][tie]),
                                                         np.ones(int(tie.sum()))),
-            "seconds": {"prior": t_prior, "nbpe_total": t_nbpe, "icp": t_icp},
+            "seconds": {"nbpe_prior": t_nbpe, "icp": t_icp},
         }
         rows.append(row)
         print(f"view {v:2d} yaw {yaw_deg:+6.1f}  nbpe in={row['belief_inside']!s:5} "

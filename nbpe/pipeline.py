@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import mujoco
@@ -103,6 +103,22 @@ class LoopState:
 
     belief: Belief
     log_odds: Array
+
+
+class PriorStages(NamedTuple):
+    """The prior's stages (eqs. 1-3), for callers that study them.
+
+    Attributes:
+      sample: the annealed chains' final states and scores (``nbpe.prior.PriorSample``).
+      scored: the belief weighted by eq. 1 alone.
+      reweighted: times the occupancy evidence of eqs. 2-3.
+      belief: pruned: the loop's prior belief.
+    """
+
+    sample: Any
+    scored: Belief
+    reweighted: Belief
+    belief: Belief
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -245,17 +261,23 @@ class Pipeline:
             log_odds = occupancy.prior_log_odds(self.world.spec, sensor)
         return occupancy.integrate_view(log_odds, self.world.spec, view, sensor)
 
+    def prior_stages(self, view: sensing.DepthView, log_odds: Array, *, key: Array,
+                     index: int = 0) -> PriorStages:
+        """The prior of object ``index`` stage by stage (see :class:`PriorStages`)."""
+        cfg = self.config
+        sample = prior.sample_prior(self.world.surfaces[index], view, key=key,
+                                    config=cfg.prior_config())
+        scored = belief_mod.make_belief(sample.poses, prior.prior_log_weights(sample),
+                                        self.world.collisions[index], self.world.spec)
+        reweighted = belief_mod.reweight_by_occupancy(scored, log_odds, cfg.sensor)
+        return PriorStages(sample=sample, scored=scored, reweighted=reweighted,
+                           belief=belief_mod.prune(reweighted, threshold=cfg.prune_threshold))
+
     def prior_belief(self, view: sensing.DepthView, log_odds: Array, *, key: Array,
                      index: int = 0) -> Belief:
         """The prior belief of object ``index`` from its points in ``view``: eq. 1's chains,
         weighted by their score, reweighted by the grid's occupancy (eqs. 2-3) and pruned."""
-        cfg = self.config
-        sample = prior.sample_prior(self.world.surfaces[index], view, key=key,
-                                    config=cfg.prior_config())
-        b = belief_mod.make_belief(sample.poses, prior.prior_log_weights(sample),
-                                   self.world.collisions[index], self.world.spec)
-        b = belief_mod.reweight_by_occupancy(b, log_odds, cfg.sensor)
-        b = belief_mod.prune(b, threshold=cfg.prune_threshold)
+        b = self.prior_stages(view, log_odds, key=key, index=index).belief
         belief_mod.check_belief(b)
         return b
 
