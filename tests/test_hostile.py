@@ -502,3 +502,64 @@ def test_table_crop_is_the_priors_and_the_segmentations():
     assert preflight.TABLE_CROP == prior.PriorConfig().table_crop == multi.MultiConfig(
     ).table_crop
     assert preflight.MIN_VISIBLE_PIXELS >= multi.MultiConfig().min_segment_points
+
+
+# --- the state-folder commands: estimate, plan, update ----------------------------------------
+
+NEW_COMMAND_ARGS = {
+    "estimate_no_source": (["estimate", "--out", "st"], ["--cloud"]),
+    "estimate_no_out": (["estimate", "--cloud", "c.xyz"], ["--out"]),
+    "estimate_both_sources": (["estimate", "--cloud", "c.xyz", "--depth", "d.npy", "--out",
+                               "st"], ["--depth"]),
+    "estimate_seed": (["estimate", "--cloud", "c.xyz", "--out", "st", "--seed", "-3"],
+                      ["--seed"]),
+    "estimate_cloud_scale": (["estimate", "--cloud", "c.xyz", "--out", "st", "--cloud-scale",
+                              "0"], ["--cloud-scale"]),
+    "estimate_frame": (["estimate", "--cloud", "c.xyz", "--out", "st", "--cloud-frame", "moon"],
+                       ["--cloud-frame"]),
+    "estimate_waypoints": (["estimate", "--cloud", "c.xyz", "--out", "st", "--waypoints", "1"],
+                           ["--waypoints"]),
+    "estimate_empty_object": (["estimate", "--cloud", "c.xyz", "--out", "st", "--object", ""],
+                              ["--object"]),
+    "plan_no_state": (["plan"], ["state"]),
+    "update_no_outcome": (["update", "st"], ["outcome"]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(NEW_COMMAND_ARGS))
+def test_bad_argument_of_the_state_commands(work, case):
+    args, names = NEW_COMMAND_ARGS[case]
+    _refused(args, work, *names)
+
+
+@pytest.mark.parametrize("name", ["random.ply", "empty.xyz", "two_columns.xyz", "latin1.xyz",
+                                  "binary.pcd", "cloud.las"])
+def test_bad_cloud_file_of_estimate(work, name):
+    (work / name).write_bytes(CLOUDS[name])
+    _refused(["estimate", "--cloud", name, "--out", "st"], work, name)
+
+
+def test_bad_inputs_of_plan_and_update(work):
+    _refused(["plan", "nothing"], work, "nothing")
+    (work / "file.txt").write_text("x")
+    _refused(["plan", "file.txt"], work, "file.txt")
+    (work / "outcome.json").write_text("{not json")
+    _refused(["update", "nothing", "outcome.json"], work, "nothing")
+
+
+@pytest.mark.slow
+def test_a_plausible_run_passes_the_checks_and_writes_files_by_the_umask(work):
+    """The checks let a real (tiny) run through; its files follow the umask, and the same
+    --out is then refused as a previous run."""
+    args = ["run", "--hypotheses", "16", "--points", "50", "--candidates", "8", "--waypoints",
+            "8", "--max-actions", "1", "--no-figures", "--quiet", "--out", "run"]
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    r = subprocess.run([sys.executable, "-c", "import os, sys; os.umask(0o027); "
+                        "from nbpe import cli; sys.exit(cli.main(sys.argv[1:]))", *args],
+                       cwd=work, env=env, capture_output=True, text=True, timeout=1800)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "Traceback" not in r.stderr
+    files = [p for p in (work / "run").rglob("*") if p.is_file()]
+    assert (work / "run" / "metrics.json") in files
+    assert {p.stat().st_mode & 0o777 for p in files} == {0o640}
+    _refused(args, work, "--out", "already holds a run")
