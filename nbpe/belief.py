@@ -581,3 +581,45 @@ def pose_spread(belief: Belief, symmetry: se3.Symmetry) -> PoseSpread:
     return _pose_spread(belief.poses, belief.log_w, jnp.asarray(symmetry.quats, jnp.float32),
                         jnp.asarray(axis, jnp.float32), jnp.asarray(has_axis),
                         jnp.asarray(symmetry.center, jnp.float32))
+
+
+@jax.jit
+def _mass_within(poses: Array, log_w: Array, pose: Array, quats: Array, axis: Array,
+                 has_axis: Array, center: Array, position: Array, rotation: Array) -> Array:
+    w = _weights(log_w)
+    pos_err, rot_d = se3.pose_error_sym(pose[None], poses, se3.Symmetry(
+        quats=quats, axis=None, center=center))
+    q_sym = se3.quat_mul(se3.quaternion(pose)[None], quats)          # [K, 4]
+    a = se3.quat_rotate(q_sym, axis)                                 # [K, 3]
+    b = se3.quat_rotate(se3.quaternion(poses), axis)                 # [H, 3]
+    rot_a = jnp.min(jnp.arctan2(jnp.linalg.norm(jnp.cross(a[None], b[:, None]), axis=-1),
+                                jnp.sum(a[None] * b[:, None], axis=-1)), axis=-1)
+    rot = jnp.where(has_axis, rot_a, rot_d)
+    return jnp.sum(jnp.where((pos_err <= position) & (rot <= rotation), w, 0.0))
+
+
+def mass_within(belief: Belief, pose: Array, symmetry: se3.Symmetry, *, position: float,
+                rotation_deg: float) -> Array:
+    """Weight of the hypotheses within ``position`` (m, at the centroid) and ``rotation_deg``
+    of ``pose [7]`` modulo ``symmetry`` (the errors of :func:`nbpe.se3.pose_error_sym`).
+
+    Unlike :func:`pose_spread`, which a little weight on a distant pose (another handle
+    angle) raises quadratically, this says how much of the belief agrees with one estimate,
+    e.g. ``mass_within(b, best_pose(b), sym, position=0.005, rotation_deg=5)``. Scalar in
+    ``[0, 1]`` (0 if collapsed).
+    """
+    if not isinstance(belief, Belief):
+        raise ValueError(f"mass_within: belief must be a Belief, got {type(belief).__name__}")
+    if not isinstance(symmetry, se3.Symmetry):
+        raise ValueError(f"mass_within: symmetry must be an nbpe.se3.Symmetry, got "
+                         f"{type(symmetry).__name__}")
+    if np.shape(pose) != (7,):
+        raise ValueError(f"mass_within: pose must be [7], got {np.shape(pose)}")
+    has_axis = symmetry.axis is not None
+    axis = symmetry.axis if has_axis else (0.0, 0.0, 1.0)
+    return _mass_within(belief.poses, belief.log_w, jnp.asarray(pose, jnp.float32),
+                        jnp.asarray(symmetry.quats, jnp.float32),
+                        jnp.asarray(axis, jnp.float32), jnp.asarray(has_axis),
+                        jnp.asarray(symmetry.center, jnp.float32),
+                        jnp.asarray(position, jnp.float32),
+                        jnp.asarray(np.radians(rotation_deg), jnp.float32))

@@ -406,3 +406,33 @@ def test_spread_criterion():
     for kw in ({"position": 0.0}, {"rotation_deg": -1.0}, {"position": float("nan")}):
         with pytest.raises(ValueError):
             bm.SpreadCriterion(**kw)
+
+
+@pytest.mark.parametrize("sym", [_sym(), _sym(quats=FLIPS), _sym(axis=(0, 0, 1))],
+                         ids=["none", "box", "bottle"])
+def test_mass_within_matches_loop(sym):
+    rng = np.random.default_rng(4)
+    h = 40
+    rots = Rotation.from_rotvec(rng.normal(scale=0.1, size=(h, 3)))
+    poses = np.concatenate([rng.normal(scale=0.004, size=(h, 3)), _wxyz(rots)], 1)
+    w = rng.dirichlet(np.ones(h))
+    b = bm.make_belief(poses.astype(np.float32), np.log(w).astype(np.float32), _surface(), SPEC)
+    ref_pose = poses[3]
+    r0 = Rotation.from_quat(np.roll(ref_pose[3:], -1))
+    s = Rotation.from_quat(np.roll(sym.quats, -1, axis=1))
+    mass = 0.0
+    for i in range(h):
+        ri = Rotation.from_quat(np.roll(poses[i, 3:], -1))
+        dp = np.linalg.norm(poses[i, :3] + ri.apply(sym.center) - ref_pose[:3]
+                            - r0.apply(sym.center))
+        if sym.axis is None:
+            dr = min(((r0 * s[k]).inv() * ri).magnitude() for k in range(len(s)))
+        else:
+            dr = min(np.arccos(np.clip(np.dot((r0 * s[k]).apply(sym.axis), ri.apply(sym.axis)),
+                                       -1, 1)) for k in range(len(s)))
+        if dp <= 0.005 and np.degrees(dr) <= 6.0:
+            mass += w[i]
+    got = float(bm.mass_within(b, jnp.asarray(ref_pose, jnp.float32), sym, position=0.005,
+                               rotation_deg=6.0))
+    np.testing.assert_allclose(got, mass, atol=1e-5)
+    assert 0.0 < got < 1.0
