@@ -25,34 +25,21 @@ Prints a table and writes JSON to ``experiments/results/refine_demo/refine_demo.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import pathlib
 import sys
 import time
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from nbpe import (  # noqa: E402
-    actions,
-    episode,
-    execute,
-    gain,
-    objects,
-    occupancy,
-    prior,
-    refine,
-    robot,
-    se3,
-    sensing,
-)
 from nbpe import belief as bm  # noqa: E402
+from nbpe import episode, refine, se3  # noqa: E402
 from nbpe import scene as scene_mod  # noqa: E402
 from nbpe.io import atomic_write_json  # noqa: E402
+from nbpe.pipeline import LoopState, Outcome, Pipeline  # noqa: E402
 
 VARIANTS = ("plain", "refine")
 _OUT = pathlib.Path(__file__).resolve().parent / "results" / "refine_demo" / "refine_demo.json"
@@ -87,79 +74,53 @@ def run_seed(seed: int, n_actions: int, config: refine.RefineConfig, view_weight
              variants: tuple[str, ...] = VARIANTS) -> dict:
     cfg = episode.auto_config(max_actions=n_actions)
     sc = scene_mod.default_scene()
-    k_view, k_prior, k_plan, k_choose = jax.random.split(jax.random.key(seed), 4)
-    obj = sc.load_object()
-    surface = objects.sample_surface(obj, cfg.n_points, seed=seed)
-    collision = objects.scale_surface(surface, cfg.collision_scale)
-    exec_cfg = cfg.exec_config()
-    model = cfg.execution_model(sc)
-    data = mujoco.MjData(model)
-    mujoco.mj_forward(model, data)
-    geom = robot.RobotGeometry.from_mjmodel(model)
-    params = robot.SynergyParams.from_mjmodel(model)
-    spec = sc.grid()
+    k_view, k_prior, k_plan, k_choose = episode.episode_keys(seed)
+    pipe = Pipeline.from_scene(sc, cfg, seed=seed)
+    world = pipe.world
+    surface, collision, symmetry = world.surfaces[0], world.collisions[0], world.symmetries[0]
     true_pose = np.asarray(sc.object_pose, np.float64)
-    symmetry = objects.symmetries(obj)
 
-    view = sensing.capture(sc, model, key=k_view, data=data)
-    lo0, _ = occupancy.integrate_view(occupancy.prior_log_odds(spec, cfg.sensor), spec, view,
-                                      cfg.sensor)
-    sample = prior.sample_prior(surface, view, key=k_prior, config=cfg.prior_config())
-    b0 = bm.make_belief(sample.poses, prior.prior_log_weights(sample), collision, spec)
-    b0 = bm.reweight_by_occupancy(b0, lo0, cfg.sensor)
-    b0 = bm.prune(b0, threshold=cfg.prune_threshold)
+    view = pipe.capture(world.new_data(), key=k_view)
+    lo0, _ = pipe.integrate(view)
+    b0 = pipe.prior_belief(view, lo0, key=k_prior)
     ve = refine.view_evidence(surface, view, key=jax.random.fold_in(k_prior, 1),
                               config=cfg.prior_config(), weight=view_weight)
-
-    gain_cfg = cfg.gain_config(geom)
-    update_cfg = dataclasses.replace(gain_cfg, free_space_from="all")
-    scorer = gain.make_scorer(spec, cfg.planner_config(geom),
-                              sweep_fn=cfg.planner_sweep_fn(geom, params),
-                              q_weights=1.0 / np.square(exec_cfg.sigma_q(params)))
     k_refine = jax.random.fold_in(k_prior, 2)
 
-    def move(b, log_odds, k):
+    def move(state: LoopState, k: int) -> tuple[LoopState, dict]:
         t0 = time.perf_counter()
-        ev = refine.evidence(ve, log_odds, collision, spec, cfg.sensor)
-        b, st = refine.resample_move(b, key=jax.random.fold_in(k_refine, k), evidence=ev,
-                                     collision=collision, spec=spec, config=config)
+        ev = refine.evidence(ve, state.log_odds, collision, world.spec, cfg.sensor)
+        b, st = refine.resample_move(state.belief, key=jax.random.fold_in(k_refine, k),
+                                     evidence=ev, collision=collision, spec=world.spec,
+                                     config=config)
         jax.block_until_ready(b)
-        return b, _refine_row(st, time.perf_counter() - t0)
+        return (LoopState(belief=b, log_odds=state.log_odds),
+                _refine_row(st, time.perf_counter() - t0))
 
     out = {}
     for variant in variants:
-        data = mujoco.MjData(model)
-        mujoco.mj_forward(model, data)
-        b, log_odds = b0, lo0
+        data = world.new_data()
+        state = LoopState(belief=b0, log_odds=lo0)
         extra = {}
         if variant == "refine":
-            b, extra = move(b, log_odds, 0)
-        rows = [dict(_row(b, true_pose, symmetry), action=0, **extra)]
+            state, extra = move(state, 0)
+        rows = [dict(_row(state.belief, true_pose, symmetry), action=0, **extra)]
         for k in range(n_actions):
-            post = bm.occupancy_posterior(b, log_odds)
-            cands = actions.sample_candidates(
-                geom, params, key=jax.random.fold_in(k_plan, k), n=cfg.n_candidates,
-                posterior=post, measured_log_odds=log_odds, spec=spec,
-                config=cfg.action_config())
-            if not np.any(np.asarray(cands.valid)):
+            plan = pipe.plan(state, key=jax.random.fold_in(k_plan, k),
+                             choice_key=jax.random.fold_in(k_choose, k))
+            if plan.n_valid == 0:
                 break
-            res = scorer(b, log_odds, cands)
-            best = int(res.best)
-            one = jax.tree.map(lambda x, i=best: x[i], cands)
-            ex = execute.execute_action(model, data, geom, params, one, config=exec_cfg)
-            measured = cfg.measured_sweep(geom, params, one, ex)
-            b, log_odds = gain.update_belief(b, log_odds, measured, ex.stop_time, spec,
-                                             update_cfg, predicted_stop=res.stop_time[best])
-            b = bm.prune(b, threshold=cfg.prune_threshold)
-            if not np.any(np.isfinite(np.asarray(b.log_w))):
+            ex = pipe.execute(plan, data)
+            state = pipe.update(state, plan, Outcome.from_execution(ex))
+            if not np.any(np.isfinite(np.asarray(state.belief.log_w))):
                 rows.append({"action": k + 1, "collapsed": True})
                 break
             extra = {}
             if variant == "refine":
-                b, extra = move(b, log_odds, k + 1)
-            rows.append(dict(_row(b, true_pose, symmetry), action=k + 1,
-                             primitive=actions.PRIMITIVES[int(one.primitive)],
-                             expected_gain=float(res.gain[best]), **extra))
+                state, extra = move(state, k + 1)
+            rows.append(dict(_row(state.belief, true_pose, symmetry), action=k + 1,
+                             primitive=plan.primitive, expected_gain=plan.expected_gain,
+                             **extra))
         out[variant] = rows
     return {"seed": seed, **out}
 
