@@ -34,6 +34,15 @@ OBJECT_RADIUS_RANGE = (0.01, 0.3)
 from 2 to 60 cm across, what the SoftHand (a palm about 10 cm wide) can touch and a grid box
 of tens of centimetres holds. The built-in objects are 7-14 cm."""
 
+MAX_MESH_FACES = 200_000
+"""Most triangles of a user mesh. A non-convex mesh is decomposed into convex parts by CoACD,
+whose time grows with the triangles (on 2 loaded cores: 18 s for 1,000, 4 minutes for
+40,000); decimate larger meshes first."""
+
+SLOW_MESH_FACES = 5_000
+"""Above this many triangles a non-convex mesh's decomposition is announced (a warning), so a
+long load is not mistaken for a hang."""
+
 TABLE_TOLERANCE = 0.002
 """How far (m) an object's lowest point may lie below or above the table's top (z = 0) and
 still count as resting on it."""

@@ -106,8 +106,9 @@ def load_object(name_or_path: str | os.PathLike, *, mass: float | None = None,
         a mesh with holes is an error. Independently of this flag, a watertight mesh whose
         faces are inside-out or inconsistently wound is re-oriented (this changes no geometry).
 
-    User meshes are checked for: missing or unreadable file, no faces, non-finite vertices,
-    not watertight, no enclosed volume. A convex mesh is its own single part; otherwise it is
+    User meshes are checked for: missing or unreadable file, no faces, more than
+    :data:`nbpe.limits.MAX_MESH_FACES`, non-finite vertices, not watertight, no enclosed
+    volume. A convex mesh is its own single part; otherwise it is
     decomposed with CoACD into at most :data:`MAX_PARTS` convex hulls, falling back to the
     single convex hull (with a logged warning) if CoACD fails.
 
@@ -198,6 +199,10 @@ def _read_mesh(path: pathlib.Path, repair: bool) -> trimesh.Trimesh:
         raise ObjectError(f"{where}: contains no triangles")
     vertices = np.asarray(loaded.vertices, dtype=np.float64)
     faces = np.asarray(loaded.faces)
+    if len(faces) > limits.MAX_MESH_FACES:
+        raise ObjectError(f"{where}: {len(faces)} triangles, more than the "
+                          f"{limits.MAX_MESH_FACES} accepted (its convex decomposition would "
+                          "take very long); decimate it first (e.g. quadric edge collapse)")
     if not np.all(np.isfinite(vertices)):
         bad = int(np.sum(~np.all(np.isfinite(vertices), axis=1)))
         raise ObjectError(f"{where}: {bad} vertices are not finite (NaN or inf)")
@@ -232,6 +237,9 @@ def _convex_parts(mesh: trimesh.Trimesh, where: str) -> tuple[trimesh.Trimesh, .
     """Convex pieces of a watertight mesh: itself if convex, else a CoACD decomposition."""
     if mesh.is_convex:
         return (mesh.copy(),)
+    if len(mesh.faces) > limits.SLOW_MESH_FACES:
+        log.warning("object mesh %r: decomposing %d triangles into convex parts (CoACD); this "
+                    "can take minutes (a decimated mesh loads faster)", where, len(mesh.faces))
     try:
         import coacd
 

@@ -157,6 +157,10 @@ def _write_mesh(folder: pathlib.Path, name: str) -> str:
     elif stem == "flat":  # a 5 cm plate 10 um thick: no point of it above the table crop
         m = _box((0.05, 0.05, 1e-5))
         m.export(path)
+    elif stem == "dense":  # 327,680 triangles
+        m = trimesh.creation.icosphere(subdivisions=7, radius=0.03)
+        m.apply_translation((0.0, 0.0, 0.03))
+        m.export(path)
     elif stem == "tiny":  # 0.5 mm
         m = _box((0.0005, 0.0005, 0.0005))
         m.export(path)
@@ -172,7 +176,7 @@ MESHES = {
     "latin1.stl": ["latin1.stl"], "empty.obj": ["empty.obj", "empty"],
     "nan.obj": ["nan.obj", "not finite"], "open.stl": ["open.stl", "--repair"],
     "huge.stl": ["huge.stl", "scale = 0.001"], "tiny.stl": ["tiny.stl", "scale ="],
-    "flat.stl": ["flat.stl", "pixels"],
+    "flat.stl": ["flat.stl", "pixels"], "dense.stl": ["dense.stl", "triangles", "decimate"],
 }
 
 
@@ -563,3 +567,15 @@ def test_a_plausible_run_passes_the_checks_and_writes_files_by_the_umask(work):
     assert (work / "run" / "metrics.json") in files
     assert {p.stat().st_mode & 0o777 for p in files} == {0o640}
     _refused(args, work, "--out", "already holds a run")
+
+
+def test_a_long_decomposition_is_announced(tmp_path, monkeypatch, caplog):
+    from nbpe import limits, objects
+
+    ring = trimesh.creation.annulus(0.02, 0.04, 0.05, sections=24)
+    ring.apply_translation((0.0, 0.0, 0.025))
+    ring.export(tmp_path / "ring.stl")
+    monkeypatch.setattr(limits, "SLOW_MESH_FACES", 10)
+    with caplog.at_level("WARNING", logger="nbpe.objects"):
+        objects.load_object(tmp_path / "ring.stl")
+    assert any("can take minutes" in r.getMessage() for r in caplog.records)
