@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # GPU call 1 on the lent device machine (one H100 or H200), from the project root, with the
 # wheels of ../shared/device/wheels.sh in .whl/. Everything lands in $OUT/call1.tar.gz.
-#   (a) bench_gain at A=4096 (with the stage breakdown), H=1024, P=500, T=64; bench_stop there
+#   (a) bench_gain at A=4096, H=1024, P=500, T=64 (deflection matmul, then Pallas); bench_stop
 #   (b) validate_stop_model in MJX, 4096 pairs, the same pairs in the C engine on 14 CPU procs,
 #       CONCURRENTLY with (c) the GPU half of scale.py (both on the one GPU, memory split)
 #   (d) nbpe run at the accelerator defaults, alone, cold compile cache, JAX's compile log on
@@ -18,17 +18,17 @@ R=$OUT/r; mkdir -p "$R"
 log() { echo "[call1 $(( $(date +%s) - T0 )) s] $*" | tee -a "$R/parts.log"; }
 nvidia-smi > "$R/nvidia_smi.txt" 2>&1
 log "start"
-timeout "$(budget 90)" python3 experiments/bench_gain.py --actions 4096 --hypotheses 1024 \
-  --timesteps 64 --grid 96 --breakdown --out "$R/bench_gain_a4096.json" 2>&1 \
-  | tee "$R/bench_a4096.log"; log "bench a4096 rc=$?"
-timeout "$(budget 60)" python3 experiments/bench_stop.py --actions 4096 --hypotheses 1024 \
-  --timesteps 64 --grid 96 --out "$R/bench_stop.json" 2>&1 | tee "$R/bench_stop.log"
-log "bench_stop rc=$?"
 timeout "$(budget 60)" python3 experiments/bench_gain.py --actions 4096 --hypotheses 1024 \
+  --timesteps 64 --grid 96 --naive-actions 2 --out "$R/bench_gain_a4096.json" 2>&1 \
+  | tee "$R/bench_a4096.log"; log "bench a4096 rc=$?"
+timeout "$(budget 50)" python3 experiments/bench_gain.py --actions 4096 --hypotheses 1024 \
   --timesteps 64 --grid 96 --deflection-kernel pallas --naive-actions 0 \
   --out "$R/bench_gain_a4096_pallas.json" 2>&1 | tee "$R/bench_a4096_pallas.log"
 log "bench a4096 pallas rc=$?"
-B=$(budget 220)
+timeout "$(budget 50)" python3 experiments/bench_stop.py --actions 4096 --hypotheses 1024 \
+  --timesteps 64 --grid 96 --repeats 5 --out "$R/bench_stop.json" 2>&1 | tee "$R/bench_stop.log"
+log "bench_stop rc=$?"
+B=$(( $(left) - 150 )); (( B > 200 )) && B=200
 ( XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 NBPE_JAX_CACHE=/tmp/jc_val timeout "$B" python3 \
   experiments/validate_stop_model.py --engine mjx --pairs 4096 --hypotheses 64 \
   --candidates 256 --seed 4 --batch 4096 --c-workers 14 \
