@@ -1,5 +1,5 @@
-"""MJX validation rollouts sharded over 2 (forced host) CPU devices give the same results as on
-one device (issue #8: the rollout axis is split with ``jax.sharding``).
+"""MJX validation rollouts split over 2 (forced host) CPU devices (the rollout axis under
+``shard_map``, model and data replicated) give the same outcomes as on one device.
 
 The device count must be fixed before JAX starts, and the pytest process has already imported
 JAX, so the comparison runs in a subprocess: this file, executed as a script. Scene and paths

@@ -119,7 +119,10 @@ def robot_object_contact(data: mujoco.MjData, lay: ModelAddresses) -> bool:
 
 
 def _place(model: mujoco.MjModel, data: mujoco.MjData, lay: ModelAddresses, plan: dict) -> None:
-    """The free-space segment: put the robot at the pre-action configuration, at rest."""
+    """The free-space segment: put the robot at the pre-action configuration, at rest.
+
+    ``plan``: the :class:`nbpe.execute.plan.ControlPlan` fields as float64 numpy arrays
+    (``poke`` a bool), as in :func:`_twin_reference` and :func:`execute_action`."""
     idx = lay.idx
     data.qpos[list(idx.arm_qpos)] = plan["arm0"]
     data.qpos[list(idx.hand_qpos)] = plan["hand0"]
@@ -141,7 +144,9 @@ def _step(model: mujoco.MjModel, data: mujoco.MjData, lay: ModelAddresses, arm: 
 
 def _twin_reference(model: mujoco.MjModel, data: mujoco.MjData, lay: ModelAddresses,
                     plan: dict, config: ExecConfig) -> dict:
-    """Run the plan with the object moved far away: contact-free sensor and hand references."""
+    """Run the plan with every object moved :data:`TWIN_SHIFT` away from the state ``data``:
+    the contact-free references ``f0, tau0 [3]``, ``q0 [19]`` after settling and ``f, tau
+    [T-1, n, 3]``, ``q [T-1, n, 19]`` after every step (N, N*m, rad)."""
     twin = mujoco.MjData(model)
     mujoco.mj_copyData(twin, model, data)
     # Every object goes, by the same offset: their arrangement (and resting contacts) is kept.
@@ -170,10 +175,10 @@ def execute_action(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeomet
                    params: SynergyParams, action_one: Actions, *,
                    config: ExecConfig = ExecConfig(), key: Array | None = None
                    ) -> ExecutionResult:
-    """Execute one action in MuJoCo's C engine with the stopping rules of eqs. 10-11.
+    """Execute one action in MuJoCo's C engine with the stopping rule of eqs. 10-11.
 
     Args:
-      model: a scene with the robot attached; :func:`build_execution_model` sets the
+      model: a scene with the robot attached; :func:`nbpe.execute.build_execution_model` sets the
         ``implicitfast`` integrator the robot is tuned for and the solver limits the MJX
         rollouts use (a plain ``scene.build_model`` + ``robot.attach`` model integrates with
         Euler; it runs, with slightly different contact timing).

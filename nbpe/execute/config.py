@@ -45,9 +45,10 @@ class ExecConfig:
       velocity_lead: add the servo's following-error compensation to the arm targets.
       retract: after the stop, open the hand and back out to the pre-action pose.
       solver_iterations, ls_iterations: constraint solver limits written into the model by
-        :func:`build_execution_model` (the same in the C engine and MJX).
+        :func:`nbpe.execute.build_execution_model` (the same in the C engine and MJX).
       max_geom_pairs, max_contact_points: MJX-only collision budgets (per collision function /
-        per contact dimension) written by :func:`build_execution_model`; -1 = unlimited.
+        per contact dimension) written by :func:`nbpe.execute.build_execution_model`; -1 =
+        unlimited.
     """
 
     substeps: int = 25

@@ -332,7 +332,7 @@ def make_mjx_rollout(model: mujoco.MjModel, params: SynergyParams,
     placed replicated on the devices once and passed to the compiled program as arguments.
 
     Args:
-      model: :func:`build_execution_model` output (convex geoms only).
+      model: :func:`nbpe.execute.build_execution_model` output (convex geoms only).
       params: synergy parameters of the model.
       config: as for :func:`nbpe.execute.execute_action`.
       batch_size: lanes per compiled call (rounded up to a multiple of the device count).
