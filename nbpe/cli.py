@@ -150,14 +150,16 @@ def _add_scene_arguments(s: argparse.ArgumentParser) -> None:
     s.add_argument("--write", type=_path, help="write it to this file instead")
 
 
-def _check_out_folder(out: pathlib.Path, flag: str = "--out") -> None:
-    """Refuse a run folder that is a file, already holds a run, or cannot be created: before
-    the run, not after it. Creates nothing (a probe file is removed at once)."""
+def _check_out_folder(out: pathlib.Path, flag: str = "--out", *, marker: str = "metrics.json",
+                      what: str = "a run") -> None:
+    """Refuse an output folder that is a file, already holds ``what`` (its ``marker`` file),
+    or cannot be created: before the computation, not after it. Creates nothing (a probe file
+    is removed at once)."""
     where = f"{flag} {str(out)!r}"
     if out.exists() and not out.is_dir():
         raise limits.InputError(f"{where}: is an existing file; give a new or empty folder")
-    if (out / "metrics.json").exists():
-        raise limits.InputError(f"{where}: already holds a run (metrics.json); give a new or "
+    if (out / marker).exists():
+        raise limits.InputError(f"{where}: already holds {what} ({marker}); give a new or "
                                 "empty folder")
     _check_writable(out, where)
 
@@ -355,12 +357,15 @@ def _add_update_arguments(u: argparse.ArgumentParser) -> None:
 
 
 def _cmd_estimate(args: argparse.Namespace) -> int:
+    _check_out_folder(args.out, marker="state.json", what="a state")
     from nbpe import commands
 
     return commands.cli_estimate(args)
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:
+    if args.out is not None:
+        _check_out_file(args.out, "--out")
     from nbpe import commands
 
     return commands.cli_plan(args)

@@ -579,3 +579,18 @@ def test_a_long_decomposition_is_announced(tmp_path, monkeypatch, caplog):
     with caplog.at_level("WARNING", logger="nbpe.objects"):
         objects.load_object(tmp_path / "ring.stl")
     assert any("can take minutes" in r.getMessage() for r in caplog.records)
+
+
+def test_out_of_estimate_and_plan_is_checked_first(work):
+    """Before the cloud is even read (it is absent here)."""
+    (work / "file.txt").write_text("x")
+    _refused(["estimate", "--cloud", "absent.xyz", "--out", "file.txt"], work, "--out",
+             "existing file")
+    _refused(["estimate", "--cloud", "absent.xyz", "--out", "/proc/nbpe-state"], work, "--out",
+             "cannot write")
+    (work / "old").mkdir()
+    (work / "old" / "state.json").write_text("{}")
+    _refused(["estimate", "--cloud", "absent.xyz", "--out", "old"], work, "--out",
+             "already holds a state")
+    (work / "folder").mkdir()
+    _refused(["plan", "nothing", "--out", "folder"], work, "--out", "is a folder")
