@@ -324,6 +324,8 @@ def _add_estimate_arguments(e: argparse.ArgumentParser) -> None:
                    help="built-in object name or mesh path (overrides the scene)")
     e.add_argument("--seed", type=_seed,
                    help=f"random seed in [0, {limits.SEED_MAX}] (default: the scene's, 0)")
+    e.add_argument("--robot", type=_path, help="the robot's MJCF (default: the built-in arm "
+                   "+ SoftHand); checked for what nbpe needs (nbpe.robot_file)")
     e.add_argument("--out", type=_path, required=True, help="new state folder")
     for flag, dest, what in (("hypotheses", "hypotheses", "pose hypotheses H"),
                              ("points", "points", "model points P"),

@@ -754,6 +754,10 @@ def cli_estimate(args: Any) -> int:
     from nbpe import episode, sensing
     from nbpe import scene as scene_mod
 
+    if args.robot is not None:
+        from nbpe import robot_file
+
+        robot_file.check_robot_file(args.robot)
     sc = scene_mod.load_scene(args.scene) if args.scene else scene_mod.default_scene()
     if args.object:
         sc = dataclasses.replace(sc, object=args.object, mass=None)

@@ -283,6 +283,9 @@ class StepRecord:
     object_rotation_deg: float
     wrist_path: np.ndarray
     timings: dict[str, float]
+    hand_path: np.ndarray | None = None  # [T, S, 3] measured sweep's sphere centres (figures)
+    sphere_radii: np.ndarray | None = None  # [S]
+    predicted_stop: np.ndarray | None = None  # [H] each hypothesis' predicted stop waypoint
 
 
 @dataclasses.dataclass(frozen=True)
@@ -415,7 +418,8 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
             timings["execute_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         old_log_w = state.belief.log_w
-        state = pipe.update(state, plan, Outcome.from_execution(ex))
+        outcome = Outcome.from_execution(ex)
+        state = pipe.update(state, plan, outcome)
         timings["update_s"] = time.perf_counter() - t0
         collapsed = False
         try:
@@ -436,6 +440,9 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
             object_displacement=float(ex.displacement_pos),
             object_rotation_deg=float(np.degrees(ex.displacement_angle)),
             wrist_path=np.asarray(plan.action.wrist), timings=timings,
+            hand_path=np.asarray(pipe.measured_sweep(plan.action, outcome).centers),
+            sphere_radii=np.asarray(world.geom.sphere_radius),
+            predicted_stop=np.asarray(plan.predicted_stop),
         ))
         if collapsed:
             termination = "belief collapsed (every hypothesis contradicted by the measurement)"

@@ -365,35 +365,92 @@ def _columns(a: np.ndarray, *, dims: tuple[int, ...]) -> list[np.ndarray]:
 
 
 def plot_action(path: str | os.PathLike, cloud_points, model_points, pose, wrist_path,
-                stop_time: int, *, title: str = "") -> pathlib.Path:
-    """The executed wrist path over the scene (3-D and top view): the part run before the stop
-    in blue, the part not run in light grey, the stop marked with a red cross; the object model
-    at ``pose`` (the estimate) in orange."""
+                stop_time: int, *, title: str = "", hand_path=None, sphere_radii=None,
+                hypotheses=(), max_hypotheses: int = 3) -> pathlib.Path:
+    """One action over the scene: 3-D view, top view (x-y) and side view (x-z).
+
+    The wrist path run before the stop is blue, the part not run light grey, the stop a red
+    cross; the object model at ``pose`` (the estimate) is orange. With ``hand_path [T, S, 3]``
+    (sphere centres per waypoint, m) and ``sphere_radii [S]``, the hand's sphere model is
+    drawn where it stopped (red; the path's end when it completed) and, for each of
+    ``hypotheses`` (``(pose [7], weight, predicted stop waypoint)``, the heaviest
+    ``max_hypotheses``), the object at that hypothesis and the hand where that hypothesis
+    predicts the stop (one colour per hypothesis; dashed outline). A stop "in mid-air" of the
+    wrist then shows the finger spheres that touched.
+    """
+    from matplotlib.patches import Circle
+
     path = _png_path(path)
     cloud = _subsample(_points("cloud_points", cloud_points, allow_empty=True), 20_000)
-    model = se3.pose_apply(np.asarray(pose, np.float32)[None],
-                           np.asarray(_points("model_points", model_points), np.float32)[None])
-    model = np.asarray(model)[0]
+
+    def placed(p):
+        out = se3.pose_apply(np.asarray(p, np.float32)[None],
+                             np.asarray(_points("model_points", model_points), np.float32)[None])
+        return np.asarray(out)[0]
+
+    model = placed(pose)
     wp = np.asarray(wrist_path, np.float64)[:, :3]
-    t = int(np.clip(stop_time, 0, len(wp)))
+    t_n = len(wp)
+    t = int(np.clip(stop_time, 0, t_n))
     ran, rest = wp[: max(t, 1)], wp[max(t - 1, 0):]
-    fig = Figure(figsize=(11, 5))
-    ax3 = fig.add_subplot(1, 2, 1, projection="3d")
-    ax2 = fig.add_subplot(1, 2, 2)
-    allp = np.concatenate([cloud, model, wp]) if cloud.size else np.concatenate([model, wp])
-    for ax, dims in ((ax3, (0, 1, 2)), (ax2, (0, 1))):
+    spheres: list[tuple[np.ndarray, np.ndarray, str, str, str]] = []
+    hyp_models: list[tuple[np.ndarray, str]] = []
+    if hand_path is not None:
+        centres = np.asarray(hand_path, np.float64)
+        radii = np.asarray(sphere_radii, np.float64)
+        if centres.ndim != 3 or centres.shape[0] != t_n or radii.shape != centres.shape[1:2]:
+            raise ValueError(f"hand_path must be [T, S, 3] = [{t_n}, S, 3] with sphere_radii "
+                             f"[S], got {centres.shape} and {radii.shape}")
+        colours = ("tab:green", "tab:purple", "tab:brown", "tab:olive", "tab:cyan")
+        ranked = sorted(hypotheses, key=lambda h: -float(h[1]))[:max_hypotheses]
+        for i, (h_pose, h_w, h_stop) in enumerate(ranked):
+            c = colours[i % len(colours)]
+            k = int(np.clip(h_stop, 0, t_n - 1))
+            when = "never stops" if int(h_stop) >= t_n else f"stop at {int(h_stop)}"
+            spheres.append((centres[k], radii, c, "--",
+                            f"hypothesis {i + 1} (w {float(h_w):.2f}): {when}"))
+            hyp_models.append((placed(h_pose), c))
+        k = min(t, t_n - 1)
+        spheres.append((centres[k], radii, "red", "-",
+                        "hand at the stop" if t < t_n else "hand at the end"))
+    fig = Figure(figsize=(15, 5))
+    ax3 = fig.add_subplot(1, 3, 1, projection="3d")
+    views = ((fig.add_subplot(1, 3, 2), (0, 1), "top view (x-y)"),
+             (fig.add_subplot(1, 3, 3), (0, 2), "side view (x-z)"))
+    parts = [cloud, model, wp, *[m for m, _ in hyp_models], *[c for c, *_ in spheres]]
+    allp = np.concatenate([p for p in parts if p.size])
+    lo, hi = allp.min(0), allp.max(0)
+    for ax, dims in ((ax3, (0, 1, 2)), *((a, d) for a, d, _ in views)):
         sel = functools.partial(_columns, dims=dims)
         if cloud.size:
             ax.scatter(*sel(cloud), s=0.5, color=_CLOUD_GREY, alpha=0.4)
+        for m, c in hyp_models:
+            ax.scatter(*sel(m), s=0.8, color=c, alpha=0.25)
         ax.scatter(*sel(model), s=1.5, color="tab:orange", alpha=0.7)
         ax.plot(*sel(rest), color="0.75", lw=2, label="not run")
         ax.plot(*sel(ran), color="tab:blue", lw=2.5, label="run")
         ax.scatter(*sel(wp[:1]), color="tab:blue", marker="o", s=30)
-        if t < len(wp):
+        if t < t_n:
             ax.scatter(*sel(wp[t:t + 1]), color="red", marker="x", s=60, label="stop")
-    _equal_3d(ax3, allp.min(0), allp.max(0))
-    _top_axes(ax2, allp.min(0), allp.max(0))
-    ax2.legend(loc="upper right", fontsize=8)
+        for centres_t, radii, c, style, label in spheres:
+            if len(dims) == 3:
+                ax.scatter(*sel(centres_t), s=4.0e5 * radii ** 2 / max(
+                    float(np.max(hi - lo)), 0.05) ** 2, color=c, alpha=0.25, label=label)
+                continue
+            for j, (ctr, r) in enumerate(zip(centres_t[:, list(dims)], radii, strict=True)):
+                ax.add_patch(Circle(tuple(ctr), float(r), fill=False, color=c, lw=0.8,
+                                    ls=style, alpha=0.8, label=label if j == 0 else None))
+    _equal_3d(ax3, lo, hi)
+    for ax, dims, name in views:
+        pad = 0.03 * max(float(np.max(hi - lo)), 1e-3)
+        ax.set_xlim(lo[dims[0]] - pad, hi[dims[0]] + pad)
+        ax.set_ylim(lo[dims[1]] - pad, hi[dims[1]] + pad)
+        ax.set_aspect("equal")
+        ax.set_xlabel("xyz"[dims[0]] + " (m)")
+        ax.set_ylabel("xyz"[dims[1]] + " (m)")
+        ax.set_title(name)
+        ax.grid(alpha=0.3)
+    views[1][0].legend(loc="upper right", fontsize=7)
     if title:
         fig.suptitle(title)
     fig.tight_layout()
@@ -473,8 +530,16 @@ def write_run(out: str | os.PathLike, result, *, figures: bool = True) -> pathli
         for step in result.steps:
             name = f"action_{step.index + 1}.png"
             est = snaps[min(step.index, len(snaps) - 1)].estimate
+            before = snaps[min(step.index, len(snaps) - 1)]
+            hyps = ()
+            if step.predicted_stop is not None:
+                w = np.exp(np.asarray(before.log_w, np.float64))
+                hyps = [(before.poses[i], w[i], int(step.predicted_stop[i]))
+                        for i in np.argsort(-w)[:3] if w[i] > 0]
             plot_action(out / name, cloud, result.model_points, est, step.wrist_path,
-                        step.stop_time, title=f"action {step.index + 1}: {step.primitive}, "
+                        step.stop_time, hand_path=step.hand_path,
+                        sphere_radii=step.sphere_radii, hypotheses=hyps,
+                        title=f"action {step.index + 1}: {step.primitive}, "
                         f"stop {step.stop_reason} at {step.stop_time}/{step.n_waypoints}")
             figs.append((name, f"action {step.index + 1} ({step.primitive})"))
         plot_occupancy(out / "occupancy_prior.png", result.grid, result.posterior_initial,
@@ -499,23 +564,54 @@ def write_run(out: str | os.PathLike, result, *, figures: bool = True) -> pathli
 
 
 def _report_md(m: dict, figs: list[tuple[str, str]]) -> str:
+    cfg, sc = m["config"], m["scene"]
+    ent = m["entropy"]
     lines = [
         "# nbpe run", "",
-        f"- object: `{m['scene']['object']}`, seed {m['seed']}",
-        f"- result: {'solved' if m['solved'] else 'not solved'} — position error "
-        f"{m['position_error'] * 100:.2f} cm, rotation error {m['rotation_error_deg']:.1f} deg",
-        f"- entropy: {' → '.join(f'{e:.2f}' for e in m['entropy'])} nats",
-        f"- stopped because: {m['termination']}",
-        f"- mean object displacement per action: {m['mean_object_displacement'] * 1000:.1f} mm",
-        "", "| action | primitive | expected gain | realised gain | stop | reason | "
+        f"nbpe estimated the pose of the object `{sc['object']}` from one simulated depth "
+        f"view, then refined the estimate by moving a compliant robot hand through the scene: "
+        f"each action was chosen for its expected information gain (where the hand touches "
+        f"*and* where it does not: swept space is empty), executed in physics until the wrist "
+        f"force/torque or the hand's joint offsets said it touched, and the belief updated by "
+        f"what was measured. Seed {m['seed']}; {cfg['n_hypotheses']} pose hypotheses, "
+        f"{cfg['n_candidates']} candidate actions per step, {cfg['n_waypoints']} waypoints per "
+        f"action, at most {cfg['max_actions']} actions.", "",
+        "## Result", "",
+        f"- **{'solved' if m['solved'] else 'not solved'}**: the best hypothesis is "
+        f"{m['position_error'] * 100:.2f} cm and {m['rotation_error_deg']:.1f} deg from the "
+        f"true pose (solved: within {cfg['success_position'] * 100:.0f} cm and "
+        f"{cfg['success_rotation_deg']:.0f} deg; errors modulo the object's symmetries).",
+        f"- uncertainty (entropy of the belief, nats; 0 = one pose): "
+        f"{' → '.join(f'{e:.2f}' for e in ent)}"
+        + (f" (the loop stops below {cfg['entropy_threshold']})" if ent else ""),
+        f"- the loop ended because: {m['termination']}",
+        f"- the hand moved the object by {m['mean_object_displacement'] * 1000:.1f} mm per "
+        "action on average (the belief assumes it stays put).",
+        "", "## Actions", "",
+        "Expected gain: what the planner predicted the action would teach (nats); realised "
+        "gain: what the measured outcome did teach. Stop: the waypoint where the action "
+        "stopped, of the action's waypoints (stopping at the last one means it never touched); "
+        "reason: `wrench` (the wrist sensed a force), `joint_offset` (the fingers were "
+        "deflected), `completed`.", "",
+        "| action | primitive | expected gain | realised gain | stop | reason | "
         "displacement (mm) |", "|---|---|---|---|---|---|---|",
     ]
     for s in m["steps"]:
         lines.append(f"| {s['index'] + 1} | {s['primitive']} | {s['expected_gain']:.3f} | "
                      f"{s['realised_gain']:.3f} | {s['stop_time']}/{s['n_waypoints']} | "
                      f"{s['stop_reason']} | {s['object_displacement'] * 1000:.1f} |")
-    lines += ["", "## Figures", ""]
-    lines += [f"![{caption}]({name})" for name, caption in figs]
+    if not m["steps"]:
+        lines.append("| (none) | | | | | | |")
+    if figs:
+        lines += ["", "## Figures", "",
+                  "Belief figures: the measured cloud in grey, the object model at each pose "
+                  "hypothesis in colour (opacity: its weight), the true pose in black. Action "
+                  "figures: the wrist's path (blue: run, grey: not run, red cross: the stop), "
+                  "the hand's spheres where it stopped (red) and where the most likely "
+                  "hypotheses predicted it would stop (dashed, with those hypotheses' object "
+                  "models in the same colour). Occupancy figures: the cells the belief "
+                  "believes occupied.", ""]
+        lines += [f"### {caption}\n\n![{caption}]({name})\n" for name, caption in figs]
     lines += ["", "Machine-readable results: [metrics.json](metrics.json).", ""]
     return "\n".join(lines)
 

@@ -209,3 +209,26 @@ def test_bad_inputs_exit_2_with_one_line(sim, tmp_path, capsys):
     _one_error(capsys, ["plan", str(tmp_path / "nothing")], "no state.json")
     _one_error(capsys, [*base, "--cloud", str(tmp_path / "absent.ply")], "not found")
     assert not (tmp_path / "x").exists()
+
+
+def test_robot_file_check(tmp_path, capsys):
+    from nbpe import robot_file
+    from nbpe.robot import mjcf
+
+    assert robot_file.robot_file_problems(mjcf.ROBOT_XML) == []
+    assert robot_file.check_robot_file(mjcf.ROBOT_XML) == mjcf.ROBOT_XML.resolve()
+    text = mjcf.ROBOT_XML.read_text()
+    copy = tmp_path / "copy.xml"
+    copy.write_text(text)
+    with pytest.raises(robot_file.RobotFileError, match="not implemented yet"):
+        robot_file.check_robot_file(copy)
+    start, end = text.index("<sensor>"), text.index("</sensor>") + len("</sensor>")
+    no_ft = tmp_path / "no_ft.xml"
+    no_ft.write_text(text[:start] + text[end:])
+    problems = robot_file.robot_file_problems(no_ft)
+    assert problems == ["no wrist sensor 'wrist_force'", "no wrist sensor 'wrist_torque'"]
+    (tmp_path / "broken.xml").write_text("<mujoco><worldbody><body></mujoco>")
+    with pytest.raises(robot_file.RobotFileError, match="does not compile"):
+        robot_file.robot_file_problems(tmp_path / "broken.xml")
+    _one_error(capsys, ["estimate", "--cloud", "x.ply", "--robot", str(no_ft), "--out",
+                        str(tmp_path / "s")], "no wrist sensor 'wrist_force'")

@@ -136,3 +136,31 @@ def test_occupancy_bad_input(tmp_path, kwargs, match):
         plot_occupancy(tmp_path / args.pop("path"), args.pop("spec"), args.pop("prob"),
                        **args)
     assert not any(tmp_path.iterdir())
+
+
+def _red(img: np.ndarray) -> int:
+    """Pixels that are clearly red (the stopped hand's spheres and the stop marker)."""
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    return int(np.sum((r > 0.6) & (g < 0.45) & (b < 0.45)))
+
+
+def test_action_figure_draws_the_hand_spheres(tmp_path):
+    from nbpe.report import plot_action
+
+    t_n, s = 6, 5
+    wrist = np.zeros((t_n, 7))
+    wrist[:, 0] = np.linspace(-0.15, 0.0, t_n)
+    wrist[:, 2] = 0.08
+    wrist[:, 3] = 1.0
+    centres = wrist[:, None, :3] + np.linspace(0, 0.04, s)[None, :, None] * [0, 0, -1]
+    radii = np.full(s, 0.01)
+    pose = _poses(1)[0]
+    base = plot_action(tmp_path / "plain.png", _cloud(), _model(), pose, wrist, 3)
+    hand = plot_action(tmp_path / "hand.png", _cloud(), _model(), pose, wrist, 3,
+                       hand_path=centres, sphere_radii=radii,
+                       hypotheses=[(pose, 0.7, 4), (_poses(3)[2], 0.2, t_n)])
+    assert _red(_read_png(hand)) > _red(_read_png(base)) + 50
+    assert _coloured(_read_png(hand)) > _coloured(_read_png(base))
+    with pytest.raises(ValueError, match="hand_path"):
+        plot_action(tmp_path / "bad.png", _cloud(), _model(), pose, wrist, 3,
+                    hand_path=centres[:-1], sphere_radii=radii)
