@@ -74,8 +74,9 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     for name, flag in _SIZE_FLAGS.items():
         ap.add_argument(flag, type=int, default=None, dest=name,
                         help=f"override {name} (full default {SIZES['full'][name]})")
-    ap.add_argument("--measurement", choices=("free_space", "free_space_and_contact"),
-                    default=None, help="measurement model (default: nbpe run's, free_space)")
+    ap.add_argument("--measurement",
+                    choices=("free_space", "free_space_and_contact", "calibrated"), default=None,
+                    help="measurement model (default: nbpe run's, free_space)")
     ap.add_argument("--contact-window", type=int, default=None,
                     help="EpisodeConfig.contact_window (with free_space_and_contact)")
     ap.add_argument("--finger-stop", choices=("touch", "joint_offset"), default=None,

@@ -79,11 +79,14 @@ class EpisodeConfig:
         paper's eqs. 10-13 (fingers touch, deflect by eq. 12 and stop the action only once the
         offset exceeds ``q_thres``); only the rigid links' cells are then free-space evidence
         (``GainConfig.free_space_from``). ``hand = "rigid"`` always stops on touch.
-      sphere_margin: grows every sphere of the planner's hand model and of the measured sweep
-        the update reads by this much (m). The spheres are inscribed in the hand's collision
-        geoms, so without a margin they touch later than the hand does
-        (``experiments/validate_stop_model.py`` measures the lateness and the agreement per
-        margin). The gain's stencil grows to ``GainConfig.max_radius + sphere_margin``.
+      sphere_margin: grows every sphere of the planner's hand model by this much (m) for
+        predicting the stop (``GainConfig.contact_margin``), not for the free space: the
+        planner's predicted free space and the measured sweep the update reads keep the exact
+        (inscribed) spheres, so the surface the hand stopped at is never declared free. The
+        spheres are inscribed in the hand's collision geoms, so without a margin they touch
+        later than the hand does (``experiments/validate_stop_model.py`` measures the lateness
+        and the agreement per margin). The gain's stencil grows to
+        ``GainConfig.max_radius + sphere_margin``.
       contact_window: ``GainConfig.contact_window`` of ``free_space_and_contact``: how many
         waypoints the observed stop may lie from a hypothesis' predicted one and still count
         as its contact.
@@ -151,7 +154,8 @@ class EpisodeConfig:
             raise ValueError(f"EpisodeConfig.prune_threshold must lie in [0, 1), got "
                              f"{self.prune_threshold}")
         gain.GainConfig(measurement=self.measurement,  # validates the name and window
-                        contact_window=self.contact_window)
+                        contact_window=self.contact_window,
+                        outcome_model=self._outcome_model())
         if self.planner not in PLANNERS:
             raise ValueError(f"EpisodeConfig.planner must be one of {PLANNERS}, got "
                              f"{self.planner!r}")
@@ -173,6 +177,12 @@ class EpisodeConfig:
         return dataclasses.replace(self.prior, n_chains=self.n_hypotheses,
                                    n_steps=self.prior_steps)
 
+    def _outcome_model(self) -> gain.OutcomeModel | None:
+        """``gain.outcome_model``, else the shipped one for ``measurement="calibrated"``."""
+        if self.gain.outcome_model is not None or self.measurement != "calibrated":
+            return self.gain.outcome_model
+        return gain.default_outcome_model()
+
     def gain_config(self, geom: robot.RobotGeometry | None = None) -> gain.GainConfig:
         """The planner's model; its joint-offset threshold is the executor's. Given the
         robot's geometry, the stencil is sized to its largest sphere (+ margin), and the
@@ -191,7 +201,8 @@ class EpisodeConfig:
         return dataclasses.replace(self.gain, measurement=self.measurement, sensor=self.sensor,
                                    q_thres=self.execute.q_thres,
                                    contact_window=self.contact_window, max_radius=max_radius,
-                                   radius_classes=classes)
+                                   radius_classes=classes, contact_margin=self.sphere_margin,
+                                   outcome_model=self._outcome_model())
 
     def execution_model(self, scene: scene_mod.Scene) -> mujoco.MjModel:
         """The physics model the executor runs (the hand made rigid for ``hand="rigid"``)."""
@@ -203,15 +214,14 @@ class EpisodeConfig:
         """``action_one -> Sweep`` of the planner's fast model: every hand sphere counts as
         rigid (a touch stops) for the rigid hand and for ``finger_stop="touch"``."""
         return functools.partial(robot.sweep, geom, params,
-                                 rigid_hand=self.hand == "rigid" or self.finger_stop == "touch",
-                                 margin=self.sphere_margin)
+                                 rigid_hand=self.hand == "rigid" or self.finger_stop == "touch")
 
     def measured_sweep(self, geom: robot.RobotGeometry, params: robot.SynergyParams,
                        action_one: Any, result: execute.ExecutionResult) -> Any:
         """The sweep of the executed (measured) configurations, labelled like the hand that
-        ran them (the executor labels it like the soft hand's nominal one)."""
-        measured = robot.inflate_sweep(execute.executed_sweep(geom, params, action_one, result),
-                                       self.sphere_margin)
+        ran them (the executor labels it like the soft hand's nominal one), in the exact
+        spheres (``sphere_margin`` grows only the planner's contact spheres)."""
+        measured = execute.executed_sweep(geom, params, action_one, result)
         return robot.rigid_hand_sweep(measured) if self.hand == "rigid" else measured
 
     def action_config(self) -> actions_mod.ActionConfig:
@@ -233,7 +243,8 @@ class EpisodeConfig:
 _OWNED: dict[str, tuple[str, ...]] = {
     "prior": ("n_chains", "n_steps"),
     "actions": ("n_waypoints", "primitives"),
-    "gain": ("measurement", "contact_window", "sensor", "q_thres", "radius_classes"),
+    "gain": ("measurement", "contact_window", "sensor", "q_thres", "radius_classes",
+             "contact_margin"),
     "execute": (),
 }
 

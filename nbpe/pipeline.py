@@ -344,7 +344,8 @@ class Pipeline:
         sweep = self.measured_sweep(plan.action, outcome)
         b, log_odds = gain.update_belief(state.belief, state.log_odds, sweep, outcome.stop_time,
                                          self.world.spec, self.update_config,
-                                         predicted_stop=plan.predicted_stop)
+                                         predicted_stop=plan.predicted_stop,
+                                         primitive=plan.action.primitive)
         b = belief_mod.prune(b, threshold=self.config.prune_threshold)
         return LoopState(belief=b, log_odds=log_odds)
 

@@ -106,7 +106,13 @@ def test_config_rejects_bad_planner_and_primitives():
     with pytest.raises(ValueError, match="sphere_margin"):
         episode.EpisodeConfig(sphere_margin=-0.001)
     grown = episode.EpisodeConfig(sphere_margin=0.004)
-    assert grown.planner_sweep_fn(None, None).keywords["margin"] == 0.004
+    # The margin grows the planner's contact spheres only: its free space and the measured
+    # sweep keep the exact ones.
+    assert "margin" not in grown.planner_sweep_fn(None, None).keywords
+    assert grown.gain_config().contact_margin == 0.004
+    assert episode.EpisodeConfig().gain_config().contact_margin == 0.0
+    calibrated = episode.EpisodeConfig(measurement="calibrated").gain_config()
+    assert calibrated.outcome_model == gain.default_outcome_model()
     assert grown.gain_config().max_radius == pytest.approx(gain.GainConfig.max_radius + 0.004)
     touch = episode.EpisodeConfig(planner="touch_only").planner_config()
     assert touch.measurement == "free_space_and_contact" and touch.sensor.beta == 0.5
@@ -172,4 +178,5 @@ def test_gain_config_gives_the_robot_small_stencils_that_cover_every_sphere(marg
     sweep_fn = cfg.planner_sweep_fn(geom, params)
     for a in range(3):
         one = jax.tree.map(lambda x, a=a: x[a], acts)
-        assert not bool(gain.raster._truncated(sweep_fn(one), gcfg))
+        grown = gain.measurement._grown(sweep_fn(one), gcfg.contact_margin)
+        assert not bool(gain.raster._truncated(grown, gcfg))

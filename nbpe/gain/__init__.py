@@ -64,7 +64,13 @@ not overlap what it touches).
 (a proper distribution over the ``T + 1`` outcomes). Hypotheses that predict no contact by
 ``tau``, or an earlier one, lose about ``log(T / eps)`` nats. With ``contact_window = k > 0``
 the ``1 - eps`` is spread over the ``n_i`` stops within ``k`` timesteps of ``s_i`` and
-``eps`` over the other ``T + 1 - n_i`` outcomes.
+``eps`` over the other ``T + 1 - n_i`` outcomes. ``calibrated`` replaces that ad-hoc noise
+by ``p(tau | s_i, primitive)`` estimated from physics rollouts (:mod:`nbpe.gain.outcome`:
+smoothed tables of the offset observed - predicted, a stop elsewhere, a missed stop, a stop
+where none was predicted). With ``contact_margin > 0`` the stop ``s_i`` is predicted from the
+spheres grown by that margin while the free space stays the sweep's own spheres' (two sets of
+fields), so a geometry grown to touch when the real hand does never declares free the surface
+it stopped at.
 
 **Gain (eqs. 16-19).** ``w'_i(tau) ∝ w_i exp(L_i(tau) [+ log p(tau | i)])`` and
 ``KL(tau) = sum_i w'_i (log w'_i - log w_i)``. The expected gain is
@@ -98,10 +104,12 @@ the same program.
 """
 
 from nbpe.gain.config import GainConfig, GainResult, radius_classes_for
+from nbpe.gain.outcome import OutcomeModel, default_outcome_model
 from nbpe.gain.scorer import bytes_per_action, make_scorer
 from nbpe.gain.update import first_occupancy, outcome_posteriors, swept_cells, update_belief
 
 __all__ = [
-    "GainConfig", "GainResult", "bytes_per_action", "first_occupancy", "make_scorer",
-    "outcome_posteriors", "radius_classes_for", "swept_cells", "update_belief",
+    "GainConfig", "GainResult", "OutcomeModel", "bytes_per_action", "default_outcome_model",
+    "first_occupancy", "make_scorer", "outcome_posteriors", "radius_classes_for", "swept_cells",
+    "update_belief",
 ]

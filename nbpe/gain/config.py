@@ -15,12 +15,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nbpe.gain.outcome import OutcomeModel
 from nbpe.occupancy import SensorModel
 from nbpe.types import pytree_dataclass
 
 Array = jax.Array
 
-_MEASUREMENTS = ("free_space", "free_space_and_contact")
+_MEASUREMENTS = ("free_space", "free_space_and_contact", "calibrated")
 _OCCUPANCY = ("fields", "direct")
 _DTYPES = {"int8": jnp.int8, "int16": jnp.int16, "int32": jnp.int32}
 
@@ -30,8 +31,19 @@ class GainConfig:
     """Static configuration of the stop model, measurement model and scorer (hashable).
 
     Attributes:
-      measurement: ``"free_space"`` (the paper: only the swept free space is evidence) or
-        ``"free_space_and_contact"`` (the stop time is evidence too, see the module docstring).
+      measurement: ``"free_space"`` (the paper: only the swept free space is evidence),
+        ``"free_space_and_contact"`` (the stop time is evidence too, with noise
+        ``contact_noise`` over ``contact_window``, see the module docstring) or
+        ``"calibrated"`` (the stop time is evidence through ``outcome_model``, per primitive).
+      outcome_model: the ``"calibrated"`` model's ``p(observed stop | predicted stop,
+        primitive)`` (:class:`~nbpe.gain.outcome.OutcomeModel`); required for it. The scorer
+        reads each action's primitive from ``Actions.primitive``.
+      contact_margin: the stop is predicted from the spheres grown by this much (m), the free
+        space (predicted and measured) from the sweep's own spheres: a contact geometry that
+        touches as early as the real hand without declaring free the surface it stopped at.
+        0: one set of fields for both. Otherwise a second set of fields is rastered (about
+        twice the raster work); ``max_radius`` and ``radius_classes`` must hold the grown
+        radii.
       contact_noise: ``eps`` in (0, 1) of ``free_space_and_contact``: probability that the
         observed stop time is not the one the stop model predicts for the true pose (a false or
         missed contact detection, or a stop model error), spread uniformly over the ``T`` other
@@ -88,7 +100,7 @@ class GainConfig:
         one timestep apart). Other backends always use ``"matmul"``.
     """
 
-    measurement: Literal["free_space", "free_space_and_contact"] = "free_space"
+    measurement: Literal["free_space", "free_space_and_contact", "calibrated"] = "free_space"
     contact_noise: float = 0.01
     contact_window: int = 0
     q_thres: float = 3.0
@@ -104,6 +116,8 @@ class GainConfig:
     region: Literal["belief", "grid"] = "belief"
     deflection_precision: Literal["float32", "tf32x3"] = "float32"
     deflection_kernel: Literal["matmul", "pallas"] = "matmul"
+    outcome_model: OutcomeModel | None = None
+    contact_margin: float = 0.0
 
     def __post_init__(self) -> None:
         if self.measurement not in _MEASUREMENTS:
@@ -151,6 +165,16 @@ class GainConfig:
         if self.free_space_from not in ("rigid", "all"):
             raise ValueError(f"GainConfig.free_space_from must be 'rigid' or 'all', got "
                              f"{self.free_space_from!r}")
+        if self.measurement == "calibrated" and not isinstance(self.outcome_model, OutcomeModel):
+            raise ValueError("GainConfig.measurement='calibrated' needs an OutcomeModel in "
+                             f"outcome_model, got {type(self.outcome_model).__name__}")
+        if self.outcome_model is not None and not isinstance(self.outcome_model, OutcomeModel):
+            raise ValueError(f"GainConfig.outcome_model must be an OutcomeModel or None, got "
+                             f"{type(self.outcome_model).__name__}")
+        if not (np.isfinite(self.contact_margin) and 0.0 <= self.contact_margin):
+            raise ValueError(f"GainConfig.contact_margin must be finite and >= 0 (m), got "
+                             f"{self.contact_margin}")
+        object.__setattr__(self, "contact_margin", float(self.contact_margin))
         if not isinstance(self.sensor, SensorModel):
             raise ValueError(f"GainConfig.sensor must be a SensorModel, got {type(self.sensor)}")
 

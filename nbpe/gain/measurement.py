@@ -14,10 +14,11 @@ import numpy as np
 
 from nbpe.belief import Belief
 from nbpe.gain.config import GainConfig
+from nbpe.gain.outcome import _outcome_loglik
 from nbpe.gain.raster import _cell_rows, _direct_point_times, _fields, _masked_scatter, _stencil
 from nbpe.gain.stop import _stop_times_chunk
 from nbpe.occupancy import GridSpec, swept_log_odds
-from nbpe.types import Sweep
+from nbpe.types import Sweep, replace
 
 Array = jax.Array
 
@@ -39,6 +40,7 @@ class _Evaluation(NamedTuple):
     stop: Array  # [H] int32, T = never
     rigid_stop: Array  # [H] bool, the stop is a rigid contact
     loglik: Array  # [H, T + 1] log-likelihood of each outcome (free space [+ contact])
+    contact: Array  # [H, T + 1] log p(tau | i) of the stop evidence (0 under free_space)
 
 
 def _free_times(times: Array, config: GainConfig) -> Array:
@@ -106,35 +108,62 @@ def _point_times_chunk(ctx: _Context, sweeps: Sweep, spec: GridSpec, config: Gai
     return jnp.swapaxes(fields, 0, 1)[ctx.rows]  # [H, P, C, NF] row gather
 
 
+def _grown(sweeps: Sweep, margin: float) -> Sweep:
+    """``sweeps`` with every active sphere's radius grown by ``margin`` (m)."""
+    r = jnp.asarray(sweeps.radii, jnp.float32)
+    return replace(sweeps, radii=jnp.where(r > 0, r + margin, r))
+
+
+def _stop_loglik(stop: Array, primitive: Array | None, t_n: int, config: GainConfig) -> Array:
+    """``[C, H, T + 1]`` log-likelihood of the stop evidence for ``stop [C, H]`` under the
+    measurement model (0 under ``free_space``); ``primitive [C]`` for ``calibrated``."""
+    if config.measurement == "free_space_and_contact":
+        return jax.vmap(_contact_loglik, in_axes=(0, None, None, None))(
+            stop, t_n, config.contact_noise, config.contact_window)
+    if config.measurement == "calibrated":
+        if primitive is None:
+            raise ValueError("measurement='calibrated' needs each action's primitive (score "
+                             "nbpe.types.Actions, or pass primitive to the update)")
+        prim = jnp.broadcast_to(jnp.asarray(primitive, jnp.int32), stop.shape[:1])
+        return jax.vmap(_outcome_loglik, in_axes=(0, 0, None, None))(
+            stop, prim, t_n, config.outcome_model)
+    return jnp.zeros((*stop.shape, t_n + 1), jnp.float32)
+
+
 def _evaluate_chunk(ctx: _Context, sweeps: Sweep, spec: GridSpec, config: GainConfig,
-                    stop: Array | None = None, region: tuple[int, int, int] | None = None
-                    ) -> _Evaluation:
+                    stop: Array | None = None, region: tuple[int, int, int] | None = None,
+                    primitive: Array | None = None) -> _Evaluation:
     """Stop times and outcome log-likelihoods of ``C`` actions (``sweeps`` batched over ``C``;
     every field of the result gets a leading ``C``). ``stop [C, H]`` overrides the stop model
-    (e.g. predicted stops the caller already has)."""
+    (e.g. predicted stops the caller already has). ``primitive [C]``: the actions' primitive
+    indices (``calibrated`` only). With ``contact_margin > 0`` the stop comes from the grown
+    spheres' fields and the free space from the sweep's own."""
     t_n = int(sweeps.centers.shape[1])
     times = _point_times_chunk(ctx, sweeps, spec, config, region)
     if stop is None:
-        stop, rigid_stop = _stop_times_chunk(times, ctx.normals, sweeps, ctx.q_weights, config)
+        contact_times = times if config.contact_margin == 0 else _point_times_chunk(
+            ctx, _grown(sweeps, config.contact_margin), spec, config, region)
+        stop, rigid_stop = _stop_times_chunk(contact_times, ctx.normals, sweeps,
+                                             ctx.q_weights, config)
     else:
         stop = jnp.asarray(stop, jnp.int32)
         rigid_stop = jnp.zeros(stop.shape, bool)
     free = _free_times(times, config)  # [H, P, C]
     loglik = _vmap_chunk(lambda f: _swept_loglik(f, ctx.llr, t_n), in_axis=2)(free)
-    if config.measurement == "free_space_and_contact":
-        loglik = loglik + jax.vmap(_contact_loglik, in_axes=(0, None, None, None))(
-            stop, t_n, config.contact_noise, config.contact_window)
-    return _Evaluation(stop=stop, rigid_stop=rigid_stop, loglik=loglik)
+    contact = _stop_loglik(stop, primitive, t_n, config)
+    return _Evaluation(stop=stop, rigid_stop=rigid_stop, loglik=loglik + contact,
+                       contact=contact)
 
 
 def _evaluate(ctx: _Context, sweep: Sweep, spec: GridSpec, config: GainConfig,
-              stop: Array | None = None, region: tuple[int, int, int] | None = None
-              ) -> _Evaluation:
+              stop: Array | None = None, region: tuple[int, int, int] | None = None,
+              primitive: Array | None = None) -> _Evaluation:
     """:func:`_evaluate_chunk` of one action (shared by the scorer's tests and the real
     update)."""
     one = jax.tree.map(lambda x: jnp.asarray(x)[None], sweep)
     ev = _evaluate_chunk(ctx, one, spec, config, None if stop is None else
-                         jnp.asarray(stop)[None], region)
+                         jnp.asarray(stop)[None], region,
+                         None if primitive is None else jnp.asarray(primitive)[None])
     return jax.tree.map(lambda x: x[0], ev)
 
 
@@ -157,10 +186,8 @@ def _outcome_terms(log_w: Array, ev: _Evaluation, config: GainConfig) -> dict[st
     taus = jnp.arange(t_n + 1)
     p_stop = jnp.sum(jnp.where(ev.stop[:, None] == taus, w[:, None], 0.0), axis=0)
     survival = jnp.sum(jnp.where(ev.stop[:, None] > taus, w[:, None], 0.0), axis=0)
-    if config.measurement == "free_space_and_contact":
-        lik = jnp.exp(_contact_loglik(ev.stop, t_n, config.contact_noise,
-                                      config.contact_window))
-        p_outcome = jnp.sum(w[:, None] * lik, axis=0)
+    if config.measurement != "free_space":
+        p_outcome = jnp.sum(w[:, None] * jnp.exp(ev.contact), axis=0)
     else:
         p_outcome = p_stop
     return dict(

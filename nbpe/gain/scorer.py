@@ -24,7 +24,13 @@ from nbpe.gain.checks import (
     _sweep_sizes,
 )
 from nbpe.gain.config import _DEFAULT_CONFIG, _DTYPES, GainConfig, GainResult
-from nbpe.gain.measurement import _Context, _context, _evaluate_chunk, _outcome_terms
+from nbpe.gain.measurement import (
+    _Context,
+    _context,
+    _evaluate_chunk,
+    _grown,
+    _outcome_terms,
+)
 from nbpe.gain.raster import _belief_region, _class_bounds, _stencil, _truncated
 from nbpe.occupancy import GridSpec
 from nbpe.types import Actions, Sweep
@@ -32,17 +38,20 @@ from nbpe.types import Actions, Sweep
 Array = jax.Array
 
 def _score_chunk(ctx: _Context, sweeps: Sweep, spec: GridSpec, config: GainConfig,
-                 q_dim: int, region: tuple[int, int, int] | None) -> dict[str, Array]:
-    """Scores of the ``C`` actions of ``sweeps`` (batched over ``C``)."""
+                 q_dim: int, region: tuple[int, int, int] | None,
+                 primitive: Array | None = None) -> dict[str, Array]:
+    """Scores of the ``C`` actions of ``sweeps`` (batched over ``C``; ``primitive [C]`` their
+    primitive indices, for the ``calibrated`` measurement)."""
     t_n, _, _, nj = _sweep_sizes(jax.tree.map(lambda x: x[0], sweeps))
     _check_time_dtype(t_n, config)
     if nj != q_dim:
         raise ValueError(f"q_weights has {q_dim} entries but the sweep's hand has NJ = {nj} "
                          f"joints")
-    ev = _evaluate_chunk(ctx, sweeps, spec, config, region=region)
+    ev = _evaluate_chunk(ctx, sweeps, spec, config, region=region, primitive=primitive)
     out = jax.vmap(_outcome_terms, in_axes=(None, 0, None))(ctx.log_w, ev, config)
     del out["kl_raw"]
-    out["truncated"] = jax.vmap(_truncated, in_axes=(0, None))(sweeps, config)
+    grown = sweeps if config.contact_margin == 0 else _grown(sweeps, config.contact_margin)
+    out["truncated"] = jax.vmap(_truncated, in_axes=(0, None))(grown, config)
     if config.keep_stop_time:
         out["stop_time"] = ev.stop
     return out
@@ -59,13 +68,24 @@ def _map_actions(ctx: _Context, actions: Any, *, sweep_fn: Callable[[Any], Sweep
         if not isinstance(sweeps, Sweep):
             raise ValueError(f"sweep_fn must return an nbpe.types.Sweep, got "
                              f"{type(sweeps).__name__}")
-        return _score_chunk(ctx, sweeps, spec, config, q_dim, region)
+        primitive = _primitive_leaf(a)
+        return _score_chunk(ctx, sweeps, spec, config, q_dim, region, primitive)
 
     # Explicit sizes: a -1 cannot be inferred when a leaf has a zero-size axis (L = 0).
     chunks = jax.tree.map(lambda x: x.reshape(x.shape[0] // chunk, chunk, *x.shape[1:]),
                           actions)
     out = lax.map(one_chunk, chunks)
     return jax.tree.map(lambda x: x.reshape(x.shape[0] * x.shape[1], *x.shape[2:]), out)
+
+
+def _primitive_leaf(actions: Any) -> Array | None:
+    """The actions' primitive indices: ``Actions.primitive`` or a mapping's ``"primitive"``
+    entry (None if there is none)."""
+    if isinstance(actions, Actions):
+        return actions.primitive
+    if isinstance(actions, dict) and "primitive" in actions:
+        return actions["primitive"]
+    return None
 
 
 def _leading_size(actions: Any) -> int:
@@ -111,7 +131,8 @@ def make_scorer(spec: GridSpec, config: GainConfig = _DEFAULT_CONFIG, *,
       ``scorer(belief, log_odds, actions, valid=None) -> GainResult`` where ``belief`` is an
       :class:`nbpe.belief.Belief` (``H`` hypotheses of ``P`` points), ``log_odds [G]`` the
       measured grid, ``actions`` any PyTree with leading axis ``A`` (if it is an
-      :class:`nbpe.types.Actions`, its ``valid`` is the default mask) and ``valid [A]`` bool.
+      :class:`nbpe.types.Actions`, its ``valid`` is the default mask; ``calibrated`` reads
+      its ``primitive``, or a dict's ``"primitive"`` entry) and ``valid [A]`` bool.
       One compilation per distinct set of shapes; calls with the same shapes reuse it.
     """
     if not isinstance(spec, GridSpec):

@@ -68,16 +68,18 @@ def swept_cells(sweep_one: Sweep, spec: GridSpec, until: int | Array,
 
 @functools.partial(jax.jit, static_argnames=("spec", "config"))
 def _outcome_posteriors_jit(belief: Belief, log_odds: Array, sweep: Sweep, q_weights: Array,
-                            spec: GridSpec, config: GainConfig) -> tuple[Array, Array]:
+                            primitive: Array | None, spec: GridSpec, config: GainConfig
+                            ) -> tuple[Array, Array]:
     ctx = _context(belief, log_odds, q_weights, spec, config)
-    ev = _evaluate(ctx, sweep, spec, config)
+    ev = _evaluate(ctx, sweep, spec, config, primitive=primitive)
     return _outcome_posterior(ctx.log_w, ev.loglik)[1], ev.stop
 
 
 def outcome_posteriors(belief: Belief, log_odds: Array, sweep_one: Sweep, spec: GridSpec,
-                       config: GainConfig = _DEFAULT_CONFIG, *, q_weights: Any
-                       ) -> tuple[Array, Array]:
-    """The scorer's hypothetical posteriors for one action.
+                       config: GainConfig = _DEFAULT_CONFIG, *, q_weights: Any,
+                       primitive: int | Array | None = None) -> tuple[Array, Array]:
+    """The scorer's hypothetical posteriors for one action (``primitive``: its primitive index,
+    needed by the ``calibrated`` measurement).
 
     Returns:
       ``(log_post [H, T + 1], stop [H])``: normalised posterior log-weights for every outcome
@@ -90,18 +92,31 @@ def outcome_posteriors(belief: Belief, log_odds: Array, sweep_one: Sweep, spec: 
     qw = jnp.asarray(q_weights, jnp.float32)
     if qw.shape != (nj,):
         raise ValueError(f"q_weights must be [NJ] = [{nj}], got {qw.shape}")
-    return _outcome_posteriors_jit(belief, log_odds, sweep_one, qw, spec, config)
+    return _outcome_posteriors_jit(belief, log_odds, sweep_one, qw, _primitive(primitive, config),
+                                   spec, config)
+
+
+def _primitive(primitive: int | Array | None, config: GainConfig) -> Array | None:
+    """The action's primitive index as an int32 scalar; required by ``calibrated``."""
+    if primitive is None:
+        if config.measurement == "calibrated":
+            raise ValueError("measurement='calibrated' needs the action's primitive")
+        return None
+    prim = jnp.asarray(primitive, jnp.int32)
+    if prim.shape != ():
+        raise ValueError(f"primitive must be a scalar index, got shape {prim.shape}")
+    return prim
 
 
 @functools.partial(jax.jit, static_argnames=("spec", "config"))
 def _update_jit(belief: Belief, log_odds: Array, sweep: Sweep, stop_time: Array,
-                predicted_stop: Array | None, q_weights: Array, spec: GridSpec,
-                config: GainConfig) -> tuple[Belief, Array]:
+                predicted_stop: Array | None, q_weights: Array, primitive: Array | None,
+                spec: GridSpec, config: GainConfig) -> tuple[Belief, Array]:
     ctx = _context(belief, log_odds, q_weights, spec, config)
     stop = predicted_stop
     if config.measurement == "free_space":
         stop = jnp.zeros(ctx.log_w.shape, jnp.int32)  # unused by the free-space likelihood
-    ev = _evaluate(ctx, sweep, spec, config, stop=stop)
+    ev = _evaluate(ctx, sweep, spec, config, stop=stop, primitive=primitive)
     d, _ = _outcome_posterior(ctx.log_w, ev.loglik)
     log_w = _normalize(ctx.log_w + jnp.take(d, stop_time, axis=1))
     f_all = _first_free(_fields(sweep, spec, config), spec, config)
@@ -112,14 +127,15 @@ def _update_jit(belief: Belief, log_odds: Array, sweep: Sweep, stop_time: Array,
 
 def update_belief(belief: Belief, log_odds: Array, sweep_one: Sweep, stop_time: int | Array,
                   spec: GridSpec, config: GainConfig = _DEFAULT_CONFIG, *,
-                  predicted_stop: Array | None = None, q_weights: Any = None
-                  ) -> tuple[Belief, Array]:
+                  predicted_stop: Array | None = None, q_weights: Any = None,
+                  primitive: int | Array | None = None) -> tuple[Belief, Array]:
     """Bayes update (eqs. 8-9) after executing one action that stopped at ``stop_time``.
 
     The same likelihood as the scorer's for that outcome: the cells occupied by any sphere at
     ``t < stop_time`` are measured free (the grid gets :func:`nbpe.occupancy.integrate_swept` of
     them) and each hypothesis is reweighted by the ratio of eq. 3 over its swept cells, plus the
-    stop evidence under ``free_space_and_contact``.
+    stop evidence under ``free_space_and_contact`` or ``calibrated``. The free space is the
+    sweep's own spheres' (never grown by ``contact_margin``): pass the robot's real geometry.
 
     Args:
       belief: prior belief (``H`` hypotheses).
@@ -128,8 +144,9 @@ def update_belief(belief: Belief, log_odds: Array, sweep_one: Sweep, stop_time: 
         may pass the measured configurations).
       stop_time: observed stop timestep in ``[0, T]`` (``T``: the action completed).
       predicted_stop: ``[H]`` stop times the scorer predicted (``GainResult.stop_time[a]``);
-        only used by ``free_space_and_contact``, which otherwise recomputes them and then needs
-        ``q_weights [NJ]``.
+        only used by ``free_space_and_contact`` and ``calibrated``, which otherwise recompute
+        them (from the spheres grown by ``contact_margin``) and then need ``q_weights [NJ]``.
+      primitive: the action's primitive index (``Actions.primitive``); ``calibrated`` only.
     Returns:
       ``(belief with updated log_w, log_odds [G])``; poses, cells and normals are unchanged.
     """
@@ -145,12 +162,12 @@ def update_belief(belief: Belief, log_odds: Array, sweep_one: Sweep, stop_time: 
                              f"{jnp.shape(predicted_stop)}")
         predicted_stop = jnp.asarray(predicted_stop, jnp.int32)
     if q_weights is None:
-        if config.measurement == "free_space_and_contact" and predicted_stop is None:
-            raise ValueError("free_space_and_contact needs predicted_stop or q_weights to know "
+        if config.measurement != "free_space" and predicted_stop is None:
+            raise ValueError(f"{config.measurement} needs predicted_stop or q_weights to know "
                              "which hypotheses predict this stop")
         q_weights = np.zeros((nj,), np.float32)
     qw = jnp.asarray(q_weights, jnp.float32)
     if qw.shape != (nj,):
         raise ValueError(f"q_weights must be [NJ] = [{nj}], got {qw.shape}")
     return _update_jit(belief, log_odds, sweep_one, jnp.asarray(stop_time, jnp.int32),
-                       predicted_stop, qw, spec, config)
+                       predicted_stop, qw, _primitive(primitive, config), spec, config)

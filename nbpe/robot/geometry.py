@@ -2,15 +2,17 @@
 from a compiled model so the analytic models and the physics use the same numbers.
 
 The sphere model covers the F/T sensor and the hand (:data:`~nbpe.robot.mjcf.SWEEP_ROOT_BODY`
-and distal) with spheres inscribed in the collision geoms of groups
+and distal) with spheres fitted to the collision geoms of groups
 :data:`~nbpe.robot.mjcf.RIGID_GROUP` (sensor, palm) and
-:data:`~nbpe.robot.mjcf.COMPLIANT_GROUP` (finger phalanges); the arm links outside it get
-bounding points for the table check.
+:data:`~nbpe.robot.mjcf.COMPLIANT_GROUP` (finger phalanges): inscribed in them (an inner
+approximation, ``"inscribed"``) or covering them (the union of the spheres contains every geom,
+``"covering"``); the arm links outside it get bounding points for the table check.
 """
 
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -33,6 +35,9 @@ from nbpe.robot.mjcf import (
 from nbpe.types import pytree_dataclass, static_field
 
 Array = jax.Array
+
+SphereCover = Literal["inscribed", "covering"]
+SPHERE_COVERS: tuple[str, ...] = ("inscribed", "covering")
 
 
 @pytree_dataclass
@@ -124,19 +129,30 @@ class RobotGeometry:
 
     @classmethod
     def from_mjmodel(cls, model: mujoco.MjModel, *, prefix: str = PREFIX,
-                     sphere_spacing: float = 1.25) -> RobotGeometry:
+                     sphere_spacing: float = 1.25,
+                     sphere_cover: SphereCover = "inscribed") -> RobotGeometry:
         """Build from a compiled model that contains the robot (alone or in a scene).
 
         Args:
           model: compiled model; the robot's ancestors must be static (no joints above it).
           prefix: the robot's name prefix in ``model``.
           sphere_spacing: distance between neighbouring sphere centres along a capsule or box,
-            in units of the sphere radius (1.25: the union of spheres covers at least 78 % of
-            the capsule radius between two centres).
+            in units of the capsule radius or the box's smallest half-size.
+            ``"inscribed"``: 1.25 leaves at least 78 % of the capsule radius covered between
+            two centres. ``"covering"``: each sphere's radius grows to cover its share of the
+            geom, ``sqrt(r^2 + (d / 2)^2)`` for centres ``d`` apart along a capsule of radius
+            ``r``, so a smaller spacing (e.g. 0.5: 3 % larger radii) means less excess.
+          sphere_cover: ``"inscribed"`` (every sphere inside its geom: the hand as the fast
+            model sees it touches late) or ``"covering"`` (the union of the spheres contains
+            every geom: a capsule by spheres on its axis, a box by the circumscribed spheres of
+            a grid of near-cubic cells, of side at most ``sphere_spacing`` times its smallest
+            half-size; the hand as the fast model sees it touches no later than the real one).
         """
         if not 0.2 <= sphere_spacing <= 2.0:
             raise ValueError(f"sphere_spacing must lie in [0.2, 2], got {sphere_spacing}")
-        return _build_geometry(model, prefix, sphere_spacing)
+        if sphere_cover not in SPHERE_COVERS:
+            raise ValueError(f"sphere_cover must be one of {SPHERE_COVERS}, got {sphere_cover!r}")
+        return _build_geometry(model, prefix, sphere_spacing, sphere_cover)
 
 
 def _subtree(model: mujoco.MjModel, root: int) -> list[int]:
@@ -147,14 +163,33 @@ def _subtree(model: mujoco.MjModel, root: int) -> list[int]:
     return sorted(inside)
 
 
-def _geom_spheres(model: mujoco.MjModel, g: int, spacing: float) -> list[tuple[np.ndarray, float]]:
-    """Spheres (body-frame centre, radius) covering geom ``g``."""
+def _geom_spheres(model: mujoco.MjModel, g: int, spacing: float,
+                  cover: SphereCover = "inscribed") -> list[tuple[np.ndarray, float]]:
+    """Spheres (body-frame centre, radius) approximating geom ``g``: inscribed in it or, for
+    ``cover="covering"``, with a union that contains it."""
     gtype, size = model.geom_type[g], model.geom_size[g]
     rot = np.zeros(9)
     mujoco.mju_quat2Mat(rot, model.geom_quat[g])
     rot = rot.reshape(3, 3)
     if gtype == mujoco.mjtGeom.mjGEOM_SPHERE:
         local, radius = np.zeros((1, 3)), float(size[0])
+    elif cover == "covering" and gtype == mujoco.mjtGeom.mjGEOM_CAPSULE:
+        # Centres d apart on the axis; a capsule point is within r of an axis point, which is
+        # within d / 2 of a centre: radius sqrt(r^2 + (d / 2)^2) covers it.
+        r, half = float(size[0]), float(size[1])
+        n = max(1, math.ceil(2 * half / (spacing * r)) + 1)
+        d = 2 * half / (n - 1) if n > 1 else 0.0
+        local = np.stack([np.zeros(n), np.zeros(n), np.linspace(-half, half, n)], -1)
+        radius = math.hypot(r, d / 2)
+    elif cover == "covering" and gtype == mujoco.mjtGeom.mjGEOM_BOX:
+        # A grid of cells of side <= spacing * min half-size; each cell is contained in its
+        # circumscribed sphere (radius = half its diagonal), so their union contains the box.
+        h = np.asarray(size[:3], np.float64)
+        n = np.maximum(1, np.ceil(2 * h / (spacing * h.min()) - 1e-9)).astype(int)
+        cell = h / n  # half sizes of one cell
+        axes = [np.linspace(-hk + ck, hk - ck, nk) for hk, ck, nk in zip(h, cell, n, strict=True)]
+        local = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        radius = float(np.linalg.norm(cell))
     elif gtype == mujoco.mjtGeom.mjGEOM_CAPSULE:
         radius, half = float(size[0]), float(size[1])
         n = max(1, math.ceil(2 * half / (spacing * radius)) + 1)
@@ -192,7 +227,8 @@ def _geom_bound_points(model: mujoco.MjModel, g: int) -> list[tuple[np.ndarray, 
     return [(c, radius) for c in local @ rot.T + model.geom_pos[g]]
 
 
-def _build_geometry(model: mujoco.MjModel, prefix: str, spacing: float) -> RobotGeometry:
+def _build_geometry(model: mujoco.MjModel, prefix: str, spacing: float,
+                    cover: SphereCover) -> RobotGeometry:
     body_id = mujoco.mjtObj.mjOBJ_BODY
     root = _id(model, body_id, BASE_BODY, prefix)
     bodies = _subtree(model, root)
@@ -295,7 +331,7 @@ def _build_geometry(model: mujoco.MjModel, prefix: str, spacing: float) -> Robot
                 link_of_body[b] = len(link_body)
                 link_body.append(local[b])
                 link_point.append(model.geom_pos[g].copy())
-            for c, r in _geom_spheres(model, g, spacing):
+            for c, r in _geom_spheres(model, g, spacing, cover):
                 s_body.append(local[b])
                 s_local.append(c)
                 s_radius.append(r)
