@@ -3,13 +3,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
 import numpy as np
 import pytest
 
-from nbpe import cli, commands, episode, execute, state
+from nbpe import cli, commands, episode, execute, measured, state
 from nbpe import scene as scene_mod
 from nbpe.pipeline import Outcome, Pipeline
 
@@ -34,7 +35,7 @@ def sim(tmp_path_factory):
 
     depth = sensing.render_depth(pipe.world.model, data, sc.camera)
     view = pipe.capture(data, key=k_view)
-    commands.write_cloud_ply(root / "cloud.ply", view)
+    measured.write_cloud_ply(root / "cloud.ply", view)
     np.save(root / "depth.npy", depth)
     result = episode.run_episode(sc, cfg, seed=SEED, progress=False)
     rc = cli.main(["estimate", "--cloud", str(root / "cloud.ply"), "--table-plane", "0,0,1,0",
@@ -44,7 +45,7 @@ def sim(tmp_path_factory):
 
 
 def test_ply_round_trip_is_exact(sim):
-    back = commands.read_cloud_view(sim["root"] / "cloud.ply", camera_pose=np.eye(4),
+    back = measured.read_cloud_view(sim["root"] / "cloud.ply", camera_pose=np.eye(4),
                                     frame="world")
     for name in ("points", "normals", "valid"):
         np.testing.assert_array_equal(np.asarray(getattr(back, name))[np.asarray(back.valid)],
@@ -151,8 +152,8 @@ def test_estimate_from_a_depth_image(sim, tmp_path):
     p = np.asarray(sensing.camera_pose(sc.camera), np.float64)
     depth = np.load(sim["root"] / "depth.npy")
     assert depth.shape == (k.height, k.width)
-    view = commands.read_depth_view(sim["root"] / "depth.npy",
-                                    camera_pose=commands.pose_matrix(p),
+    view = measured.read_depth_view(sim["root"] / "depth.npy",
+                                    camera_pose=measured.pose_matrix(p),
                                     intrinsics=(k.fx, k.fy, k.cx, k.cy))
     ref = sensing.depth_to_view(depth, sc.camera)
     np.testing.assert_array_equal(np.asarray(view.valid), np.asarray(ref.valid))
@@ -181,9 +182,9 @@ def test_bad_inputs_exit_2_with_one_line(sim, tmp_path, capsys):
     base = ["estimate", "--out", str(tmp_path / "x"), *FLAGS]
     ply = sim["root"] / "cloud.ply"
     # Millimetres.
-    mm = commands.dataclasses.replace(view, points=view.points * 1000.0,
+    mm = dataclasses.replace(view, points=view.points * 1000.0,
                                       origin=view.origin * 1000.0)
-    commands.write_cloud_ply(tmp_path / "mm.ply", mm)
+    measured.write_cloud_ply(tmp_path / "mm.ply", mm)
     _one_error(capsys, [*base, "--cloud", str(tmp_path / "mm.ply"), "--camera-pose",
                         "0,0,0,1,0,0,0", "--cloud-frame", "world"], "millimetres")
     # Only NaN.
@@ -232,3 +233,45 @@ def test_robot_file_check(tmp_path, capsys):
         robot_file.robot_file_problems(tmp_path / "broken.xml")
     _one_error(capsys, ["estimate", "--cloud", "x.ply", "--robot", str(no_ft), "--out",
                         str(tmp_path / "s")], "no wrist sensor 'wrist_force'")
+
+
+def test_depth_png_in_millimetres(sim, tmp_path):
+    from PIL import Image
+
+    from nbpe import sensing
+
+    sc = sim["scene"]
+    k = sensing.intrinsics(sc.camera)
+    depth = np.load(sim["root"] / "depth.npy")
+    mm = np.where(np.isfinite(depth), np.round(depth * 1000), 0).astype(np.uint16)
+    Image.fromarray(mm).save(tmp_path / "d.png")
+    pose = measured.pose_matrix(np.asarray(sensing.camera_pose(sc.camera), np.float64))
+    view = measured.read_depth_view(tmp_path / "d.png", camera_pose=pose,
+                                    intrinsics=(k.fx, k.fy, k.cx, k.cy))
+    ref = sensing.depth_to_view(mm * 0.001, sc.camera)
+    np.testing.assert_array_equal(np.asarray(view.valid), np.asarray(ref.valid))
+    ok = np.asarray(ref.valid)
+    np.testing.assert_allclose(np.asarray(view.points)[ok], np.asarray(ref.points)[ok],
+                               atol=2e-6)
+    with pytest.raises(state.StateError, match="millimetres"):
+        measured.read_depth_view(tmp_path / "d.png", camera_pose=pose, depth_scale=1.0,
+                                 intrinsics=(k.fx, k.fy, k.cx, k.cy))
+
+
+def test_update_with_a_new_cloud(sim, tmp_path):
+    """A second view folded in with the outcome: more free space in the grid, the step
+    recorded as having a new cloud."""
+    folder = tmp_path / "state"
+    shutil.copytree(sim["root"] / "state", folder)
+    doc = commands.plan_step(folder)
+    outcome = tmp_path / "o.json"
+    outcome.write_text(json.dumps({
+        "plan_id": doc["plan_id"], "stop_time": doc["n_waypoints"], "reason": "completed",
+        "q_arm": [w["arm_joints"] for w in doc["waypoints"]]}))
+    before = state.load(folder)
+    assert cli.main(["update", str(folder), str(outcome), "--cloud",
+                     str(sim["root"] / "cloud.ply")]) == 0
+    after = state.load(folder)
+    assert after.meta["history"][-1]["new_cloud"] is True
+    # The same view again makes its free cells freer (log-odds only go down there).
+    assert np.sum(after.log_odds < before.log_odds - 1e-6) > 100
