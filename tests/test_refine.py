@@ -1,6 +1,7 @@
 """nbpe.refine (resample-move) and nbpe.belief.pose_spread against brute-force references."""
 
 import dataclasses
+import logging
 
 import jax
 import jax.numpy as jnp
@@ -200,12 +201,24 @@ def test_resample_move_deterministic_and_key_dependent():
 
 def test_resample_move_no_recompile_between_steps():
     b, ev, surface = _belief_problem(0)
-    out, _ = _run(b, ev, surface, jax.random.key(0))
-    n = refine._resample_move._cache_size()
     b2, ev2, _ = _belief_problem(1)
-    _run(out, ev, surface, jax.random.key(1))
-    _run(b2, ev2, surface, jax.random.key(2))
-    assert refine._resample_move._cache_size() == n
+    out, _ = _run(b, ev, surface, jax.random.key(0))
+    records: list[str] = []
+
+    class _Collect(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            records.append(record.getMessage())
+
+    handler = _Collect(level=logging.DEBUG)
+    logging.getLogger("jax").addHandler(handler)
+    try:
+        with jax.log_compiles():
+            jax.block_until_ready(_run(out, ev, surface, jax.random.key(1)))
+            jax.block_until_ready(_run(b2, ev2, surface, jax.random.key(2)))
+    finally:
+        logging.getLogger("jax").removeHandler(handler)
+    compiled = [m for m in records if "ompil" in m]
+    assert not compiled, compiled
 
 
 def test_resample_move_keeps_weights_above_the_ess_threshold_and_collapsed_beliefs():
