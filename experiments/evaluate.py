@@ -49,10 +49,32 @@ _SIZE_FLAGS = {"n_hypotheses": "--hypotheses", "n_points": "--points",
                "prior_steps": "--prior-steps", "max_actions": "--max-actions"}
 RESULTS = pathlib.Path(__file__).resolve().parent / "results" / "evaluate"
 
-METRICS = ("success", "actions_to_success", "n_actions", "position_error_final",
+# The scenes an evaluation can run (``--setting``): the default one; each built-in object with
+# its distinguishing side hidden from the camera (``occlusion="full"``: the camera on -x, the
+# feature on +x) or in view (``"none"``); and objects of our own making (eval_objects.py).
+SETTINGS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "mug_visible": dict(object="mug", occlusion="none"),
+    **{f"{o}_hidden": dict(object=o, occlusion="full")
+       for o in ("bottle", "box", "bowl", "drill")},
+    "knob_hidden": dict(own="knob_cylinder", occlusion="full"),
+    "knob_visible": dict(own="knob_cylinder", occlusion="none"),
+    "thin_plate": dict(own="thin_plate", occlusion="half"),
+    "tall_bottle": dict(own="tall_bottle", occlusion="full"),
+}
+
+# Tight success (the mission's bounds) beside the loose one of ``EpisodeConfig``.
+TIGHT_POSITION = 0.005     # m
+TIGHT_ROTATION_DEG = 5.0
+# A belief is "confident" below this entropy (nats) or with its pose spread under the
+# configured spread criterion; confident and wrong (> 1 cm or > 15 deg) must never happen.
+CONFIDENT_NATS = 0.5
+
+METRICS = ("success", "success_tight", "success_prior", "success_tight_prior",
+           "actions_to_success", "actions_to_success_tight", "n_actions", "position_error_final",
            "rotation_error_deg_final", "mean_displacement", "displacement_max",
-           "entropy_initial", "entropy_final", "ess_initial", "true_mass_initial",
-           "true_mass_final", "wall_s")
+           "entropy_initial", "entropy_final", "gain_ratio", "stops_outside",
+           "confident_wrong", "ess_initial", "true_mass_initial", "true_mass_final", "wall_s")
 
 # Set once per process: the first trial it runs compiles the jitted functions.
 _STATE = {"trials_run": 0}
@@ -87,6 +109,15 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                     help="EpisodeConfig.sphere_margin in m (default: nbpe run's, 0.005)")
     ap.add_argument("--entropy-threshold", type=float, default=0.3,
                     help="stop an episode below this belief entropy (nats; nbpe run's default)")
+    ap.add_argument("--setting", choices=tuple(SETTINGS), default="default",
+                    help="the scene (default: nbpe run's default scene); see SETTINGS")
+    ap.add_argument("--planner", choices=("information_gain", "random", "touch_only",
+                                          "ignore_stop"), default=None,
+                    help="EpisodeConfig.planner (default: nbpe run's, information_gain)")
+    ap.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
+                    help="resample-move after the prior and every update (default: nbpe run's)")
+    ap.add_argument("--spread-stop", action=argparse.BooleanOptionalAction, default=None,
+                    help="stop once the pose spread is small (default: nbpe run's)")
     args = ap.parse_args(argv)
     if args.seeds is None:
         args.seeds = 2 if args.quick else 10
@@ -121,15 +152,44 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
     # Model options other than nbpe run's defaults travel with the sizes: they are overrides
     # of the same configuration, and a log made with other ones is refused like other sizes.
     for name in ("measurement", "contact_window", "finger_stop", "collision_scale",
-                 "sphere_margin"):
+                 "sphere_margin", "planner", "refine", "spread_stop"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)
     return sizes
 
 
 def trials_of(args: argparse.Namespace) -> list[dict[str, Any]]:
-    return [dict(scene="default", seed=s)
+    return [dict(scene=args.setting, seed=s)
             for s in range(args.first_seed, args.first_seed + args.seeds)]
+
+
+def scene_of(setting: str) -> Any:
+    """The scene of a ``SETTINGS`` entry."""
+    from nbpe import scene as scene_mod
+
+    spec = dict(SETTINGS[setting])
+    if not spec:
+        return scene_mod.default_scene()
+    own = spec.pop("own", None)
+    if own is not None:
+        import eval_objects
+
+        spec.update(eval_objects.object_args(own))
+    return _sweep.make_scene(**spec)
+
+
+def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
+    """The episode configuration: the CPU defaults with ``sizes`` and options applied."""
+    from nbpe import belief, episode, refine
+
+    opts = dict(sizes)
+    switches = {}
+    if "refine" in opts:
+        switches["refine"] = refine.RefineConfig() if opts.pop("refine") else None
+    if "spread_stop" in opts:
+        switches["spread_stop"] = belief.SpreadCriterion() if opts.pop("spread_stop") else None
+    return episode.auto_config(backend="cpu", **opts, **switches,
+                               entropy_threshold=entropy_threshold)
 
 
 def _true_mass(poses: np.ndarray, log_w: np.ndarray, true_pose: np.ndarray, *,
@@ -173,7 +233,35 @@ def evaluation_record(result: Any) -> dict[str, Any]:
     k = actions_to_success(rec["position_error"], rec["rotation_error_deg"],
                            max_pos=cfg.success_position, max_rot_deg=cfg.success_rotation_deg)
     disp = rec["displacement"]
+    tight = [p < TIGHT_POSITION and r < TIGHT_ROTATION_DEG
+             for p, r in zip(rec["position_error"], rec["rotation_error_deg"], strict=True)]
+    loose = [p < cfg.success_position and r < cfg.success_rotation_deg
+             for p, r in zip(rec["position_error"], rec["rotation_error_deg"], strict=True)]
+    k_tight = actions_to_success(rec["position_error"], rec["rotation_error_deg"],
+                                 max_pos=TIGHT_POSITION, max_rot_deg=TIGHT_ROTATION_DEG)
+    final = result.snapshots[-1]
+    crit = cfg.spread_stop
+    spread_met = crit is not None and final.position_spread < crit.position \
+        and final.rotation_spread_deg < crit.rotation_deg
+    confident = final.entropy < CONFIDENT_NATS or spread_met
+    expected = float(np.sum(rec["expected_gain"])) if result.steps else 0.0
+    outside = [float(np.sum(s.predicted_stop_distribution[max(0, s.stop_time - 1):
+                                                          s.stop_time + 2])) < 1e-3
+               for s in result.steps]
     rec.update({
+        "success_tight": float(tight[-1] and len(result.steps) <= cfg.max_actions),
+        "success_prior": float(loose[0]),
+        "success_tight_prior": float(tight[0]),
+        "actions_to_success_tight": k_tight,
+        "gain_ratio": float(np.sum(rec["realised_gain"]) / expected) if expected > 0 else None,
+        "stop_outside": outside,
+        "stops_outside": float(np.mean(outside)) if outside else None,
+        "confident": float(confident),
+        "confident_wrong": float(confident and not loose[-1]),
+        "position_spread": [s.position_spread for s in result.snapshots],
+        "rotation_spread_deg": [s.rotation_spread_deg for s in result.snapshots],
+        "ess_before_move": [None if math.isnan(s.ess_before_move) else s.ess_before_move
+                            for s in result.steps],
         "ess": [s.ess for s in result.snapshots],
         "true_mass": mass,
         "true_mass_initial": mass[0],
@@ -205,13 +293,12 @@ def run_one(params: Mapping[str, Any], sizes: Mapping[str, int], *,
             entropy_threshold: float) -> dict[str, Any]:
     """One trial: the default scene, the CPU configuration with ``sizes``, seed ``params``."""
     from nbpe import episode
-    from nbpe import scene as scene_mod
 
     first = _STATE["trials_run"] == 0
     t0 = time.perf_counter()
-    cfg = episode.auto_config(backend="cpu", **sizes, entropy_threshold=entropy_threshold)
-    result = episode.run_episode(scene_mod.default_scene(), cfg, seed=int(params["seed"]),
-                                 progress=False)
+    cfg = config_of(sizes, entropy_threshold)
+    result = episode.run_episode(scene_of(params.get("scene", "default")), cfg,
+                                 seed=int(params["seed"]), progress=False)
     rec = evaluation_record(result)
     rec["wall_s"] = time.perf_counter() - t0
     rec["first_in_process"] = first
@@ -248,19 +335,36 @@ def summary_text(records: Sequence[Mapping[str, Any]], env: Mapping[str, Any]) -
     succ = [r for r in records if r["success"]]
     disp = mean_ci95(r["mean_displacement"] for r in records)
     max_actions = env["sizes"]["max_actions"]
+    def count(key: str) -> int:
+        return int(sum(bool(r.get(key)) for r in records))
+
+    outside = [x for r in records for x in r.get("stop_outside", [])]
+    ratios = [r["gain_ratio"] for r in records if r.get("gain_ratio") is not None]
+    tight_k = [r["actions_to_success_tight"] for r in records
+               if r.get("actions_to_success_tight") is not None]
+    setting = records[0]["params"].get("scene", "default") if records else "default"
     lines = [
-        "# evaluate: the default run over seeds\n",
+        f"# evaluate: {setting}, over seeds\n",
         f"{n} seeds; sizes {env['sizes']}; entropy threshold {env['entropy_threshold']}; "
         f"device {env['device']}, jax {env['jax']}, machine {env['machine']} "
         f"({env['cpu_count']} CPUs); code {env['commit']}\n",
-        "## Checks (issue #6)\n",
-        f"- resolved (final estimate within 1 cm and 15 deg of the true pose, at most "
-        f"{max_actions} actions): **{len(succ)}/{n} seeds** "
-        f"({'most seeds' if len(succ) > n / 2 else 'NOT most seeds'})",
+        "## Checks\n",
+        f"- within 5 mm and 5 deg: **{count('success_tight')}/{n}** after the last action "
+        f"(at most {max_actions}), {count('success_tight_prior')}/{n} after the prior; "
+        f"actions to get there (solved seeds): "
+        f"{_fmt(float(np.mean(tight_k)) if tight_k else None)}",
+        f"- within 1 cm and 15 deg: **{len(succ)}/{n}** after the last action, "
+        f"{count('success_prior')}/{n} after the prior",
+        f"- confident (entropy < {CONFIDENT_NATS} nats or pose spread under the stop "
+        f"criterion) and wrong (> 1 cm or > 15 deg): **{count('confident_wrong')}** seeds "
+        f"({count('confident')} confident)",
+        f"- realised / expected gain of the chosen actions: "
+        f"{_fmt(float(np.mean(ratios)) if ratios else None)} (mean over seeds); stops "
+        f"outside every hypothesis' predicted window (+-1 waypoint): "
+        f"{sum(outside)}/{len(outside)}",
         f"- mean object displacement per action: **{disp[0] * 1000:.2f} mm** "
-        f"[95% interval {disp[1] * 1000:.2f}, {disp[2] * 1000:.2f}] "
-        f"({'below' if disp[0] < 0.01 else 'NOT below'} 1 cm); largest single displacement "
-        f"{max(r['displacement_max'] for r in records) * 1000:.1f} mm",
+        f"[95% interval {disp[1] * 1000:.2f}, {disp[2] * 1000:.2f}]; largest single "
+        f"displacement {max(r['displacement_max'] for r in records) * 1000:.1f} mm",
         "",
         "## Mean [95% t interval] over seeds\n",
         "Errors in m / deg, displacement in m, times in s; `actions_to_success` over the "

@@ -29,8 +29,9 @@ import numpy as np
 from nbpe import actions as actions_mod
 from nbpe import belief as belief_mod
 from nbpe import execute, gain, occupancy, prior, robot, se3
+from nbpe import refine as refine_mod
 from nbpe import scene as scene_mod
-from nbpe.pipeline import PLANNERS, LoopState, Outcome, Pipeline, realised_gain
+from nbpe.pipeline import PLANNERS, Outcome, Pipeline, realised_gain
 from nbpe.progress import Stages
 
 Array = jax.Array
@@ -103,6 +104,13 @@ class EpisodeConfig:
       gain: the scorer's settings (``nbpe.gain.GainConfig``); ``measurement``,
         ``contact_window``, ``sensor`` come from here, ``q_thres`` from ``execute`` and the
         stencil from the robot's geometry. :meth:`gain_config`.
+      refine: resample-move after the prior and after every update
+        (``nbpe.refine.RefineConfig``: MH moves under the view's eq. 1 score and the current
+        grid's occupancy evidence), so the estimate can get finer than the prior's particles;
+        ``None``: the paper's loop (the particles never move).
+      spread_stop: stop once the belief's pose spread (``nbpe.belief.pose_spread``, modulo
+        the object's symmetries) is below both bounds (``nbpe.belief.SpreadCriterion``);
+        ``None``: the entropy threshold alone. Either criterion stops the loop.
       execute: the executor's controller and stopping-rule settings
         (``nbpe.execute.ExecConfig``): the one source of the thresholds of eqs. 10-11, which
         the planner's fast model uses too.
@@ -134,6 +142,8 @@ class EpisodeConfig:
     actions: actions_mod.ActionConfig = actions_mod.ActionConfig()
     gain: gain.GainConfig = gain.GainConfig()
     execute: execute.ExecConfig = execute.ExecConfig()
+    refine: refine_mod.RefineConfig | None = None
+    spread_stop: belief_mod.SpreadCriterion | None = belief_mod.SpreadCriterion()
 
     def __post_init__(self) -> None:
         for name in ("n_hypotheses", "n_points", "n_candidates", "n_waypoints", "prior_steps",
@@ -274,7 +284,10 @@ def auto_config(*, backend: str | None = None, **overrides: Any) -> EpisodeConfi
 
 @dataclasses.dataclass(frozen=True)
 class StepRecord:
-    """What happened in one planning + execution step (plain Python / numpy values)."""
+    """What happened in one planning + execution step (plain Python / numpy values);
+    ``realised_gain`` is the Bayes update's (before any resample-move), ``ess_after`` the
+    belief's at the end of the step, ``ess_before_move`` the update's (NaN without
+    ``EpisodeConfig.refine``)."""
 
     index: int
     primitive: str
@@ -297,6 +310,7 @@ class StepRecord:
     hand_path: np.ndarray | None = None  # [T, S, 3] measured sweep's sphere centres (figures)
     sphere_radii: np.ndarray | None = None  # [S]
     predicted_stop: np.ndarray | None = None  # [H] each hypothesis' predicted stop waypoint
+    ess_before_move: float = float("nan")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -312,6 +326,8 @@ class BeliefSnapshot:
     estimate: np.ndarray
     position_error: float
     rotation_error_deg: float
+    position_spread: float = float("nan")
+    rotation_spread_deg: float = float("nan")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -367,12 +383,27 @@ def snapshot(b: belief_mod.Belief, true_pose: np.ndarray, symmetry: se3.Symmetry
     est = np.asarray(belief_mod.best_pose(b))
     pos_err, rot_err = se3.pose_error_sym(jnp.asarray(true_pose, jnp.float32), jnp.asarray(est),
                                           symmetry)
+    spread = belief_mod.pose_spread(b, symmetry)
     return BeliefSnapshot(
         poses=np.asarray(b.poses), log_w=np.asarray(b.log_w),
         entropy=float(belief_mod.entropy(b)), ess=float(belief_mod.effective_sample_size(b)),
         estimate=est, position_error=float(pos_err),
         rotation_error_deg=float(np.degrees(float(rot_err))),
+        position_spread=float(spread.position), rotation_spread_deg=float(spread.rotation_deg),
     )
+
+
+def known(config: EpisodeConfig, snap: BeliefSnapshot) -> str | None:
+    """Why the loop may stop now (the pose is known), or ``None``: the weight entropy below
+    ``entropy_threshold`` or the pose spread below ``spread_stop``."""
+    if snap.entropy < config.entropy_threshold:
+        return f"entropy below {config.entropy_threshold} nats"
+    crit = config.spread_stop
+    if crit is not None and snap.position_spread < crit.position \
+            and snap.rotation_spread_deg < crit.rotation_deg:
+        return (f"pose spread below {crit.position * 1000:g} mm and {crit.rotation_deg:g} "
+                "deg")
+    return None
 
 
 def episode_keys(seed: int) -> tuple[Array, Array, Array, Array]:
@@ -402,8 +433,7 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
         cloud = np.asarray(view.points)[np.asarray(view.valid)]
 
     with stages(f"prior belief ({config.n_hypotheses} chains)"):
-        state = LoopState(belief=pipe.prior_belief(view, log_odds, key=k_prior),
-                          log_odds=log_odds)
+        state = pipe.initial_state(view, log_odds, key=k_prior)
     posterior_initial = np.asarray(belief_mod.occupancy_posterior(state.belief, log_odds))
     occupancy_initial = np.asarray(log_odds)
 
@@ -412,8 +442,9 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
     steps: list[StepRecord] = []
     termination = f"max_actions ({config.max_actions}) reached"
     for k in range(config.max_actions):
-        if snapshots[-1].entropy < config.entropy_threshold:
-            termination = f"entropy below {config.entropy_threshold} nats"
+        why = known(config, snapshots[-1])
+        if why is not None:
+            termination = why
             break
         with stages(f"action {k + 1}/{config.max_actions}: plan ({config.n_candidates} "
                     "candidates)"):
@@ -430,13 +461,18 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
         t0 = time.perf_counter()
         old_log_w = state.belief.log_w
         outcome = Outcome.from_execution(ex)
-        state = pipe.update(state, plan, outcome)
+        state = pipe.bayes_update(state, plan, outcome)
         timings["update_s"] = time.perf_counter() - t0
         collapsed = False
         try:
             belief_mod.check_belief(state.belief)
         except belief_mod.BeliefCollapsed:
             collapsed = True
+        gained = 0.0 if collapsed else realised_gain(state.belief.log_w, old_log_w)
+        if config.refine is not None and not collapsed:
+            t0 = time.perf_counter()
+            state = pipe.move(state, key=jax.random.fold_in(jax.random.fold_in(k_plan, k), 1))
+            timings["move_s"] = time.perf_counter() - t0
         snap = snapshots[-1] if collapsed else snapshot(state.belief, true_pose, symmetry)
         steps.append(StepRecord(
             index=k, primitive=plan.primitive, expected_gain=plan.expected_gain,
@@ -444,7 +480,9 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
             predicted_stop_distribution=plan.stop_distribution.tolist(),
             stop_time=int(ex.stop_time), stop_reason=str(ex.reason),
             n_waypoints=config.n_waypoints,
-            realised_gain=0.0 if collapsed else realised_gain(state.belief.log_w, old_log_w),
+            realised_gain=gained,
+            ess_before_move=float("nan") if state.moved is None
+            else float(state.moved.ess_before),
             entropy_before=snapshots[-1].entropy, entropy_after=snap.entropy,
             ess_after=snap.ess, position_error_after=snap.position_error,
             rotation_error_deg_after=snap.rotation_error_deg,
@@ -460,8 +498,7 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
             break
         snapshots.append(snap)
     else:
-        if snapshots[-1].entropy < config.entropy_threshold:
-            termination = f"entropy below {config.entropy_threshold} nats"
+        termination = known(config, snapshots[-1]) or termination
 
     return EpisodeResult(
         scene=scene, config=config, seed=seed, true_pose=true_pose,

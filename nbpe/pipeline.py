@@ -31,6 +31,7 @@ import numpy as np
 from nbpe import actions as actions_mod
 from nbpe import belief as belief_mod
 from nbpe import execute, gain, objects, occupancy, prior, robot, sensing
+from nbpe import refine as refine_mod
 from nbpe import scene as scene_mod
 from nbpe.belief import Belief
 from nbpe.types import Actions, Sweep, pytree_dataclass
@@ -99,10 +100,16 @@ class LoopState:
     Attributes:
       belief: the particle belief over the object's pose (``H`` hypotheses).
       log_odds: ``[G]`` the occupancy grid (the view and every swept free cell so far).
+      view: the view's eq. 1 score as a function of pose (``nbpe.refine.ViewEvidence``),
+        which resample-move needs; ``None`` when ``EpisodeConfig.refine`` is off.
+      moved: what the last resample-move did (``nbpe.refine.RefineStats``: ESS before and
+        after, acceptance); ``None`` if none ran.
     """
 
     belief: Belief
     log_odds: Array
+    view: Any = None
+    moved: Any = None
 
 
 class PriorStages(NamedTuple):
@@ -281,10 +288,42 @@ class Pipeline:
         belief_mod.check_belief(b)
         return b
 
+    def initial_state(self, view: sensing.DepthView, log_odds: Array, *, key: Array
+                      ) -> LoopState:
+        """The loop's first state from a view already integrated into ``log_odds``: the
+        prior belief (``key``), then, with ``EpisodeConfig.refine``, the view's evidence
+        (``fold_in(key, 1)``) and a resample-move under it (``fold_in(key, 2)``)."""
+        state = LoopState(belief=self.prior_belief(view, log_odds, key=key), log_odds=log_odds)
+        if self.config.refine is None:
+            return state
+        ev = refine_mod.view_evidence(self.world.surfaces[0], view,
+                                      key=jax.random.fold_in(key, 1),
+                                      config=self.config.prior_config())
+        return self.move(dataclasses.replace(state, view=ev), key=jax.random.fold_in(key, 2))
+
     def observe(self, view: sensing.DepthView, *, key: Array) -> LoopState:
-        """The loop's first state from one depth view: grid, then the prior belief."""
+        """The loop's first state from one depth view: grid, then :meth:`initial_state`."""
         log_odds, _ = self.integrate(view)
-        return LoopState(belief=self.prior_belief(view, log_odds, key=key), log_odds=log_odds)
+        return self.initial_state(view, log_odds, key=key)
+
+    def move(self, state: LoopState, *, key: Array) -> LoopState:
+        """Resample-move (``nbpe.refine.resample_move``) under everything measured so far: the
+        view's eq. 1 score and the current grid's occupancy evidence (eqs. 2-3), which holds
+        every executed action's swept free space. The particles can then get finer than the
+        prior's. A collapsed belief is returned unchanged."""
+        cfg = self.config
+        if cfg.refine is None:
+            raise ValueError("Pipeline.move needs EpisodeConfig.refine (it is None)")
+        if state.view is None:
+            raise ValueError("Pipeline.move needs the state's view evidence (LoopState.view); "
+                             "build the state with Pipeline.initial_state or observe")
+        w = self.world
+        ev = refine_mod.evidence(state.view, state.log_odds, w.collisions[0], w.spec,
+                                 cfg.sensor)
+        b, stats = refine_mod.resample_move(state.belief, key=key, evidence=ev,
+                                            collision=w.collisions[0], spec=w.spec,
+                                            config=cfg.refine)
+        return dataclasses.replace(state, belief=b, moved=stats)
 
     # ---------------------------------------------------------------- plan
 
@@ -335,11 +374,10 @@ class Pipeline:
         hand that ran them (``EpisodeConfig.measured_sweep``)."""
         return self.config.measured_sweep(self.world.geom, self.world.params, action, outcome)
 
-    def update(self, state: LoopState, plan: Plan, outcome: Outcome) -> LoopState:
+    def bayes_update(self, state: LoopState, plan: Plan, outcome: Outcome) -> LoopState:
         """Bayes update (eqs. 8-9) by the measured free space (and, with
-        ``free_space_and_contact``, the stop), then pruning. Raises ``ValueError`` for an
-        outcome that does not fit the plan; check the result with
-        ``nbpe.belief.check_belief`` (every hypothesis may be contradicted)."""
+        ``free_space_and_contact``, the stop), then pruning; the particles do not move.
+        Raises ``ValueError`` for an outcome that does not fit the plan."""
         outcome.check(plan.action, int(np.shape(self.world.params.E)[0]))
         sweep = self.measured_sweep(plan.action, outcome)
         b, log_odds = gain.update_belief(state.belief, state.log_odds, sweep, outcome.stop_time,
@@ -347,7 +385,22 @@ class Pipeline:
                                          predicted_stop=plan.predicted_stop,
                                          primitive=plan.action.primitive)
         b = belief_mod.prune(b, threshold=self.config.prune_threshold)
-        return LoopState(belief=b, log_odds=log_odds)
+        return dataclasses.replace(state, belief=b, log_odds=log_odds, moved=None)
+
+    def update(self, state: LoopState, plan: Plan, outcome: Outcome, *,
+               key: Array | None = None) -> LoopState:
+        """:meth:`bayes_update`, then (``EpisodeConfig.refine``) :meth:`move` with ``key``.
+        Check the result with ``nbpe.belief.check_belief``: every hypothesis may be
+        contradicted (a collapsed belief is not moved)."""
+        new = self.bayes_update(state, plan, outcome)
+        if self.config.refine is None:
+            return new
+        if key is None:
+            raise ValueError("Pipeline.update needs key= when EpisodeConfig.refine is set "
+                             "(the resample-move's draws)")
+        if not bool(np.any(np.isfinite(np.asarray(new.belief.log_w)))):
+            return new
+        return self.move(new, key=key)
 
 
 PLANNERS = ("information_gain", "random", "touch_only", "ignore_stop")

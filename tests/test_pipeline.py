@@ -8,11 +8,11 @@ import jax
 import numpy as np
 import pytest
 
-from nbpe import episode, execute, gain, pipeline, prior
+from nbpe import belief, episode, execute, gain, pipeline, prior, refine
 from nbpe.scene import default_scene
 
 TINY = dict(n_hypotheses=16, n_points=80, n_candidates=8, n_waypoints=8, prior_steps=30,
-            max_actions=2, entropy_threshold=0.0)
+            max_actions=2, entropy_threshold=0.0, spread_stop=None)
 
 
 @pytest.fixture(scope="module")
@@ -147,3 +147,38 @@ def test_sub_configs_have_one_source():
     # replace keeps working on a composed config
     again = dataclasses.replace(cfg, n_waypoints=11)
     assert again.action_config().n_waypoints == 11
+
+
+def test_refine_moves_particles_and_reports_ess(config):
+    """With resample-move on, the prior's and each update's particles move (new poses, the
+    footprint recomputed), ESS is reported, and the same key gives the same state."""
+    cfg = dataclasses.replace(config, refine=refine.RefineConfig(n_moves=2))
+    pipe = pipeline.Pipeline.from_scene(default_scene(), cfg, seed=0)
+    k_view, k_prior, k_plan, _ = episode.episode_keys(0)
+    data = pipe.world.new_data()
+    view = pipe.capture(data, key=k_view)
+    log_odds, _ = pipe.integrate(view)
+    unmoved = pipe.prior_belief(view, log_odds, key=k_prior)
+    state = pipe.initial_state(view, log_odds, key=k_prior)
+    assert state.view is not None and state.moved is not None
+    assert 1.0 <= float(state.moved.ess_after) <= cfg.n_hypotheses
+    assert not np.array_equal(np.asarray(state.belief.poses), np.asarray(unmoved.poses))
+    again = pipe.initial_state(view, log_odds, key=k_prior)
+    np.testing.assert_array_equal(np.asarray(again.belief.poses), np.asarray(state.belief.poses))
+    plan = pipe.plan(state, key=k_plan)
+    outcome = pipeline.Outcome.from_execution(pipe.execute(plan, data))
+    with pytest.raises(ValueError, match="key="):
+        pipe.update(state, plan, outcome)
+    new = pipe.update(state, plan, outcome, key=jax.random.key(3))
+    assert new.moved is not None
+    assert np.isfinite(np.asarray(new.belief.log_w)).any()
+    assert not np.any(np.isnan(np.asarray(new.belief.poses)))
+
+
+def test_spread_stop_ends_the_loop_when_the_pose_is_known(config):
+    loose = dataclasses.replace(config, spread_stop=belief.SpreadCriterion(position=10.0,
+                                                                           rotation_deg=360.0))
+    result = episode.run_episode(default_scene(), loose, seed=0, progress=False)
+    assert result.steps == [] and result.termination.startswith("pose spread below")
+    snap = result.snapshots[0]
+    assert snap.position_spread >= 0 and snap.rotation_spread_deg >= 0
