@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from nbpe import cli, episode, gain, report, se3
+from nbpe import cli, episode, gain, pipeline, report, se3
 from nbpe.scene import default_scene
 
 TINY = dict(n_hypotheses=32, n_points=120, n_candidates=16, n_waypoints=12, prior_steps=60,
@@ -127,10 +127,10 @@ def test_planners_choose_among_valid_candidates():
     kl = np.array([[0.0, 5.0], [0.0, 0.2], [0.0, 0.9], [0.0, 0.1]])
     res = types.SimpleNamespace(kl=kl, best=3)
     cands = types.SimpleNamespace(valid=np.array([False, True, True, True]))
-    assert episode._choose(res, cands, "information_gain", key=jax.random.key(0)) == 3
+    assert pipeline.choose(res, cands, "information_gain", key=jax.random.key(0)) == 3
     # the never-stopping outcome's gain, among valid candidates only (index 0 is invalid)
-    assert episode._choose(res, cands, "ignore_stop", key=jax.random.key(0)) == 2
-    picks = {episode._choose(res, cands, "random", key=jax.random.key(s)) for s in range(40)}
+    assert pipeline.choose(res, cands, "ignore_stop", key=jax.random.key(0)) == 2
+    picks = {pipeline.choose(res, cands, "random", key=jax.random.key(s)) for s in range(40)}
     assert picks == {1, 2, 3}
 
 
