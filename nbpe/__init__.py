@@ -17,6 +17,10 @@ The public API, by stage (each module's docstring has the details):
   :func:`solve_ik`, :func:`stiffen_hand` (the rigid-hand variant), :class:`ActionConfig`,
   :func:`sample_candidates`
 - planning: :class:`GainConfig`, :func:`make_scorer`, :func:`update_belief`
+- the loop as one object (the step API): :class:`Pipeline` (``observe``, ``plan``,
+  ``execute``, ``update``), :class:`World`, :class:`LoopState`, :class:`Plan`,
+  :class:`Outcome`; resample-move: :class:`RefineConfig`, :func:`resample_move`; when the
+  pose is known: :func:`pose_spread`, :class:`SpreadCriterion`
 - the loop: :class:`EpisodeConfig`, :func:`run_episode`, :func:`write_run`
 - several objects: :class:`ObjectSpec`, :func:`capture_objects`, :func:`run_multi_episode`,
   :func:`joint_gain`, :func:`write_multi_run`
@@ -39,14 +43,20 @@ _EXPORTS: dict[str, str] = {
     for module, names in {
         "nbpe.actions": ("PRIMITIVES", "ActionConfig", "sample_candidates"),
         "nbpe.belief": (
-            "Belief", "BeliefCollapsed", "CellTable", "OccupancyEvidence", "best_pose",
-            "cell_table", "check_belief", "effective_sample_size", "entropy", "make_belief",
-            "mean_pose", "occupancy_log_ratio", "occupancy_posterior", "prune",
-            "reweight_by_occupancy",
+            "Belief", "BeliefCollapsed", "OccupancyEvidence", "PoseSpread", "SpreadCriterion",
+            "best_pose", "cell_table", "check_belief", "effective_sample_size", "entropy",
+            "make_belief", "mass_within", "mean_pose", "occupancy_log_ratio",
+            "occupancy_posterior", "pose_spread", "prune", "reweight_by_occupancy",
         ),
         "nbpe.episode": ("EpisodeConfig", "EpisodeResult", "auto_config", "run_episode"),
-        "nbpe.execute": ("ExecConfig", "ExecutionResult", "execute_action"),
-        "nbpe.gain": ("GainConfig", "GainResult", "make_scorer", "update_belief"),
+        "nbpe.execute": (
+            "ExecConfig", "ExecutionResult", "MjxRolloutResult", "build_execution_model",
+            "execute_action", "make_mjx_rollout",
+        ),
+        "nbpe.gain": (
+            "GainConfig", "GainResult", "make_scorer", "outcome_posteriors", "swept_cells",
+            "update_belief",
+        ),
         "nbpe.multi": (
             "MultiConfig", "MultiEpisodeResult", "joint_gain", "joint_gain_contact",
             "run_multi_episode",
@@ -56,21 +66,29 @@ _EXPORTS: dict[str, str] = {
         ),
         "nbpe.occupancy": (
             "GridSpec", "SensorModel", "integrate_cloud", "integrate_swept", "integrate_view",
+            "prior_log_odds",
+        ),
+        "nbpe.pipeline": (
+            "LoopState", "Outcome", "Pipeline", "Plan", "PriorStages", "World", "choose",
+            "realised_gain",
         ),
         "nbpe.prior": (
             "PriorConfig", "PriorSample", "overlap_score", "prior_log_weights", "sample_prior",
         ),
+        "nbpe.refine": ("RefineConfig", "RefineStats", "resample_move"),
         "nbpe.report": ("write_multi_run", "write_run"),
         "nbpe.robot": (
-            "HANDS", "RobotGeometry", "SynergyParams", "hand_extras", "inflate_sweep",
-            "rigid_hand_sweep", "solve_ik", "stiffen_hand", "sweep",
+            "HANDS", "RobotGeometry", "SweepModel", "SynergyParams", "solve_ik", "stiffen_hand",
+            "sweep",
         ),
         "nbpe.scene": ("ObjectSpec", "Scene", "build_model", "default_scene", "load_scene"),
         "nbpe.se3": ("Symmetry", "adds", "pose_error_sym", "rotation_error_sym"),
         "nbpe.sensing": (
             "capture", "capture_objects", "load_cloud", "render_depth", "segment_view",
         ),
+        "nbpe.stop_rule": ("first_stop", "joint_offset_norm", "wrench_offset_norm"),
         "nbpe.types": ("Actions", "DepthView", "SurfaceModel", "Sweep"),
+        "nbpe.validation": ("StopValidation", "stop_agreement", "validate_stop_model"),
     }.items()
     for name in names
 }
