@@ -594,3 +594,19 @@ def test_out_of_estimate_and_plan_is_checked_first(work):
              "already holds a state")
     (work / "folder").mkdir()
     _refused(["plan", "nothing", "--out", "folder"], work, "--out", "is a folder")
+
+
+def test_a_mujoco_compile_error_becomes_one_line_with_the_fix(monkeypatch):
+    """MuJoCo's own (two-line) wording never reaches the user as a traceback."""
+    from nbpe import preflight
+    from nbpe import scene as sc
+
+    class _Refusing:
+        def compile(self):
+            raise ValueError("Error: inertia must have positive eigenvalues\nElement 'object'")
+
+    monkeypatch.setattr(preflight, "build_spec", lambda scene: _Refusing())
+    with pytest.raises(sc.SceneError) as info:
+        preflight.check_scene(sc.default_scene())
+    message = str(info.value)
+    assert "\n" not in message and "MuJoCo cannot simulate" in message and "scale" in message
