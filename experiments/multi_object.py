@@ -8,7 +8,7 @@ default one (the mug's handle hidden). One belief per object, one shared occupan
   * ``joint_gain/free_space``: the expected joint information gain over all objects, with the
     paper's free-space measurement model (the joint factorises);
   * ``joint_gain/free_space_and_contact``: the same with the stop time as evidence (the exact
-    non-factorising joint of ``nbpe.multi.joint_gain_contact``, exact marginal updates);
+    non-factorising joint of ``nbpe.joint.joint_gain_contact``, exact marginal updates);
   * ``own_gain/<measurement>``: the objects in turn, each step maximising one object's own gain
     (the single-object planner applied object by object);
   * ``random/free_space``: a uniformly random valid candidate.

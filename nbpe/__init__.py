@@ -57,10 +57,8 @@ _EXPORTS: dict[str, str] = {
             "GainConfig", "GainResult", "make_scorer", "outcome_posteriors", "swept_cells",
             "update_belief",
         ),
-        "nbpe.multi": (
-            "MultiConfig", "MultiEpisodeResult", "joint_gain", "joint_gain_contact",
-            "run_multi_episode",
-        ),
+        "nbpe.joint": ("JointGain", "joint_gain", "joint_gain_contact"),
+        "nbpe.multi": ("MultiConfig", "MultiEpisodeResult", "run_multi_episode"),
         "nbpe.objects": (
             "ObjectModel", "load_object", "sample_surface", "scale_surface", "symmetries",
         ),

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from nbpe import gain as gm
+from nbpe import joint as jg
 from nbpe import multi
 from nbpe.belief import Belief
 from nbpe.occupancy import GridSpec, SensorModel
@@ -89,7 +90,7 @@ def test_joint_gain_matches_brute_force_over_joint_hypotheses(seed):
     acts = _actions(rng)
     scorer = gm.make_scorer(SPEC, CONFIG, sweep_fn=_sweep_fn, q_weights=Q_WEIGHTS)
     results = [scorer(b, log_odds, acts) for b in beliefs]
-    joint = multi.joint_gain(results)
+    joint = jg.joint_gain(results)
     stops_seen = set()
     for a in range(A):
         sweep = Sweep(**{k: v[a] for k, v in acts.items()})
@@ -127,7 +128,7 @@ def test_joint_gain_terms_match_brute_force_on_synthetic_outcomes():
         post -= np.logaddexp.reduce(post, axis=0)
         kl_k.append(np.sum(np.exp(post) * (post - wk[:, None]), axis=0))
         surv_k.append(np.asarray([np.exp(wk)[sk > tau].sum() for tau in range(t1)]))
-    joint = multi.joint_gain_terms(np.asarray(kl_k)[:, None], np.asarray(surv_k)[:, None])
+    joint = jg.joint_gain_terms(np.asarray(kl_k)[:, None], np.asarray(surv_k)[:, None])
     p = np.zeros(t1)
     kl = np.zeros(t1)
     triples = [(i, j, k) for i in range(hs[0]) for j in range(hs[1]) for k in range(hs[2])]
@@ -150,7 +151,7 @@ def test_one_object_joint_gain_is_the_scorer_gain():
     log_odds = jnp.asarray(rng.uniform(-2.0, 2.0, size=SPEC.num_cells), jnp.float32)
     res = gm.make_scorer(SPEC, CONFIG, sweep_fn=_sweep_fn, q_weights=Q_WEIGHTS)(
         b, log_odds, _actions(rng))
-    joint = multi.joint_gain([res])
+    joint = jg.joint_gain([res])
     np.testing.assert_allclose(np.asarray(joint.p_outcome), np.asarray(res.p_stop), atol=1e-6)
     np.testing.assert_allclose(np.asarray(joint.gain), np.asarray(res.gain), rtol=1e-5,
                                atol=1e-7)
@@ -165,7 +166,7 @@ def _contact_problem(seed: int, hs: tuple[int, ...]):
     beliefs = [_belief(rng, h) for h in hs]
     log_odds = jnp.asarray(rng.uniform(-2.0, 2.0, size=SPEC.num_cells), jnp.float32)
     acts = _actions(rng)
-    tables = multi.outcome_tables(CONTACT, SPEC, _sweep_fn, Q_WEIGHTS)
+    tables = jg.outcome_tables(CONTACT, SPEC, _sweep_fn, Q_WEIGHTS)
     return beliefs, log_odds, acts, [tables(b, log_odds, acts) for b in beliefs]
 
 
@@ -174,7 +175,7 @@ def test_one_object_contact_joint_gain_is_the_scorer_gain():
     beliefs, log_odds, acts, tabs = _contact_problem(5, (6,))
     res = gm.make_scorer(SPEC, CONTACT, sweep_fn=_sweep_fn, q_weights=Q_WEIGHTS)(
         beliefs[0], log_odds, acts)
-    joint = multi.joint_gain_contact(tabs[0][0][None], beliefs[0].log_w[None],
+    joint = jg.joint_gain_contact(tabs[0][0][None], beliefs[0].log_w[None],
                                      tabs[0][1][None], eps=CONTACT.contact_noise)
     np.testing.assert_array_equal(np.asarray(tabs[0][1]), np.asarray(res.stop_time))
     np.testing.assert_allclose(np.asarray(joint.p_outcome), np.asarray(res.p_outcome),
@@ -190,7 +191,7 @@ def test_contact_joint_gain_and_update_match_brute_force(seed):
     exact marginals after each possible stop."""
     beliefs, log_odds, acts, tabs = _contact_problem(seed, (5, 5))
     eps, t1 = CONTACT.contact_noise, T + 1
-    joint = multi.joint_gain_contact(jnp.stack([t[0] for t in tabs]),
+    joint = jg.joint_gain_contact(jnp.stack([t[0] for t in tabs]),
                                      jnp.stack([b.log_w for b in beliefs]),
                                      jnp.stack([t[1] for t in tabs]), eps=eps)
     w = [np.asarray(b.log_w, np.float64) for b in beliefs]
@@ -211,7 +212,7 @@ def test_contact_joint_gain_and_update_match_brute_force(seed):
             post -= np.logaddexp.reduce(post)
             kl[tau] = np.sum(np.exp(post) * (post - prior))
             if a == 0:  # the marginals after observing tau
-                got = multi.joint_contact_update(
+                got = jg.joint_contact_update(
                     jnp.stack([jnp.asarray(x[:, tau], jnp.float32) for x in lp]),
                     jnp.stack([jnp.asarray(x) for x in st]), jnp.int32(tau), eps=eps, t_n=T)
                 for k in range(2):
@@ -229,11 +230,11 @@ def test_contact_joint_gain_and_update_match_brute_force(seed):
 def test_contact_measurement_needs_the_tables():
     fake = types.SimpleNamespace(kl=np.zeros((2, 3)), survival=np.zeros((2, 3)))
     with pytest.raises(NotImplementedError, match="joint_gain_contact"):
-        multi.joint_gain([fake, fake], measurement="free_space_and_contact")
+        jg.joint_gain([fake, fake], measurement="free_space_and_contact")
     with pytest.raises(ValueError, match="planner"):
         multi.MultiConfig(planner="greedy")
     with pytest.raises(ValueError, match="one shape"):
-        multi.joint_gain([fake, types.SimpleNamespace(kl=np.zeros((2, 4)),
+        jg.joint_gain([fake, types.SimpleNamespace(kl=np.zeros((2, 4)),
                                                       survival=np.zeros((2, 4)))])
 
 
