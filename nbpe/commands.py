@@ -493,6 +493,10 @@ def cli_plan(args: Any) -> int:
           f"{doc['expected_gain_nats']:.3f} nats, most likely stop at waypoint "
           f"{doc['predicted_stop']['most_likely_waypoint']} of {doc['n_waypoints']}")
     print(f"nbpe: plan {doc['plan_id']} written to {where}")
+    if doc["converged"] or doc["actions_left"] == 0:
+        why = ("the belief's entropy is below the threshold" if doc["converged"]
+               else "the configured number of actions is spent")
+        print(f"nbpe: {why}; nbpe run would stop here (executing this plan is optional)")
     return 0
 
 

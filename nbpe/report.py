@@ -590,7 +590,7 @@ def _report_md(m: dict, figs: list[tuple[str, str]]) -> str:
         "", "## Actions", "",
         "Expected gain: what the planner predicted the action would teach (nats); realised "
         "gain: what the measured outcome did teach. Stop: the waypoint where the action "
-        "stopped, of the action's waypoints (stopping at the last one means it never touched); "
+        "stopped, of the action's waypoints (T/T: it ran to its end without touching); "
         "reason: `wrench` (the wrist sensed a force), `joint_offset` (the fingers were "
         "deflected), `completed`.", "",
         "| action | primitive | expected gain | realised gain | stop | reason | "
@@ -609,8 +609,9 @@ def _report_md(m: dict, figs: list[tuple[str, str]]) -> str:
                   "figures: the wrist's path (blue: run, grey: not run, red cross: the stop), "
                   "the hand's spheres where it stopped (red) and where the most likely "
                   "hypotheses predicted it would stop (dashed, with those hypotheses' object "
-                  "models in the same colour). Occupancy figures: the cells the belief "
-                  "believes occupied.", ""]
+                  "models in the same colour). Occupancy figures: the probability that each "
+                  "cell is occupied, from the belief's hypotheses (posterior) or from the "
+                  "camera and the hand's sweeps alone (measured).", ""]
         lines += [f"### {caption}\n\n![{caption}]({name})\n" for name, caption in figs]
     lines += ["", "Machine-readable results: [metrics.json](metrics.json).", ""]
     return "\n".join(lines)
