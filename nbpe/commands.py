@@ -179,8 +179,20 @@ def plan_id(fingerprint: str, step: int, arrays: dict[str, np.ndarray]) -> str:
     return h.hexdigest()[:16]
 
 
+def known_reason(config: Any, entropy: float, spread: Any) -> str | None:
+    """Why ``nbpe run`` would stop before this step (``nbpe.episode.known``: entropy below
+    the threshold, or the pose spread below ``spread_stop``), or None."""
+    if entropy < config.entropy_threshold:
+        return f"entropy below {config.entropy_threshold} nats"
+    crit = config.spread_stop
+    if crit is not None and float(spread.position) < crit.position \
+            and float(spread.rotation_deg) < crit.rotation_deg:
+        return f"pose spread below {crit.position * 1000:g} mm and {crit.rotation_deg:g} deg"
+    return None
+
+
 def plan_document(pipe: Any, plan: Any, *, world_from_table: Any, step: int, pid: str,
-                  entropy: float) -> dict[str, Any]:
+                  entropy: float, known: str | None = None) -> dict[str, Any]:
     """The JSON a robot driver executes: per waypoint the wrist pose (world and table frame),
     the synergy value and the arm's IK joints; the primitive, the stop rule's thresholds, the
     predicted stop distribution (index ``T``: the action completes) and the expected gain."""
@@ -197,7 +209,7 @@ def plan_document(pipe: Any, plan: Any, *, world_from_table: Any, step: int, pid
         "format": PLAN_FORMAT, "version": state_mod.FORMAT_VERSION, "plan_id": pid,
         "step": int(step), "primitive": plan.primitive, "n_waypoints": t_n,
         "expected_gain_nats": plan.expected_gain, "belief_entropy_nats": float(entropy),
-        "converged": bool(entropy < pipe.config.entropy_threshold),
+        "converged": known is not None, "converged_because": known,
         "actions_left": max(int(pipe.config.max_actions) - int(step), 0),
         "valid": bool(np.asarray(a.valid)), "n_valid_candidates": int(plan.n_valid),
         "frames": {"wrist_pose": "world (the robot's) frame: x, y, z (m), qw, qx, qy, qz",
@@ -249,8 +261,10 @@ def plan_step(folder: str | pathlib.Path, *, out: str | pathlib.Path | None = No
     arrays = {name: np.asarray(getattr(plan.action, name)) for name in _ACTION_FIELDS}
     arrays["predicted_stop"] = np.asarray(plan.predicted_stop)
     pid = plan_id(saved.meta["fingerprint"], k, arrays)
+    entropy = float(belief_mod.entropy(loop.belief))
+    spread = belief_mod.pose_spread(loop.belief, pipe.world.symmetries[0])
     doc = plan_document(pipe, plan, world_from_table=saved.world_from_table, step=k, pid=pid,
-                        entropy=float(belief_mod.entropy(loop.belief)))
+                        entropy=entropy, known=known_reason(pipe.config, entropy, spread))
     state_mod.save_plan(saved, doc, arrays)
     if out is not None:
         from nbpe import io as nbpe_io
@@ -494,8 +508,7 @@ def cli_plan(args: Any) -> int:
           f"{doc['predicted_stop']['most_likely_waypoint']} of {doc['n_waypoints']}")
     print(f"nbpe: plan {doc['plan_id']} written to {where}")
     if doc["converged"] or doc["actions_left"] == 0:
-        why = ("the belief's entropy is below the threshold" if doc["converged"]
-               else "the configured number of actions is spent")
+        why = doc["converged_because"] or "the configured number of actions is spent"
         print(f"nbpe: {why}; nbpe run would stop here (executing this plan is optional)")
     return 0
 

@@ -72,15 +72,25 @@ def config_from_dict(cls: type, data: dict[str, Any]) -> Any:
         raise StateError(f"configuration {cls.__name__}: unknown keys {unknown}")
     kwargs: dict[str, Any] = {}
     for name, value in data.items():
-        hint = hints.get(name)
-        if isinstance(hint, type) and dataclasses.is_dataclass(hint):
-            kwargs[name] = config_from_dict(hint, value)
+        cls_of = _dataclass_of(hints.get(name))
+        if cls_of is not None and isinstance(value, dict):
+            kwargs[name] = config_from_dict(cls_of, value)
         else:
             kwargs[name] = _tuples(value)
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as exc:
         raise StateError(f"configuration {cls.__name__}: {exc}") from exc
+
+
+def _dataclass_of(hint: Any) -> type | None:
+    """The dataclass a field's type names: itself, or the one of an optional/union type."""
+    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
+        return hint
+    for arg in typing.get_args(hint):
+        if isinstance(arg, type) and dataclasses.is_dataclass(arg):
+            return arg
+    return None
 
 
 def _tuples(value: Any) -> Any:

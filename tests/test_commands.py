@@ -96,6 +96,9 @@ def test_file_driven_loop_gives_the_run_belief(sim, tmp_path):
     np.testing.assert_array_equal(s.log_odds, res.occupancy_final)
     # The outcome just applied is stale now.
     assert cli.main(["update", str(folder), str(out)]) == 2
+    # A further plan says whether nbpe run stopped because the pose was known.
+    doc = commands.plan_step(folder)
+    assert doc["converged"] == res.termination.startswith(("entropy", "pose spread"))
 
 
 def test_plan_document_and_a_stale_outcome(sim, tmp_path, capsys):

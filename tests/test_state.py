@@ -109,3 +109,29 @@ def test_interrupted_update_leaves_the_previous_state(tmp_path):
     # The retry commits.
     assert state.save_update(back, poses=s.poses + 1, log_w=s.log_w, log_odds=s.log_odds,
                              record={}).step == 1
+
+
+def test_killed_update_leaves_the_previous_state(tmp_path):
+    """SIGKILL of the writing process after the new belief file, before the commit."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    s = state.save_plan(_make(tmp_path), {"plan_id": "abc"}, {"x": np.zeros(2)})
+    before = (s.folder / state.STATE_FILE).read_bytes()
+    code = (
+        "import os, signal, sys\n"
+        "from nbpe import state\n"
+        "s = state.load(sys.argv[1])\n"
+        "state.save_update(s, poses=s.poses + 1, log_w=s.log_w, log_odds=s.log_odds,\n"
+        "                  record={}, _before_commit=lambda: os.kill(os.getpid(),\n"
+        "                                                           signal.SIGKILL))\n")
+    proc = subprocess.run([sys.executable, "-c", code, str(s.folder)], cwd=os.getcwd(),
+                          capture_output=True)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
+    assert (s.folder / "belief-0001.npz").exists()  # written, never committed
+    assert (s.folder / state.STATE_FILE).read_bytes() == before
+    back = state.load(s.folder)
+    assert back.step == 0 and back.pending_plan["id"] == "abc"
+    np.testing.assert_array_equal(back.poses, s.poses)
