@@ -1,89 +1,15 @@
-"""Scene description (file format, defaults) and its MuJoCo model (table, object, camera).
-
-World frame: z up, the table's top surface at z = 0 (the table is a box below it). Object
-frame: see :mod:`nbpe.objects` (origin at the centre of the base, z up); an upright object
-standing on the table has pose position z = 0.
-
-Scene file (TOML or JSON). Every key is optional; omitted keys take the defaults shown, which
-are :func:`default_scene` (the paper's case: the mug upright on the table, seen from -x by a
-Kinect-like camera 0.7 m away looking down about 30 degrees, so that its handle, along +x,
-hides behind the body)::
-
-    object = "mug"              # built-in name (nbpe.objects.BUILTIN_OBJECTS) or mesh path;
-                                # a relative path is relative to the scene file
-    mass = 0.35                 # kg; omit for the object's default mass
-    scale = 1.0                 # uniform scale of the mesh
-    repair = false              # try to fill the holes of a mesh that is not watertight
-    object_pose = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]   # true pose: x y z (m), qw qx qy qz
-    robot_base = [0.0, -0.55, 0.0, 1.0, 0.0, 0.0, 0.0]  # pose of the arm's base, world frame
-    grid_lower = [-0.15, -0.15, -0.02]  # occupancy grid box (m), world frame
-    grid_upper = [0.15, 0.15, 0.18]
-    grid_cell = 0.005           # cubic cell edge (m)
-    seed = 0                    # episode seed
-
-    [table]
-    half_extents = [0.5, 0.5]   # m, in x and y; the top is at z = 0
-    thickness = 0.05            # m
-
-    [camera]
-    position = [-0.6, 0.0, 0.4] # optical centre (m), world frame
-    look_at = [0.0, 0.0, 0.05]  # point on the optical axis (m)
-    up = [0.0, 0.0, 1.0]        # world direction that appears up in the image
-    width = 640                 # full sensor resolution (px), Kinect v1
-    height = 480
-    fx = 525.0                  # focal lengths and principal point at full resolution (px)
-    fy = 525.0
-    cx = 319.5
-    cy = 239.5
-    downsample = 2              # integer; 2 renders 320 x 240
-    noise = true                # Kinect noise model of nbpe.sensing.kinect_noise
-    dropout = 0.01              # probability that a pixel returns nothing
-    grazing_deg = 80.0          # no return where the incidence angle exceeds this (degrees)
-    quantize = false            # Kinect disparity quantisation
-    max_range = 4.0             # m; farther surfaces return nothing
-
-Several objects: instead of ``object`` / ``mass`` / ``scale`` / ``object_pose``, list them as
-an array of tables (at least one; every key but ``object`` optional)::
-
-    [[objects]]
-    object = "mug"              # built-in name or mesh path, as above
-    name = "mug"                # label, unique in the scene (default: the built-in name or the
-                                # mesh file's stem, numbered "_2", "_3" ... when repeated)
-    mass = 0.35                 # kg; omit for the object's default mass
-    scale = 1.0
-    pose = [0.0, 0.08, 0.0, 1.0, 0.0, 0.0, 0.0]
-
-    [[objects]]
-    object = "box"
-    pose = [0.0, -0.08, 0.0, 1.0, 0.0, 0.0, 0.0]
-
-The first object is "the object" of the single-object code paths (``Scene.object``,
-``Scene.object_pose`` ... mirror it, and its MuJoCo body keeps the name ``"object"``). A scene
-with several objects is also checked for objects whose convex parts interpenetrate at their
-true poses (more than ``OVERLAP_TOLERANCE``, MuJoCo's collision detection) and for objects
-whose position lies outside the grid box.
-
-Quaternions must be unit length to within 1e-3 (they are then normalised). A key that is not
-in the schema, a value of the wrong type, a non-unit quaternion, an empty grid box, a missing
-mesh file, both object forms at once, duplicate object names and overlapping objects raise
-:class:`SceneError` naming the key, file or objects, as do values outside the ranges of
-:mod:`nbpe.limits`: ``seed`` in ``[0, SEED_MAX]``, ``grid_cell`` in ``GRID_CELL_RANGE`` with at
-most ``MAX_CELLS_PER_AXIS`` cells along an axis and ``MAX_GRID_CELLS`` in all, camera ``width``
-and ``height`` at most ``MAX_IMAGE_SIDE``. Whether the scene is physically plausible (the
-object's size, resting on the table, inside the view and the grid, its mass) needs the meshes
-and is checked by :func:`nbpe.preflight.check_scene`.
-"""
+"""The scene description: object(s) and true poses, table, camera, grid box, robot base;
+every field validated and normalised on construction (:class:`SceneError` names the key).
+The file schema and the checks are described in :mod:`nbpe.scene`."""
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
 import os
 import pathlib
-import tomllib
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 import mujoco
@@ -91,6 +17,7 @@ import numpy as np
 
 from nbpe import limits
 from nbpe.objects import BUILTIN_OBJECTS, ObjectError, ObjectModel, load_object
+from nbpe.scene.assembly import _add_object
 
 if TYPE_CHECKING:
     from nbpe.occupancy import GridSpec
@@ -98,29 +25,8 @@ if TYPE_CHECKING:
 Pose = tuple[float, float, float, float, float, float, float]
 Vec3 = tuple[float, float, float]
 
-OBJECT_BODY = "object"
-"""Name of the object's free body in the MuJoCo model."""
-OBJECT_JOINT = "object_free"
-"""Name of the object's free joint."""
-CAMERA_NAME = "depth_camera"
-"""Name of the depth camera in the MuJoCo model."""
-TABLE_GEOM = "table"
-"""Name of the table's box geom (group 0)."""
-OBJECT_GROUP = 1
-"""Geom group of the object's convex parts (the table is group 0; the robot uses 2-3)."""
 OVERLAP_TOLERANCE = 1e-3
 """Largest interpenetration (m) of two objects' convex parts that a scene accepts."""
-
-
-def object_body(k: int) -> str:
-    """MuJoCo body name of the scene's object ``k``: ``"object"`` for the first (the
-    single-object name), ``"object_<k>"`` for the others."""
-    return OBJECT_BODY if k == 0 else f"{OBJECT_BODY}_{k}"
-
-
-def object_joint(k: int) -> str:
-    """Free-joint name of object ``k``: ``"object_free"``, then ``"object_<k>_free"``."""
-    return OBJECT_JOINT if k == 0 else f"{object_body(k)}_free"
 
 
 class SceneError(limits.InputError):
@@ -532,212 +438,3 @@ def _object_from_dict(data: Any, base_dir: str | os.PathLike | None, source: str
 def default_scene() -> Scene:
     """The paper's case: the mug upright at the origin, handle (+x) hidden from the camera."""
     return Scene()
-
-
-_SUBS = {"table": TableSpec, "camera": CameraSpec}
-
-
-def scene_from_dict(data: Mapping[str, Any], *, base_dir: str | os.PathLike | None = None,
-                    source: str = "scene") -> Scene:
-    """A :class:`Scene` from a (parsed) scene file; see the module docstring for the schema.
-
-    Args:
-      data: the parsed mapping.
-      base_dir: folder that a relative ``object`` mesh path is relative to (default: cwd).
-      source: name used in error messages (e.g. the file name).
-    """
-    if not isinstance(data, Mapping):
-        raise SceneError(f"{source}: expected a table of scene keys at the top level")
-    known = {f.name for f in dataclasses.fields(Scene)}
-    kwargs: dict[str, Any] = {}
-    for key, value in data.items():
-        if key not in known:
-            raise SceneError(f"{source}: unknown scene key {key!r} (known: "
-                             f"{', '.join(sorted(known))})")
-        if key in _SUBS:
-            cls = _SUBS[key]
-            if not isinstance(value, Mapping):
-                raise SceneError(f"{source}: scene key {key!r} must be a table of keys")
-            sub_known = {f.name for f in dataclasses.fields(cls)}
-            for sub in value:
-                if sub not in sub_known:
-                    raise SceneError(f"{source}: unknown scene key '{key}.{sub}' (known: "
-                                     f"{', '.join(sorted(sub_known))})")
-            try:
-                value = cls(**value)
-            except SceneError as exc:
-                raise SceneError(f"{source}: {exc}") from exc
-        elif key == "objects":
-            if isinstance(value, str | bytes | Mapping) or not isinstance(value, Sequence) \
-                    or not value:
-                raise SceneError(f"{source}: scene key 'objects' must be a non-empty list of "
-                                 "tables ([[objects]])")
-            single = sorted(k for k in ("object", "mass", "scale", "repair", "object_pose")
-                            if k in data)
-            if single:
-                raise SceneError(f"{source}: scene keys {single} and 'objects' both given; "
-                                 "list every object under [[objects]] instead")
-            value = tuple(_object_from_dict(v, base_dir, source) for v in value)
-        kwargs[key] = value
-    _resolve_mesh_path(kwargs, base_dir)
-    try:
-        return Scene(**kwargs)
-    except SceneError as exc:
-        raise SceneError(f"{source}: {exc}") from exc
-
-
-def load_scene(path: str | os.PathLike) -> Scene:
-    """Read a scene file (``.toml`` or ``.json``); see the module docstring for the schema."""
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise SceneError(f"scene file {str(path)!r}: file not found")
-    suffix = path.suffix.lower()
-    try:
-        if suffix == ".toml":
-            data = tomllib.loads(path.read_text(encoding="utf-8"))
-        elif suffix == ".json":
-            data = json.loads(path.read_text(encoding="utf-8"))
-        else:
-            raise SceneError(f"scene file {str(path)!r}: unsupported type {suffix!r} "
-                             "(use .toml or .json)")
-    except (tomllib.TOMLDecodeError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise SceneError(f"scene file {str(path)!r}: cannot parse ({exc})") from exc
-    return scene_from_dict(data, base_dir=path.parent, source=f"scene file {str(path)!r}")
-
-
-def scene_to_dict(scene: Scene) -> dict[str, Any]:
-    """Plain dict (lists, numbers, strings; ``mass`` omitted when None, ``repair`` when false) that
-    :func:`scene_from_dict` / :func:`load_scene` turn back into an equal scene."""
-
-    def plain(obj: Any, skip: tuple[str, ...] = ()) -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for fld in dataclasses.fields(obj):
-            value = getattr(obj, fld.name)
-            if value is None or fld.name in skip or (fld.name == "repair" and not value):
-                continue
-            if dataclasses.is_dataclass(value):
-                value = plain(value)
-            elif isinstance(value, tuple) and value and dataclasses.is_dataclass(value[0]):
-                value = [plain(v) for v in value]
-            elif isinstance(value, tuple):
-                value = list(value)
-            out[fld.name] = value
-        return out
-
-    if scene.objects:
-        return plain(scene, skip=("object", "mass", "scale", "repair", "object_pose"))
-    return plain(scene, skip=("objects",))
-
-
-def scene_to_toml(scene: Scene) -> str:
-    """TOML text of :func:`scene_to_dict` (``tomllib`` reads but does not write TOML)."""
-
-    def val(v: Any) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, int | float):
-            return repr(v)
-        if isinstance(v, str):
-            return json.dumps(v)  # a JSON string is a valid TOML basic string
-        return "[" + ", ".join(val(x) for x in v) + "]"
-
-    data = scene_to_dict(scene)
-    objects = data.pop("objects", [])
-    lines = [f"{k} = {val(v)}" for k, v in data.items() if not isinstance(v, dict)]
-    for k, v in data.items():
-        if isinstance(v, dict):
-            lines += ["", f"[{k}]"] + [f"{kk} = {val(vv)}" for kk, vv in v.items()]
-    for o in objects:
-        lines += ["", "[[objects]]"] + [f"{kk} = {val(vv)}" for kk, vv in o.items()]
-    return "\n".join(lines) + "\n"
-
-
-def camera_rotation(camera: CameraSpec) -> np.ndarray:
-    """``[3, 3]`` float64 rotation whose columns are the optical frame's x (right), y (down)
-    and z (viewing direction) axes in world coordinates."""
-    z = np.subtract(camera.look_at, camera.position).astype(np.float64)
-    z /= np.linalg.norm(z)
-    x = np.cross(z, camera.up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    return np.stack([x, y, z], axis=1)
-
-
-def _mat_to_quat(m: np.ndarray) -> np.ndarray:
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(m, dtype=np.float64).ravel())
-    return q
-
-
-def _inertial(obj: ObjectModel) -> tuple[np.ndarray, np.ndarray]:
-    """Centre of mass ``[3]`` and ``fullinertia`` (Ixx, Iyy, Izz, Ixy, Ixz, Iyz) about it, for
-    the object's mass spread uniformly over the mesh's volume."""
-    mesh = obj.mesh.copy()
-    mesh.density = obj.mass / mesh.volume
-    i = np.asarray(mesh.moment_inertia)  # about the centre of mass, object axes (kg m^2)
-    return (np.asarray(mesh.center_mass),
-            np.array([i[0, 0], i[1, 1], i[2, 2], i[0, 1], i[0, 2], i[1, 2]]))
-
-
-def _add_object(spec: mujoco.MjSpec, o: ObjectSpec, k: int) -> None:
-    """Object ``k`` as a free body with its convex parts (see :func:`build_spec`)."""
-    obj = o.load()
-    name = object_body(k)
-    body = spec.worldbody.add_body(name=name, pos=list(o.pose[:3]), quat=list(o.pose[3:]))
-    body.add_freejoint(name=object_joint(k))
-    com, inertia = _inertial(obj)
-    body.explicitinertial = True
-    body.mass = obj.mass
-    body.ipos = com
-    body.fullinertia = inertia
-    for i, (part, label) in enumerate(zip(obj.parts, obj.part_labels, strict=True)):
-        mesh_name = f"{name}_part_{i:02d}"
-        spec.add_mesh(name=mesh_name, uservert=np.asarray(part.vertices).ravel().tolist(),
-                      userface=np.asarray(part.faces).ravel().tolist())
-        body.add_geom(name=f"{name}/{i:02d}_{label or 'part'}",
-                      type=mujoco.mjtGeom.mjGEOM_MESH, meshname=mesh_name, group=OBJECT_GROUP,
-                      rgba=[0.85, 0.85, 0.9, 1.0], friction=[0.6, 0.005, 0.0001])
-
-
-def build_spec(scene: Scene, *,
-               extras: Sequence[Callable[[mujoco.MjSpec], None]] = ()) -> mujoco.MjSpec:
-    """The scene as an (uncompiled) ``mujoco.MjSpec``.
-
-    Contents: the table box (geom ``"table"``, group 0), each object ``k`` as a free body
-    :func:`object_body` ``(k)`` (``"object"``, ``"object_1"``, ...; joint :func:`object_joint`,
-    initial pose = its true pose) with one convex mesh geom per part (``"<body>/NN_label"``,
-    group 1), its mass and the inertia of a uniform solid of the mesh's shape, a light, and the
-    camera
-    ``"depth_camera"`` (MuJoCo camera convention: looks along its -z, y up). Each callable in
-    ``extras`` is then applied to the spec in order (e.g. ``nbpe.robot.attach``).
-    """
-    spec = mujoco.MjSpec()
-    spec.modelname = "nbpe_scene"
-    spec.option.timestep = 0.002
-    world = spec.worldbody
-    hx, hy = scene.table.half_extents
-    t = scene.table.thickness
-    world.add_geom(name=TABLE_GEOM, type=mujoco.mjtGeom.mjGEOM_BOX, size=[hx, hy, t / 2],
-                   pos=[0.0, 0.0, -t / 2], group=0, rgba=[0.55, 0.45, 0.35, 1.0],
-                   friction=[0.8, 0.005, 0.0001])
-    world.add_light(name="top", pos=[0.0, 0.0, 1.5], dir=[0.0, 0.0, -1.0])
-    for k, o in enumerate(scene.object_specs):
-        _add_object(spec, o, k)
-
-    cam = scene.camera
-    rot = camera_rotation(cam)
-    # MuJoCo cameras look along their -z with y up: flip the optical frame's y and z.
-    mj_rot = rot * np.array([1.0, -1.0, -1.0])
-    h, w = cam.image_shape
-    fy = cam.fy / cam.downsample
-    world.add_camera(name=CAMERA_NAME, pos=list(cam.position), quat=_mat_to_quat(mj_rot),
-                     fovy=math.degrees(2.0 * math.atan(0.5 * h / fy)), resolution=[w, h])
-    for extra in extras:
-        extra(spec)
-    return spec
-
-
-def build_model(scene: Scene, *,
-                extras: Sequence[Callable[[mujoco.MjSpec], None]] = ()) -> mujoco.MjModel:
-    """Compile :func:`build_spec` into a ``mujoco.MjModel``."""
-    return build_spec(scene, extras=extras).compile()
