@@ -139,16 +139,17 @@ def main(argv: list[str] | None = None) -> dict:
     log_odds = jnp.asarray(rng.normal(scale=1.0, size=spec.num_cells), jnp.float32)
     poses = jnp.asarray(poses)
 
-    make = _timed(lambda a, w, pt, nr: bm._make_belief(a, w, pt, nr, spec),
+    make = _timed(lambda a, w, pt, nr: bm.particles._make_belief(a, w, pt, nr, spec),
                   (poses, log_w, surf_b.points, surf_b.normals), args.repeats)
     b = bm.make_belief(poses, log_w, surf_b, spec)
-    reweight = _timed(lambda bb, lo: bm._reweight(bb, lo, sensor), (b, log_odds), args.repeats)
-    posterior = _timed(bm._posterior, (b, log_odds), args.repeats)
-    table = _timed(lambda bb: bm._cell_table(bb, spec.num_cells), (b,), args.repeats)
+    reweight = _timed(lambda bb, lo: bm.evidence._reweight(bb, lo, sensor), (b, log_odds),
+                      args.repeats)
+    posterior = _timed(bm.cells._posterior, (b, log_odds), args.repeats)
+    table = _timed(lambda bb: bm.cells._cell_table(bb, spec.num_cells), (b,), args.repeats)
 
     def pipeline(bb, lo):
-        bb = bm._reweight(bb, lo, sensor)
-        return bb, bm._posterior(bb, lo), bm._cell_table(bb, spec.num_cells)
+        bb = bm.evidence._reweight(bb, lo, sensor)
+        return bb, bm.cells._posterior(bb, lo), bm.cells._cell_table(bb, spec.num_cells)
 
     chain = _timed(pipeline, (b, log_odds), args.repeats)
     belief_rows = {"make_belief": make, "reweight": reweight, "posterior": posterior,

@@ -101,7 +101,8 @@ def test_reweight_matches_brute_force_eager_and_jit(seed, cells):
         eager = bm.reweight_by_occupancy(b, log_odds, SENSOR, evidence=ev)
     np.testing.assert_allclose(np.asarray(eager.log_w), expect, **TOL)
     # Inside a caller's jit as well.
-    traced = jax.jit(lambda bb, lo: bm._reweight(bb, bm._log_ratio(lo, SENSOR, ev, None)))(
+    ev_mod = bm.evidence
+    traced = jax.jit(lambda bb, lo: ev_mod._reweight(bb, ev_mod._log_ratio(lo, SENSOR, ev, None)))(
         b, jnp.asarray(log_odds))
     np.testing.assert_allclose(np.asarray(traced.log_w), expect, **TOL)
 
