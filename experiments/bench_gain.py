@@ -299,7 +299,8 @@ def main(args: argparse.Namespace) -> dict:
     mesh_kw = {"devices": devices} if args.devices > 1 else {}
 
     clock = _CompileClock()
-    scorer = gm.make_scorer(spec, config, sweep_fn=sweep_fn, q_weights=q_weights, **mesh_kw)
+    scorer = gm.make_scorer(spec, config, sweep_fn=sweep_fn, sweep_args=(), q_weights=q_weights,
+                            **mesh_kw)
     clock.active = True
     t0 = time.perf_counter()
     res = jax.block_until_ready(scorer(belief, log_odds, actions))
@@ -361,7 +362,8 @@ def main(args: argparse.Namespace) -> dict:
         k = min(args.naive_actions, a_n)
         sub = jax.tree.map(lambda x: x[:k], actions)
         naive_cfg = dataclasses.replace(config, chunk_size=1, occupancy="direct")
-        naive = gm.make_scorer(spec, naive_cfg, sweep_fn=sweep_fn, q_weights=q_weights)
+        naive = gm.make_scorer(spec, naive_cfg, sweep_fn=sweep_fn, sweep_args=(),
+                               q_weights=q_weights)
         nres = jax.block_until_ready(naive(belief, log_odds, sub))
         same = bool(np.array_equal(np.asarray(nres.stop_time), stop[:k]))
         gain_err = float(np.max(np.abs(np.asarray(nres.gain) - np.asarray(res.gain)[:k])))

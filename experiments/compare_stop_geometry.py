@@ -18,7 +18,6 @@ reads).
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import pathlib
 import sys
@@ -41,8 +40,8 @@ def fast_stops(prob: object, geom: robot.RobotGeometry, margin: float) -> np.nda
     radius = float(np.max(np.asarray(geom.sphere_radius))) + margin
     scorer = gain.make_scorer(prob.scene.grid(), gain.GainConfig(
         max_radius=max(gain.GainConfig.max_radius, radius + 1e-6)),
-        sweep_fn=functools.partial(robot.sweep, geom, prob.params, rigid_hand=True,
-                                   margin=margin),
+        sweep_fn=robot.SweepModel(rigid_hand=True, margin=margin),
+        sweep_args=(geom, prob.params),
         q_weights=prob.config.q_weights(prob.params))
     return np.asarray(scorer(prob.belief, prob.log_odds, prob.actions).stop_time)
 

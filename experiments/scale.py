@@ -126,7 +126,7 @@ def _setup(args: argparse.Namespace) -> _Setup:
                                            view, cfg.sensor)
     sample = prior.sample_prior(surface, view, key=k_prior, config=cfg.prior_config())
     scorer = gain.make_scorer(spec, cfg.planner_config(geom),
-                              sweep_fn=cfg.planner_sweep_fn(geom, params),
+                              sweep_fn=cfg.planner_sweep_fn(), sweep_args=(geom, params),
                               q_weights=1.0 / np.square(exec_cfg.sigma_q(params)))
     return _Setup(geom=geom, params=params, spec=spec, log_odds=log_odds,
                   collision=objects.scale_surface(surface, cfg.collision_scale),

@@ -99,8 +99,8 @@ class Problem:
         spec = self.scene.grid()
         scorer = gain.make_scorer(spec, gain.GainConfig(
             q_thres=q_thres, max_radius=gain.GainConfig.max_radius + margin),
-            sweep_fn=functools.partial(robot.sweep, self.geom, self.params,
-                                       rigid_hand=finger_touch, margin=margin),
+            sweep_fn=functools.partial(robot.sweep, rigid_hand=finger_touch, margin=margin),
+            sweep_args=(self.geom, self.params),
             q_weights=self.config.q_weights(self.params))
         return np.asarray(scorer(self.belief, self.log_odds, self.actions).stop_time)
 

@@ -16,7 +16,6 @@ on the pose error can be judged. Pose errors are reported against both the initi
 from __future__ import annotations
 
 import dataclasses
-import functools
 import platform as _platform
 import time
 from typing import Any, Literal
@@ -219,12 +218,11 @@ class EpisodeConfig:
         return execute.build_execution_model(scene, config=self.execute,
                                              extras=robot.hand_extras(self.hand))
 
-    def planner_sweep_fn(self, geom: robot.RobotGeometry, params: robot.SynergyParams
-                         ) -> Any:
-        """``action_one -> Sweep`` of the planner's fast model: every hand sphere counts as
-        rigid (a touch stops) for the rigid hand and for ``finger_stop="touch"``."""
-        return functools.partial(robot.sweep, geom, params,
-                                 rigid_hand=self.hand == "rigid" or self.finger_stop == "touch")
+    def planner_sweep_fn(self) -> robot.SweepModel:
+        """``(geom, params, action_one) -> Sweep`` of the planner's fast model: every hand
+        sphere counts as rigid (a touch stops) for the rigid hand and for
+        ``finger_stop="touch"``."""
+        return robot.SweepModel(rigid_hand=self.hand == "rigid" or self.finger_stop == "touch")
 
     def measured_sweep(self, geom: robot.RobotGeometry, params: robot.SynergyParams,
                        action_one: Any, result: execute.ExecutionResult) -> Any:

@@ -206,7 +206,8 @@ def joint_contact_update(log_u: Array, stop: Array, stop_time: Array, *, eps: fl
     return out - jax.nn.logsumexp(out, axis=1, keepdims=True)
 
 
-def outcome_tables(scorer_config: gain.GainConfig, spec: Any, sweep_fn: Any, q_weights: Any):
+def outcome_tables(scorer_config: gain.GainConfig, spec: Any, sweep_fn: Any, q_weights: Any,
+                   sweep_args: tuple[Any, ...] = ()):
     """A jitted ``tables(belief, log_odds, actions) -> (log_post [A, H, T + 1], stop [A, H])``:
     :func:`nbpe.gain.outcome_posteriors` with the *free-space* part of ``scorer_config``,
     mapped over the candidates (one action at a time, like the CPU scorer)."""
@@ -216,7 +217,7 @@ def outcome_tables(scorer_config: gain.GainConfig, spec: Any, sweep_fn: Any, q_w
     @jax.jit
     def tables(belief: belief_mod.Belief, log_odds: Array, actions: Any) -> tuple[Array, Array]:
         def one(a: Any) -> tuple[Array, Array]:
-            return gain.outcome_posteriors(belief, log_odds, sweep_fn(a), spec, fs_cfg,
+            return gain.outcome_posteriors(belief, log_odds, sweep_fn(*sweep_args, a), spec, fs_cfg,
                                            q_weights=qw)
         return jax.lax.map(one, actions)
 

@@ -294,8 +294,8 @@ def run_multi_episode(scene: scene_mod.Scene, config: MultiConfig | EpisodeConfi
     contact = ep.measurement == "free_space_and_contact"
     planner_cfg = ep.planner_config(world.geom)
     eps = float(planner_cfg.contact_noise)
-    tables = outcome_tables(planner_cfg, spec, ep.planner_sweep_fn(world.geom, world.params),
-                            world.q_weights) if contact else None
+    tables = outcome_tables(planner_cfg, spec, ep.planner_sweep_fn(), world.q_weights,
+                            sweep_args=(world.geom, world.params)) if contact else None
     fs_update_cfg = dataclasses.replace(pipe.update_config, measurement="free_space")
 
     snapshots = [[_snapshot(b, true_poses[k], syms[k]) for k, b in enumerate(beliefs)]]

@@ -238,7 +238,8 @@ class Pipeline:
         # After execution the measured configuration is swept: every link's cells are free.
         self.update_config = dataclasses.replace(self.gain_config, free_space_from="all")
         self.scorer = gain.make_scorer(world.spec, cfg.planner_config(world.geom),
-                                       sweep_fn=cfg.planner_sweep_fn(world.geom, world.params),
+                                       sweep_fn=cfg.planner_sweep_fn(),
+                                       sweep_args=(world.geom, world.params),
                                        q_weights=world.q_weights)
 
     @classmethod

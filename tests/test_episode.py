@@ -109,7 +109,7 @@ def test_config_rejects_bad_planner_and_primitives():
     grown = episode.EpisodeConfig(sphere_margin=0.004)
     # The margin grows the planner's contact spheres only: its free space and the measured
     # sweep keep the exact ones.
-    assert "margin" not in grown.planner_sweep_fn(None, None).keywords
+    assert grown.planner_sweep_fn().margin == 0.0
     assert grown.gain_config().contact_margin == 0.004
     assert episode.EpisodeConfig().gain_config().contact_margin == 0.0
     calibrated = episode.EpisodeConfig(measurement="calibrated").gain_config()
@@ -142,7 +142,7 @@ def test_config_derives_the_planner_and_physics_models():
     soft = episode.EpisodeConfig()
     paper = episode.EpisodeConfig(finger_stop="joint_offset")
     rigid = episode.EpisodeConfig(hand="rigid", finger_stop="joint_offset")
-    rigid_of = {c: c.planner_sweep_fn(None, None).keywords["rigid_hand"]
+    rigid_of = {c: c.planner_sweep_fn().rigid_hand
                 for c in (soft, paper, rigid)}
     assert rigid_of == {soft: True, paper: False, rigid: True}
     scene = default_scene()
@@ -176,8 +176,8 @@ def test_gain_config_gives_the_robot_small_stencils_that_cover_every_sphere(marg
                                  np.array([[0.0, 0.0, 0.06]] * 3, np.float32),
                                  np.array([[0.0, 0.0, -1.0]] * 3, np.float32),
                                  np.zeros(3, np.float32))
-    sweep_fn = cfg.planner_sweep_fn(geom, params)
+    sweep_fn = cfg.planner_sweep_fn()
     for a in range(3):
         one = jax.tree.map(lambda x, a=a: x[a], acts)
-        grown = gain.measurement._grown(sweep_fn(one), gcfg.contact_margin)
+        grown = gain.measurement._grown(sweep_fn(geom, params, one), gcfg.contact_margin)
         assert not bool(gain.raster._truncated(grown, gcfg))

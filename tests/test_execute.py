@@ -10,7 +10,6 @@ few hundred physics steps.
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -293,8 +292,7 @@ def fast(world):
     pose = np.asarray(world["rest"].qpos[:7], np.float32)[None]
     b = belief.make_belief(pose, np.zeros(1, np.float32), collision, spec)
     scorer = gain.make_scorer(spec, gain.GainConfig(q_thres=CFG.q_thres),
-                              sweep_fn=functools.partial(robot.sweep, world["geom"],
-                                                         world["params"]),
+                              sweep_fn=robot.sweep, sweep_args=(world["geom"], world["params"]),
                               q_weights=CFG.q_weights(world["params"]))
     log_odds = jnp.zeros((spec.num_cells,), jnp.float32)
     return pose, np.asarray(scorer(b, log_odds, world["acts"]).stop_time)  # [4, 1]

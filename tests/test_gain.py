@@ -91,7 +91,7 @@ def config_for(measurement: str, **kw) -> gm.GainConfig:
 @functools.cache
 def scorer_for(config: gm.GainConfig, nj: int = SIZES["NJ"]):
     """One scorer (one compilation per shape) per config, shared by the tests."""
-    return gm.make_scorer(SPEC, config, sweep_fn=_sweep_fn, q_weights=Q_WEIGHTS[:nj])
+    return gm.make_scorer(SPEC, config, sweep_fn=_sweep_fn, sweep_args=(), q_weights=Q_WEIGHTS[:nj])
 
 
 def score(config, belief, log_odds, actions, q_weights):
@@ -555,7 +555,7 @@ def test_second_call_with_new_values_does_not_recompile():
 
     config = config_for("free_space_and_contact")
     qw = np.ones(SIZES["NJ"], np.float32)
-    sc = gm.make_scorer(SPEC, config, sweep_fn=counting_sweep, q_weights=qw)
+    sc = gm.make_scorer(SPEC, config, sweep_fn=counting_sweep, sweep_args=(), q_weights=qw)
     b0, g0, a0, _ = make_problem(10)
     jax.block_until_ready(sc(b0, g0, a0).gain)
     n_first = len(traces)
@@ -589,7 +589,7 @@ def test_valid_mask_and_impact_weight():
         return one
 
     sc2 = gm.make_scorer(SPEC, config_for("free_space", impact_weight=10.0),
-                         sweep_fn=from_actions, q_weights=qw)
+                         sweep_fn=from_actions, sweep_args=(), q_weights=qw)
     r2 = sc2(belief, log_odds, acts)
     np.testing.assert_array_equal(np.asarray(r2.valid), valid)
     assert np.isneginf(float(r2.score[best]))
@@ -631,9 +631,9 @@ def test_errors_name_the_input():
         sc(belief, log_odds, uneven)
     with pytest.raises(ValueError, match="q_weights"):
         gm.make_scorer(SPEC, config_for("free_space"), sweep_fn=_sweep_fn,
-                       q_weights=np.ones(5))(belief, log_odds, actions)
+                       sweep_args=(), q_weights=np.ones(5))(belief, log_odds, actions)
     with pytest.raises(ValueError, match="q_weights"):
-        gm.make_scorer(SPEC, sweep_fn=_sweep_fn, q_weights=-np.ones(3))
+        gm.make_scorer(SPEC, sweep_fn=_sweep_fn, sweep_args=(), q_weights=-np.ones(3))
     long = dict(actions, centers=jnp.zeros((5, 130, SIZES["S"], 3)),
                 contact_jac=jnp.zeros((5, 130, SIZES["L"], 3, SIZES["NJ"])))
     with pytest.raises(ValueError, match="field_dtype"):
@@ -704,7 +704,7 @@ def test_scorer_region_equals_whole_grid(chunk):
     out = {}
     for region in ("grid", "belief"):
         cfg = config_for("free_space_and_contact", region=region, chunk_size=chunk)
-        sc = gm.make_scorer(BIG_SPEC, cfg, sweep_fn=_sweep_fn, q_weights=qw)
+        sc = gm.make_scorer(BIG_SPEC, cfg, sweep_fn=_sweep_fn, sweep_args=(), q_weights=qw)
         out[region] = sc(belief, log_odds, actions)
     np.testing.assert_array_equal(np.asarray(out["grid"].stop_time),
                                   np.asarray(out["belief"].stop_time))
@@ -721,7 +721,7 @@ def test_region_only_grows_so_a_shrinking_belief_does_not_recompile():
 
     cfg = config_for("free_space")
     b0, g0, a0, qw = _boxed_problem(34, (3, 3, 2), (14, 12, 9))
-    sc = gm.make_scorer(BIG_SPEC, cfg, sweep_fn=counting_sweep, q_weights=qw)
+    sc = gm.make_scorer(BIG_SPEC, cfg, sweep_fn=counting_sweep, sweep_args=(), q_weights=qw)
     jax.block_until_ready(sc(b0, g0, a0).gain)
     n_first = len(traces)
     b1, g1, a1, _ = _boxed_problem(35, (6, 5, 4), (10, 9, 7))  # inside a smaller box
@@ -731,7 +731,7 @@ def test_region_only_grows_so_a_shrinking_belief_does_not_recompile():
     b2, g2, a2, _ = _boxed_problem(36, (0, 0, 0), (23, 17, 13))
     r2 = sc(b2, g2, a2)
     ref = gm.make_scorer(BIG_SPEC, dataclasses.replace(cfg, region="grid"),
-                         sweep_fn=_sweep_fn, q_weights=qw)
+                         sweep_fn=_sweep_fn, sweep_args=(), q_weights=qw)
     for b, g, a, r in ((b1, g1, a1, r1), (b2, g2, a2, r2)):
         np.testing.assert_array_equal(np.asarray(r.stop_time),
                                       np.asarray(ref(b, g, a).stop_time))
@@ -754,3 +754,174 @@ def test_first_contacts_match_a_loop(t_n, p_n):
                 col = times[h, :, c, f]
                 assert t_link[h, c, f - 1] == col.min()
                 np.testing.assert_array_equal(n_l[h, c, f - 1], normals[h, np.argmin(col)])
+
+
+def test_matches_brute_force_with_a_region_off_the_grid_origin():
+    """The reference on a belief whose region (the fields' sub-box) starts away from the grid's
+    origin: the region's offsets and the rows outside it change nothing."""
+    belief, log_odds, actions, qw = _boxed_problem(37, (5, 4, 3), (12, 10, 8))
+    region, origin = raster._belief_region(belief.cells, BIG_SPEC)
+    assert np.all(origin > 0) and region != BIG_SPEC.shape
+    config = config_for("free_space_and_contact", region="belief")
+    res = gm.make_scorer(BIG_SPEC, config, sweep_fn=_sweep_fn, sweep_args=(), q_weights=qw)(
+        belief, log_odds, actions)
+    ref = Reference(BIG_SPEC, belief, log_odds, actions, qw, config)
+    want = ref.score()
+    _assert_unambiguous(ref)
+    np.testing.assert_array_equal(np.asarray(res.stop_time), want["stop"])
+    assert want["stop"].min() < SIZES["T"]  # contacts do happen
+    np.testing.assert_allclose(np.asarray(res.p_stop), want["p_stop"], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(res.gain), want["gain"], atol=GAIN_TOL, rtol=GAIN_TOL)
+
+
+@functools.cache
+def _real_robot():
+    """The real arm + SoftHand geometry and three short joint-space paths (poke, spring, grasp)
+    that lower the hand, with a 1 cm grid around everything the sweep's spheres reach."""
+    from nbpe import robot
+
+    model = robot.load_robot_model(base_pose=(0.0, -0.55, 0.0, 1.0, 0.0, 0.0, 0.0))
+    geom = robot.RobotGeometry.from_mjmodel(model)
+    params = robot.SynergyParams.from_mjmodel(model)
+    t_n, a_n = 8, 3
+    s = np.linspace(0.0, 1.0, t_n)[:, None]
+    dq = np.zeros(7)
+    dq[1], dq[3] = 0.35, -0.3
+    q_arm = np.stack([np.asarray(robot.default_arm_posture()) + s * dq * (1 + 0.3 * a)
+                      for a in range(a_n)]).astype(np.float32)
+    acts = Actions(primitive=jnp.arange(a_n, dtype=jnp.int32), wrist=jnp.zeros((a_n, t_n, 7)),
+                   sigma=jnp.asarray(np.tile(np.linspace(0.0, 1.0, t_n), (a_n, 1)), jnp.float32),
+                   q_arm=jnp.asarray(q_arm), valid=jnp.ones(a_n, bool))
+    sweeps = jax.vmap(robot.sweep, in_axes=(None, None, 0))(geom, params, acts)
+    c = np.asarray(sweeps.centers).reshape(-1, 3)
+    lower = np.floor(c.min(0) / 0.01) * 0.01 - 0.02
+    shape = tuple(int(v) for v in np.ceil((c.max(0) + 0.02 - lower) / 0.01))
+    spec = GridSpec(lower=tuple(float(v) for v in lower), cell=0.01, shape=shape)
+    return geom, params, acts, sweeps, spec
+
+
+def test_matches_brute_force_with_the_real_robot_sweep():
+    """The reference on the real robot's sweep (89 spheres, 15 compliant links, 19 hand joints,
+    the synergy compliance), scored through ``sweep_fn=robot.sweep`` with ``(geom, params)`` as
+    arguments; hypotheses are small clusters of cells around the hand's final positions."""
+    from nbpe import execute, robot
+
+    geom, params, acts, sweeps, spec = _real_robot()
+    rng = np.random.default_rng(40)
+    h_n, p_n = 12, 18
+    ends = np.asarray(sweeps.centers)[:, -3:].reshape(-1, 3)
+    seeds = ends[rng.integers(0, len(ends), h_n)] + rng.normal(scale=0.02, size=(h_n, 3))
+    pts = seeds[:, None] + rng.normal(scale=0.01, size=(h_n, p_n, 3))
+    ijk = np.clip(np.floor((pts - np.asarray(spec.lower)) / spec.cell), 0,
+                  np.asarray(spec.shape) - 1).astype(np.int32)
+    cells = np.asarray(spec.ravel(jnp.asarray(ijk)), np.int32)
+    normals = rng.normal(size=(h_n, p_n, 3))
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    log_w = rng.normal(size=h_n)
+    belief = Belief(poses=jnp.zeros((h_n, 7)), log_w=jnp.asarray(log_w - np.logaddexp.reduce(
+        log_w), jnp.float32), cells=jnp.asarray(cells), normals=jnp.asarray(normals, jnp.float32))
+    log_odds = jnp.asarray(rng.uniform(-2.0, 2.0, spec.num_cells), jnp.float32)
+    qw = execute.ExecConfig().q_weights(params)
+    config = config_for("free_space", q_thres=3.0, max_radius=float(np.max(geom.sphere_radius))
+                        + 1e-6)
+    res = gm.make_scorer(spec, config, sweep_fn=robot.sweep, sweep_args=(geom, params),
+                         q_weights=qw)(belief, log_odds, acts)
+    ref = Reference(spec, belief, log_odds, {k: getattr(sweeps, k) for k in (
+        "centers", "radii", "rigid", "link", "contact_jac", "compliance")}, qw, config)
+    want = ref.score()
+    _assert_unambiguous(ref)
+    np.testing.assert_array_equal(np.asarray(res.stop_time), want["stop"])
+    kinds, t_n = set(), int(acts.q_arm.shape[1])
+    for a in range(3):  # the problem must exercise rigid, compliant and no stops
+        stop, rigid = ref.stop_times(a, ref.fields(a))
+        kinds |= {"rigid" if r else ("never" if s == t_n else "compliant")
+                  for s, r in zip(stop, rigid, strict=True)}
+    assert kinds == {"rigid", "compliant", "never"}, kinds
+    np.testing.assert_allclose(np.asarray(res.p_stop), want["p_stop"], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(res.gain), want["gain"], atol=GAIN_TOL, rtol=GAIN_TOL)
+
+
+_TRACES: list[str] = []  # test-only: which counting sweep model was traced, once per trace
+
+
+@dataclasses.dataclass(frozen=True)
+class _CountingSweep:
+    """A hashable sweep model ``(offset [3], action_one) -> Sweep`` that records each trace:
+    the sphere centres shifted by ``offset`` (m), a jit argument of the scorer."""
+
+    tag: str
+
+    def __call__(self, offset, a):
+        _TRACES.append(self.tag)  # runs only while tracing
+        return Sweep(**dict(a, centers=a["centers"] + offset))
+
+
+def test_equal_scorers_share_one_compiled_program():
+    """Two scorers with equal (spec, config, sweep model) compile once between them; new belief,
+    grid, actions, sweep arguments and q_weights of the same shapes reuse the program, and the
+    sweep arguments are data (a new offset gives the results of shifted actions)."""
+    model = _CountingSweep("share")
+    b0, g0, a0, qw = make_problem(41)
+    zero = jnp.zeros(3, jnp.float32)
+    first = gm.make_scorer(SPEC, config_for("free_space_and_contact"), sweep_fn=model,
+                           sweep_args=(zero,), q_weights=qw)
+    jax.block_until_ready(first(b0, g0, a0).gain)
+    n_first = _TRACES.count("share")
+    assert n_first >= 1
+    b1, g1, a1, _ = make_problem(42)
+    r1 = first(b1, g1, a1)
+    shift = jnp.asarray([0.004, -0.003, 0.002], jnp.float32)
+    second = gm.make_scorer(SPEC, config_for("free_space_and_contact"),
+                            sweep_fn=_CountingSweep("share"), sweep_args=(shift,),
+                            q_weights=qw * 1.5)
+    r2 = second(b1, g1, a1)
+    jax.block_until_ready((r1.gain, r2.gain))
+    assert _TRACES.count("share") == n_first
+    # Same program, new data: equal to the unshifted model on shifted actions.
+    moved = dict(a1, centers=a1["centers"] + shift)
+    want = gm.make_scorer(SPEC, config_for("free_space_and_contact"), sweep_fn=_sweep_fn,
+                          sweep_args=(), q_weights=qw * 1.5)(b1, g1, moved)
+    np.testing.assert_array_equal(np.asarray(r2.stop_time), np.asarray(want.stop_time))
+    np.testing.assert_allclose(np.asarray(r2.gain), np.asarray(want.gain), atol=1e-6)
+    assert not np.array_equal(np.asarray(r2.stop_time), np.asarray(r1.stop_time))
+    # A different config is a different program.
+    third = gm.make_scorer(SPEC, config_for("free_space"), sweep_fn=model, sweep_args=(zero,),
+                           q_weights=qw)
+    jax.block_until_ready(third(b1, g1, a1).gain)
+    assert _TRACES.count("share") > n_first
+
+
+def test_unhashable_sweep_model_is_refused():
+    @dataclasses.dataclass  # not frozen: unhashable
+    class Loose:
+        def __call__(self, a):
+            return Sweep(**a)
+
+    with pytest.raises(ValueError, match="hashable"):
+        gm.make_scorer(SPEC, config_for("free_space"), sweep_fn=Loose(), sweep_args=(),
+                       q_weights=Q_WEIGHTS[:3])
+    with pytest.raises(ValueError, match="sweep_args"):
+        gm.make_scorer(SPEC, config_for("free_space"), sweep_fn=_sweep_fn, sweep_args=None,
+                       q_weights=Q_WEIGHTS[:3])
+
+
+def test_is_traced_tells_tracers_from_values():
+    """The package's one use of ``jax.core.Tracer``: a JAX release that moves it fails here."""
+    from nbpe.gain.checks import _is_traced
+
+    assert not any(_is_traced(x) for x in (3, np.int32(3), np.ones(2), jnp.ones(2)))
+    seen = []
+
+    def probe(x):
+        seen.append(_is_traced(x))
+        return x
+
+    jax.jit(probe)(jnp.ones(2))
+    jax.vmap(probe)(jnp.ones(2))
+    assert seen == [True, True]
+    # The checks it guards: a traced stop time is not range-checked, a concrete one is.
+    _, log_odds, actions, _ = make_problem(43)
+    one = Sweep(**{k: v[0] for k, v in actions.items()})
+    jax.jit(lambda u: gm.swept_cells(one, SPEC, u))(jnp.int32(SIZES["T"] + 5))
+    with pytest.raises(ValueError, match="until"):
+        gm.swept_cells(one, SPEC, SIZES["T"] + 5)

@@ -38,8 +38,8 @@ def _main() -> None:
     # Chunks of 2 (vmapped) and A = 7: padded to a multiple of chunk * devices = 8.
     config = config_for("free_space_and_contact", chunk_size=2)
     belief, log_odds, actions, _ = make_problem(21, A=7)
-    one = gm.make_scorer(SPEC, config, sweep_fn=_sweep_fn, q_weights=Q_WEIGHTS[:3])
-    many = gm.make_scorer(SPEC, config, sweep_fn=_sweep_fn, q_weights=Q_WEIGHTS[:3],
+    one = gm.make_scorer(SPEC, config, sweep_fn=_sweep_fn, sweep_args=(), q_weights=Q_WEIGHTS[:3])
+    many = gm.make_scorer(SPEC, config, sweep_fn=_sweep_fn, sweep_args=(), q_weights=Q_WEIGHTS[:3],
                           devices=devices)
     a, b = one(belief, log_odds, actions), many(belief, log_odds, actions)
     assert len(b.gain.sharding.device_set) == N_DEVICES, b.gain.sharding

@@ -88,7 +88,7 @@ def test_joint_gain_matches_brute_force_over_joint_hypotheses(seed):
     beliefs = [_belief(rng, 5), _belief(rng, 4)]
     log_odds = jnp.asarray(rng.uniform(-2.0, 2.0, size=SPEC.num_cells), jnp.float32)
     acts = _actions(rng)
-    scorer = gm.make_scorer(SPEC, CONFIG, sweep_fn=_sweep_fn, q_weights=Q_WEIGHTS)
+    scorer = gm.make_scorer(SPEC, CONFIG, sweep_fn=_sweep_fn, sweep_args=(), q_weights=Q_WEIGHTS)
     results = [scorer(b, log_odds, acts) for b in beliefs]
     joint = jg.joint_gain(results)
     stops_seen = set()
@@ -149,7 +149,7 @@ def test_one_object_joint_gain_is_the_scorer_gain():
     rng = np.random.default_rng(4)
     b = _belief(rng, 6)
     log_odds = jnp.asarray(rng.uniform(-2.0, 2.0, size=SPEC.num_cells), jnp.float32)
-    res = gm.make_scorer(SPEC, CONFIG, sweep_fn=_sweep_fn, q_weights=Q_WEIGHTS)(
+    res = gm.make_scorer(SPEC, CONFIG, sweep_fn=_sweep_fn, sweep_args=(), q_weights=Q_WEIGHTS)(
         b, log_odds, _actions(rng))
     joint = jg.joint_gain([res])
     np.testing.assert_allclose(np.asarray(joint.p_outcome), np.asarray(res.p_stop), atol=1e-6)
@@ -173,7 +173,7 @@ def _contact_problem(seed: int, hs: tuple[int, ...]):
 def test_one_object_contact_joint_gain_is_the_scorer_gain():
     """K = 1: the decomposition reduces to nbpe.gain's own free_space_and_contact gain."""
     beliefs, log_odds, acts, tabs = _contact_problem(5, (6,))
-    res = gm.make_scorer(SPEC, CONTACT, sweep_fn=_sweep_fn, q_weights=Q_WEIGHTS)(
+    res = gm.make_scorer(SPEC, CONTACT, sweep_fn=_sweep_fn, sweep_args=(), q_weights=Q_WEIGHTS)(
         beliefs[0], log_odds, acts)
     joint = jg.joint_gain_contact(tabs[0][0][None], beliefs[0].log_w[None],
                                      tabs[0][1][None], eps=CONTACT.contact_noise)

@@ -166,7 +166,7 @@ class CalibratedReference(Reference):
 
 @functools.cache
 def _scorer(config):
-    return gm.make_scorer(SPEC, config, sweep_fn=_sweep_fn,
+    return gm.make_scorer(SPEC, config, sweep_fn=_sweep_fn, sweep_args=(),
                           q_weights=np.asarray([0.5, 1.25, 2.0], np.float32))
 
 
@@ -314,6 +314,6 @@ def test_measured_sweep_keeps_the_exact_spheres_when_the_planner_grows_them():
                                    q_hand=np.zeros((t_n, robot.N_HAND), np.float32))
     measured = cfg.measured_sweep(geom, params, one, result)
     np.testing.assert_array_equal(np.asarray(measured.radii), np.asarray(geom.sphere_radius))
-    planned = cfg.planner_sweep_fn(geom, params)(one)
+    planned = cfg.planner_sweep_fn()(geom, params, one)
     np.testing.assert_array_equal(np.asarray(planned.radii), np.asarray(geom.sphere_radius))
     assert cfg.gain_config(geom).contact_margin == 0.005  # the stop sees the grown spheres

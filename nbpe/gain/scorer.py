@@ -1,5 +1,25 @@
 """The action scorer: chunked (and optionally sharded) evaluation of many actions and the
 argmax of eq. 19.
+
+The scorer maps over chunks of ``chunk_size`` actions (``lax.map`` over chunks, ``vmap`` within
+one), so memory grows with the chunk, not with ``A``. Within a chunk the fields are laid out
+action-minor, ``[R, C, NF]``: each model point gathers one contiguous row holding all ``C``
+actions' first times (one random access per point per chunk, coalesced on GPUs). The fields
+cover only the bounding box of the belief's cells (``GainConfig.region``), which is all any
+hypothesis reads: less memory to clear per action and a working set that stays in cache.
+:func:`bytes_per_action` estimates one action's working set (the fields ``R NF`` bytes, the
+raster, the ``H P NF`` gathered bytes, the ``T H (3 L + NJ)`` floats of the deflection). Per
+action the work is a raster of ``T * sum_s C_s W_s`` cells (the scatter), ``H * P`` row gathers
+of ``NF`` bytes, and ``T * H * 3 L * NJ`` multiply-adds for the deflection. With a mesh the
+action axis is split over devices by ``shard_map`` (belief and grid replicated) and every
+device maps over its own chunks: results are identical to one device because every chunk runs
+the same program.
+
+The compiled program (:func:`_score`) is module-level: the belief, grid, actions, the sweep
+model's arguments (e.g. the robot's geometry and synergy parameters) and ``q_weights`` are its
+arguments, and only what fixes the program is static (grid, config, sweep model, chunk, mesh,
+region size). Scorers with equal statics share it: a new episode or belief of the same sizes
+does not retrace.
 """
 
 from __future__ import annotations
@@ -57,14 +77,15 @@ def _score_chunk(ctx: _Context, sweeps: Sweep, spec: GridSpec, config: GainConfi
     return out
 
 
-def _map_actions(ctx: _Context, actions: Any, *, sweep_fn: Callable[[Any], Sweep],
-                 spec: GridSpec, config: GainConfig, chunk: int, q_dim: int,
-                 region: tuple[int, int, int] | None) -> dict[str, Array]:
+def _map_actions(ctx: _Context, sweep_args: tuple[Any, ...], actions: Any, *,
+                 sweep_fn: Callable[..., Sweep], spec: GridSpec, config: GainConfig,
+                 chunk: int, region: tuple[int, int, int] | None) -> dict[str, Array]:
     """Score a (local) batch of actions whose leading size is a multiple of ``chunk``: a
     sequential map over chunks, each chunk's actions evaluated together."""
+    q_dim = int(ctx.q_weights.shape[0])
 
     def one_chunk(a: Any) -> dict[str, Array]:
-        sweeps = jax.vmap(sweep_fn)(a)
+        sweeps = jax.vmap(lambda one: sweep_fn(*sweep_args, one))(a)
         if not isinstance(sweeps, Sweep):
             raise ValueError(f"sweep_fn must return an nbpe.types.Sweep, got "
                              f"{type(sweeps).__name__}")
@@ -111,21 +132,91 @@ def _pad(x: Array, n: int) -> Array:
     return jnp.concatenate([x, jnp.repeat(x[:1], extra, axis=0)], axis=0)
 
 
+@functools.partial(jax.jit, static_argnames=("spec", "config", "sweep_fn", "chunk", "mesh",
+                                             "region"))
+def _score(belief: Belief, log_odds: Array, actions: Any, valid: Array,
+           sweep_args: tuple[Any, ...], q_weights: Array, origin: Array, *, spec: GridSpec,
+           config: GainConfig, sweep_fn: Callable[..., Sweep], chunk: int, mesh: Mesh | None,
+           region: tuple[int, int, int] | None) -> GainResult:
+    """The compiled scorer. Everything that is data (belief, grid, actions, the sweep model's
+    arguments, ``q_weights``, the region's origin) is an argument and everything that fixes the
+    program (sizes aside) is static, so every scorer with equal statics shares one compiled
+    program per set of shapes: a new episode, belief or robot of the same sizes does not
+    retrace."""
+    n_dev = 1 if mesh is None else int(mesh.devices.size)
+    a = _leading_size(actions)
+    a_pad = -(-a // (chunk * n_dev)) * chunk * n_dev
+    padded = jax.tree.map(lambda x: _pad(jnp.asarray(x), a_pad), actions)
+    ctx = _context(belief, log_odds, q_weights, spec, config, region, origin)
+    fn = functools.partial(_map_actions, sweep_fn=sweep_fn, spec=spec, config=config,
+                           chunk=chunk, region=region)
+    if mesh is not None:  # actions split over the devices, the rest replicated
+        fn = jax.shard_map(fn, mesh=mesh, in_specs=(P(), P(), P("a")), out_specs=P("a"),
+                           check_vma=False)
+    out = jax.tree.map(lambda x: x[:a], fn(ctx, sweep_args, padded))
+    score = jnp.where(valid, out["gain"] - config.impact_weight * out["impact"], -jnp.inf)
+    return GainResult(
+        gain=out["gain"], score=score, kl=out["kl"], p_stop=out["p_stop"],
+        p_outcome=out["p_outcome"], survival=out["survival"],
+        stop_time=out.get("stop_time"), impact=out["impact"],
+        expected_stop=out["expected_stop"], truncated=out["truncated"], valid=valid,
+        best=jnp.argmax(score).astype(jnp.int32),
+    )
+
+
+class _Scorer:
+    """``scorer(belief, log_odds, actions, valid=None) -> GainResult`` (see
+    :func:`make_scorer`). It validates its inputs, picks the fields' region and calls the shared
+    compiled :func:`_score`. Its only state is the largest region so far: the region only grows,
+    so a belief that shrinks between calls keeps the compiled shape."""
+
+    def __init__(self, spec: GridSpec, config: GainConfig, sweep_fn: Callable[..., Sweep],
+                 sweep_args: tuple[Any, ...], q_weights: Array, chunk: int,
+                 mesh: Mesh | None) -> None:
+        self.spec, self.config, self.sweep_fn = spec, config, sweep_fn
+        self.sweep_args, self.q_weights, self.chunk, self.mesh = (sweep_args, q_weights, chunk,
+                                                                  mesh)
+        self.region: tuple[int, int, int] | None = None
+
+    def __call__(self, belief: Belief, log_odds: Array, actions: Any,
+                 valid: Array | None = None) -> GainResult:
+        spec, config = self.spec, self.config
+        _check_belief(belief, spec)
+        _check_log_odds(log_odds, spec)
+        a = _leading_size(actions)
+        if valid is None:
+            valid = actions.valid if isinstance(actions, Actions) else jnp.ones((a,), bool)
+        if jnp.shape(valid) != (a,):
+            raise ValueError(f"valid must be [A] = [{a}], got {jnp.shape(valid)}")
+        region, origin = None, np.zeros(3, np.int32)
+        if config.region == "belief" and not _is_traced(belief.cells):
+            region, origin = _belief_region(belief.cells, spec, at_least=self.region)
+            self.region = region
+        return _score(belief, log_odds, actions, jnp.asarray(valid, bool), self.sweep_args,
+                      self.q_weights, jnp.asarray(origin), spec=spec, config=config,
+                      sweep_fn=self.sweep_fn, chunk=self.chunk, mesh=self.mesh, region=region)
+
+
 def make_scorer(spec: GridSpec, config: GainConfig = _DEFAULT_CONFIG, *,
-                sweep_fn: Callable[[Any], Sweep], q_weights: Any,
-                mesh: Mesh | None = None, devices: Sequence[jax.Device] | None = None,
+                sweep_fn: Callable[..., Sweep], sweep_args: Sequence[Any], q_weights: Any,
+                devices: Sequence[jax.Device] | None = None, mesh: Mesh | None = None,
                 ) -> Callable[..., GainResult]:
-    """Build the jitted action scorer (optax-style factory).
+    """Build the action scorer (optax-style factory).
 
     Args:
       spec: the grid of the belief's cells and of ``log_odds``.
       config: static model and scorer configuration.
-      sweep_fn: maps ONE action (the leaves of ``actions`` without the leading ``A`` axis) to its
-        :class:`nbpe.types.Sweep`; traced under ``vmap``/``lax.map`` (e.g.
-        ``functools.partial(nbpe.robot.sweep, geom, params)``).
-      q_weights: ``[NJ]`` diagonal of eq. 10's ``M`` (``1 / sigma_q^2``, rad^-2), >= 0.
-      mesh: a 1-D ``jax.sharding.Mesh`` with axis ``"a"`` to shard the action axis over; or
-      devices: devices to build that mesh from (e.g. ``jax.local_devices()``).
+      sweep_fn: the robot's sweep model, called as ``sweep_fn(*sweep_args, action_one)`` with
+        ONE action (the leaves of ``actions`` without the leading ``A`` axis) and returning its
+        :class:`nbpe.types.Sweep`; traced under ``vmap``/``lax.map``. It must be hashable and is
+        part of the compiled program's key (e.g. ``nbpe.robot.SweepModel(margin=0.004)``, a
+        frozen dataclass, or a module-level function), so equal models share one program.
+      sweep_args: the model's data, e.g. ``(geom, params)`` (PyTrees of arrays): arguments of
+        the compiled program, never baked into it.
+      q_weights: ``[NJ]`` diagonal of eq. 10's ``M`` (``1 / sigma_q^2``, rad^-2), >= 0; also an
+        argument of the program.
+      devices: devices to shard the action axis over (e.g. ``jax.local_devices()``); or
+      mesh: a 1-D ``jax.sharding.Mesh`` with axis ``"a"`` to shard it over.
 
     Returns:
       ``scorer(belief, log_odds, actions, valid=None) -> GainResult`` where ``belief`` is an
@@ -133,14 +224,23 @@ def make_scorer(spec: GridSpec, config: GainConfig = _DEFAULT_CONFIG, *,
       measured grid, ``actions`` any PyTree with leading axis ``A`` (if it is an
       :class:`nbpe.types.Actions`, its ``valid`` is the default mask; ``calibrated`` reads
       its ``primitive``, or a dict's ``"primitive"`` entry) and ``valid [A]`` bool.
-      One compilation per distinct set of shapes; calls with the same shapes reuse it.
+      The compiled program is shared by every scorer with equal ``(spec, config, sweep_fn,
+      devices)`` and the same shapes (and fields' region size), across scorers and episodes.
     """
     if not isinstance(spec, GridSpec):
         raise ValueError(f"spec must be a GridSpec, got {type(spec).__name__}")
     if not isinstance(config, GainConfig):
         raise ValueError(f"config must be a GainConfig, got {type(config).__name__}")
     if not callable(sweep_fn):
-        raise ValueError("sweep_fn must be callable: action_one -> Sweep")
+        raise ValueError("sweep_fn must be callable: (*sweep_args, action_one) -> Sweep")
+    try:
+        hash(sweep_fn)
+    except TypeError as err:
+        raise ValueError(f"sweep_fn must be hashable (it keys the compiled program), got "
+                         f"{type(sweep_fn).__name__}") from err
+    if isinstance(sweep_args, str) or not isinstance(sweep_args, Sequence):
+        raise ValueError(f"sweep_args must be a tuple of the sweep model's arguments, got "
+                         f"{type(sweep_args).__name__}")
     qw = np.asarray(q_weights, np.float32)
     if qw.ndim != 1 or not np.all(np.isfinite(qw)) or np.any(qw < 0):
         raise ValueError(f"q_weights must be a 1-D array of finite values >= 0 ([NJ]), got "
@@ -154,56 +254,9 @@ def make_scorer(spec: GridSpec, config: GainConfig = _DEFAULT_CONFIG, *,
         mesh = Mesh(np.asarray(devices), ("a",))
     if mesh is not None and tuple(mesh.axis_names) != ("a",):
         raise ValueError(f"mesh must be 1-D with axis name 'a', got axes {mesh.axis_names}")
-    n_dev = 1 if mesh is None else int(mesh.devices.size)
     platform = (jax.default_backend() if mesh is None else mesh.devices.flat[0].platform)
     chunk = config.chunk_size or (1 if platform == "cpu" else 32)
-    q_dim = int(qw.shape[0])
-    qw = jnp.asarray(qw)
-
-    def body(ctx: _Context, padded: Any, region: tuple[int, int, int] | None) -> Any:
-        fn = functools.partial(_map_actions, sweep_fn=sweep_fn, spec=spec, config=config,
-                               chunk=chunk, q_dim=q_dim, region=region)
-        if mesh is not None:
-            fn = jax.shard_map(fn, mesh=mesh, in_specs=(P(), P("a")), out_specs=P("a"),
-                               check_vma=False)
-        return fn(ctx, padded)
-
-    @functools.partial(jax.jit, static_argnames="region")
-    def _run(belief: Belief, log_odds: Array, actions: Any, valid: Array,
-             q_weights: Array, origin: Array, region: tuple[int, int, int] | None
-             ) -> GainResult:
-        a = _leading_size(actions)
-        a_pad = -(-a // (chunk * n_dev)) * chunk * n_dev
-        padded = jax.tree.map(lambda x: _pad(jnp.asarray(x), a_pad), actions)
-        ctx = _context(belief, log_odds, q_weights, spec, config, region, origin)
-        out = jax.tree.map(lambda x: x[:a], body(ctx, padded, region))
-        score = jnp.where(valid, out["gain"] - config.impact_weight * out["impact"], -jnp.inf)
-        return GainResult(
-            gain=out["gain"], score=score, kl=out["kl"], p_stop=out["p_stop"],
-            p_outcome=out["p_outcome"], survival=out["survival"],
-            stop_time=out.get("stop_time"), impact=out["impact"],
-            expected_stop=out["expected_stop"], truncated=out["truncated"], valid=valid,
-            best=jnp.argmax(score).astype(jnp.int32),
-        )
-
-    def scorer(belief: Belief, log_odds: Array, actions: Any,
-               valid: Array | None = None) -> GainResult:
-        _check_belief(belief, spec)
-        _check_log_odds(log_odds, spec)
-        a = _leading_size(actions)
-        if valid is None:
-            valid = actions.valid if isinstance(actions, Actions) else jnp.ones((a,), bool)
-        if jnp.shape(valid) != (a,):
-            raise ValueError(f"valid must be [A] = [{a}], got {jnp.shape(valid)}")
-        region, origin = None, np.zeros(3, np.int32)
-        if config.region == "belief" and not _is_traced(belief.cells):
-            region, origin = _belief_region(belief.cells, spec, at_least=sticky.get("region"))
-            sticky["region"] = region
-        return _run(belief, log_odds, actions, jnp.asarray(valid, bool), qw,
-                    jnp.asarray(origin), region=region)
-
-    sticky: dict[str, tuple[int, int, int]] = {}  # the largest region so far: no recompiles
-    return scorer
+    return _Scorer(spec, config, sweep_fn, tuple(sweep_args), jnp.asarray(qw), chunk, mesh)
 
 
 def bytes_per_action(spec: GridSpec, config: GainConfig, *, hypotheses: int, points: int,
