@@ -1,5 +1,44 @@
 """The measurement model (eqs. 8-9) and the outcome posteriors and gain terms (eqs. 14-18) of
 one action, from the fields gathered at the hypotheses' cells.
+
+**Measurement (eqs. 8-9).** If the action stopped at ``tau`` (``tau = T``: never), the robot
+occupied every cell with ``F_all[j] < tau`` (the configuration at the stop itself is in contact
+and is not measured free). Those cells become ``swept_log_odds(l_j)`` (eq. 9, from
+``nbpe.occupancy``), and eq. 3 in ratio form gives each hypothesis the log-likelihood
+``L_i(tau) = sum_p [F_all[J_p(x_i)] < tau] log(p'_j / p_j)`` with ``p = sigmoid(l)``: J(x) is
+deduplicated, so each cell counts once. All ``T + 1`` outcomes come at once from a scatter-add of
+each point's ratio into bin ``F_all + 1`` and a cumulative sum over bins. The nominal,
+contact-free hand is taken as the swept volume. By default (``free_space_from="rigid"``) only
+the rigid spheres' field ``F_0`` is free-space evidence: a compliant finger may touch the true
+object below the joint-offset threshold, deflect and go on, so its nominal cells after that
+contact are not free, and counting them would let the outcome a hypothesis itself generates
+contradict it. Compliant links then inform through the stop model alone. After execution the
+*measured* configuration can be swept with ``free_space_from="all"`` (a deflected finger does
+not overlap what it touches).
+
+``free_space`` is the paper's model: only free space is measured. ``free_space_and_contact``
+(beyond the paper) adds the stop time itself as evidence, with noise ``eps = contact_noise``:
+``p(tau | i) = 1 - eps`` if ``s_i = tau`` and ``eps / T`` for each of the ``T`` other outcomes
+(a proper distribution over the ``T + 1`` outcomes). Hypotheses that predict no contact by
+``tau``, or an earlier one, lose about ``log(T / eps)`` nats. With ``contact_window = k > 0``
+the ``1 - eps`` is spread over the ``n_i`` stops within ``k`` timesteps of ``s_i`` and
+``eps`` over the other ``T + 1 - n_i`` outcomes. ``calibrated`` replaces that ad-hoc noise
+by ``p(tau | s_i, primitive)`` estimated from physics rollouts (:mod:`nbpe.gain.outcome`:
+smoothed tables of the offset observed - predicted, a stop elsewhere, a missed stop, a stop
+where none was predicted). With ``contact_margin > 0`` the stop ``s_i`` is predicted from the
+spheres grown by that margin while the free space stays the sweep's own spheres' (two sets of
+fields), so a geometry grown to touch when the real hand does never declares free the surface
+it stopped at.
+
+**Gain (eqs. 16-19).** ``w'_i(tau) ∝ w_i exp(L_i(tau) [+ log p(tau | i)])`` and
+``KL(tau) = sum_i w'_i (log w'_i - log w_i)``. The expected gain is
+``sum_{tau=0..T} p(tau) KL(tau)`` where ``p(tau)`` is eq. 14's stop distribution under
+``free_space`` (as in the paper: the stop only weights the outcomes) and the predictive
+``sum_i w_i p(tau | i)`` under ``free_space_and_contact`` (the expected gain is then the mutual
+information between pose and outcome). Eq. 17's gain density is ``KL`` per outcome, returned as
+``GainResult.kl``. ``a* = argmax`` of ``gain - impact_weight * impact`` over valid actions, with
+``impact`` the probability of a rigid-contact stop (the F/T-threshold stops that push the
+object); ``impact_weight = 0`` (default) is the paper's criterion.
 """
 
 from __future__ import annotations

@@ -2,7 +2,27 @@
 scatters and the first-occupancy fields of one action.
 
 Shapes: ``T`` timesteps, ``S`` robot spheres, ``L`` compliant links, ``G`` grid cells,
-``NF = 1 + L`` fields, ``H`` hypotheses, ``P`` model points.
+``NF = 1 + L`` fields, ``H`` hypotheses, ``P`` model points; lengths in m.
+
+**Robot occupancy.** A sphere (centre ``c``, radius ``r``) occupies the cells whose *centres*
+lie within ``r`` of ``c`` (no half-cell margin: a margin would let a 6 mm phalanx claim a 15 mm
+wide band of 5 mm cells and stop on hypotheses it only grazes). Radii above
+``GainConfig.max_radius`` (or above their radius class) are clipped to it (the static
+rasterisation stencil is sized for it) and flagged in ``GainResult.truncated``.
+
+**Fields.** For one action, field ``F_0[j]`` is the first timestep at which any rigid sphere
+occupies cell ``j`` and ``F_{1+l}[j]`` the first timestep at which a sphere of compliant link
+``l`` does; ``T`` means never. They are built by scatter-mins of the timestep: each sphere at
+each timestep is a static stencil of C z-columns around its centre's cell, and in each column
+the covered cells form the interval ``|z_j - c_z| <= sqrt(r^2 - d_xy^2)`` (the exact centre-in-
+sphere test, computed once per column, not per cell). A cell that the same sphere already
+occupied at ``t - 1`` is skipped at ``t``: this is exact (its first time is already
+``<= t - 1``) and removes most memory writes when spheres move less than their radius per step.
+The first time *any* sphere occupies ``j`` is
+``F_all = min_k F_k``. A hypothesis' first contact times are then gathers of the fields at its
+cells ``J(x_i)`` followed by a min over its points (eqs. 6-7 in the point-to-cell
+direction): one row gather per model point per action replaces a check against
+every sphere at every timestep (``occupancy="direct"`` does that check, as a baseline).
 """
 
 from __future__ import annotations

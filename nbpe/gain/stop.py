@@ -1,5 +1,23 @@
-"""The stop model (eqs. 10-13): first contacts of the fields at a hypothesis' points and the
+"""The stop model (eqs. 10-15): first contacts of the fields at a hypothesis' points and the
 deflection of the compliant hand under unit contact forces.
+
+
+**Stop model (eqs. 10-15).** With ``t_rigid(i) = min_p F_0[J_p(x_i)]`` (Gamma of eq. 13: any
+rigid sphere overlapping the hypothesis' 95 %-scaled model points), ``t_l(i) = min_p
+F_{1+l}[J_p(x_i)]`` and ``n_l(i)`` the table normal ``n(i, j)`` at the *first* point attaining
+that minimum, link ``l`` is taken to press with a unit force along ``n_l`` from ``t_l`` on for
+the rest of the path (approximation: the contact persists, its magnitude stays 1 N and the
+object does not move; the outward normal is the direction in which the object pushes the
+finger). The hand deflects by eq. 12 under that force,
+``dq(t) = C sum_{l: t_l <= t} J_l(t)^T n_l`` with ``C = Sweep.compliance`` and
+``J_l(t) = Sweep.contact_jac[t, l]``, and the joint offset of eq. 10 is
+``dq_M(t) = ||dq(t)||_M`` with ``M = diag(q_weights)`` (``q_weights = 1 / sigma_q^2``). The
+action stops at ``s(a, i) = min(t_rigid, first t with dq_M(t) > q_thres)``, or runs to the end
+(``s = T``, "never"). Eq. 13 is deterministic per hypothesis, so eq. 14 is
+``p(stop at tau) = sum_i w_i [s_i = tau]`` and eq. 15 is read as the survival function
+``S(tau) = sum_i w_i [s_i > tau]`` (the paper's product over timesteps of per-step "not
+stopped" probabilities reduces to this when each hypothesis stops deterministically; its
+uniform prior ``1 / tau_max`` over timesteps cancels in the normalisation).
 """
 
 from __future__ import annotations
@@ -24,7 +42,7 @@ _HI = lax.Precision.HIGHEST  # no TF32/bf16 passes: the deflection is compared t
 def _tree_min(x: Array, axis: int) -> Array:
     """``min`` over ``axis``: on CPU, pairwise elementwise minimums of halves until 8 remain,
     then a reduction. Exact; several times faster there than XLA's reduction of small ints over
-    a middle axis, which does not vectorise (about 3 GB/s). The final reduction matters too: a
+    a middle axis, which does not vectorise. The final reduction matters too: a
     consumer can inline elementwise levels (and redo them per element), not a reduction.
     Elsewhere the native reduction is used."""
 
