@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import dataclasses
-import functools
 import multiprocessing
 import os
 import pathlib
@@ -99,7 +98,7 @@ class Problem:
         spec = self.scene.grid()
         scorer = gain.make_scorer(spec, gain.GainConfig(
             q_thres=q_thres, max_radius=gain.GainConfig.max_radius + margin),
-            sweep_fn=functools.partial(robot.sweep, rigid_hand=finger_touch, margin=margin),
+            sweep_fn=robot.SweepModel(rigid_hand=finger_touch, margin=margin),
             sweep_args=(self.geom, self.params),
             q_weights=self.config.q_weights(self.params))
         return np.asarray(scorer(self.belief, self.log_odds, self.actions).stop_time)

@@ -1,7 +1,6 @@
 """The stop model (eqs. 10-15): first contacts of the fields at a hypothesis' points and the
 deflection of the compliant hand under unit contact forces.
 
-
 **Stop model (eqs. 10-15).** With ``t_rigid(i) = min_p F_0[J_p(x_i)]`` (Gamma of eq. 13: any
 rigid sphere overlapping the hypothesis' 95 %-scaled model points), ``t_l(i) = min_p
 F_{1+l}[J_p(x_i)]`` and ``n_l(i)`` the table normal ``n(i, j)`` at the *first* point attaining
