@@ -41,6 +41,22 @@ interpolation; with it, it ranks poses like the exact score (correlation > 0.95 
 The refinement uses the finest level; the final scores that weight the hypotheses and decide
 rejection are the exact pairwise estimate (:func:`overlap_score`).
 
+The scene->model term (``explain_weight > 0``). Eq. 1 asks whether the model's points land on
+the scene, never whether the scene's points are accounted for: a hypothesis that turns an
+observed feature (a mug's handle in view) behind the body loses almost nothing under eq. 1,
+and the occupancy evidence, which counts only the free space it enters, cannot see what it
+leaves unexplained. The term adds ``-w (1 - e(x))`` to the log-score, ``e(x)`` the fraction of
+the scene points within ``explain_margin`` (softly, at the step's bandwidth) of the model
+surface at ``x`` (:func:`explained_fraction`); a hypothesis hiding a feature that is a share
+``f`` of the view loses ``w f`` nats. The model surface is the union of discs around the model
+points (the points alone are a few mm apart); its distance is tabulated once per call on an
+object-frame lattice (:class:`ModelField`), so a scene point costs one inverse pose and one
+trilinear lookup. The chains use ``explain_points`` random scene points per step (shared by
+the current and the proposed pose), the refinement a fixed subset, the final scores every
+scene point. Scene points that no pose can explain (clutter, an unsegmented neighbour) lower
+``e`` by the same share for every hypothesis, so the term is robust to them by construction;
+points on the table are cropped before.
+
 Bandwidths are tied to the object's size: ``extent`` is the largest edge of the axis-aligned
 bounding box of the surface samples in the object frame (0.113 m for the built-in mug with its
 handle), so ``sigma_pos_end = 0.02 * extent`` is about 2.3 mm and ``sigma_pos_start = 0.1 *
@@ -130,6 +146,22 @@ class PriorConfig:
         over all ``P`` model points, is subtracted from the log-score (smooth almost
         everywhere, so the refinement can use it).
       table_crop: scene points below ``table_z + table_crop`` (m) are table, not object.
+      explain_weight: weight ``w`` (nats) of the scene->model term added to the log-score:
+        ``-w * (1 - e(x))``, ``e(x)`` the fraction of the scene points the hypothesis'
+        surface explains (:func:`explained_fraction`). Eq. 1 asks whether the model's points
+        land on the scene; this asks whether the scene's points are accounted for, so a
+        hypothesis that hides an observed feature (a handle in view) loses ``w`` times the
+        feature's share of the view. ``0`` is eq. 1 alone.
+      explain_margin: distance (m) from the model surface within which a scene point is
+        fully explained (depth noise, the surface's sampling); beyond it the kernel falls off
+        as a Gaussian of the step's position bandwidth.
+      explain_points: scene points drawn per chain and step for the term inside the chains
+        (current and proposed pose share the draw); the refinement and the final scores use
+        every scene point.
+      explain_disc: the model surface is the union of discs (surfels) of radius
+        ``explain_disc`` times the median nearest-neighbour spacing of the model points,
+        centred on them and normal to their normals.
+      explain_grid: lattice nodes per axis of the object-frame distance field of that surface.
       chunk: chains per batch in the refinement and the final scoring (bounds memory).
     """
 
@@ -167,18 +199,24 @@ class PriorConfig:
     table_tolerance: float = 0.003
     table_weight: float = 100.0
     table_crop: float = 0.005
+    explain_weight: float = 100.0
+    explain_margin: float = 0.004
+    explain_points: int = 32
+    explain_disc: float = 2.0
+    explain_grid: int = 64
     chunk: int = 256
 
     def __post_init__(self) -> None:
         for name in ("n_chains", "n_steps", "n_model_points", "n_score_points",
-                     "n_scene_points", "n_levels", "chunk", "jump_tries", "init_jumps"):
+                     "n_scene_points", "n_levels", "chunk", "jump_tries", "init_jumps",
+                     "explain_points"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
                 raise ValueError(f"PriorConfig.{name} must be a positive integer, got {v!r}")
-        if isinstance(self.grid_size, bool) or not isinstance(self.grid_size, int | np.integer) \
-                or self.grid_size < 4:
-            raise ValueError(f"PriorConfig.grid_size must be an integer >= 4, got "
-                             f"{self.grid_size!r}")
+        for name in ("grid_size", "explain_grid"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 4:
+                raise ValueError(f"PriorConfig.{name} must be an integer >= 4, got {v!r}")
         if isinstance(self.refine_steps, bool) or not isinstance(self.refine_steps,
                                                                  int | np.integer) \
                 or self.refine_steps < 0:
@@ -186,13 +224,13 @@ class PriorConfig:
                              f"{self.refine_steps!r}")
         for name in ("sigma_pos_start", "sigma_pos_end", "temperature_start", "temperature_end",
                      "step_pos_start", "step_pos_end", "step_rot_start", "step_rot_end",
-                     "refine_lr", "table_tolerance", "frame_radius"):
+                     "refine_lr", "table_tolerance", "frame_radius", "explain_disc"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"PriorConfig.{name} must be a positive finite number, "
                                  f"got {v!r}")
         for name in ("kappa_start", "kappa_end", "table_weight", "table_crop", "jump_jitter",
-                     "normal_radius"):
+                     "normal_radius", "explain_weight", "explain_margin"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"PriorConfig.{name} must be finite and >= 0, got {v!r}")
@@ -211,7 +249,8 @@ class PriorSample:
     Attributes:
       poses: ``[H, 7]`` final chain poses, position + wxyz quaternion, world frame.
       log_score: ``[H]`` exact log of eq. 1's estimate at the final bandwidth (table penalty
-        included) on a model-point set common to all chains, so scores are comparable.
+        included) on a model-point set common to all chains, so scores are comparable, plus
+        the scene->model term over every scene point when ``explain_weight > 0``.
       accepted: ``[H]`` bool, score within ``reject_ratio`` of the best chain's.
     """
 
@@ -240,6 +279,144 @@ class SceneDensity:
     sigma: Array
     values: Array
     grid_size: int = static_field()
+
+
+@pytree_dataclass
+class ModelField:
+    """Distance (m) to the model's surface on an object-frame lattice (the scene->model term).
+
+    The surface is the union of discs (surfels) of radius ``radius`` centred on the model
+    points, normal to their normals (:func:`surfel_distance`): the points alone are too sparse
+    (a few mm apart) to say whether a scene point lies on the surface between them.
+
+    Attributes:
+      lower: ``[3]`` object-frame position (m) of node ``(0, 0, 0)``.
+      cell: ``[3]`` node spacing (m) per axis.
+      values: ``[G^3]`` distance at the nodes, flat over (x, y, z) in C order.
+      grid_size: ``G``, nodes per axis.
+    """
+
+    lower: Array
+    cell: Array
+    values: Array
+    grid_size: int = static_field()
+
+
+def surfel_radius(points: Array, config: PriorConfig = PriorConfig()) -> Array:
+    """Disc radius (m) of the model's surfels: ``explain_disc`` times the median distance from a
+    model point ``[P, 3]`` to its nearest neighbour. Scalar."""
+    pts = jnp.asarray(points, jnp.float32)
+    d2 = jnp.sum(jnp.square(pts[:, None, :] - pts[None, :, :]), axis=-1)
+    d2 = jnp.where(jnp.eye(pts.shape[0], dtype=bool), jnp.inf, d2)
+    nn = jnp.sqrt(jnp.min(d2, axis=1))
+    nn = jnp.where(jnp.isfinite(nn), nn, 0.0)  # P = 1: no neighbour
+    return config.explain_disc * jnp.median(nn)
+
+
+def surfel_distance(query: Array, points: Array, normals: Array, radius: Array) -> Array:
+    """Distance (m) from each query point ``[K, 3]`` to the union of discs of radius ``radius``
+    centred on ``points [P, 3]`` with unit normals ``normals [P, 3]`` (same frame). ``[K]``.
+
+    For one disc, with ``h = n . (y - a)`` and ``t = |(y - a) - h n|``, the distance is
+    ``sqrt(h^2 + max(0, t - radius)^2)``; the result is the minimum over discs.
+    """
+    # As products ([K, 3] x [3, P]) rather than a [K, P, 3] difference: the lattice of
+    # :func:`build_model_field` evaluates this at G^3 nodes.
+    d2 = (jnp.sum(jnp.square(query), axis=-1)[:, None] + jnp.sum(jnp.square(points), axis=-1)
+          - 2.0 * query @ points.T)
+    h = query @ normals.T - jnp.sum(points * normals, axis=-1)
+    t = jnp.sqrt(jnp.maximum(d2 - jnp.square(h), 0.0))
+    return jnp.sqrt(jnp.min(jnp.square(h) + jnp.square(jax.nn.relu(t - radius)), axis=-1))
+
+
+def build_model_field(points: Array, normals: Array, radius: Array, pad: Array,
+                      grid_size: int) -> ModelField:
+    """:func:`surfel_distance` on a ``grid_size^3`` lattice spanning the model points'
+    bounding box grown by ``pad`` (m) on every side. Inputs in the object frame."""
+    g = int(grid_size)
+    pts = jnp.asarray(points, jnp.float32)
+    nrm = jnp.asarray(normals, jnp.float32)
+    lower = jnp.min(pts, axis=0) - pad
+    cell = (jnp.max(pts, axis=0) + pad - lower) / (g - 1)
+    jk = jnp.stack(jnp.meshgrid(jnp.arange(g), jnp.arange(g), indexing="ij"),
+                   axis=-1).reshape(-1, 2).astype(jnp.float32)
+
+    def plane(i):
+        ijk = jnp.concatenate([jnp.full((jk.shape[0], 1), i, jnp.float32), jk], axis=-1)
+        return surfel_distance(lower + ijk * cell, pts, nrm, radius)
+
+    values = jax.lax.map(plane, jnp.arange(g, dtype=jnp.float32))
+    return ModelField(lower=lower, cell=cell, values=values.reshape(-1), grid_size=g)
+
+
+def _field_distance(query: Array, field: ModelField) -> Array:
+    """Trilinear lookup of ``field`` at object-frame points ``[K, 3]``; outside the lattice,
+    the value at the nearest lattice point plus the distance to it. ``[K]``."""
+    g = field.grid_size
+    u = (query - field.lower) / field.cell
+    uc = jnp.clip(u, 0.0, g - 1.0)
+    # A smooth norm (finite gradient inside the lattice, where the offset is 0).
+    outside = jnp.sqrt(jnp.sum(jnp.square((u - uc) * field.cell), axis=-1) + 1e-20)
+    flat, w, _ = _corners(uc, g)
+    return jnp.sum(w * field.values[flat], axis=-1) + outside
+
+
+def _explained(pose: Array, scene_pts: Array, scene_valid: Array, field: ModelField,
+               sigma: Array, margin: float) -> Array:
+    """Fraction of the valid scene points ``[K, 3]`` (world) that the surface at ``pose``
+    explains, each weighted by ``exp(-max(0, d - margin)^2 / (2 sigma^2))``, ``d`` its distance
+    to the surface. Scalar in ``[0, 1]``."""
+    local = se3.pose_apply(se3.pose_inverse(pose), scene_pts)
+    d = _field_distance(local, field)
+    s = jnp.exp(-0.5 * jnp.square(jax.nn.relu(d - margin)) / jnp.square(sigma))
+    return jnp.sum(jnp.where(scene_valid, s, 0.0)) / jnp.maximum(jnp.sum(scene_valid), 1)
+
+
+def _explain_term(pose: Array, scene_pts: Array, scene_valid: Array, field: ModelField | None,
+                  sigma: Array, config: PriorConfig) -> Array:
+    """``-explain_weight * (1 - explained fraction)``; exactly 0 when the term is off."""
+    if config.explain_weight == 0.0 or field is None:
+        return jnp.zeros((), jnp.float32)
+    frac = _explained(pose, scene_pts, scene_valid, field, sigma, config.explain_margin)
+    return -config.explain_weight * (1.0 - frac)
+
+
+def explained_fraction(pose: Array, model_pts: Array, model_nrm: Array, scene_pts: Array,
+                       scene_valid: Array, config: PriorConfig = PriorConfig(), *,
+                       extent: float | Array | None = None,
+                       sigma_pos: float | Array | None = None) -> Array:
+    """The scene->model term's ``e(x)``, exactly (no lattice): the fraction of the valid scene
+    points that the model surface at ``pose`` explains.
+
+    ``e(x) = mean_k exp(-max(0, d_k - m)^2 / (2 sigma^2))`` over valid scene points ``b_k``,
+    with ``d_k`` the distance from ``b_k`` to the model surface (the union of surfels of
+    :func:`surfel_distance`, radius :func:`surfel_radius`), ``m = explain_margin`` and
+    ``sigma`` the final position bandwidth. A point of the table or of another object that no
+    pose can explain lowers ``e`` equally for every hypothesis; the term is linear in ``e``,
+    so such outliers shift every log-score by the same bounded amount instead of dominating
+    it (as a sum of per-point log-likelihoods would).
+
+    Args:
+      pose: ``[7]`` object -> world.
+      model_pts, model_nrm: ``[P, 3]`` model surface points and unit normals, object frame.
+      scene_pts: ``[N, 3]`` world frame; scene_valid: ``[N]`` bool.
+      config: margin, surfel size and (unless overridden) bandwidth.
+      extent: object size (m) the bandwidth is relative to; default: from ``model_pts``.
+      sigma_pos: absolute bandwidth (m); overrides ``config.sigma_pos_end * extent``.
+    Returns:
+      scalar in ``[0, 1]``.
+    """
+    model_pts = jnp.asarray(model_pts, jnp.float32)
+    if extent is None:
+        extent = object_extent_of(model_pts)
+    sigma = config.sigma_pos_end * extent if sigma_pos is None else sigma_pos
+    pose = jnp.asarray(pose, jnp.float32)
+    local = se3.pose_apply(se3.pose_inverse(pose), jnp.asarray(scene_pts, jnp.float32))
+    d = surfel_distance(local, model_pts, jnp.asarray(model_nrm, jnp.float32),
+                        surfel_radius(model_pts, config))
+    s = jnp.exp(-0.5 * jnp.square(jax.nn.relu(d - config.explain_margin)) / jnp.square(sigma))
+    valid = jnp.asarray(scene_valid, bool)
+    return jnp.sum(jnp.where(valid, s, 0.0)) / jnp.maximum(jnp.sum(valid), 1)
 
 
 def object_extent_of(points: Array) -> Array:
@@ -627,36 +804,50 @@ def _schedule(config: PriorConfig, extent: Array) -> dict[str, Array]:
 # is always accepted.
 _PARKED = (1e3, 1e3, 1e3, 1.0, 0.0, 0.0, 0.0)
 
+# Scene points of the refinement's scene->model term (a fixed subset of the scene's slots).
+_REFINE_SCENE_POINTS = 512
+
 
 def _run_chains(keys: Array, model: tuple, scene: tuple, density: SceneDensity,
-                extent: Array, config: PriorConfig) -> Array:
+                extent: Array, config: PriorConfig, field: ModelField | None = None) -> Array:
     """Annealed MH chains, one per key in ``keys [C]``. Returns final poses ``[C, 7]``."""
     model_pts, model_nrm = model[0], model[1]
+    s_pts, s_valid = scene[0], scene[4]
     n_model = model_pts.shape[0]
+    n_scene = jnp.maximum(jnp.sum(s_valid), 1)
     m = config.n_model_points
     k = config.jump_tries
+    # Scene points drawn for the scene->model term (none when it is off, so the draws, and
+    # the chains, are those of eq. 1 alone).
+    e = config.explain_points if (config.explain_weight > 0 and field is not None) else 0
 
     def one_step(pose, key, sched, jump):
         # One PRNG call per chain and step; every draw is derived from this block.
-        u = jax.random.uniform(jax.random.fold_in(key, sched["t"]), (m + 1 + 6 * k,))
+        u = jax.random.uniform(jax.random.fold_in(key, sched["t"]), (m + 1 + 6 * k + e,))
         idx = jnp.minimum((u[:m] * n_model).astype(jnp.int32), n_model - 1)
         pts, nrm = model_pts[idx], model_nrm[idx]
+        j = jnp.minimum((u[m + 1 + 6 * k:] * n_scene).astype(jnp.int32), n_scene - 1)
+        sub_pts, sub_valid = s_pts[j], s_valid[j]
+        sigma = density.sigma[sched["level"]]
+
+        def total(p):
+            return (_grid_score(p, pts, nrm, density, sched["level"], sched["kappa"], config,
+                                model_pts)
+                    + _explain_term(p, sub_pts, sub_valid, field, sigma, config))
+
         # The current and the proposed pose are scored at this step's bandwidth with the
-        # same model points.
-        s_cur = _grid_score(pose, pts, nrm, density, sched["level"], sched["kappa"], config,
-                            model_pts)
+        # same model (and scene) points.
+        s_cur = total(pose)
         if jump:
             cands = jax.vmap(_jump, in_axes=(0, None, None, None))(
-                u[m + 1:].reshape(k, 6), model, scene, config)
-            scores = jax.vmap(_grid_score, in_axes=(0,) + (None,) * 7)(
-                cands, pts, nrm, density, sched["level"], sched["kappa"], config, model_pts)
+                u[m + 1:m + 1 + 6 * k].reshape(k, 6), model, scene, config)
+            scores = jax.vmap(total)(cands)
             best = jnp.argmax(scores)
             prop, s_prop = cands[best], scores[best]
         else:
             prop = _perturb(pose, _normal_from_uniform(u[m + 1:m + 7]), sched["step_pos"],
                             sched["step_rot"])
-            s_prop = _grid_score(prop, pts, nrm, density, sched["level"], sched["kappa"],
-                                 config, model_pts)
+            s_prop = total(prop)
         log_alpha = (s_prop - s_cur) / sched["temp"]
         accept = jnp.log(u[m]) < log_alpha
         return jnp.where(accept, prop, pose)
@@ -683,7 +874,8 @@ def _tangent_pose(pose: Array, u: Array, pos_unit: Array, rot_unit: float) -> Ar
 
 
 def _refine(poses: Array, pts: Array, nrm: Array, density: SceneDensity, extent: Array,
-            config: PriorConfig, support: Array) -> Array:
+            config: PriorConfig, support: Array, field: ModelField | None = None,
+            scene_pts: Array | None = None, scene_valid: Array | None = None) -> Array:
     """Adam ascent of the finest-level score, per chain, in tangent coordinates. ``[C, 7]``."""
     pos_unit = config.sigma_pos_end * extent
     rot_unit = config.step_rot_end
@@ -692,8 +884,10 @@ def _refine(poses: Array, pts: Array, nrm: Array, density: SceneDensity, extent:
     opt = optax.adam(optax.cosine_decay_schedule(config.refine_lr, config.refine_steps))
 
     def objective(u, pose):
-        return -_grid_score(_tangent_pose(pose, u, pos_unit, rot_unit), pts, nrm, density,
-                            level, config.kappa_end, config, support)
+        p = _tangent_pose(pose, u, pos_unit, rot_unit)
+        return -(_grid_score(p, pts, nrm, density, level, config.kappa_end, config, support)
+                 + _explain_term(p, scene_pts, scene_valid, field, density.sigma[level],
+                                 config))
 
     def one_chain(pose):
         def step(carry, _):
@@ -741,21 +935,33 @@ def _sample_prior(surface: SurfaceModel, view: DepthView, key: Array,
                                     config.n_levels)) * extent
     density = build_scene_density(scene_pts, scene_nrm, scene_valid, sigmas, config.grid_size)
 
+    field = None
+    if config.explain_weight > 0:
+        pad = config.explain_margin + 3.0 * config.sigma_pos_start * extent
+        field = build_model_field(model_pts, model_nrm, surfel_radius(model_pts, config), pad,
+                                  config.explain_grid)
+
     h = config.n_chains
-    poses = _run_chains(jax.random.split(k_chain, h), model, scene, density, extent, config)
+    poses = _run_chains(jax.random.split(k_chain, h), model, scene, density, extent, config,
+                        field)
 
     # One model-point set shared by all chains makes the final scores comparable.
     p = model_pts.shape[0]
     sel = jax.random.permutation(k_score, p)[:min(config.n_score_points, p)]
     pts, nrm = model_pts[sel], model_nrm[sel]
+    # The refinement's scene->model term: a fixed subset (the scene's slots are in random
+    # order, usable points first), the same for every chain.
+    n_ref = min(_REFINE_SCENE_POINTS, scene_pts.shape[0])
     if config.refine_steps > 0:
-        poses = _refine(poses, pts, nrm, density, extent, config, model_pts)
+        poses = _refine(poses, pts, nrm, density, extent, config, model_pts, field,
+                        scene_pts[:n_ref], scene_valid[:n_ref])
 
     sigma = config.sigma_pos_end * extent
 
     def final_score(pose):
-        return _score(pose, pts, nrm, *exact_scene, sigma, jnp.float32(config.kappa_end),
-                      config, model_pts)
+        return (_score(pose, pts, nrm, *exact_scene, sigma, jnp.float32(config.kappa_end),
+                       config, model_pts)
+                + _explain_term(pose, scene_pts, scene_valid, field, sigma, config))
 
     log_score = jax.lax.map(final_score, poses, batch_size=min(config.chunk, h))
     log_score = jnp.where(jnp.isfinite(log_score), log_score, -jnp.inf)
@@ -815,5 +1021,8 @@ def prior_log_weights(sample: PriorSample) -> Array:
     handle hidden changes it by < 0.5 nats (tests/test_prior.py): these weights do not pick a
     handle angle the view cannot see. The over-confident beliefs seen after the occupancy
     step came from counting the observed surface a second time there (fixed in
-    ``nbpe.belief.OccupancyEvidence``), not from this score."""
+    ``nbpe.belief.OccupancyEvidence``), not from this score. With the scene->model term
+    (``PriorConfig.explain_weight``) a hypothesis also loses ``explain_weight`` nats per unit
+    share of the view it leaves unexplained; hypotheses that differ only in what the view
+    cannot see explain it equally, so the term does not tell them apart either."""
     return jnp.where(sample.accepted, sample.log_score, -jnp.inf)

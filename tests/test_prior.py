@@ -314,7 +314,9 @@ def test_refinement_climbs_the_score():
 def test_bad_config_and_inputs_raise():
     for field, value in (("n_chains", 0), ("p_jump", 1.5), ("sigma_pos_end", -0.1),
                          ("grid_size", 2), ("refine_steps", -1), ("kappa_end", float("nan")),
-                         ("n_steps", 2.5)):
+                         ("n_steps", 2.5), ("explain_weight", -1.0), ("explain_points", 0),
+                         ("explain_disc", 0.0), ("explain_grid", 3),
+                         ("explain_margin", float("inf"))):
         with pytest.raises(ValueError, match=field):
             prior.PriorConfig(**{field: value})
     mesh = _l_block()
@@ -395,3 +397,114 @@ def test_default_scene_eq1_does_not_tell_hidden_handle_angles_apart():
         assert np.all(np.isfinite(score))
         assert np.ptp(score[hidden]) < 0.5, score[hidden]
         assert score[true] > score.max() - 0.5, (score[true], score.max())
+
+
+# ------------------------------------------------------------- the scene->model term
+
+
+def test_surfel_distance_matches_brute_force():
+    rng = np.random.default_rng(3)
+    pts = rng.normal(scale=0.02, size=(7, 3)).astype(np.float32)
+    nrm = _unit(rng.normal(size=(7, 3))).astype(np.float32)
+    q = rng.normal(scale=0.03, size=(40, 3)).astype(np.float32)
+    radius = 0.006
+    got = np.asarray(prior.surfel_distance(jnp.asarray(q), jnp.asarray(pts), jnp.asarray(nrm),
+                                           radius))
+    want = np.empty(len(q))
+    for k, y in enumerate(q.astype(np.float64)):
+        best = np.inf
+        for a, n in zip(pts.astype(np.float64), nrm.astype(np.float64), strict=True):
+            h = np.dot(n, y - a)
+            t = np.linalg.norm((y - a) - h * n)
+            best = min(best, np.hypot(h, max(0.0, t - radius)))
+        want[k] = best
+    np.testing.assert_allclose(got, want, atol=2e-5)
+    # A point in a disc's plane within its radius is on the surface.
+    on = pts[:1] + 0.5 * radius * _unit(np.cross(nrm[:1], [[0.0, 0.0, 1.0]]))
+    assert float(prior.surfel_distance(jnp.asarray(on, jnp.float32), jnp.asarray(pts),
+                                       jnp.asarray(nrm), radius)[0]) < 1e-4
+
+
+def test_model_field_tracks_the_exact_surfel_distance():
+    from nbpe import objects
+
+    surf = objects.sample_surface(objects.load_object("mug"), 300, seed=0)
+    radius = prior.surfel_radius(surf.points)
+    field = prior.build_model_field(surf.points, surf.normals, radius, 0.04, 64)
+    rng = np.random.default_rng(0)
+    near = np.asarray(surf.points) + rng.normal(scale=0.01, size=(300, 3))
+    far = np.asarray(surf.points) + [0.3, 0.0, 0.0]  # outside the lattice
+    q = jnp.asarray(np.concatenate([near, far]), jnp.float32)
+    exact = np.asarray(prior.surfel_distance(q, surf.points, surf.normals, radius))
+    grid = np.asarray(prior._field_distance(q, field))
+    # Trilinear interpolation on ~3 mm cells: about a millimetre where it matters (near the
+    # surface); outside the lattice the distance to it is added (an upper bound, by the
+    # triangle inequality), so far points stay far.
+    close = exact[:300] < 0.01
+    assert np.percentile(np.abs(grid[:300][close] - exact[:300][close]), 90) < 1e-3
+    assert np.all(exact[300:] > 0.1) and np.all(grid[300:] >= exact[300:] - 1e-3)
+
+
+def _mug_view(occlusion, seed):
+    import pathlib
+    import sys
+
+    from nbpe import objects, scene, sensing
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "experiments"))
+    import _sweep
+
+    sc = _sweep.make_scene(object="mug", occlusion=occlusion)
+    view = sensing.capture(sc, scene.build_model(sc), key=jax.random.key(seed))
+    return sc, objects.sample_surface(sc.load_object(), 300, seed=seed), view
+
+
+def test_explained_fraction_sees_the_visible_handle_only():
+    """With the handle in view, turning the mug about its axis leaves the observed handle
+    unexplained; with it hidden, the turned poses explain the view as well as the true one."""
+    cfg = prior.PriorConfig()
+    yaws = np.radians([0.0, 45.0, 90.0, 135.0, 180.0, -90.0])
+    poses = jnp.asarray([[0, 0, 0, np.cos(y / 2), 0, 0, np.sin(y / 2)] for y in yaws],
+                        jnp.float32)
+    for occlusion in ("none", "full"):
+        _, surf, view = _mug_view(occlusion, 0)
+        pts, _, valid = prior.prepare_scene(view, key=jax.random.key(0), config=cfg)
+        frac = np.asarray(jax.vmap(prior.explained_fraction, in_axes=(0,) + (None,) * 5)(
+            poses, surf.points, surf.normals, pts, valid, cfg))
+        assert frac[0] > 0.97, frac
+        if occlusion == "none":
+            assert np.all(frac[1:] < frac[0] - 0.05), frac
+        else:
+            assert np.all(frac[1:] > frac[0] - 0.02), frac
+        # The lattice copy the chains use agrees with the exact fraction.
+        ext = prior.object_extent_of(surf.points)
+        field = prior.build_model_field(surf.points, surf.normals,
+                                        prior.surfel_radius(surf.points, cfg),
+                                        cfg.explain_margin + 0.03, cfg.explain_grid)
+        sigma = cfg.sigma_pos_end * ext
+        grid = np.asarray(jax.vmap(prior._explained, in_axes=(0,) + (None,) * 5)(
+            poses, pts, valid, field, sigma, cfg.explain_margin))
+        np.testing.assert_allclose(grid, frac, atol=0.02)
+    # Points nothing can explain (clutter) lower every pose's fraction by the same share.
+    clutter = jnp.concatenate([pts, pts[:200] + jnp.asarray([0.0, 0.3, 0.0])])
+    cvalid = jnp.concatenate([valid, valid[:200]])
+    with_clutter = np.asarray(jax.vmap(prior.explained_fraction, in_axes=(0,) + (None,) * 5)(
+        poses, surf.points, surf.normals, clutter, cvalid, cfg))
+    share = float(jnp.sum(valid) / (jnp.sum(valid) + jnp.sum(valid[:200])))
+    np.testing.assert_allclose(with_clutter, frac * share, atol=1e-4)
+
+
+def test_the_scene_term_lets_the_prior_find_a_visible_handle():
+    """The mug with its handle facing the camera: with the scene->model term on (the
+    default), the best chain (by the final score) has the handle where it is; eq. 1 alone
+    does not for these seeds (its best hides the handle behind the body)."""
+    on = prior.PriorConfig(n_chains=64, n_steps=100, refine_steps=0)
+    assert on.explain_weight > 0
+    true = jnp.asarray([0, 0, 0, 1.0, 0, 0, 0], jnp.float32)
+    for seed in (0, 1):
+        _, surf, view = _mug_view("none", seed)
+        smp = prior.sample_prior(surf, view, key=jax.random.key(seed), config=on)
+        best = smp.poses[int(np.argmax(np.asarray(smp.log_score)))]
+        dp, dr = se3.pose_error(best, true)
+        assert float(dp) < 0.01 and np.degrees(float(dr)) < 15.0, (seed, float(dp),
+                                                                    np.degrees(float(dr)))
