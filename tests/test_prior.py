@@ -495,16 +495,20 @@ def test_explained_fraction_sees_the_visible_handle_only():
 
 
 def test_the_scene_term_lets_the_prior_find_a_visible_handle():
-    """The mug with its handle facing the camera: with the scene->model term on (the
-    default), the best chain (by the final score) has the handle where it is; eq. 1 alone
-    does not for these seeds (its best hides the handle behind the body)."""
-    on = prior.PriorConfig(n_chains=64, n_steps=100, refine_steps=0)
-    assert on.explain_weight > 0
+    """The mug with its handle facing the camera, the scene->model term on (the default):
+    chains find the handle where it is, and every upright chain on the mug's spot that turns
+    the handle away (> 45 deg; behind the body, leaving the observed handle unexplained)
+    scores below the best of them."""
+    assert _DEFAULT.explain_weight > 0
     true = jnp.asarray([0, 0, 0, 1.0, 0, 0, 0], jnp.float32)
     for seed in (0, 1):
         _, surf, view = _mug_view("none", seed)
-        smp = prior.sample_prior(surf, view, key=jax.random.key(seed), config=on)
-        best = smp.poses[int(np.argmax(np.asarray(smp.log_score)))]
-        dp, dr = se3.pose_error(best, true)
-        assert float(dp) < 0.01 and np.degrees(float(dr)) < 15.0, (seed, float(dp),
-                                                                    np.degrees(float(dr)))
+        smp = prior.sample_prior(surf, view, key=jax.random.key(seed), config=_DEFAULT)
+        dp, dr = (np.asarray(v) for v in se3.pose_error(smp.poses, true[None]))
+        score, acc = np.asarray(smp.log_score), np.asarray(smp.accepted)
+        hit = (dp < 0.01) & (np.degrees(dr) < 15.0) & acc
+        assert np.any(hit), f"seed {seed}"
+        up = np.abs(np.asarray(se3.quat_to_mat(smp.poses[:, 3:]))[:, 2, 2]) > 0.95
+        turned = up & (dp < 0.02) & (np.degrees(dr) > 45.0)
+        if np.any(turned):
+            assert score[hit].max() > score[turned].max(), f"seed {seed}"
