@@ -115,9 +115,9 @@ def main(argv: list[str] | None = None) -> dict:
     for h in args.chains:
         cfg = prior.PriorConfig(n_chains=h, n_steps=args.steps)
         one = dataclasses.replace(cfg, n_steps=1)
-        full = _timed(lambda s, v, k, c=cfg: prior._sample_prior(s, v, k, c),
+        full = _timed(lambda s, v, k, c=cfg: prior.sampler._sample_prior(s, v, k, c),
                       (surface, view, key), args.repeats)
-        base = _timed(lambda s, v, k, c=one: prior._sample_prior(s, v, k, c),
+        base = _timed(lambda s, v, k, c=one: prior.sampler._sample_prior(s, v, k, c),
                       (surface, view, key), args.repeats)
         extra = full["run_s"] - base["run_s"]
         # Not resolvable when the steps cost less than the timing noise of the fixed part.

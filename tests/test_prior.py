@@ -167,7 +167,7 @@ def test_gridded_density_matches_exact_kde():
 
     @jax.jit
     def lookup(q, dens, level):
-        flat, w, inside = prior._corners((q - dens.lower[level]) / dens.cell[level],
+        flat, w, inside = prior.density._corners((q - dens.lower[level]) / dens.cell[level],
                                          dens.grid_size)
         return (w[..., None] * dens.values[flat + level * 64**3]).sum(1)[:, 0], inside
 
@@ -196,10 +196,10 @@ def test_gridded_score_tracks_exact_score():
                                            sigma_rot=0.15))(jax.random.split(jax.random.key(3),
                                                                              64))
     sup = surf.points
-    exact_fn = jax.jit(jax.vmap(lambda p, k: prior._score(p, surf.points, surf.normals, pts,
+    exact_fn = jax.jit(jax.vmap(lambda p, k: prior.overlap._score(p, surf.points, surf.normals, pts,
                                                           nrm, valid, sigma, k, cfg, sup),
                                 (0, None)))
-    grid_fn = jax.jit(jax.vmap(lambda p, k: prior._grid_score(p, surf.points, surf.normals,
+    grid_fn = jax.jit(jax.vmap(lambda p, k: prior.density._grid_score(p, surf.points, surf.normals,
                                                               dens, 0, k, cfg, sup), (0, None)))
     for kappa in (0.0, 8.0):
         exact, grid = exact_fn(poses, kappa), grid_fn(poses, kappa)
@@ -291,11 +291,13 @@ def test_refinement_climbs_the_score():
     def run(start):
         dens = prior.build_scene_density(pts, nrm, valid, jnp.array([cfg.sigma_pos_end]) * ext,
                                          cfg.grid_size)
-        refined = prior._refine(start, surf.points, surf.normals, dens, ext, cfg, surf.points)
+        refined = prior.sampler._refine(start, surf.points, surf.normals, dens, ext, cfg,
+                                        surf.points)
 
         def s(p):
-            return jax.vmap(lambda q: prior._grid_score(q, surf.points, surf.normals, dens, 0,
-                                                        cfg.kappa_end, cfg, surf.points))(p)
+            return jax.vmap(lambda q: prior.density._grid_score(q, surf.points, surf.normals,
+                                                                dens, 0, cfg.kappa_end, cfg,
+                                                                surf.points))(p)
 
         return refined, s(start), s(refined)
 
@@ -436,7 +438,7 @@ def test_model_field_tracks_the_exact_surfel_distance():
     far = np.asarray(surf.points) + [0.3, 0.0, 0.0]  # outside the lattice
     q = jnp.asarray(np.concatenate([near, far]), jnp.float32)
     exact = np.asarray(prior.surfel_distance(q, surf.points, surf.normals, radius))
-    grid = np.asarray(prior._field_distance(q, field))
+    grid = np.asarray(prior.explain._field_distance(q, field))
     # Trilinear interpolation on ~3 mm cells: about a millimetre where it matters (near the
     # surface); outside the lattice the distance to it is added (an upper bound, by the
     # triangle inequality), so far points stay far.
@@ -482,7 +484,7 @@ def test_explained_fraction_sees_the_visible_handle_only():
                                         prior.surfel_radius(surf.points, cfg),
                                         cfg.explain_margin + 0.03, cfg.explain_grid)
         sigma = cfg.sigma_pos_end * ext
-        grid = np.asarray(jax.vmap(prior._explained, in_axes=(0,) + (None,) * 5)(
+        grid = np.asarray(jax.vmap(prior.explain._explained, in_axes=(0,) + (None,) * 5)(
             poses, pts, valid, field, sigma, cfg.explain_margin))
         np.testing.assert_allclose(grid, frac, atol=0.02)
     # Points nothing can explain (clutter) lower every pose's fraction by the same share.
