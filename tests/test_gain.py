@@ -82,8 +82,10 @@ def make_problem(seed: int, *, A=SIZES["A"], H=SIZES["H"], P=SIZES["P"], T=SIZES
 
 
 def config_for(measurement: str, **kw) -> gm.GainConfig:
+    # A table 8 mm below the grid's floor: some random walks dip below it mid-action (a
+    # table stop for every hypothesis), most never do.
     base = dict(measurement=measurement, contact_noise=0.05, q_thres=0.12, sensor=SENSOR,
-                max_radius=0.02)
+                max_radius=0.02, table_z=-0.008)
     base.update(kw)
     return gm.GainConfig(**base)
 
@@ -150,12 +152,22 @@ class Reference:
         h_n, p_n = self.cells.shape
         stop = np.zeros(h_n, np.int64)
         rigid_stop = np.zeros(h_n, bool)
+        # The table is a known obstacle: the first waypoint a sphere (grown by the contact
+        # margin) reaches below its top stops the action for every hypothesis.
+        t_table = t_n
+        if self.config.table_z is not None:
+            for t in range(t_n):
+                bottoms = [float(act["centers"][a, t, k, 2]) - float(act["radii"][a, k])
+                           - self.config.contact_margin for k in range(act["radii"].shape[1])]
+                if min(bottoms) < self.config.table_z:
+                    t_table = t
+                    break
         for h in range(h_n):
             def at(slot, p, h=h):
                 c = self.cells[h, p]
                 return t_n if c < 0 else f[slot, c]
 
-            t_rigid = min(at(0, p) for p in range(p_n))
+            t_rigid = min([at(0, p) for p in range(p_n)] + [t_table])
             t_link, n_link = [], []
             for l in range(n_links):
                 times = [at(1 + l, p) for p in range(p_n)]
@@ -440,7 +452,8 @@ def test_gain_zero_when_action_misses_every_hypothesis(measurement):
     belief, log_odds, actions, qw = make_problem(7)
     far = dict(actions)
     far["centers"] = actions["centers"] + jnp.asarray([1.0, 0.0, 0.0])  # 1 m away
-    res = scorer_for(config_for(measurement))(belief, log_odds, far)
+    # No table: some of these walks dip below it, which would stop them on the table.
+    res = scorer_for(config_for(measurement, table_z=None))(belief, log_odds, far)
     np.testing.assert_array_equal(np.asarray(res.stop_time), SIZES["T"])
     np.testing.assert_array_equal(np.asarray(res.gain), 0.0)
     np.testing.assert_allclose(np.asarray(res.p_stop)[:, -1], 1.0, atol=1e-6)

@@ -44,6 +44,10 @@ class GainConfig:
         0: one set of fields for both. Otherwise a second set of fields is rastered (about
         twice the raster work); ``max_radius`` and ``radius_classes`` must hold the grown
         radii.
+      table_z: height (m) of the table top, a known obstacle: an action stops (the wrench
+        rule) at the first waypoint where a sphere, grown by ``contact_margin``, reaches below
+        it, whatever the object's pose, so every hypothesis' stop is at most that waypoint.
+        ``None``: the table is not modelled (the stop comes from the object alone).
       contact_noise: ``eps`` in (0, 1) of ``free_space_and_contact``: probability that the
         observed stop time is not the one the stop model predicts for the true pose (a false or
         missed contact detection, or a stop model error), spread uniformly over the ``T`` other
@@ -118,6 +122,7 @@ class GainConfig:
     deflection_kernel: Literal["matmul", "pallas"] = "matmul"
     outcome_model: OutcomeModel | None = None
     contact_margin: float = 0.0
+    table_z: float | None = 0.0
 
     def __post_init__(self) -> None:
         if self.measurement not in _MEASUREMENTS:
@@ -171,6 +176,10 @@ class GainConfig:
         if self.outcome_model is not None and not isinstance(self.outcome_model, OutcomeModel):
             raise ValueError(f"GainConfig.outcome_model must be an OutcomeModel or None, got "
                              f"{type(self.outcome_model).__name__}")
+        if self.table_z is not None:
+            if not np.isfinite(self.table_z):
+                raise ValueError(f"GainConfig.table_z must be finite or None, got {self.table_z}")
+            object.__setattr__(self, "table_z", float(self.table_z))
         if not (np.isfinite(self.contact_margin) and 0.0 <= self.contact_margin):
             raise ValueError(f"GainConfig.contact_margin must be finite and >= 0 (m), got "
                              f"{self.contact_margin}")

@@ -134,5 +134,21 @@ def _stop_times_chunk(times: Array, normals: Array, sweeps: Sweep, q_weights: Ar
             t_q = lax.platform_dependent((t_link, n_l), cuda=kernel, default=matmul)
         else:
             t_q = matmul((t_link, n_l))
+    t_table = _table_times(sweeps, config)[:, None]  # [C, 1]
+    t_rigid = jnp.minimum(t_rigid, t_table)
     stop = jnp.minimum(t_rigid, t_q)
     return stop, (t_rigid <= t_q) & (t_rigid < t_n)
+
+
+def _table_times(sweeps: Sweep, config: GainConfig) -> Array:
+    """``[C]`` the first waypoint at which a sphere of each action, grown by
+    ``config.contact_margin``, reaches below the table top ``config.table_z`` (``T``: never, or
+    no table). The table is known: touching it trips the wrench rule like a rigid contact with
+    the object, whatever the object's pose. ``sweeps`` batched over ``C``: centres
+    ``[C, T, S, 3]``, radii ``[C, S]``."""
+    c_n, t_n = int(sweeps.centers.shape[0]), int(sweeps.centers.shape[1])
+    if config.table_z is None:
+        return jnp.full((c_n,), t_n, jnp.int32)
+    bottom = sweeps.centers[..., 2] - (sweeps.radii[:, None, :] + config.contact_margin)
+    hit = jnp.any(bottom < config.table_z, axis=-1)  # [C, T]
+    return jnp.where(jnp.any(hit, axis=1), jnp.argmax(hit, axis=1), t_n).astype(jnp.int32)
