@@ -26,6 +26,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+WRENCH_THRESHOLD = 3.0
+"""Default threshold (N) on eq. 11's wrench offset (``ExecConfig.wrench_threshold``)."""
+Q_THRES = 8.0
+"""Default threshold on eq. 10's joint offset, in units of sigma_q: the executor's
+(``ExecConfig.q_thres``) and the fast model's (``GainConfig.q_thres``), one value for both."""
+
 REASONS = ("completed", "wrench", "joint_offset")
 """Stop reasons by code: ``REASONS[COMPLETED] == "completed"`` (no stop), ..."""
 COMPLETED, WRENCH, JOINT_OFFSET = 0, 1, 2

@@ -10,7 +10,7 @@ import numpy as np
 
 from nbpe import robot
 from nbpe.robot import SynergyParams
-from nbpe.stop_rule import REASONS
+from nbpe.stop_rule import Q_THRES, REASONS, WRENCH_THRESHOLD
 
 __all__ = ["ExecConfig", "REASONS"]
 
@@ -57,9 +57,9 @@ class ExecConfig:
     # Calibrated in MJX on the default scene with F/T noise and joint noise = joint_sigma
     # (experiments/calibrate_thresholds.py, results in experiments/results/
     # calibrate_thresholds_cpu.md): a lower q_thres lets the joint noise alone stop actions.
-    wrench_threshold: float = 3.0
+    wrench_threshold: float = WRENCH_THRESHOLD
     lam: float = 0.2
-    q_thres: float = 8.0
+    q_thres: float = Q_THRES
     joint_sigma: float = 0.03
     ft_noise_force: float = 0.0
     ft_noise_torque: float = 0.0

@@ -17,6 +17,7 @@ import numpy as np
 
 from nbpe.gain.outcome import OutcomeModel
 from nbpe.occupancy import SensorModel
+from nbpe.stop_rule import Q_THRES
 from nbpe.types import pytree_dataclass
 
 Array = jax.Array
@@ -58,7 +59,8 @@ class GainConfig:
         two late (the 95 % collision model, the sphere model of the hand) then still credits
         the hypotheses whose contact the real stop most likely was.
       q_thres: joint-offset threshold of eq. 13 on ``||dq||_M`` (dimensionless: ``M`` is
-        ``diag(1 / sigma_q^2)``), e.g. 3 = three standard deviations of joint noise.
+        ``diag(1 / sigma_q^2)``); default the executor's (``nbpe.stop_rule.Q_THRES``), so a
+        default config predicts the stops the default executor makes.
       chunk_size: actions per chunk (``vmap`` width). ``None``: 1 on CPU (per-action gathers
         are fastest there), 32 on accelerators.
       impact_weight: weight (nats per unit probability) of the expected rigid-contact stop in the
@@ -107,7 +109,7 @@ class GainConfig:
     measurement: Literal["free_space", "free_space_and_contact", "calibrated"] = "free_space"
     contact_noise: float = 0.01
     contact_window: int = 0
-    q_thres: float = 3.0
+    q_thres: float = Q_THRES
     chunk_size: int | None = None
     impact_weight: float = 0.0
     sensor: SensorModel = SensorModel()
