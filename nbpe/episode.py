@@ -28,6 +28,7 @@ import numpy as np
 from nbpe import actions as actions_mod
 from nbpe import belief as belief_mod
 from nbpe import execute, gain, occupancy, prior, robot, se3
+from nbpe import motion as motion_mod
 from nbpe import refine as refine_mod
 from nbpe import scene as scene_mod
 from nbpe.pipeline import PLANNERS, Outcome, Pipeline, realised_gain
@@ -107,6 +108,10 @@ class EpisodeConfig:
         (``nbpe.refine.RefineConfig``: MH moves under the view's eq. 1 score and the current
         grid's occupancy evidence), so the estimate can get finer than the prior's particles;
         ``None``: the paper's loop (the particles never move).
+      look_again: after each action the camera looks again and
+        ``nbpe.motion.detect_motion`` compares the new view with the one the belief rests on;
+        a detected motion rebuilds the belief from the new view (the grid and the swept free
+        space describe where the object was). ``None``: the paper's loop (no second look).
       spread_stop: stop once the belief's pose spread (``nbpe.belief.pose_spread``, modulo
         the object's symmetries) is below both bounds (``nbpe.belief.SpreadCriterion``);
         ``None``: the entropy threshold alone. Either criterion stops the loop.
@@ -142,6 +147,7 @@ class EpisodeConfig:
     gain: gain.GainConfig = gain.GainConfig()
     execute: execute.ExecConfig = execute.ExecConfig()
     refine: refine_mod.RefineConfig | None = None
+    look_again: motion_mod.MotionConfig | None = motion_mod.MotionConfig()
     spread_stop: belief_mod.SpreadCriterion | None = belief_mod.SpreadCriterion()
 
     def __post_init__(self) -> None:
@@ -309,6 +315,8 @@ class StepRecord:
     sphere_radii: np.ndarray | None = None  # [S]
     predicted_stop: np.ndarray | None = None  # [H] each hypothesis' predicted stop waypoint
     ess_before_move: float = float("nan")
+    motion_detected: bool | None = None
+    motion_estimate: float = float("nan")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -471,7 +479,21 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
             t0 = time.perf_counter()
             state = pipe.move(state, key=jax.random.fold_in(jax.random.fold_in(k_plan, k), 1))
             timings["move_s"] = time.perf_counter() - t0
-        snap = snapshots[-1] if collapsed else snapshot(state.belief, true_pose, symmetry)
+        detected, estimate = None, float("nan")
+        if config.look_again is not None and not collapsed:
+            # The camera looks again; a moved object's belief is rebuilt from the new view.
+            t0 = time.perf_counter()
+            k_look = jax.random.fold_in(k_view, k + 1)
+            new_view = pipe.capture(data, key=k_look)
+            est = pipe.look_again(view, new_view, state, key=jax.random.fold_in(k_look, 1))
+            detected, estimate = bool(est.moved), float(est.displacement)
+            if detected:
+                view = new_view
+                state = pipe.observe(view, key=jax.random.fold_in(k_prior, k + 1))
+            timings["look_again_s"] = time.perf_counter() - t0
+        # Errors against where the object is now: a belief must follow a pushed object.
+        now = _object_pose(world.model, data)
+        snap = snapshots[-1] if collapsed else snapshot(state.belief, now, symmetry)
         steps.append(StepRecord(
             index=k, primitive=plan.primitive, expected_gain=plan.expected_gain,
             n_valid_candidates=plan.n_valid,
@@ -481,6 +503,7 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
             realised_gain=gained,
             ess_before_move=float("nan") if state.moved is None
             else float(state.moved.ess_before),
+            motion_detected=detected, motion_estimate=estimate,
             entropy_before=snapshots[-1].entropy, entropy_after=snap.entropy,
             ess_after=snap.ess, position_error_after=snap.position_error,
             rotation_error_deg_after=snap.rotation_error_deg,

@@ -25,12 +25,14 @@ import time
 from typing import Any, NamedTuple
 
 import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 
 from nbpe import actions as actions_mod
 from nbpe import belief as belief_mod
-from nbpe import execute, gain, objects, occupancy, prior, robot, sensing
+from nbpe import execute, gain, objects, occupancy, prior, robot, se3, sensing
+from nbpe import motion as motion_mod
 from nbpe import refine as refine_mod
 from nbpe import scene as scene_mod
 from nbpe.belief import Belief
@@ -325,6 +327,20 @@ class Pipeline:
                                             collision=w.collisions[0], spec=w.spec,
                                             config=cfg.refine)
         return dataclasses.replace(state, belief=b, moved=stats)
+
+    def look_again(self, before: sensing.DepthView, after: sensing.DepthView,
+                   state: LoopState, *, key: Array) -> motion_mod.MotionEstimate:
+        """Did the object move between the view the belief rests on (``before``) and a new
+        one (``after``)? ``nbpe.motion.detect_motion`` with the belief's best pose's centroid
+        as the reference point and the grid box as the region of interest."""
+        w = self.world
+        centre = jnp.asarray(w.symmetries[0].center, jnp.float32)
+        best = belief_mod.best_pose(state.belief)
+        ref = se3.pose_apply(best, centre[None])[0]
+        lower = jnp.asarray(w.spec.lower, jnp.float32)
+        upper = jnp.asarray(w.spec.upper, jnp.float32)
+        return motion_mod.detect_motion(before, after, key=key, config=self.config.look_again,
+                                        reference=ref, lower=lower, upper=upper)
 
     # ---------------------------------------------------------------- plan
 

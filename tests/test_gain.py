@@ -123,6 +123,7 @@ class Reference:
         self.centres = np.asarray(spec.lower) + (ijk + 0.5) * spec.cell  # [G, 3]
         self.min_dist_gap = np.inf  # closest |d^2 - r^2| seen: ties would be float-ambiguous
         self.min_q_gap = np.inf  # closest |dq_M - q_thres| seen
+        self.table_margin = config.contact_margin  # the stop's spheres are grown by this
 
     def fields(self, a: int) -> np.ndarray:
         """[NF, G] first timestep each field's spheres occupy each cell (T = never)."""
@@ -158,7 +159,7 @@ class Reference:
         if self.config.table_z is not None:
             for t in range(t_n):
                 bottoms = [float(act["centers"][a, t, k, 2]) - float(act["radii"][a, k])
-                           - self.config.contact_margin for k in range(act["radii"].shape[1])]
+                           - self.table_margin for k in range(act["radii"].shape[1])]
                 if min(bottoms) < self.config.table_z:
                     t_table = t
                     break

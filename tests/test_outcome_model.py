@@ -137,6 +137,7 @@ class CalibratedReference(Reference):
         grown.actions = dict(self.actions)
         r = grown.actions["radii"]
         grown.actions["radii"] = np.where(r > 0, r + self.config.contact_margin, r)
+        grown.table_margin = 0.0  # already grown
         out = Reference.stop_times(grown, a, Reference.fields(grown, a))
         self.min_dist_gap = min(self.min_dist_gap, grown.min_dist_gap)
         self.min_q_gap = min(self.min_q_gap, grown.min_q_gap)
