@@ -58,6 +58,9 @@ _EXPORTS: dict[str, str] = {
             "update_belief",
         ),
         "nbpe.joint": ("JointGain", "joint_gain", "joint_gain_contact"),
+        "nbpe.motion": (
+            "MotionConfig", "MotionEstimate", "detect_motion", "relocalise", "transport_belief",
+        ),
         "nbpe.multi": ("MultiConfig", "MultiEpisodeResult", "run_multi_episode"),
         "nbpe.objects": (
             "ObjectModel", "load_object", "sample_surface", "scale_surface", "symmetries",

@@ -6,11 +6,11 @@
     until the entropy of the belief is below a threshold or ``max_actions`` were executed.
 
 What the robot knows after an action: the physics moves the true object when the hand pushes
-it, but the robot has no sensor for that displacement (no camera is re-run between actions, as
-in the paper). The belief is therefore not shifted: the executor's thresholds keep the
-displacement small, and the measured displacement is reported (``metrics.json``) so its effect
-on the pose error can be judged. Pose errors are reported against both the initial true pose
-(what the belief estimates) and the object's pose after the last action.
+it. With ``EpisodeConfig.look_again`` (the default) the camera looks again after every action
+and ``nbpe.motion.detect_motion`` compares the new view with the one the belief rests on; a
+detected motion rebuilds the belief from the new view, since the grid and the swept free
+space describe where the object was. Pose errors are taken against where the object is at
+each snapshot (``metrics.json`` also has the measured displacement of every action).
 """
 
 from __future__ import annotations
