@@ -132,8 +132,9 @@ class EpisodeConfig:
     entropy_threshold: float = 0.3
     prune_threshold: float = 1e-4
     collision_scale: float = 0.95
-    measurement: str = "free_space"
-    planner: str = "information_gain"
+    measurement: Literal["free_space", "free_space_and_contact", "calibrated"] = "free_space"
+    planner: Literal["information_gain", "random", "touch_only", "ignore_stop"] = \
+        "information_gain"
     primitives: tuple[str, ...] = actions_mod.PRIMITIVES
     hand: Literal["soft", "rigid"] = "soft"
     finger_stop: Literal["touch", "joint_offset"] = "touch"

@@ -2,8 +2,8 @@
 
 Each type is produced by one module and consumed by others; the producing module is named in the
 docstring. Array fields are PyTree leaves (batched, traced); fields marked ``static`` are
-hashable metadata that ``jit`` treats as compile-time constants. Shapes use the names of
-DESIGN.md: ``H`` hypotheses, ``P`` model points, ``A`` actions, ``T`` timesteps, ``S`` robot
+hashable metadata that ``jit`` treats as compile-time constants. Shapes use these names:
+``H`` hypotheses, ``P`` model points, ``A`` actions, ``T`` timesteps, ``S`` robot
 spheres, ``L`` compliant links, ``NJ`` hand joints, ``N`` cloud points.
 """
 
