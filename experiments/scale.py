@@ -103,35 +103,22 @@ class _Setup:
 
 def _setup(args: argparse.Namespace) -> _Setup:
     import jax
-    import mujoco
 
-    from nbpe import episode, gain, objects, occupancy, prior, robot, sensing
+    from nbpe import episode, pipeline
     from nbpe import scene as scene_mod
 
     cfg = episode.auto_config(backend="cpu", n_points=args.points, n_waypoints=args.waypoints,
                               n_hypotheses=args.prior_chains, prior_steps=args.prior_steps,
                               measurement=args.measurement)
-    scene = scene_mod.default_scene()
     k_view, k_prior = jax.random.split(jax.random.key(args.seed))
-    surface = objects.sample_surface(scene.load_object(), cfg.n_points, seed=args.seed)
-    exec_cfg = cfg.execute
-    model = cfg.execution_model(scene)
-    data = mujoco.MjData(model)
-    mujoco.mj_forward(model, data)
-    geom = robot.RobotGeometry.from_mjmodel(model)
-    params = robot.SynergyParams.from_mjmodel(model)
-    spec = scene.grid()
-    view = sensing.capture(scene, model, key=k_view, data=data)
-    log_odds, _ = occupancy.integrate_view(occupancy.prior_log_odds(spec, cfg.sensor), spec,
-                                           view, cfg.sensor)
-    sample = prior.sample_prior(surface, view, key=k_prior, config=cfg.prior_config())
-    scorer = gain.make_scorer(spec, cfg.planner_config(geom),
-                              sweep_fn=cfg.planner_sweep_fn(), sweep_args=(geom, params),
-                              q_weights=1.0 / np.square(exec_cfg.sigma_q(params)))
-    return _Setup(geom=geom, params=params, spec=spec, log_odds=log_odds,
-                  collision=objects.scale_surface(surface, cfg.collision_scale),
-                  prior_poses=np.asarray(sample.poses), sensor=cfg.sensor, scorer=scorer,
-                  act_cfg=cfg.action_config())
+    pipe = pipeline.Pipeline.from_scene(scene_mod.default_scene(), cfg, seed=args.seed)
+    w = pipe.world
+    view = pipe.capture(w.new_data(), key=k_view)
+    log_odds, _ = pipe.integrate(view)
+    stages = pipe.prior_stages(view, log_odds, key=k_prior)
+    return _Setup(geom=w.geom, params=w.params, spec=w.spec, log_odds=log_odds,
+                  collision=w.collisions[0], prior_poses=np.asarray(stages.sample.poses),
+                  sensor=cfg.sensor, scorer=pipe.scorer, act_cfg=cfg.action_config())
 
 
 def _belief(s: _Setup, h: int, *, key: Any) -> Any:

@@ -61,15 +61,13 @@ from nbpe import (  # noqa: E402
     belief,
     execute,
     gain,
-    objects,
-    occupancy,
     robot,
     se3,
-    sensing,
     validation,
 )
 from nbpe.episode import EpisodeConfig  # noqa: E402
 from nbpe.io import atomic_write_json  # noqa: E402
+from nbpe.pipeline import Pipeline  # noqa: E402
 from nbpe.scene import Scene  # noqa: E402
 
 
@@ -124,18 +122,15 @@ def build_problem(scene: Scene, config: execute.ExecConfig, *, n_hypotheses: int
     """Model, hypotheses, valid candidate actions and the fast model's stop times (the paper's
     joint-offset model by default; ``finger_touch`` / ``margin`` as in
     :meth:`Problem.fast_stops`)."""
-    model = execute.build_execution_model(scene, config=config)
-    geom = robot.RobotGeometry.from_mjmodel(model)
-    params = robot.SynergyParams.from_mjmodel(model)
-    spec = scene.grid()
-    sensor = occupancy.SensorModel()
+    # The pipeline's world (physics model, robot, grid, collision model) and its view; the
+    # beliefs here are chosen poses, not the prior, so the rest is built below.
+    pipe = Pipeline.from_scene(scene, EpisodeConfig(n_points=points, execute=config), seed=seed)
+    world = pipe.world
+    model, geom, params, spec = world.model, world.geom, world.params, world.spec
     key = jax.random.PRNGKey(seed)
     k_view, k_cand = jax.random.split(key)
-    view = sensing.capture(scene, model, key=k_view)
-    log_odds, _ = occupancy.integrate_view(occupancy.prior_log_odds(spec, sensor), spec, view,
-                                           sensor)
-    obj = scene.load_object()
-    collision = objects.scale_surface(objects.sample_surface(obj, points, seed=seed), 0.95)
+    log_odds, _ = pipe.integrate(pipe.capture(world.new_data(), key=k_view))
+    collision = world.collisions[0]
     poses = hypotheses(np.asarray(scene.object_pose, np.float64), n_hypotheses,
                        xy_noise=xy_noise, seed=seed)
     b = belief.make_belief(poses, np.zeros(n_hypotheses, np.float32), collision, spec)

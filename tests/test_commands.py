@@ -27,7 +27,9 @@ def sim(tmp_path_factory):
     and a state folder made by ``nbpe estimate`` from the PLY."""
     root = tmp_path_factory.mktemp("realio")
     sc = scene_mod.default_scene()
-    cfg = episode.auto_config(entropy_threshold=0.0, **SIZES)
+    # The file-driven loop's second look is the driver's new cloud, so the run compared with
+    # it does not look again itself.
+    cfg = episode.auto_config(entropy_threshold=0.0, look_again=None, **SIZES)
     pipe = Pipeline.from_scene(sc, cfg, seed=SEED)
     k_view = episode.episode_keys(SEED)[0]
     data = pipe.world.new_data()

@@ -59,7 +59,7 @@ def test_quick_run_writes_log_summary_and_figure_and_resumes(tmp_path: pathlib.P
     assert summary["n_seeds"] == 2
     assert summary["n_success"] == sum(int(r["success"]) for r in records)
     text = (out / "summary.md").read_text()
-    assert f"**{summary['n_success']}/2 seeds**" in text
+    assert f"within 1 cm and 15 deg: **{summary['n_success']}/2**" in text
     assert "mean object displacement per action" in text
     assert text.count("\n| 0 |") == 1 and text.count("\n| 1 |") == 1
     assert (out / "curves.png").stat().st_size > 0

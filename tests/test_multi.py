@@ -18,8 +18,9 @@ from nbpe.occupancy import GridSpec, SensorModel
 from nbpe.types import Sweep
 
 SPEC = GridSpec(lower=(0.0, 0.0, 0.0), cell=0.01, shape=(6, 5, 4))
+# No table: the synthetic sweeps here start at the grid's floor.
 CONFIG = gm.GainConfig(measurement="free_space", q_thres=0.12, sensor=SensorModel(beta=0.05),
-                       max_radius=0.02)
+                       max_radius=0.02, table_z=None)
 A, P, T, S, L, NJ = 4, 10, 7, 4, 2, 3
 Q_WEIGHTS = np.asarray([0.5, 1.25, 2.0], np.float32)
 

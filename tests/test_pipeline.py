@@ -12,7 +12,7 @@ from nbpe import belief, episode, execute, gain, pipeline, prior, refine
 from nbpe.scene import default_scene
 
 TINY = dict(n_hypotheses=16, n_points=80, n_candidates=8, n_waypoints=8, prior_steps=30,
-            max_actions=2, entropy_threshold=0.0, spread_stop=None)
+            max_actions=2, entropy_threshold=0.0, spread_stop=None, look_again=None)
 
 
 @pytest.fixture(scope="module")
