@@ -2,11 +2,11 @@
 retrace, outcomes are validated, and the episode's sub-configs have one source each."""
 
 import dataclasses
-import logging
 
 import jax
 import numpy as np
 import pytest
+from _compiles import compile_messages
 
 from nbpe import belief, episode, execute, gain, pipeline, prior, refine
 from nbpe.scene import default_scene
@@ -69,40 +69,16 @@ def test_second_planning_step_does_not_retrace(pipe):
         return pipe.update(state, plan, pipeline.Outcome.from_execution(pipe.execute(plan, data)))
 
     state = step(state, 0)
-    records: list[logging.LogRecord] = []
-
-    class _Collect(logging.Handler):
-        def emit(self, record: logging.LogRecord) -> None:
-            records.append(record)
-
-    handler = _Collect(level=logging.DEBUG)
-    logger = logging.getLogger("jax")
-    logger.addHandler(handler)
-    try:
-        with jax.log_compiles():
-            step(state, 1)
-    finally:
-        logger.removeHandler(handler)
-    compiled = [r.getMessage() for r in records if "ompil" in r.getMessage()]
+    with compile_messages() as compiled:
+        step(state, 1)
     assert not compiled, compiled
 
 
 def test_log_compiles_sees_a_new_compilation():
     """The no-retrace test's instrument works: a fresh jit is reported."""
-    records: list[str] = []
-
-    class _Collect(logging.Handler):
-        def emit(self, record: logging.LogRecord) -> None:
-            records.append(record.getMessage())
-
-    handler = _Collect(level=logging.DEBUG)
-    logging.getLogger("jax").addHandler(handler)
-    try:
-        with jax.log_compiles():
-            jax.jit(lambda x: x * 3.0 + 1.0)(np.arange(7.0)).block_until_ready()
-    finally:
-        logging.getLogger("jax").removeHandler(handler)
-    assert any("ompil" in m for m in records), records
+    with compile_messages() as compiled:
+        jax.jit(lambda x: x * 3.0 + 1.0)(np.arange(7.0)).block_until_ready()
+    assert compiled
 
 
 def test_outcome_is_checked_against_the_plan(pipe):

@@ -1,12 +1,12 @@
 """nbpe.refine (resample-move) and nbpe.belief.pose_spread against brute-force references."""
 
 import dataclasses
-import logging
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _compiles import compile_messages
 from scipy.spatial.transform import Rotation
 
 from nbpe import belief as bm
@@ -203,21 +203,9 @@ def test_resample_move_no_recompile_between_steps():
     b, ev, surface = _belief_problem(0)
     b2, ev2, _ = _belief_problem(1)
     out, _ = _run(b, ev, surface, jax.random.key(0))
-    records: list[str] = []
-
-    class _Collect(logging.Handler):
-        def emit(self, record: logging.LogRecord) -> None:
-            records.append(record.getMessage())
-
-    handler = _Collect(level=logging.DEBUG)
-    logging.getLogger("jax").addHandler(handler)
-    try:
-        with jax.log_compiles():
-            jax.block_until_ready(_run(out, ev, surface, jax.random.key(1)))
-            jax.block_until_ready(_run(b2, ev2, surface, jax.random.key(2)))
-    finally:
-        logging.getLogger("jax").removeHandler(handler)
-    compiled = [m for m in records if "ompil" in m]
+    with compile_messages() as compiled:
+        jax.block_until_ready(_run(out, ev, surface, jax.random.key(1)))
+        jax.block_until_ready(_run(b2, ev2, surface, jax.random.key(2)))
     assert not compiled, compiled
 
 
