@@ -262,6 +262,9 @@ def evaluation_record(result: Any) -> dict[str, Any]:
         "rotation_spread_deg": [s.rotation_spread_deg for s in result.snapshots],
         "ess_before_move": [None if math.isnan(s.ess_before_move) else s.ess_before_move
                             for s in result.steps],
+        # The second look (EpisodeConfig.look_again): whether a motion was detected after each
+        # action (None: no second look), beside the true displacement ``displacement``.
+        "motion_detected": [s.motion_detected for s in result.steps],
         "ess": [s.ess for s in result.snapshots],
         "true_mass": mass,
         "true_mass_initial": mass[0],
@@ -327,6 +330,23 @@ def _fmt(v: Any, scale: float = 1.0, digits: int = 3) -> str:
     return f"{v * scale:.{digits}g}"
 
 
+MOVED = 0.005  # m: a push above this must be detected by the second look
+
+
+def _motion_line(records: Sequence[Mapping[str, Any]]) -> str:
+    """The second look against the simulator's truth: pushes above ``MOVED`` detected, and
+    detections without one."""
+    pairs = [(d, m) for r in records
+             for d, m in zip(r["displacement"], r.get("motion_detected") or [], strict=False)
+             if m is not None]
+    if not pairs:
+        return "- second look: off"
+    big = [m for d, m in pairs if d > MOVED]
+    false = sum(bool(m) for d, m in pairs if d <= MOVED)
+    return (f"- second look: pushes above {MOVED * 1000:g} mm detected **{sum(big)}/{len(big)}**;"
+            f" detections without one {false}/{len(pairs) - len(big)}")
+
+
 def summary_text(records: Sequence[Mapping[str, Any]], env: Mapping[str, Any]) -> str:
     """``summary.md``: the checks, the aggregate table and one row per seed."""
     from nbpe.trials import format_table, mean_ci95, summarize
@@ -362,6 +382,7 @@ def summary_text(records: Sequence[Mapping[str, Any]], env: Mapping[str, Any]) -
         f"{_fmt(float(np.mean(ratios)) if ratios else None)} (mean over seeds); stops "
         f"outside every hypothesis' predicted window (+-1 waypoint): "
         f"{sum(outside)}/{len(outside)}",
+        _motion_line(records),
         f"- mean object displacement per action: **{disp[0] * 1000:.2f} mm** "
         f"[95% interval {disp[1] * 1000:.2f}, {disp[2] * 1000:.2f}]; largest single "
         f"displacement {max(r['displacement_max'] for r in records) * 1000:.1f} mm",

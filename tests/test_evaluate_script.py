@@ -54,6 +54,8 @@ def test_quick_run_writes_log_summary_and_figure_and_resumes(tmp_path: pathlib.P
                                      and r["rotation_error_deg_final"] < 15.0)
         assert (r["actions_to_success"] is None) == (not r["success"])
         assert r["mean_displacement"] == pytest.approx(np.mean(r["displacement"]))
+        assert len(r["motion_detected"]) == k  # the second look is on by default
+        assert all(m in (True, False) for m in r["motion_detected"])
     assert [r["first_in_process"] for r in records] == [True, False]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["n_seeds"] == 2
@@ -61,6 +63,7 @@ def test_quick_run_writes_log_summary_and_figure_and_resumes(tmp_path: pathlib.P
     text = (out / "summary.md").read_text()
     assert f"within 1 cm and 15 deg: **{summary['n_success']}/2**" in text
     assert "mean object displacement per action" in text
+    assert "second look: pushes above 5 mm detected" in text
     assert text.count("\n| 0 |") == 1 and text.count("\n| 1 |") == 1
     assert (out / "curves.png").stat().st_size > 0
 
