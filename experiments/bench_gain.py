@@ -98,6 +98,8 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
+from _timing import CompileClock  # noqa: E402
+
 from nbpe import gain as gm  # noqa: E402
 from nbpe.belief import Belief  # noqa: E402
 from nbpe.io import atomic_write_json  # noqa: E402
@@ -226,19 +228,6 @@ def sweep_fn(a: dict) -> Sweep:
 # --------------------------------------------------------------------------------------------
 
 
-class _CompileClock:
-    """Sums JAX's compile-stage durations (trace, lowering, XLA compile) while active."""
-
-    def __init__(self) -> None:
-        self.total = 0.0
-        self.active = False
-        jax.monitoring.register_event_duration_secs_listener(self._on)
-
-    def _on(self, name: str, secs: float, **_: object) -> None:
-        if self.active and name.startswith("/jax/core/compile/"):
-            self.total += secs
-
-
 def _timed(fn, repeats: int, cpu: list[float] | None = None) -> tuple[float, list[float]]:
     """Median wall time of ``fn`` over repeats; appends the process CPU times to ``cpu`` (all
     threads; on a shared machine the wall time also counts other programs' load)."""
@@ -298,7 +287,7 @@ def main(args: argparse.Namespace) -> dict:
         raise SystemExit(f"--devices {args.devices}: only {len(devices)} local devices")
     mesh_kw = {"devices": devices} if args.devices > 1 else {}
 
-    clock = _CompileClock()
+    clock = CompileClock()
     scorer = gm.make_scorer(spec, config, sweep_fn=sweep_fn, sweep_args=(), q_weights=q_weights,
                             **mesh_kw)
     clock.active = True

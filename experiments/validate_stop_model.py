@@ -56,6 +56,8 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
+from _timing import CompileClock  # noqa: E402
+
 from nbpe import (  # noqa: E402
     actions,
     belief,
@@ -156,19 +158,6 @@ def draw_pairs(n_actions: int, n_hyp: int, n_pairs: int, seed: int) -> np.ndarra
     rng = np.random.default_rng(seed + 1)
     flat = np.arange(total) if n_pairs >= total else rng.choice(total, n_pairs, replace=False)
     return np.stack([flat // n_hyp, flat % n_hyp], axis=1)
-
-
-class _CompileClock:
-    """Sums JAX's compile-stage durations (trace, lowering, XLA compile) while active."""
-
-    def __init__(self) -> None:
-        self.total = 0.0
-        self.active = False
-        jax.monitoring.register_event_duration_secs_listener(self._on)
-
-    def _on(self, name: str, secs: float, **_: object) -> None:
-        if self.active and name.startswith("/jax/core/compile/"):
-            self.total += secs
 
 
 def _c_rollout_part(model: mujoco.MjModel, config: execute.ExecConfig, acts: object,
@@ -319,7 +308,7 @@ def main(argv: list[str] | None = None) -> int:
         validation.validate_stop_model(rollout, prob.actions, prob.poses, prob.fast_stop,
                                        pairs[:1], window=args.window)
         compile_s = time.perf_counter() - t0
-    clock = _CompileClock()
+    clock = CompileClock()
     clock.active = True
     val = validation.validate_stop_model(rollout, prob.actions, prob.poses, prob.fast_stop, pairs,
                                          window=args.window)

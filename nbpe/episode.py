@@ -468,7 +468,8 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
         t0 = time.perf_counter()
         old_log_w = state.belief.log_w
         outcome = Outcome.from_execution(ex)
-        state = pipe.bayes_update(state, plan, outcome)
+        measured = pipe.measured_sweep(plan.action, outcome)
+        state = pipe.bayes_update(state, plan, outcome, sweep=measured)
         timings["update_s"] = time.perf_counter() - t0
         collapsed = False
         try:
@@ -511,7 +512,7 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
             object_displacement=float(ex.displacement_pos),
             object_rotation_deg=float(np.degrees(ex.displacement_angle)),
             wrist_path=np.asarray(plan.action.wrist), timings=timings,
-            hand_path=np.asarray(pipe.measured_sweep(plan.action, outcome).centers),
+            hand_path=np.asarray(measured.centers),
             sphere_radii=np.asarray(world.geom.sphere_radius),
             predicted_stop=np.asarray(plan.predicted_stop),
         ))

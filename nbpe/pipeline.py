@@ -391,12 +391,15 @@ class Pipeline:
         hand that ran them (``EpisodeConfig.measured_sweep``)."""
         return self.config.measured_sweep(self.world.geom, self.world.params, action, outcome)
 
-    def bayes_update(self, state: LoopState, plan: Plan, outcome: Outcome) -> LoopState:
+    def bayes_update(self, state: LoopState, plan: Plan, outcome: Outcome, *,
+                     sweep: Sweep | None = None) -> LoopState:
         """Bayes update (eqs. 8-9) by the measured free space (and, with
         ``free_space_and_contact``, the stop), then pruning; the particles do not move.
-        Raises ``ValueError`` for an outcome that does not fit the plan."""
+        ``sweep``: :meth:`measured_sweep` of this plan and outcome, if the caller has it
+        already. Raises ``ValueError`` for an outcome that does not fit the plan."""
         outcome.check(plan.action, int(np.shape(self.world.params.E)[0]))
-        sweep = self.measured_sweep(plan.action, outcome)
+        if sweep is None:
+            sweep = self.measured_sweep(plan.action, outcome)
         b, log_odds = gain.update_belief(state.belief, state.log_odds, sweep, outcome.stop_time,
                                          self.world.spec, self.update_config,
                                          predicted_stop=plan.predicted_stop,
