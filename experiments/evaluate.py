@@ -93,6 +93,9 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                     help="results folder (default experiments/results/evaluate/<full|quick>)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--no-figures", action="store_true", help="skip the figure")
+    ap.add_argument("--report-only", action="store_true",
+                    help="run nothing: summarise the trials already in --out's log (e.g. the "
+                         "merged log of eval_pool.py's workers)")
     for name, flag in _SIZE_FLAGS.items():
         ap.add_argument(flag, type=int, default=None, dest=name,
                         help=f"override {name} (full default {SIZES['full'][name]})")
@@ -116,6 +119,9 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                     help="EpisodeConfig.planner (default: nbpe run's, information_gain)")
     ap.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
                     help="resample-move after the prior and every update (default: nbpe run's)")
+    ap.add_argument("--physics-check", action=argparse.BooleanOptionalAction, default=None,
+                    help="replay each action in physics at the top hypotheses "
+                         "(EpisodeConfig.physics_check; default: nbpe run's)")
     ap.add_argument("--spread-stop", action=argparse.BooleanOptionalAction, default=None,
                     help="stop once the pose spread is small (default: nbpe run's)")
     args = ap.parse_args(argv)
@@ -152,7 +158,7 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
     # Model options other than nbpe run's defaults travel with the sizes: they are overrides
     # of the same configuration, and a log made with other ones is refused like other sizes.
     for name in ("measurement", "contact_window", "finger_stop", "collision_scale",
-                 "sphere_margin", "planner", "refine", "spread_stop"):
+                 "sphere_margin", "planner", "refine", "spread_stop", "physics_check"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)
     return sizes
@@ -186,6 +192,11 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
     switches = {}
     if "refine" in opts:
         switches["refine"] = refine.RefineConfig() if opts.pop("refine") else None
+    if "physics_check" in opts:
+        from nbpe import physics_check
+
+        switches["physics_check"] = physics_check.PhysicsCheck() if opts.pop("physics_check") \
+            else None
     if "spread_stop" in opts:
         switches["spread_stop"] = belief.SpreadCriterion() if opts.pop("spread_stop") else None
     return episode.auto_config(backend="cpu", **opts, **switches,
@@ -465,6 +476,14 @@ def plot_curves(out: pathlib.Path, records: Sequence[Mapping[str, Any]]) -> path
     return path
 
 
+def _run(args: argparse.Namespace, sizes: Mapping[str, Any], out: pathlib.Path
+         ) -> list[dict[str, Any]]:
+    """Run (or resume) the trials of ``args`` through ``out/trials.jsonl``."""
+    return _sweep.run_logged(trials_of(args), run_one, out=out, sizes=sizes,
+                             entropy_threshold=args.entropy_threshold, label="evaluate",
+                             progress=not args.no_progress, stamp={"commit": _git_commit()})
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from nbpe.cli import enable_compile_cache
     from nbpe.io import atomic_write_json, atomic_write_text
@@ -474,13 +493,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     enable_compile_cache()
     sizes = sizes_of(args)
     out = pathlib.Path(args.out) if args.out else RESULTS / mode_of(args)
-    try:
-        records = _sweep.run_logged(trials_of(args), run_one, out=out, sizes=sizes,
-                                    entropy_threshold=args.entropy_threshold,
-                                    label="evaluate", progress=not args.no_progress,
-                                    stamp={"commit": _git_commit()})
-    except ValueError as e:  # a log of another setting
-        print(f"evaluate: {e}", file=sys.stderr)
+    if args.report_only:
+        from nbpe.trials import TrialLog
+
+        if not (out / "trials.jsonl").is_file():
+            print(f"evaluate: --report-only: no {out}/trials.jsonl", file=sys.stderr)
+            return 2
+        records = sorted(TrialLog(out / "trials.jsonl").load(),
+                         key=lambda r: int(r["params"]["seed"]))
+    else:
+        try:
+            records = _run(args, sizes, out)
+        except ValueError as e:  # a log of another setting
+            print(f"evaluate: {e}", file=sys.stderr)
+            return 2
+    if not records:
+        print(f"evaluate: no trials in {out}", file=sys.stderr)
         return 2
     env = {**_sweep.environment(sizes, mode_of(args)), "entropy_threshold":
            args.entropy_threshold, "commit": ", ".join(sorted({r.get("commit", "?")
