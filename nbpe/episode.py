@@ -29,6 +29,7 @@ from nbpe import actions as actions_mod
 from nbpe import belief as belief_mod
 from nbpe import execute, gain, occupancy, prior, robot, se3
 from nbpe import motion as motion_mod
+from nbpe import physics_check as physics_check_mod
 from nbpe import refine as refine_mod
 from nbpe import scene as scene_mod
 from nbpe.pipeline import PLANNERS, Outcome, Pipeline, realised_gain
@@ -115,6 +116,10 @@ class EpisodeConfig:
       spread_stop: stop once the belief's pose spread (``nbpe.belief.pose_spread``, modulo
         the object's symmetries) is below both bounds (``nbpe.belief.SpreadCriterion``);
         ``None``: the entropy threshold alone. Either criterion stops the loop.
+      physics_check: after each action, replay it in the executor's physics at the belief's
+        heaviest hypotheses and weigh each by whether physics' stop there agrees with the
+        observed one (``nbpe.physics_check.PhysicsCheck``); the update's fast-model evidence is
+        then the swept free space alone. ``None``: the configured ``measurement`` alone.
       execute: the executor's controller and stopping-rule settings
         (``nbpe.execute.ExecConfig``): the one source of the thresholds of eqs. 10-11, which
         the planner's fast model uses too.
@@ -150,6 +155,7 @@ class EpisodeConfig:
     refine: refine_mod.RefineConfig | None = None
     look_again: motion_mod.MotionConfig | None = motion_mod.MotionConfig()
     spread_stop: belief_mod.SpreadCriterion | None = belief_mod.SpreadCriterion()
+    physics_check: physics_check_mod.PhysicsCheck | None = None
 
     def __post_init__(self) -> None:
         for name in ("n_hypotheses", "n_points", "n_candidates", "n_waypoints", "prior_steps",

@@ -31,7 +31,7 @@ import numpy as np
 
 from nbpe import actions as actions_mod
 from nbpe import belief as belief_mod
-from nbpe import execute, gain, objects, occupancy, prior, robot, se3, sensing
+from nbpe import execute, gain, objects, occupancy, physics_check, prior, robot, se3, sensing
 from nbpe import motion as motion_mod
 from nbpe import refine as refine_mod
 from nbpe import scene as scene_mod
@@ -106,12 +106,15 @@ class LoopState:
         which resample-move needs; ``None`` when ``EpisodeConfig.refine`` is off.
       moved: what the last resample-move did (``nbpe.refine.RefineStats``: ESS before and
         after, acceptance); ``None`` if none ran.
+      checked: what the last update's physics check did
+        (``nbpe.physics_check.PhysicsCheckResult``); ``None`` if none ran.
     """
 
     belief: Belief
     log_odds: Array
     view: Any = None
     moved: Any = None
+    checked: Any = None
 
 
 class PriorStages(NamedTuple):
@@ -238,7 +241,10 @@ class Pipeline:
         cfg = world.config
         self.gain_config = cfg.gain_config(world.geom)
         # After execution the measured configuration is swept: every link's cells are free.
-        self.update_config = dataclasses.replace(self.gain_config, free_space_from="all")
+        # With the physics check, the stop's evidence comes from physics, not the fast model.
+        self.update_config = dataclasses.replace(
+            self.gain_config, free_space_from="all",
+            **({} if cfg.physics_check is None else {"measurement": "free_space"}))
         self.scorer = gain.make_scorer(world.spec, cfg.planner_config(world.geom),
                                        sweep_fn=cfg.planner_sweep_fn(),
                                        sweep_args=(world.geom, world.params),
@@ -394,7 +400,9 @@ class Pipeline:
     def bayes_update(self, state: LoopState, plan: Plan, outcome: Outcome, *,
                      sweep: Sweep | None = None) -> LoopState:
         """Bayes update (eqs. 8-9) by the measured free space (and, with
-        ``free_space_and_contact``, the stop), then pruning; the particles do not move.
+        ``free_space_and_contact``, the stop; with ``EpisodeConfig.physics_check``, the stop
+        against physics' replay at the heaviest hypotheses, ``nbpe.physics_check``), then
+        pruning; the particles do not move.
         ``sweep``: :meth:`measured_sweep` of this plan and outcome, if the caller has it
         already. Raises ``ValueError`` for an outcome that does not fit the plan."""
         outcome.check(plan.action, int(np.shape(self.world.params.E)[0]))
@@ -404,8 +412,15 @@ class Pipeline:
                                          self.world.spec, self.update_config,
                                          predicted_stop=plan.predicted_stop,
                                          primitive=plan.action.primitive)
+        checked = None
+        if self.config.physics_check is not None and np.any(np.isfinite(np.asarray(b.log_w))):
+            w = self.world
+            b, checked = physics_check.check_outcome(
+                b, w.model, w.geom, w.params, plan.action, int(outcome.stop_time),
+                config=self.config.physics_check, exec_config=self.config.execute)
         b = belief_mod.prune(b, threshold=self.config.prune_threshold)
-        return dataclasses.replace(state, belief=b, log_odds=log_odds, moved=None)
+        return dataclasses.replace(state, belief=b, log_odds=log_odds, moved=None,
+                                   checked=checked)
 
     def update(self, state: LoopState, plan: Plan, outcome: Outcome, *,
                key: Array | None = None) -> LoopState:

@@ -1,0 +1,179 @@
+"""The physics check of an outcome: the executed action replayed in MuJoCo at the belief's
+most likely hypotheses, and the observed stop scored against physics' stop at each.
+
+The planner's fast model (eqs. 10-13 on spheres inscribed in the hand) predicts the stop a
+waypoint or two late and misses some contacts altogether, so a contact likelihood built on it
+(``measurement="free_space_and_contact"``) sharpens the belief around wrong poses, and the
+paper's free-space model (``"free_space"``) learns nothing from an early stop. The action that
+was executed is one, and the hypotheses that hold the weight are few: replaying that one
+action in the executor's own physics (:func:`nbpe.execute.execute_action`, the robot's MJCF,
+its controller and the stop rule of eqs. 10-11) at each of the top hypotheses costs a few
+seconds on a CPU, and gives each of them the stop that physics makes there.
+
+Likelihood of the observed stop ``s`` (waypoint in ``[0, T]``, ``T``: completed) for a checked
+hypothesis whose replay stopped at ``p``::
+
+    p(s | h) = 1 - eps   if (s < T and p < T and |s - p| <= window) or (s = p = T)
+               eps       otherwise
+
+``eps`` is the probability that physics at the right pose stops outside the window (sensor
+noise, the object's exact pose between particles, model error). Hypotheses that are not
+checked (beyond ``top_k`` or past ``mass`` of the weight) get ``1 - eps``: they are neither
+confirmed nor refuted, and they stay behind the checked ones that agree. The free-space
+evidence of the swept cells (eqs. 8-9) is applied before, by :func:`nbpe.gain.update_belief`.
+
+On a real robot the replay is the robot's MuJoCo model, not the robot: the check is as good as
+the model of the arm, hand and object (friction, mass); ``eps`` is the knob for that.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from nbpe.belief import Belief
+from nbpe.execute import ExecConfig, execute_action
+from nbpe.robot import RobotGeometry, SynergyParams
+from nbpe.types import Actions, replace
+
+__all__ = ["PhysicsCheck", "PhysicsCheckResult", "check_outcome", "stop_log_likelihood"]
+
+
+@dataclasses.dataclass(frozen=True)
+class PhysicsCheck:
+    """Settings of the physics check (hashable).
+
+    Attributes:
+      top_k: most hypotheses replayed per action (the heaviest first).
+      mass: stop adding hypotheses once the checked ones hold this fraction of the weight.
+      window: waypoints the observed stop may lie from physics' stop at a hypothesis and still
+        agree with it.
+      eps: probability of an observed stop outside the window at the right pose (in (0, 0.5)).
+    """
+
+    top_k: int = 32
+    mass: float = 0.999
+    window: int = 1
+    eps: float = 0.05
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.top_k, int | np.integer) or self.top_k < 1:
+            raise ValueError(f"PhysicsCheck.top_k must be a positive integer, got {self.top_k!r}")
+        if not 0.0 < self.mass <= 1.0:
+            raise ValueError(f"PhysicsCheck.mass must lie in (0, 1], got {self.mass}")
+        if not isinstance(self.window, int | np.integer) or self.window < 0:
+            raise ValueError(f"PhysicsCheck.window must be an integer >= 0, got {self.window!r}")
+        if not 0.0 < self.eps < 0.5:
+            raise ValueError(f"PhysicsCheck.eps must lie in (0, 0.5), got {self.eps}")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class PhysicsCheckResult:
+    """What the check did for one action.
+
+    Attributes:
+      checked: ``[K]`` indices of the replayed hypotheses (heaviest first).
+      physics_stop: ``[K]`` physics' stop waypoint at each (``T``: completed).
+      agree: ``[K]`` whether the observed stop agrees with it.
+      log_lik: ``[H]`` the log-likelihood applied to every hypothesis.
+      checked_mass: weight the checked hypotheses held before the check.
+      agreeing_mass: weight of the agreeing ones before the check.
+      wall_s: seconds spent replaying.
+    """
+
+    checked: np.ndarray
+    physics_stop: np.ndarray
+    agree: np.ndarray
+    log_lik: np.ndarray
+    checked_mass: float
+    agreeing_mass: float
+    wall_s: float
+
+
+def stop_log_likelihood(observed_stop: int, physics_stop: Any, n_waypoints: int, *,
+                        window: int, eps: float) -> np.ndarray:
+    """``[K]`` log p(observed stop | physics stopped at ``physics_stop [K]``) (module
+    docstring)."""
+    p = np.asarray(physics_stop, np.int64)
+    s = int(observed_stop)
+    if s == n_waypoints:
+        agree = p == n_waypoints
+    else:
+        agree = (p < n_waypoints) & (np.abs(p - s) <= window)
+    return np.where(agree, np.log1p(-eps), np.log(eps))
+
+
+def _choose(log_w: np.ndarray, top_k: int, mass: float) -> np.ndarray:
+    """The heaviest finite hypotheses, at most ``top_k``, until they hold ``mass``."""
+    w = np.exp(log_w - np.max(log_w[np.isfinite(log_w)]))
+    w = np.where(np.isfinite(log_w), w, 0.0)
+    w = w / w.sum()
+    order = np.argsort(-w, kind="stable")
+    order = order[w[order] > 0][:top_k]
+    cum = np.cumsum(w[order])
+    n = int(np.searchsorted(cum, mass - 1e-12) + 1)
+    return order[:min(n, order.size)]
+
+
+def check_outcome(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
+                  params: SynergyParams, action_one: Actions, observed_stop: int, *,
+                  config: PhysicsCheck = PhysicsCheck(),
+                  exec_config: ExecConfig = ExecConfig()) -> tuple[Belief, PhysicsCheckResult]:
+    """Replay ``action_one`` at the top hypotheses of ``belief`` and reweight by the observed
+    stop (module docstring).
+
+    Args:
+      belief: the belief after the free-space update (``H`` hypotheses, normalised ``log_w``).
+      model: the executor's MuJoCo model (scene + robot; the object is the free body
+        ``"object"``).
+      geom, params: the robot read from ``model``.
+      action_one: the executed action.
+      observed_stop: the stop waypoint the robot measured, in ``[0, T]``.
+      exec_config: the executor's settings (the same controller and thresholds; measurement
+        noise is not replayed).
+    Returns:
+      ``(belief with reweighted, normalised log_w, PhysicsCheckResult)``. Poses are unchanged.
+    """
+    t_n = int(np.shape(action_one.q_arm)[0])
+    if not 0 <= int(observed_stop) <= t_n:
+        raise ValueError(f"observed_stop must lie in [0, T] = [0, {t_n}], got {observed_stop}")
+    log_w = np.asarray(belief.log_w, np.float64)
+    if not np.any(np.isfinite(log_w)):
+        raise ValueError("check_outcome: every hypothesis has zero weight")
+    poses = np.asarray(belief.poses, np.float64)
+    chosen = _choose(log_w, config.top_k, config.mass)
+    quiet = dataclasses.replace(exec_config, ft_noise_force=0.0, ft_noise_torque=0.0,
+                                joint_noise=0.0)
+    one = jax.tree.map(np.asarray, action_one)
+    jnt = model.body("object").jntadr[0]
+    qadr, vadr = int(model.jnt_qposadr[jnt]), int(model.jnt_dofadr[jnt])
+    t0 = time.perf_counter()
+    stops = np.empty(chosen.size, np.int64)
+    for k, i in enumerate(chosen):
+        data = mujoco.MjData(model)
+        data.qpos[qadr:qadr + 7] = poses[i]
+        data.qvel[vadr:vadr + 6] = 0.0
+        mujoco.mj_forward(model, data)
+        stops[k] = int(execute_action(model, data, geom, params, one, config=quiet).stop_time)
+    wall = time.perf_counter() - t0
+    ll_checked = stop_log_likelihood(observed_stop, stops, t_n, window=config.window,
+                                     eps=config.eps)
+    log_lik = np.full(log_w.shape, np.log1p(-config.eps))
+    log_lik[chosen] = ll_checked
+    w = np.exp(log_w - np.max(log_w[np.isfinite(log_w)]))
+    w = np.where(np.isfinite(log_w), w, 0.0)
+    w = w / w.sum()
+    new = log_w + log_lik
+    new = new - np.logaddexp.reduce(new[np.isfinite(new)])
+    agree = ll_checked > np.log(0.5)
+    result = PhysicsCheckResult(
+        checked=chosen, physics_stop=stops, agree=agree, log_lik=log_lik,
+        checked_mass=float(w[chosen].sum()), agreeing_mass=float(w[chosen][agree].sum()),
+        wall_s=wall)
+    return replace(belief, log_w=jnp.asarray(new, jnp.float32)), result
