@@ -54,6 +54,8 @@ def _parse(argv: Sequence[str] | None) -> tuple[argparse.Namespace, list[str]]:
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2) - 1),
                     help="worker processes, one CPU each (default: all CPUs but one)")
+    ap.add_argument("--cpu-offset", type=int, default=0,
+                    help="worker k runs on CPU (offset + k) mod #CPUs: pools run side by side")
     ap.add_argument("--deadline", type=float, default=None,
                     help="seconds after which no worker starts another trial (default: none)")
     ap.add_argument("--out", required=True, help="results folder (one subfolder per setting)")
@@ -82,7 +84,7 @@ def _worker(args: argparse.Namespace, extra: list[str]) -> int:
     """Run this worker's trials in this process, pinned to one CPU."""
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     if cpus:
-        os.sched_setaffinity(0, {cpus[args.worker % len(cpus)]})
+        os.sched_setaffinity(0, {cpus[(args.cpu_offset + args.worker) % len(cpus)]})
     sys.path.insert(0, str(HERE))
     import evaluate
 
@@ -132,6 +134,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             continue
         cmd = [sys.executable, str(pathlib.Path(__file__).resolve()), "--settings",
                args.settings, "--out", str(out), "--worker", str(k), "--t0", str(t0),
+               "--cpu-offset", str(args.cpu_offset),
                "--items", ",".join(f"{s}:{seed}" for s, seed in items)]
         if args.deadline is not None:
             cmd += ["--deadline", str(args.deadline)]

@@ -122,6 +122,9 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--physics-check", action=argparse.BooleanOptionalAction, default=None,
                     help="replay each action in physics at the top hypotheses "
                          "(EpisodeConfig.physics_check; default: nbpe run's)")
+    ap.add_argument("--relocalise", choices=("reset", "transport"), default=None,
+                    help="after a detected motion: build the belief again or move it "
+                         "(MotionConfig.relocalise; default: nbpe run's)")
     ap.add_argument("--spread-stop", action=argparse.BooleanOptionalAction, default=None,
                     help="stop once the pose spread is small (default: nbpe run's)")
     args = ap.parse_args(argv)
@@ -158,7 +161,8 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
     # Model options other than nbpe run's defaults travel with the sizes: they are overrides
     # of the same configuration, and a log made with other ones is refused like other sizes.
     for name in ("measurement", "contact_window", "finger_stop", "collision_scale",
-                 "sphere_margin", "planner", "refine", "spread_stop", "physics_check"):
+                 "sphere_margin", "planner", "refine", "spread_stop", "physics_check",
+                 "relocalise"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)
     return sizes
@@ -197,6 +201,10 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
 
         switches["physics_check"] = physics_check.PhysicsCheck() if opts.pop("physics_check") \
             else None
+    if "relocalise" in opts:
+        from nbpe import motion
+
+        switches["look_again"] = motion.MotionConfig(relocalise=opts.pop("relocalise"))
     if "spread_stop" in opts:
         switches["spread_stop"] = belief.SpreadCriterion() if opts.pop("spread_stop") else None
     return episode.auto_config(backend="cpu", **opts, **switches,

@@ -497,7 +497,8 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
             detected, estimate = bool(est.moved), float(est.displacement)
             if detected:
                 view = new_view
-                state = pipe.observe(view, key=jax.random.fold_in(k_prior, k + 1))
+                state = pipe.relocalise(state, view, est,
+                                        key=jax.random.fold_in(k_prior, k + 1))
             timings["look_again_s"] = time.perf_counter() - t0
         # Errors against where the object is now: a belief must follow a pushed object.
         now = _object_pose(world.model, data)

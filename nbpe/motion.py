@@ -73,6 +73,11 @@ class MotionConfig:
         object counts as moved (it fell over, left the region or turned to show a new side).
       min_points: fewer object points than this in either view: not registered, moved.
       table_z, table_crop: points at or below ``table_z + table_crop`` (m) are the table.
+      relocalise: what the loop does with a detected motion (:func:`relocalise`'s mode):
+        ``"reset"`` builds the belief again from the new view alone; ``"transport"`` moves
+        the hypotheses by the registered motion and keeps their weights (what the actions
+        told about the object still holds), falling back to ``"reset"`` when the motion was
+        not registered or the new view contradicts every moved hypothesis.
     """
 
     n_points: int = 1024
@@ -87,8 +92,12 @@ class MotionConfig:
     min_points: int = 30
     table_z: float = 0.0
     table_crop: float = 0.005
+    relocalise: Literal["reset", "transport"] = "reset"
 
     def __post_init__(self) -> None:
+        if self.relocalise not in RELOCALISE_MODES:
+            raise ValueError(f"MotionConfig.relocalise must be one of {RELOCALISE_MODES}, "
+                             f"got {self.relocalise!r}")
         for name in ("n_points", "iterations", "min_points"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:

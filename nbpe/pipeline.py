@@ -348,6 +348,29 @@ class Pipeline:
         return motion_mod.detect_motion(before, after, key=key, config=self.config.look_again,
                                         reference=ref, lower=lower, upper=upper)
 
+    def relocalise(self, state: LoopState, view: sensing.DepthView,
+                   motion: motion_mod.MotionEstimate, *, key: Array) -> LoopState:
+        """The state after a detected motion, from the new ``view``
+        (``nbpe.motion.relocalise`` with ``EpisodeConfig.look_again.relocalise``): the grid
+        from the new view alone, and the belief built again (``"reset"``, ``key``) or moved
+        by ``motion`` with its weights kept (``"transport"``)."""
+        cfg = self.config
+        w = self.world
+        if cfg.look_again is None or cfg.look_again.relocalise == "reset":
+            return self.observe(view, key=key)
+        rel = motion_mod.relocalise(view, w.surfaces[0], w.collisions[0], w.spec, key=key,
+                                    mode="transport", belief=state.belief, motion=motion,
+                                    prior_config=cfg.prior_config(), sensor=cfg.sensor,
+                                    prune_threshold=cfg.prune_threshold)
+        if rel.mode == "reset":  # not registered, or the new view contradicts every hypothesis
+            return self.initial_state(view, rel.log_odds, key=key)
+        new = LoopState(belief=rel.belief, log_odds=rel.log_odds)
+        if cfg.refine is None:
+            return new
+        ev = refine_mod.view_evidence(w.surfaces[0], view, key=jax.random.fold_in(key, 1),
+                                      config=cfg.prior_config())
+        return self.move(dataclasses.replace(new, view=ev), key=jax.random.fold_in(key, 2))
+
     # ---------------------------------------------------------------- plan
 
     def candidates(self, belief: Belief, log_odds: Array, *, key: Array,

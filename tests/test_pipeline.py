@@ -158,3 +158,35 @@ def test_spread_stop_ends_the_loop_when_the_pose_is_known(config):
     assert result.steps == [] and result.termination.startswith("pose spread below")
     snap = result.snapshots[0]
     assert snap.position_spread >= 0 and snap.rotation_spread_deg >= 0
+
+
+def test_relocalise_transport_moves_the_belief_and_keeps_its_weights(config):
+    """A registered motion of the object: ``transport`` moves every hypothesis by it and keeps
+    the weights of those the new view does not contradict; ``reset`` is the prior again."""
+    from nbpe import motion, se3
+
+    cfg = dataclasses.replace(config, look_again=motion.MotionConfig(relocalise="transport"))
+    pipe = pipeline.Pipeline.from_scene(default_scene(), cfg, seed=0)
+    k_view, k_prior, _, _ = episode.episode_keys(0)
+    data = pipe.world.new_data()
+    view = pipe.capture(data, key=k_view)
+    state = pipe.observe(view, key=k_prior)
+    jnt = pipe.world.model.body("object").jntadr[0]
+    adr = int(pipe.world.model.jnt_qposadr[jnt])
+    shift = np.array([0.01, -0.005, 0.0])
+    data.qpos[adr:adr + 3] += shift
+    import mujoco
+    mujoco.mj_forward(pipe.world.model, data)
+    new_view = pipe.capture(data, key=jax.random.fold_in(k_view, 1))
+    est = pipe.look_again(view, new_view, state, key=jax.random.fold_in(k_view, 2))
+    assert bool(est.moved) and bool(est.registered)
+    moved = pipe.relocalise(state, new_view, est, key=jax.random.fold_in(k_prior, 1))
+    best_before = np.asarray(belief.best_pose(state.belief))
+    best_after = np.asarray(belief.best_pose(moved.belief))
+    np.testing.assert_allclose(best_after[:3] - best_before[:3], shift, atol=0.003)
+    expect = np.asarray(se3.pose_compose(est.transform, state.belief.poses[0]))
+    np.testing.assert_allclose(np.asarray(moved.belief.poses[0]), expect, atol=1e-5)
+    reset = pipeline.Pipeline.from_scene(default_scene(), config, seed=0).relocalise(
+        state, new_view, est, key=jax.random.fold_in(k_prior, 1))
+    again = pipe.observe(new_view, key=jax.random.fold_in(k_prior, 1))
+    np.testing.assert_array_equal(np.asarray(reset.belief.log_w), np.asarray(again.belief.log_w))
