@@ -28,6 +28,7 @@ import numpy as np
 from nbpe import actions as actions_mod
 from nbpe import belief as belief_mod
 from nbpe import execute, gain, occupancy, prior, robot, se3
+from nbpe import gentle as gentle_mod
 from nbpe import motion as motion_mod
 from nbpe import physics_check as physics_check_mod
 from nbpe import refine as refine_mod
@@ -123,6 +124,9 @@ class EpisodeConfig:
       execute: the executor's controller and stopping-rule settings
         (``nbpe.execute.ExecConfig``): the one source of the thresholds of eqs. 10-11, which
         the planner's fast model uses too.
+      gentle: how the wrench threshold follows the object (``nbpe.gentle.GentleConfig``): set
+        once per episode below the least force that slides or tips the scene's objects
+        (``execute.wrench_threshold`` is then its upper bound); ``None``: the fixed threshold.
 
     Each value has one source: a field of a sub-config that the episode sets (listed above)
     must be left at its default there; ``ValueError`` otherwise.
@@ -152,6 +156,7 @@ class EpisodeConfig:
     actions: actions_mod.ActionConfig = actions_mod.ActionConfig()
     gain: gain.GainConfig = gain.GainConfig()
     execute: execute.ExecConfig = execute.ExecConfig()
+    gentle: gentle_mod.GentleConfig | None = gentle_mod.GentleConfig()
     refine: refine_mod.RefineConfig | None = None
     look_again: motion_mod.MotionConfig | None = motion_mod.MotionConfig()
     spread_stop: belief_mod.SpreadCriterion | None = belief_mod.SpreadCriterion()

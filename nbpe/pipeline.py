@@ -32,6 +32,7 @@ import numpy as np
 from nbpe import actions as actions_mod
 from nbpe import belief as belief_mod
 from nbpe import execute, gain, objects, occupancy, physics_check, prior, robot, se3, sensing
+from nbpe import gentle as gentle_mod
 from nbpe import motion as motion_mod
 from nbpe import refine as refine_mod
 from nbpe import scene as scene_mod
@@ -82,6 +83,7 @@ class World:
         surfaces = tuple(objects.sample_surface(o, config.n_points, seed=seed) for o in shapes)
         collisions = tuple(objects.scale_surface(s, config.collision_scale) for s in surfaces)
         model = config.execution_model(scene)
+        config = gentle_mod.episode_config(config, shapes, scene, model)  # the object's thresholds
         params = robot.SynergyParams.from_mjmodel(model)
         return cls(scene=scene, config=config, seed=seed, shapes=shapes, surfaces=surfaces,
                    collisions=collisions, symmetries=tuple(objects.symmetries(o) for o in shapes),

@@ -27,7 +27,9 @@ import jax.numpy as jnp
 import numpy as np
 
 WRENCH_THRESHOLD = 3.0
-"""Default threshold (N) on eq. 11's wrench offset (``ExecConfig.wrench_threshold``)."""
+"""Default threshold (N) on eq. 11's wrench offset (``ExecConfig.wrench_threshold``); an
+episode with ``EpisodeConfig.gentle`` lowers it below the least force that slides or tips its
+object (``nbpe.gentle``), this value being the upper bound."""
 Q_THRES = 8.0
 """Default threshold on eq. 10's joint offset, in units of sigma_q: the executor's
 (``ExecConfig.q_thres``) and the fast model's (``GainConfig.q_thres``), one value for both."""

@@ -25,7 +25,9 @@ class ExecConfig:
         retract).
       hold_steps: steps holding the measured configuration after a stop (or the end) before the
         displacement at the stop is measured.
-      wrench_threshold: threshold (N) on the wrench offset of eq. 11.
+      wrench_threshold: threshold (N) on the wrench offset of eq. 11 (an episode with
+        ``EpisodeConfig.gentle`` sets it from its object, at most this value:
+        ``nbpe.gentle``).
       lam: lambda (m) of eq. 11, trading torque for force (the paper's 0.2 m).
       q_thres: threshold on the joint offset of eq. 10 (dimensionless, in units of sigma_q).
       joint_sigma: sigma_q (rad): standard deviation of the hand's joint measurements, the same
