@@ -13,13 +13,17 @@ seconds on a CPU, and gives each of them the stop that physics makes there.
 Likelihood of the observed stop ``s`` (waypoint in ``[0, T]``, ``T``: completed) for a checked
 hypothesis whose replay stopped at ``p``::
 
-    p(s | h) = 1 - eps   if (s < T and p < T and |s - p| <= window) or (s = p = T)
-               eps       otherwise
+    p(s | h) = 1                                         if s = p = T
+               eps + (1 - eps) exp(-(s - p)^2 / 2 sigma^2)   if s < T and p < T
+               eps                                       otherwise (one stopped, one did not)
 
-``eps`` is the probability that physics at the right pose stops outside the window (sensor
-noise, the object's exact pose between particles, model error). Hypotheses that are not
-checked (beyond ``top_k`` or past ``mass`` of the weight) get ``1 - eps``: they are neither
-confirmed nor refuted, and they stay behind the checked ones that agree. The free-space
+or, with ``sigma = 0``, ``1`` within ``window`` waypoints and ``eps`` outside. A particle is
+not the object's pose but stands for the poses around it (a few mm and degrees wide after the
+prior), whose stops differ by a waypoint or two: the Gaussian's ``sigma`` is that spread, and
+``eps`` the chance that the right hypothesis' replay disagrees altogether (sensor noise, model
+error). Hypotheses that are not checked (beyond ``top_k`` or past ``mass`` of the weight) get
+the likelihood of an exact agreement: they are neither confirmed nor refuted, and they stay
+behind the checked ones that agree. The free-space
 evidence of the swept cells (eqs. 8-9) is applied before, by :func:`nbpe.gain.update_belief`.
 
 On a real robot the replay is the robot's MuJoCo model, not the robot: the check is as good as
@@ -52,13 +56,17 @@ class PhysicsCheck:
     Attributes:
       top_k: most hypotheses replayed per action (the heaviest first).
       mass: stop adding hypotheses once the checked ones hold this fraction of the weight.
-      window: waypoints the observed stop may lie from physics' stop at a hypothesis and still
-        agree with it.
-      eps: probability of an observed stop outside the window at the right pose (in (0, 0.5)).
+      sigma: width (waypoints) of the Gaussian agreement of two stops; ``0``: the hard
+        ``window``.
+      window: with ``sigma = 0``, waypoints the observed stop may lie from physics' stop at a
+        hypothesis and still agree with it.
+      eps: likelihood floor, the probability that the right hypothesis' replay disagrees
+        altogether (in (0, 0.5)).
     """
 
     top_k: int = 32
     mass: float = 0.999
+    sigma: float = 1.5
     window: int = 1
     eps: float = 0.05
 
@@ -69,6 +77,8 @@ class PhysicsCheck:
             raise ValueError(f"PhysicsCheck.mass must lie in (0, 1], got {self.mass}")
         if not isinstance(self.window, int | np.integer) or self.window < 0:
             raise ValueError(f"PhysicsCheck.window must be an integer >= 0, got {self.window!r}")
+        if not (np.isfinite(self.sigma) and self.sigma >= 0):
+            raise ValueError(f"PhysicsCheck.sigma must be finite and >= 0, got {self.sigma}")
         if not 0.0 < self.eps < 0.5:
             raise ValueError(f"PhysicsCheck.eps must lie in (0, 0.5), got {self.eps}")
 
@@ -97,16 +107,19 @@ class PhysicsCheckResult:
 
 
 def stop_log_likelihood(observed_stop: int, physics_stop: Any, n_waypoints: int, *,
-                        window: int, eps: float) -> np.ndarray:
+                        eps: float, sigma: float = 0.0, window: int = 1) -> np.ndarray:
     """``[K]`` log p(observed stop | physics stopped at ``physics_stop [K]``) (module
     docstring)."""
     p = np.asarray(physics_stop, np.int64)
     s = int(observed_stop)
     if s == n_waypoints:
-        agree = p == n_waypoints
+        return np.where(p == n_waypoints, 0.0, np.log(eps))
+    stopped = p < n_waypoints
+    if sigma > 0:
+        close = np.exp(-0.5 * ((p - s) / sigma) ** 2)
     else:
-        agree = (p < n_waypoints) & (np.abs(p - s) <= window)
-    return np.where(agree, np.log1p(-eps), np.log(eps))
+        close = (np.abs(p - s) <= window).astype(np.float64)
+    return np.where(stopped, np.log(eps + (1.0 - eps) * close), np.log(eps))
 
 
 def _choose(log_w: np.ndarray, top_k: int, mass: float) -> np.ndarray:
@@ -162,9 +175,9 @@ def check_outcome(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
         mujoco.mj_forward(model, data)
         stops[k] = int(execute_action(model, data, geom, params, one, config=quiet).stop_time)
     wall = time.perf_counter() - t0
-    ll_checked = stop_log_likelihood(observed_stop, stops, t_n, window=config.window,
-                                     eps=config.eps)
-    log_lik = np.full(log_w.shape, np.log1p(-config.eps))
+    ll_checked = stop_log_likelihood(observed_stop, stops, t_n, eps=config.eps,
+                                     sigma=config.sigma, window=config.window)
+    log_lik = np.zeros(log_w.shape)  # unchecked: as an exact agreement
     log_lik[chosen] = ll_checked
     w = np.exp(log_w - np.max(log_w[np.isfinite(log_w)]))
     w = np.where(np.isfinite(log_w), w, 0.0)

@@ -15,14 +15,22 @@ TINY = dict(n_hypotheses=16, n_points=80, n_candidates=8, n_waypoints=8, prior_s
             max_actions=1, entropy_threshold=0.0, spread_stop=None, look_again=None)
 
 
-def test_stop_log_likelihood_brute_force():
+@pytest.mark.parametrize("sigma", [0.0, 1.5])
+def test_stop_log_likelihood_brute_force(sigma):
     t_n, window, eps = 8, 1, 0.1
     for s in range(t_n + 1):
         phys = np.arange(t_n + 1)
-        got = stop_log_likelihood(s, phys, t_n, window=window, eps=eps)
+        got = stop_log_likelihood(s, phys, t_n, eps=eps, sigma=sigma, window=window)
         for p, ll in zip(phys, got, strict=True):
-            agree = (s == p == t_n) or (s < t_n and p < t_n and abs(s - p) <= window)
-            assert ll == pytest.approx(np.log(1 - eps) if agree else np.log(eps))
+            if s == p == t_n:
+                want = 1.0
+            elif s < t_n and p < t_n:
+                close = np.exp(-0.5 * ((s - p) / sigma) ** 2) if sigma else abs(s - p) <= window
+                want = eps + (1 - eps) * close
+            else:
+                want = eps
+            assert ll == pytest.approx(np.log(want))
+        assert np.all(got <= 0.0)
 
 
 def test_choose_takes_the_heaviest_until_the_mass():
@@ -34,7 +42,7 @@ def test_choose_takes_the_heaviest_until_the_mass():
     assert 4 not in _choose(log_w, 10, 1.0)  # zero weight is never replayed
 
 
-@pytest.mark.parametrize("bad", [dict(top_k=0), dict(mass=0.0), dict(window=-1),
+@pytest.mark.parametrize("bad", [dict(top_k=0), dict(mass=0.0), dict(window=-1), dict(sigma=-1.0),
                                  dict(eps=0.0), dict(eps=0.5)])
 def test_config_refuses_bad_values(bad):
     with pytest.raises(ValueError):
@@ -85,7 +93,7 @@ def test_check_outcome_normalises_and_spares_unchecked(tiny_step):
     assert np.exp(lw).sum() == pytest.approx(1.0, abs=1e-5)
     assert res.checked.size <= 4
     unchecked = np.setdiff1d(np.arange(lw.size), res.checked)
-    np.testing.assert_allclose(res.log_lik[unchecked], np.log1p(-cfg.eps))
+    np.testing.assert_allclose(res.log_lik[unchecked], 0.0)
     np.testing.assert_array_equal(np.asarray(new.poses), np.asarray(state.belief.poses))
     assert 0.0 <= res.agreeing_mass <= res.checked_mass <= 1.0 + 1e-9
 
