@@ -122,6 +122,8 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--physics-check", action=argparse.BooleanOptionalAction, default=None,
                     help="replay each action in physics at the top hypotheses "
                          "(EpisodeConfig.physics_check; default: nbpe run's)")
+    ap.add_argument("--estimator", choices=("best", "densest"), default=None,
+                    help="the reported pose (EpisodeConfig.estimator; default: nbpe run's)")
     ap.add_argument("--relocalise", choices=("reset", "transport"), default=None,
                     help="after a detected motion: build the belief again or move it "
                          "(MotionConfig.relocalise; default: nbpe run's)")
@@ -162,7 +164,7 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
     # of the same configuration, and a log made with other ones is refused like other sizes.
     for name in ("measurement", "contact_window", "finger_stop", "collision_scale",
                  "sphere_margin", "planner", "refine", "spread_stop", "physics_check",
-                 "relocalise"):
+                 "relocalise", "estimator"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)
     return sizes

@@ -117,6 +117,9 @@ class EpisodeConfig:
       spread_stop: stop once the belief's pose spread (``nbpe.belief.pose_spread``, modulo
         the object's symmetries) is below both bounds (``nbpe.belief.SpreadCriterion``);
         ``None``: the entropy threshold alone. Either criterion stops the loop.
+      estimator: the pose the episode reports (:func:`estimate`): the heaviest hypothesis
+        (``"best"``) or the centre of the heaviest 5 mm / 5 deg ball of hypotheses
+        (``"densest"``), which a flat belief does not hand to one outlying particle.
       physics_check: after each action, replay it in the executor's physics at the belief's
         heaviest hypotheses and weigh each by whether physics' stop there agrees with the
         observed one (``nbpe.physics_check.PhysicsCheck``); the update's fast-model evidence is
@@ -161,6 +164,7 @@ class EpisodeConfig:
     look_again: motion_mod.MotionConfig | None = motion_mod.MotionConfig()
     spread_stop: belief_mod.SpreadCriterion | None = belief_mod.SpreadCriterion()
     physics_check: physics_check_mod.PhysicsCheck | None = None
+    estimator: Literal["best", "densest"] = "best"
 
     def __post_init__(self) -> None:
         for name in ("n_hypotheses", "n_points", "n_candidates", "n_waypoints", "prior_steps",
@@ -193,6 +197,9 @@ class EpisodeConfig:
         if self.finger_stop not in FINGER_STOPS:
             raise ValueError(f"EpisodeConfig.finger_stop must be one of {FINGER_STOPS}, got "
                              f"{self.finger_stop!r}")
+        if self.estimator not in ("best", "densest"):
+            raise ValueError(f"EpisodeConfig.estimator must be 'best' or 'densest', got "
+                             f"{self.estimator!r}")
         if self.hand not in robot.HANDS:
             raise ValueError(f"EpisodeConfig.hand must be one of {robot.HANDS}, got "
                              f"{self.hand!r}")
@@ -394,11 +401,23 @@ def _object_pose(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
     return np.concatenate([data.xpos[body], data.xquat[body]]).astype(np.float64)
 
 
-def snapshot(b: belief_mod.Belief, true_pose: np.ndarray, symmetry: se3.Symmetry
-             ) -> BeliefSnapshot:
-    """The belief now; the pose error is taken modulo the object's symmetries (a box turned
-    over, a bottle turned about its axis are the same pose), the position at the centroid."""
-    est = np.asarray(belief_mod.best_pose(b))
+def estimate(b: belief_mod.Belief, symmetry: se3.Symmetry,
+             estimator: Literal["best", "densest"] = "best") -> np.ndarray:
+    """``[7]`` the belief's pose estimate: the heaviest hypothesis (``"best"``) or the centre
+    of the heaviest 5 mm / 5 deg ball (``"densest"``, ``nbpe.belief.densest_pose``)."""
+    if estimator == "densest":
+        return np.asarray(belief_mod.densest_pose(b, symmetry)[0])
+    if estimator != "best":
+        raise ValueError(f"estimator must be 'best' or 'densest', got {estimator!r}")
+    return np.asarray(belief_mod.best_pose(b))
+
+
+def snapshot(b: belief_mod.Belief, true_pose: np.ndarray, symmetry: se3.Symmetry, *,
+             estimator: Literal["best", "densest"] = "best") -> BeliefSnapshot:
+    """The belief now; the pose error of its :func:`estimate` is taken modulo the object's
+    symmetries (a box turned over, a bottle turned about its axis are the same pose), the
+    position at the centroid."""
+    est = estimate(b, symmetry, estimator)
     pos_err, rot_err = se3.pose_error_sym(jnp.asarray(true_pose, jnp.float32), jnp.asarray(est),
                                           symmetry)
     spread = belief_mod.pose_spread(b, symmetry)
@@ -456,7 +475,7 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
     occupancy_initial = np.asarray(log_odds)
 
     symmetry = world.symmetries[0]
-    snapshots = [snapshot(state.belief, true_pose, symmetry)]
+    snapshots = [snapshot(state.belief, true_pose, symmetry, estimator=config.estimator)]
     steps: list[StepRecord] = []
     termination = f"max_actions ({config.max_actions}) reached"
     for k in range(config.max_actions):
@@ -507,7 +526,8 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
             timings["look_again_s"] = time.perf_counter() - t0
         # Errors against where the object is now: a belief must follow a pushed object.
         now = _object_pose(world.model, data)
-        snap = snapshots[-1] if collapsed else snapshot(state.belief, now, symmetry)
+        snap = snapshots[-1] if collapsed else snapshot(state.belief, now, symmetry,
+                                                        estimator=config.estimator)
         steps.append(StepRecord(
             index=k, primitive=plan.primitive, expected_gain=plan.expected_gain,
             n_valid_candidates=plan.n_valid,

@@ -392,3 +392,35 @@ def test_bad_inputs_raise_value_error():
         bm.reweight_by_occupancy(b, np.zeros((6, 6, 6), np.float32), SENSOR)
     with pytest.raises(ValueError, match="log_odds"):
         bm.occupancy_posterior(b, np.zeros((2, 3), np.float32))
+
+
+@pytest.mark.parametrize("axis", [None, (0.0, 0.0, 1.0)])
+def test_densest_pose_against_a_brute_force_loop(axis):
+    """The heaviest ball of the tolerance, by a double loop over se3.pose_error_sym."""
+    from nbpe import se3
+
+    rng = np.random.default_rng(3)
+    h = 24
+    rot = Rotation.from_rotvec(rng.normal(size=(h, 3)) * 0.08)
+    q = rot.as_quat()[:, [3, 0, 1, 2]]
+    poses = np.concatenate([rng.normal(size=(h, 3)) * 0.004, q], axis=1).astype(np.float32)
+    log_w = rng.normal(size=h).astype(np.float32)
+    log_w[5] = -np.inf
+    sym = se3.Symmetry(quats=np.array([[1.0, 0, 0, 0]]), axis=None if axis is None
+                       else np.asarray(axis), center=np.array([0.0, 0.0, 0.02]))
+    grid = GridSpec(lower=(-0.1, -0.1, -0.1), cell=0.01, shape=(20, 20, 20))
+    surf = SurfaceModel(points=np.zeros((4, 3), np.float32),
+                        normals=np.tile(np.float32([0, 0, 1]), (4, 1)))
+    b = bm.make_belief(poses, log_w, surf, grid)
+    w = np.exp(np.asarray(b.log_w, np.float64))
+    mass = np.zeros(h)
+    for i in range(h):
+        for j in range(h):
+            pe, re = se3.pose_error_sym(poses[i], poses[j], sym)
+            if float(pe) <= 0.005 and np.degrees(float(re)) <= 5.0:
+                mass[i] += w[j]
+    mass[w == 0] = -1.0
+    pose, m = bm.densest_pose(b, sym, position=0.005, rotation_deg=5.0)
+    i = int(np.argmax(mass + 1e-6 * w))  # equal balls: the heavier centre
+    assert float(m) == pytest.approx(mass[i], abs=1e-5)
+    np.testing.assert_allclose(np.asarray(pose), np.asarray(b.poses)[i], atol=1e-7)

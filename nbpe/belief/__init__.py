@@ -27,12 +27,18 @@ from nbpe.belief.particles import (
     mean_pose,
     prune,
 )
-from nbpe.belief.spread import PoseSpread, SpreadCriterion, mass_within, pose_spread
+from nbpe.belief.spread import (
+    PoseSpread,
+    SpreadCriterion,
+    densest_pose,
+    mass_within,
+    pose_spread,
+)
 
 __all__ = [
     "Belief", "BeliefCollapsed", "CellTable", "OccupancyEvidence", "PoseSpread",
-    "SpreadCriterion", "best_pose", "cell_table", "check_belief", "effective_sample_size",
-    "entropy", "hypotheses_of", "log_normalize", "make_belief", "mass_within", "mean_pose",
-    "normals_of", "occupancy_log_ratio", "occupancy_posterior", "pose_spread", "prune",
-    "reweight_by_occupancy",
+    "SpreadCriterion", "best_pose", "cell_table", "check_belief", "densest_pose",
+    "effective_sample_size", "entropy", "hypotheses_of", "log_normalize", "make_belief",
+    "mass_within", "mean_pose", "normals_of", "occupancy_log_ratio", "occupancy_posterior",
+    "pose_spread", "prune", "reweight_by_occupancy",
 ]

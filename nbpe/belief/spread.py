@@ -64,6 +64,20 @@ class SpreadCriterion:
                     and float(spread.rotation_deg) < self.rotation_deg)
 
 
+def _pairwise_rotation(q: Array, quats: Array, axis: Array, has_axis: Array) -> Array:
+    """``[H, H]`` rad: symmetric rotation distances between unit quaternions ``q [H, 4]`` (as
+    ``se3.rotation_error_sym``, the discrete and the axial form at once)."""
+    q_sym = se3.quat_mul(q[:, None, :], quats[None])                 # [H, K, 4]
+    rel = se3.quat_mul(se3.quat_conj(q_sym)[:, None], q[None, :, None])  # [H, H, K, 4]
+    ang_discrete = 2.0 * jnp.arctan2(jnp.linalg.norm(rel[..., 1:], axis=-1),
+                                     jnp.abs(rel[..., 0]))
+    a = se3.quat_rotate(q_sym, axis)                                 # [H, K, 3]
+    b = se3.quat_rotate(q, axis)                                     # [H, 3]
+    ang_axis = jnp.arctan2(jnp.linalg.norm(jnp.cross(a[:, None], b[None, :, None]), axis=-1),
+                           jnp.sum(a[:, None] * b[None, :, None], axis=-1))
+    return jnp.min(jnp.where(has_axis, ang_axis, ang_discrete), axis=-1)  # [H, H]
+
+
 @jax.jit
 def _pose_spread(poses: Array, log_w: Array, quats: Array, axis: Array, has_axis: Array,
                  center: Array) -> PoseSpread:
@@ -73,16 +87,7 @@ def _pose_spread(poses: Array, log_w: Array, quats: Array, axis: Array, has_axis
     c = se3.position(poses) + se3.quat_rotate(q, center)
     mean = jnp.sum(w[:, None] * c, axis=0)
     pos = jnp.sqrt(jnp.sum(w * jnp.sum(jnp.square(c - mean), axis=-1)))
-    # Pairwise symmetric distances [H, H] (as se3.rotation_error_sym, both forms at once).
-    q_sym = se3.quat_mul(q[:, None, :], quats[None])                 # [H, K, 4]
-    rel = se3.quat_mul(se3.quat_conj(q_sym)[:, None], q[None, :, None])  # [H, H, K, 4]
-    ang_discrete = 2.0 * jnp.arctan2(jnp.linalg.norm(rel[..., 1:], axis=-1),
-                                     jnp.abs(rel[..., 0]))
-    a = se3.quat_rotate(q_sym, axis)                                 # [H, K, 3]
-    b = se3.quat_rotate(q, axis)                                     # [H, 3]
-    ang_axis = jnp.arctan2(jnp.linalg.norm(jnp.cross(a[:, None], b[None, :, None]), axis=-1),
-                           jnp.sum(a[:, None] * b[None, :, None], axis=-1))
-    d = jnp.min(jnp.where(has_axis, ang_axis, ang_discrete), axis=-1)  # [H, H]
+    d = _pairwise_rotation(q, quats, axis, has_axis)
     rot = jnp.sqrt(jnp.maximum(0.5 * jnp.einsum("i,j,ij->", w, w, jnp.square(d)), 0.0))
     return PoseSpread(position=pos, rotation_deg=jnp.degrees(rot))
 
@@ -155,3 +160,47 @@ def mass_within(belief: Belief, pose: Array, symmetry: se3.Symmetry, *, position
                         jnp.asarray(symmetry.center, jnp.float32),
                         jnp.asarray(position, jnp.float32),
                         jnp.asarray(np.radians(rotation_deg), jnp.float32))
+
+
+@jax.jit
+def _densest(poses: Array, log_w: Array, quats: Array, axis: Array, has_axis: Array,
+             center: Array, position: Array, rotation: Array) -> tuple[Array, Array]:
+    w = _weights(log_w)
+    q = se3.quat_normalize(se3.quaternion(poses))
+    c = se3.position(poses) + se3.quat_rotate(q, center)
+    pos_d = jnp.linalg.norm(c[:, None] - c[None], axis=-1)
+    close = (pos_d <= position) & (_pairwise_rotation(q, quats, axis, has_axis) <= rotation)
+    mass = close.astype(w.dtype) @ w
+    # Ties (equal mass) go to the heavier hypothesis; a collapsed belief to the first slot.
+    i = jnp.argmax(jnp.where(w > 0, mass + 1e-6 * w, -1.0))
+    return poses[i], mass[i]
+
+
+def densest_pose(belief: Belief, symmetry: se3.Symmetry, *, position: float = 0.005,
+                 rotation_deg: float = 5.0) -> tuple[Array, Array]:
+    """The hypothesis with the most weight within ``position`` (m, at the centroid) and
+    ``rotation_deg`` of it, modulo ``symmetry``, and that weight.
+
+    The highest single weight (:func:`nbpe.belief.best_pose`) picks one particle out of a
+    flat belief by a whisker, often from a thin outlying mode; the centre of the heaviest
+    ball of the tolerance maximises the belief's probability that the estimate is within the
+    tolerance of the truth (over the hypotheses as centres). ``O(H^2 K)`` work.
+
+    Returns:
+      ``(pose [7], mass [])``.
+    """
+    if not isinstance(belief, Belief):
+        raise ValueError(f"densest_pose: belief must be a Belief, got {type(belief).__name__}")
+    if not isinstance(symmetry, se3.Symmetry):
+        raise ValueError(f"densest_pose: symmetry must be an nbpe.se3.Symmetry, got "
+                         f"{type(symmetry).__name__}")
+    if not (position > 0 and rotation_deg > 0):
+        raise ValueError(f"densest_pose: position and rotation_deg must be positive, got "
+                         f"{position}, {rotation_deg}")
+    has_axis = symmetry.axis is not None
+    axis = symmetry.axis if has_axis else (0.0, 0.0, 1.0)
+    return _densest(belief.poses, belief.log_w, jnp.asarray(symmetry.quats, jnp.float32),
+                    jnp.asarray(axis, jnp.float32), jnp.asarray(has_axis),
+                    jnp.asarray(symmetry.center, jnp.float32),
+                    jnp.asarray(position, jnp.float32),
+                    jnp.asarray(np.radians(rotation_deg), jnp.float32))
