@@ -309,6 +309,15 @@ def evaluation_record(result: Any) -> dict[str, Any]:
             float(np.sum(s.predicted_stop_distribution[:s.stop_time + 1]))
             for s in result.steps],
         "stage_timings": dict(result.timings),
+        # Both estimators' errors per snapshot (whichever the episode reports): the tight
+        # success of each, from one run.
+        "errors_by_estimator": {name: [list(s.errors[name]) for s in result.snapshots]
+                                for name in ("best", "densest")},
+        "success_tight_by_estimator": {
+            name: float(result.snapshots[-1].errors[name][0] < TIGHT_POSITION
+                        and result.snapshots[-1].errors[name][1] < TIGHT_ROTATION_DEG
+                        and len(result.steps) <= cfg.max_actions)
+            for name in ("best", "densest")},
     })
     return rec
 

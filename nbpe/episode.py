@@ -341,8 +341,9 @@ class StepRecord:
 @dataclasses.dataclass(frozen=True)
 class BeliefSnapshot:
     """The belief at one moment (numpy): poses ``[H, 7]``, normalised log-weights ``[H]``; the
-    best hypothesis' error against the true pose modulo the object's symmetries (position at
-    the object's centroid, m; rotation in degrees)."""
+    estimate's error against the true pose modulo the object's symmetries (position at the
+    object's centroid, m; rotation in degrees), and the errors of both estimators (``best``,
+    ``densest``: see :func:`estimate`) whichever the episode reports."""
 
     poses: np.ndarray
     log_w: np.ndarray
@@ -353,6 +354,7 @@ class BeliefSnapshot:
     rotation_error_deg: float
     position_spread: float = float("nan")
     rotation_spread_deg: float = float("nan")
+    errors: dict = dataclasses.field(default_factory=dict)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -417,16 +419,22 @@ def snapshot(b: belief_mod.Belief, true_pose: np.ndarray, symmetry: se3.Symmetry
     """The belief now; the pose error of its :func:`estimate` is taken modulo the object's
     symmetries (a box turned over, a bottle turned about its axis are the same pose), the
     position at the centroid."""
-    est = estimate(b, symmetry, estimator)
-    pos_err, rot_err = se3.pose_error_sym(jnp.asarray(true_pose, jnp.float32), jnp.asarray(est),
-                                          symmetry)
+    errors = {}
+    for name in ("best", "densest"):
+        pos_err, rot_err = se3.pose_error_sym(jnp.asarray(true_pose, jnp.float32),
+                                              jnp.asarray(estimate(b, symmetry, name)),
+                                              symmetry)
+        errors[name] = (float(pos_err), float(np.degrees(float(rot_err))))
+    if estimator not in errors:
+        raise ValueError(f"estimator must be 'best' or 'densest', got {estimator!r}")
     spread = belief_mod.pose_spread(b, symmetry)
     return BeliefSnapshot(
         poses=np.asarray(b.poses), log_w=np.asarray(b.log_w),
         entropy=float(belief_mod.entropy(b)), ess=float(belief_mod.effective_sample_size(b)),
-        estimate=est, position_error=float(pos_err),
-        rotation_error_deg=float(np.degrees(float(rot_err))),
+        estimate=estimate(b, symmetry, estimator), position_error=errors[estimator][0],
+        rotation_error_deg=errors[estimator][1],
         position_spread=float(spread.position), rotation_spread_deg=float(spread.rotation_deg),
+        errors=errors,
     )
 
 
