@@ -61,7 +61,7 @@ class ActionConfig:
       region_threshold: posterior level of the "occupied-ish" region for uniform targets.
       min_elevation: smallest angle (rad) of the direction from target to pre-action pose above
         the horizontal.
-      ik_iters_first: IK iterations for the pre-action pose (from ``robot.default_arm_posture``).
+      ik_iters_first: IK iterations for the pre-action pose (from ``robot.ready_posture``).
       ik_iters: IK iterations per later waypoint (warm-started from the previous one).
       ik_damping: DLS damping (m).
       table_z: table top height (m).
@@ -120,13 +120,13 @@ class ActionConfig:
 # Primitive geometry
 # --------------------------------------------------------------------------------------------
 
-# Direction (hand frame) that leads along the approach, per primitive.
-_LEAD = jnp.asarray([[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], jnp.float32)
+def lead_direction(primitive: Array, geom: RobotGeometry | None = None) -> Array:
+    """Hand-frame unit vector pointing along the approach for ``primitive [...]``. ``[..., 3]``.
 
-
-def lead_direction(primitive: Array) -> Array:
-    """Hand-frame unit vector pointing along the approach for ``primitive [...]``. ``[..., 3]``."""
-    return _LEAD[jnp.asarray(primitive, jnp.int32)]
+    The robot's (``geom.description.lead``, its MJCF's ``nbpe_lead``); without ``geom`` the
+    SoftHand's: spring ``-x`` (the back), grasp ``+x`` (the palm), poke ``+z`` (the index)."""
+    lead = robot.description.DEFAULT_LEAD if geom is None else geom.description.lead
+    return jnp.asarray(lead, jnp.float32)[jnp.asarray(primitive, jnp.int32)]
 
 
 def tool_point(geom: RobotGeometry, params: SynergyParams, primitive: Array,
@@ -137,9 +137,9 @@ def tool_point(geom: RobotGeometry, params: SynergyParams, primitive: Array,
     palm side plus ``grasp_depth``; poke: the tip of the most leading sphere (the index tip).
     """
     primitive = jnp.asarray(primitive, jnp.int32)
-    lead = lead_direction(primitive)
+    lead = lead_direction(primitive, geom)
     q_hand = robot.hand_posture(params, primitive, 0.0)
-    q_arm = jnp.zeros((robot.N_ARM,), jnp.float32)
+    q_arm = jnp.zeros((geom.n_arm,), jnp.float32)
     wrist = robot.wrist_pose(geom, q_arm)
     world = robot.sphere_centers(geom, q_arm, q_hand)
     local = se3.pose_apply(se3.pose_inverse(wrist), world)  # [S, 3] hand frame
@@ -192,7 +192,7 @@ def _sigma_profile(primitive: Array, config: ActionConfig) -> Array:
 def _ik_along(geom: RobotGeometry, wrist: Array, config: ActionConfig) -> tuple[Array, Array]:
     """IK for ``wrist [A, T, 7]``: the pre-action pose from the default posture, then each
     waypoint warm-started from the previous one. Returns ``q [A, T, 7]``, ``ok [A, T]``."""
-    q0, ok0, _, _ = robot.solve_ik(geom, wrist[:, 0], robot.default_arm_posture(),
+    q0, ok0, _, _ = robot.solve_ik(geom, wrist[:, 0], robot.ready_posture(geom),
                                    iters=config.ik_iters_first, damping=config.ik_damping)
 
     def step(q_prev, target):
@@ -243,7 +243,7 @@ def _pre_action_clear(geom: RobotGeometry, params: SynergyParams, primitive: Arr
 def _build(geom, params, primitive, target, approach, roll, measured_log_odds, *, config, spec):
     tools = jax.vmap(lambda p: tool_point(geom, params, p, config))(jnp.arange(len(PRIMITIVES)))
     tool_local = tools[primitive]
-    lead = lead_direction(primitive)
+    lead = lead_direction(primitive, geom)
     s = jnp.linspace(-config.standoff, config.through, config.n_waypoints)
     wrist = jax.vmap(lambda t, ld, tg, ap, r: _one_path(t, ld, tg, ap, r, s))(
         tool_local, lead, target, approach, roll)
@@ -370,6 +370,11 @@ def sample_candidates(geom: RobotGeometry, params: SynergyParams, *, key: Array,
     """
     if not isinstance(n, int) or n < 1:
         raise ValueError(f"n must be a positive int, got {n!r}")
+    offered = geom.description.primitives
+    if any(p not in offered for p in config.primitives):
+        raise ValueError(f"primitives {config.primitives} include one the robot does not offer "
+                         f"(it offers {offered}, its MJCF's poke equalities and "
+                         "nbpe_primitives decide)")
     posterior = _check_grid("posterior", posterior, spec)
     measured_log_odds = _check_grid("measured_log_odds", measured_log_odds, spec)
     # Two jitted stages (sampling, then the paths) rather than one: build_actions with the

@@ -138,6 +138,8 @@ def _add_run_arguments(r: argparse.ArgumentParser) -> None:
                    help="measurement model of the planner and the update")
     r.add_argument("--hand", choices=("soft", "rigid"),
                    help="the SoftHand (default) or the same hand made rigid")
+    r.add_argument("--robot", type=_path, help="the robot's MJCF (default: the built-in arm "
+                   "+ SoftHand; what a file needs: nbpe.robot_file)")
     r.add_argument("--finger-stop", choices=("touch", "joint_offset"),
                    help="planner's model of a finger contact's stop: at the first touch "
                         "(default, as the calibrated executor does) or by the joint offset "
@@ -225,6 +227,10 @@ def _check_run(args: argparse.Namespace) -> _RunPlan:
         "max_actions": args.max_actions, "entropy_threshold": args.entropy_threshold,
         "measurement": args.measurement, "hand": args.hand, "finger_stop": args.finger_stop,
     }
+    if args.robot is not None:
+        from nbpe import robot_file
+
+        overrides.update(robot_file.robot_overrides(args.robot))
     config = episode.auto_config(**{k: v for k, v in overrides.items() if v is not None})
     preflight.check_memory(sc, config)
     return _RunPlan(scene=sc, config=config, seed=seed, out=out, figures=not args.no_figures,
@@ -325,7 +331,7 @@ def _add_estimate_arguments(e: argparse.ArgumentParser) -> None:
     e.add_argument("--seed", type=_seed,
                    help=f"random seed in [0, {limits.SEED_MAX}] (default: the scene's, 0)")
     e.add_argument("--robot", type=_path, help="the robot's MJCF (default: the built-in arm "
-                   "+ SoftHand); checked for what nbpe needs (nbpe.robot_file)")
+                   "+ SoftHand; what a file needs: nbpe.robot_file); plan and update use it")
     e.add_argument("--out", type=_path, required=True, help="new state folder")
     for flag, dest, what in (("hypotheses", "hypotheses", "pose hypotheses H"),
                              ("points", "points", "model points P"),

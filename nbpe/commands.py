@@ -205,6 +205,8 @@ def plan_document(pipe: Any, plan: Any, *, world_from_table: Any, step: int, pid
     cfg = pipe.config.execute
     p_stop = plan.stop_distribution
     t_n = int(wrist.shape[0])
+    desc = pipe.world.geom.description
+    robot_file = pipe.config.robot or "built-in (assets/robot/lwr4_softhand.xml)"
     return {
         "format": PLAN_FORMAT, "version": state_mod.FORMAT_VERSION, "plan_id": pid,
         "step": int(step), "primitive": plan.primitive, "n_waypoints": t_n,
@@ -212,9 +214,13 @@ def plan_document(pipe: Any, plan: Any, *, world_from_table: Any, step: int, pid
         "converged": known is not None, "converged_because": known,
         "actions_left": max(int(pipe.config.max_actions) - int(step), 0),
         "valid": bool(np.asarray(a.valid)), "n_valid_candidates": int(plan.n_valid),
+        "robot": {"mjcf": robot_file, "arm_joints": list(desc.arm_joints),
+                  "hand_joints": list(desc.hand_joints), "wrist_body": desc.wrist_body,
+                  "synergy_tendon": desc.tendon, "synergy_actuator": desc.motor},
         "frames": {"wrist_pose": "world (the robot's) frame: x, y, z (m), qw, qx, qy, qz",
                    "wrist_pose_table": "table frame (table top z = 0), the planner's",
-                   "arm_joints": "the built-in 7-joint arm, rad, base at the scene's "
+                   "arm_joints": f"the robot's {len(desc.arm_joints)} arm joints "
+                                 "(robot.arm_joints order), rad, base at the scene's "
                                  "robot_base (table frame)",
                    "synergy": "hand synergy (motor) value, 0 open .. 1 closed"},
         "waypoints": [{"index": t, "wrist_pose": wrist_world[t].tolist(),
@@ -229,8 +235,8 @@ def plan_document(pipe: Any, plan: Any, *, world_from_table: Any, step: int, pid
         "outcome": {"format": OUTCOME_FORMAT, "plan_id": pid,
                     "stop_time": "waypoint of the stop in [0, T]; T if the action completed",
                     "reason": "completed | wrench | joint_offset",
-                    "q_arm": "[T][7] measured arm joints per waypoint up to the stop (null "
-                             "after it)",
+                    "q_arm": f"[T][{len(desc.arm_joints)}] measured arm joints per waypoint "
+                             "up to the stop (null after it)",
                     "q_hand": "optional [T][NJ] measured hand joints (default: the nominal "
                               "synergy posture)",
                     "cloud": "optional path of a new cloud (same frame and camera as the "
@@ -321,7 +327,7 @@ def _outcome_from_document(doc: dict[str, Any], arrays: dict[str, np.ndarray], p
             out[i] = r
         return out
 
-    q_arm = matrix("q_arm", 7)
+    q_arm = matrix("q_arm", int(arrays["q_arm"].shape[1]))
     if doc.get("q_hand") is None:
         import jax.numpy as jnp
 
@@ -443,10 +449,11 @@ def cli_estimate(args: Any) -> int:
     from nbpe import episode, sensing
     from nbpe import scene as scene_mod
 
+    robot_config: dict[str, Any] = {}
     if args.robot is not None:
         from nbpe import robot_file
 
-        robot_file.check_robot_file(args.robot)
+        robot_config = robot_file.robot_overrides(args.robot)
     sc = scene_mod.load_scene(args.scene) if args.scene else scene_mod.default_scene()
     if args.object:
         sc = dataclasses.replace(sc, object=args.object, mass=None)
@@ -457,7 +464,7 @@ def cli_estimate(args: Any) -> int:
                  "n_candidates": args.candidates, "n_waypoints": args.waypoints,
                  "prior_steps": args.prior_steps, "max_actions": args.max_actions,
                  "entropy_threshold": args.entropy_threshold,
-                 "measurement": args.measurement}
+                 "measurement": args.measurement, **robot_config}
     config = episode.auto_config(**{k: v for k, v in overrides.items() if v is not None})
     from nbpe import preflight
 

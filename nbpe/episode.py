@@ -66,7 +66,10 @@ class EpisodeConfig:
         contact measurement model with uninformative free space, beta = 0.5), or
         ``"ignore_stop"`` (assumes every action runs to its end: the gain of the
         never-stopping outcome alone).
-      primitives: the primitives candidates may use (``nbpe.actions.PRIMITIVES``).
+      primitives: the primitives candidates may use (``nbpe.actions.PRIMITIVES``); the robot
+        must offer each (``nbpe.robot.RobotDescription.primitives``).
+      robot: path of the robot's MJCF (``None``: the built-in arm + SoftHand); another robot
+        follows the conventions of ``nbpe.robot.description`` (``nbpe.robot_file`` checks it).
       hand: ``"soft"`` (the SoftHand) or ``"rigid"``, the same hand made rigid for the
         compliance ablation: in physics its finger joints cannot deflect under contact
         (``nbpe.robot.stiffen_hand``: joint stiffness, damping, armature and the synergy motor
@@ -149,6 +152,7 @@ class EpisodeConfig:
         "information_gain"
     primitives: tuple[str, ...] = actions_mod.PRIMITIVES
     hand: Literal["soft", "rigid"] = "soft"
+    robot: str | None = None
     finger_stop: Literal["touch", "joint_offset"] = "touch"
     contact_window: int = 0
     sphere_margin: float = 0.0
@@ -200,6 +204,9 @@ class EpisodeConfig:
         if self.estimator not in ("best", "densest"):
             raise ValueError(f"EpisodeConfig.estimator must be 'best' or 'densest', got "
                              f"{self.estimator!r}")
+        if self.robot is not None and (not isinstance(self.robot, str) or not self.robot):
+            raise ValueError(f"EpisodeConfig.robot must be None or an MJCF path, got "
+                             f"{self.robot!r}")
         if self.hand not in robot.HANDS:
             raise ValueError(f"EpisodeConfig.hand must be one of {robot.HANDS}, got "
                              f"{self.hand!r}")
@@ -240,8 +247,9 @@ class EpisodeConfig:
 
     def execution_model(self, scene: scene_mod.Scene) -> mujoco.MjModel:
         """The physics model the executor runs (the hand made rigid for ``hand="rigid"``)."""
-        return execute.build_execution_model(scene, config=self.execute,
-                                             extras=robot.hand_extras(self.hand))
+        return execute.build_execution_model(
+            scene, config=self.execute, robot_xml=self.robot,
+            extras=robot.hand_extras(self.hand, robot_xml=self.robot))
 
     def planner_sweep_fn(self) -> robot.SweepModel:
         """``(geom, params, action_one) -> Sweep`` of the planner's fast model: every hand

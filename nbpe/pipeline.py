@@ -212,7 +212,8 @@ class Outcome:
         if (self.reason == "completed") != (int(self.stop_time) == t_n):
             raise ValueError(f"outcome reason {self.reason!r} contradicts stop_time "
                              f"{self.stop_time} (T = {t_n}: completed iff stop_time == T)")
-        for name, arr, width in (("q_arm", self.q_arm, 7), ("q_hand", self.q_hand, n_hand)):
+        for name, arr, width in (("q_arm", self.q_arm, int(np.shape(action.q_arm)[1])),
+                                 ("q_hand", self.q_hand, n_hand)):
             if np.shape(arr) != (t_n, width):
                 raise ValueError(f"outcome {name} must be [T, {width}] = [{t_n}, {width}], got "
                                  f"{np.shape(arr)}")

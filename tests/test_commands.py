@@ -226,8 +226,7 @@ def test_robot_file_check(tmp_path, capsys):
     text = mjcf.ROBOT_XML.read_text()
     copy = tmp_path / "copy.xml"
     copy.write_text(text)
-    with pytest.raises(robot_file.RobotFileError, match="not implemented yet"):
-        robot_file.check_robot_file(copy)
+    assert robot_file.check_robot_file(copy) == copy.resolve()  # any file with every part
     start, end = text.index("<sensor>"), text.index("</sensor>") + len("</sensor>")
     no_ft = tmp_path / "no_ft.xml"
     no_ft.write_text(text[:start] + text[end:])

@@ -41,9 +41,9 @@ class ExecutionResult:
       joint_offset: ``[T]`` eq. 10 (dimensionless), same sampling; NaN after the stop.
       contact: ``[T]`` bool, a robot geom penetrated an object geom during the segment (ground
         truth for diagnostics; not used by the stopping rule).
-      q_arm: ``[T, 7]`` measured arm joints (rad) at the end of each segment (at the stop for
-        the stop waypoint); NaN after the stop.
-      q_hand: ``[T, 19]`` measured hand joints (rad), same sampling.
+      q_arm: ``[T, n_arm]`` measured arm joints (rad) at the end of each segment (at the stop
+        for the stop waypoint); NaN after the stop.
+      q_hand: ``[T, NJ]`` measured hand joints (rad), same sampling.
       object_before, object_after: ``[7]`` object pose (position + wxyz) before the arm was
         placed and at the end (after retract).
       displacement_pos, displacement_angle: object motion (m, rad) between those poses.
@@ -136,7 +136,7 @@ def _place(model: mujoco.MjModel, data: mujoco.MjData, lay: ModelAddresses, plan
 
 def _step(model: mujoco.MjModel, data: mujoco.MjData, lay: ModelAddresses, arm: np.ndarray,
           motor: float) -> None:
-    """One physics step with arm targets ``arm [7]`` (rad) and synergy motor ctrl ``motor``."""
+    """One physics step with arm targets ``arm [n_arm]`` (rad) and synergy motor ctrl ``motor``."""
     data.ctrl[list(lay.idx.arm_actuators)] = arm
     data.ctrl[lay.idx.motor] = motor
     mujoco.mj_step(model, data)
@@ -145,8 +145,8 @@ def _step(model: mujoco.MjModel, data: mujoco.MjData, lay: ModelAddresses, arm: 
 def _twin_reference(model: mujoco.MjModel, data: mujoco.MjData, lay: ModelAddresses,
                     plan: dict, config: ExecConfig) -> dict:
     """Run the plan with every object moved :data:`TWIN_SHIFT` away from the state ``data``:
-    the contact-free references ``f0, tau0 [3]``, ``q0 [19]`` after settling and ``f, tau
-    [T-1, n, 3]``, ``q [T-1, n, 19]`` after every step (N, N*m, rad)."""
+    the contact-free references ``f0, tau0 [3]``, ``q0 [NJ]`` after settling and ``f, tau
+    [T-1, n, 3]``, ``q [T-1, n, NJ]`` after every step (N, N*m, rad)."""
     twin = mujoco.MjData(model)
     mujoco.mj_copyData(twin, model, data)
     # Every object goes, by the same offset: their arrangement (and resting contacts) is kept.
@@ -159,7 +159,7 @@ def _twin_reference(model: mujoco.MjModel, data: mujoco.MjData, lay: ModelAddres
     n_seg, n_sub = plan["motor"].shape
     f = np.zeros((n_seg, n_sub, 3))
     tau = np.zeros((n_seg, n_sub, 3))
-    q = np.zeros((n_seg, n_sub, robot.N_HAND))
+    q = np.zeros((n_seg, n_sub, len(lay.idx.hand_qpos)))
     f0, tau0 = _sensors(twin, lay)
     q0 = twin.qpos[list(lay.idx.hand_qpos)].copy()
     hand = list(lay.idx.hand_qpos)
@@ -194,12 +194,14 @@ def execute_action(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeomet
       key: PRNG key for the measurement noise (required iff ``config.noisy``).
     Returns: :class:`ExecutionResult`.
     """
-    t_n = check_action(action_one)
+    lay = model_addresses(model, config)
+    n_arm, n_hand = len(lay.idx.arm_qpos), len(lay.idx.hand_qpos)
+    t_n = check_action(action_one, n_arm)
     if config.noisy and key is None:
         raise ValueError("config has measurement noise (ft_noise_*/joint_noise > 0): pass key=")
-    if int(np.shape(geom.arm_lower)[0]) != robot.N_ARM:
-        raise ValueError("geom does not describe the 7-joint arm")
-    lay = model_addresses(model, config)
+    if (geom.n_arm, geom.n_hand) != (n_arm, n_hand):
+        raise ValueError(f"geom describes {geom.n_arm} arm and {geom.n_hand} hand joints, the "
+                         f"model's robot {n_arm} and {n_hand}")
     planned = plan_action(params, action_one, lay.lead, lay.ctrl_lo, lay.ctrl_hi,
                           substeps=config.substeps, dt=lay.timestep)
     plan = {f.name: np.asarray(getattr(planned, f.name), np.float64)
@@ -211,9 +213,9 @@ def execute_action(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeomet
     check = np.ones(n_sub, bool) if config.monitor == "substep" else np.arange(n_sub) == n_sub - 1
 
     # Measurement noise of every reading the stopping rule sees: waypoint 0, then each step.
-    noise = np.zeros((1 + (t_n - 1) * n_sub, 6 + robot.N_HAND))
+    noise = np.zeros((1 + (t_n - 1) * n_sub, 6 + n_hand))
     if config.noisy:
-        noise = np.asarray(jax.random.normal(key, noise.shape)) * config.noise_scale()
+        noise = np.asarray(jax.random.normal(key, noise.shape)) * config.noise_scale(n_hand)
 
     def measured(i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         f, tau = _sensors(data, lay)
@@ -240,7 +242,7 @@ def execute_action(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeomet
 
     nan = np.full(t_n, np.nan)
     w_off, q_off, contact = nan.copy(), nan.copy(), np.zeros(t_n, bool)
-    q_arm_m, q_hand_m = np.full((t_n, robot.N_ARM), np.nan), np.full((t_n, robot.N_HAND), np.nan)
+    q_arm_m, q_hand_m = np.full((t_n, n_arm), np.nan), np.full((t_n, n_hand), np.nan)
     f, tau, qh = measured(0)
     if ref is None:
         f0, tau0 = f.copy(), tau.copy()

@@ -110,14 +110,18 @@ class ExecConfig:
         """Whether measurements carry noise (then the executors need ``key=``)."""
         return max(self.ft_noise_force, self.ft_noise_torque, self.joint_noise) > 0
 
-    def noise_scale(self) -> np.ndarray:
-        """``[3 + 3 + 19]`` per-channel noise std of one reading (force, torque, hand joints)."""
+    def noise_scale(self, n_hand: int = robot.N_HAND) -> np.ndarray:
+        """``[3 + 3 + NJ]`` per-channel noise std of one reading (force, torque, ``n_hand``
+        hand joints; default the SoftHand's 19)."""
         return np.concatenate([np.full(3, self.ft_noise_force), np.full(3, self.ft_noise_torque),
-                               np.full(robot.N_HAND, self.joint_noise)]).astype(np.float32)
+                               np.full(n_hand, self.joint_noise)]).astype(np.float32)
 
-    def sigma_q(self, params: SynergyParams | None = None) -> np.ndarray:
-        """``[NJ]`` sigma_q (rad) of eq. 10 (``NJ`` from ``params``, default 19 hand joints)."""
-        nj = robot.N_HAND if params is None else int(np.shape(params.E)[0])
+    def sigma_q(self, params: SynergyParams | None = None, *,
+                n_hand: int | None = None) -> np.ndarray:
+        """``[NJ]`` sigma_q (rad) of eq. 10 (``NJ`` from ``params`` or ``n_hand``, default 19
+        hand joints)."""
+        nj = (n_hand if n_hand is not None else robot.N_HAND) if params is None \
+            else int(np.shape(params.E)[0])
         return np.full((nj,), self.joint_sigma, np.float32)
 
     def q_weights(self, params: SynergyParams | None = None) -> np.ndarray:

@@ -168,16 +168,16 @@ def _lane(mx: Any, d0: Any, geoms: tuple[Array, Array], plan: ControlPlan, pose:
     arm_act = jnp.asarray(idx.arm_actuators)
     oq = obj_qpos
     fa, ta = idx.force_adr, idx.torque_adr
-    sigma_q = jnp.asarray(config.sigma_q(), jnp.float32)
+    sigma_q = jnp.asarray(config.sigma_q(n_hand=len(idx.hand_qpos)), jnp.float32)
     robot_geom, object_geom = geoms
     t_n = plan.arm.shape[0] + 1
     synergy = config.reference == "synergy"
     xs = _flat_controls(plan, ref, config)
-    scale = jnp.asarray(config.noise_scale())
+    scale = jnp.asarray(config.noise_scale(len(idx.hand_qpos)))
 
     qpos = d0.qpos.at[oq:oq + 7].set(pose).at[arm_q].set(plan.arm0).at[hand_q].set(plan.hand0)
     ctrl = d0.ctrl.at[arm_act].set(plan.arm0).at[idx.motor].set(plan.motor0)
-    eq = d0.eq_active.at[jnp.asarray(idx.poke_eq)].set(plan.poke)
+    eq = d0.eq_active.at[jnp.asarray(idx.poke_eq, jnp.int32)].set(plan.poke)
     d = d0.replace(qpos=qpos, qvel=jnp.zeros_like(d0.qvel), ctrl=ctrl, eq_active=eq)
 
     def touching(d: Any) -> Array:
@@ -392,8 +392,9 @@ def make_mjx_rollout(model: mujoco.MjModel, params: SynergyParams,
             raise ValueError(f"actions must be an nbpe.types.Actions batch, got "
                              f"{type(actions).__name__}")
         q = np.shape(actions.q_arm)
-        if len(q) != 3 or q[2] != robot.N_ARM or q[1] < 2:
-            raise ValueError(f"actions.q_arm must be [A, T >= 2, {robot.N_ARM}], got {q}")
+        n_arm = len(lay.idx.arm_qpos)
+        if len(q) != 3 or q[2] != n_arm or q[1] < 2:
+            raise ValueError(f"actions.q_arm must be [A, T >= 2, {n_arm}], got {q}")
         a_n, t_n = q[0], q[1]
         pair_action = np.asarray(pair_action)
         poses = np.asarray(poses, np.float32)
@@ -425,7 +426,7 @@ def make_mjx_rollout(model: mujoco.MjModel, params: SynergyParams,
         t0 = time.perf_counter()
         plan = plan_actions(params, actions, lay.lead, lay.ctrl_lo, lay.ctrl_hi,
                             substeps=config.substeps, dt=lay.timestep)
-        nj = robot.N_HAND
+        nj = len(lay.idx.hand_qpos)
         shape = (a_n, t_n - 1, config.substeps)
         ref = _Reference(f0=jnp.zeros((a_n, 3)), tau0=jnp.zeros((a_n, 3)),
                          q0=jnp.zeros((a_n, nj)), f=jnp.zeros((*shape, 3)),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import pathlib
 from collections.abc import Callable, Sequence
 
 import mujoco
@@ -39,8 +40,12 @@ def _mjx_numerics(config: ExecConfig) -> Callable[[mujoco.MjSpec], None]:
 
 def build_execution_model(scene: Scene, *, config: ExecConfig = ExecConfig(),
                           extras: Sequence[Callable[[mujoco.MjSpec], None]] = (),
-                          table_plane: bool = True) -> mujoco.MjModel:
+                          table_plane: bool = True,
+                          robot_xml: str | pathlib.Path | None = None) -> mujoco.MjModel:
     """The scene with the robot attached at ``scene.robot_base``, set up for execution.
+
+    ``robot_xml``: the robot's MJCF (default: the built-in arm + SoftHand; another one follows
+    :mod:`nbpe.robot.description`).
 
     Uses the ``implicitfast`` integrator the robot's stiff position actuators are tuned for
     (the scene alone defaults to Euler), the solver limits of ``config`` and its MJX collision
@@ -53,7 +58,8 @@ def build_execution_model(scene: Scene, *, config: ExecConfig = ExecConfig(),
     (``plane_convex``) is exact for a flat top. The C engine gets the same plane, so both
     engines simulate the same model.
     """
-    spec = build_spec(scene, extras=[functools.partial(robot.attach, base_pose=scene.robot_base),
+    spec = build_spec(scene, extras=[functools.partial(robot.attach, base_pose=scene.robot_base,
+                                                       robot_xml=robot_xml),
                                      _mjx_numerics(config), *extras])
     if table_plane:
         table = spec.geom(TABLE_GEOM)
@@ -78,9 +84,9 @@ class ModelAddresses:
       idx: the robot's joints, actuators and sensors (``nbpe.robot.robot_index``).
       obj_qpos, obj_dof: ``qpos`` / ``qvel`` address of the object's free joint (7 / 6 wide).
       robot_dofs: ``qvel`` addresses of the arm then the hand joints.
-      lead: ``[7]`` (s) velocity lead ``(kv + damping) / kp`` of the arm's position servos
+      lead: ``[n_arm]`` (s) velocity lead ``(kv + damping) / kp`` of the arm's position servos
         (zeros with ``ExecConfig.velocity_lead = False``).
-      ctrl_lo, ctrl_hi: ``[7]`` arm actuator control range (rad).
+      ctrl_lo, ctrl_hi: ``[n_arm]`` arm actuator control range (rad).
       robot_geom, object_geom: ``[ngeom]`` bool, geoms of the robot / of any object.
       timestep: physics step (s).
       rest_pose: ``[7]`` the object's pose in the model (``qpos0``, position + wxyz).
@@ -107,7 +113,7 @@ def model_addresses(model: mujoco.MjModel, config: ExecConfig) -> ModelAddresses
     """Look up :class:`ModelAddresses` in ``model`` (a scene with the robot attached); raises
     ``ValueError`` for a model without the arm or without the free object body."""
     idx = robot.robot_index(model)
-    if len(idx.arm_qpos) != robot.N_ARM:
+    if not idx.arm_qpos:
         raise ValueError("model has no arm joints (a fixed-arm robot cannot execute actions)")
     jnt = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, OBJECT_JOINT)
     body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, OBJECT_BODY)
@@ -118,8 +124,9 @@ def model_addresses(model: mujoco.MjModel, config: ExecConfig) -> ModelAddresses
     kp = model.actuator_gainprm[act, 0]
     kv = -model.actuator_biasprm[act, 2]
     damping = model.dof_damping[np.asarray(idx.arm_dof)]
-    lead = (kv + damping) / kp if config.velocity_lead else np.zeros(robot.N_ARM)
-    base = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, robot.PREFIX + robot.BASE_BODY)
+    lead = (kv + damping) / kp if config.velocity_lead else np.zeros(len(act))
+    base = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY,
+                             robot.PREFIX + robot.describe(model).base_body)
     in_robot = np.zeros(model.nbody, bool)
     for b in range(model.nbody):
         in_robot[b] = b == base or (b > base and in_robot[model.body_parentid[b]])

@@ -34,12 +34,12 @@ class ControlPlan:
     """Controls of one action, per segment ``t = 1..T-1`` and substep ``k = 1..n``.
 
     Attributes:
-      arm0: ``[7]`` pre-action arm configuration (rad; targets while settling).
+      arm0: ``[n_arm]`` pre-action arm configuration (rad; targets while settling).
       motor0: ``[]`` synergy motor ctrl while settling (tendon length target).
-      hand0: ``[19]`` contact-free hand posture q0(0) (rad).
-      arm: ``[T-1, n, 7]`` arm position targets (rad; with the velocity lead, clipped).
+      hand0: ``[NJ]`` contact-free hand posture q0(0) (rad).
+      arm: ``[T-1, n, n_arm]`` arm position targets (rad; with the velocity lead, clipped).
       motor: ``[T-1, n]`` motor ctrl.
-      q_ref: ``[T-1, n, 19]`` the synergy model's contact-free hand posture at each step (rad).
+      q_ref: ``[T-1, n, NJ]`` the synergy model's contact-free hand posture at each step (rad).
       poke: ``[]`` bool, lock the poke posture.
     """
 
@@ -63,7 +63,7 @@ def _plan(params: SynergyParams, action: Actions, lead: Array, lo: Array, hi: Ar
     # Ease in over the first segment (alpha' = 0 at the start, 1 at its end).
     alpha = jnp.where(first[:, None], 2 * s**2 - s**3, s[None])  # [T-1, n]
     rate = jnp.where(first[:, None], 4 * s - 3 * s**2, 1.0) / (substeps * dt)  # d alpha / dt
-    dq = q[1:] - q[:-1]  # [T-1, 7]
+    dq = q[1:] - q[:-1]  # [T-1, n_arm]
     arm = q[:-1, None] + alpha[..., None] * dq[:, None]
     arm = jnp.clip(arm + jnp.asarray(lead, jnp.float32) * rate[..., None] * dq[:, None],
                    jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32))
@@ -78,8 +78,8 @@ def _plan(params: SynergyParams, action: Actions, lead: Array, lo: Array, hi: Ar
 @functools.partial(jax.jit, static_argnames=("substeps", "dt"))
 def plan_action(params: SynergyParams, action: Actions, lead: Array, lo: Array, hi: Array, *,
                 substeps: int, dt: float) -> ControlPlan:
-    """The :class:`ControlPlan` of one unbatched action (``q_arm [T, 7]``, ``sigma [T]``,
-    ``primitive []``). ``lead``, ``lo``, ``hi``: ``[7]`` velocity lead (s) and control range
+    """The :class:`ControlPlan` of one unbatched action (``q_arm [T, n_arm]``, ``sigma [T]``,
+    ``primitive []``). ``lead``, ``lo``, ``hi``: ``[n_arm]`` velocity lead (s) and control range
     (rad) of the arm servos (``nbpe.execute.model.ModelAddresses``); ``substeps`` physics steps
     of ``dt`` seconds per segment."""
     return _plan(params, action, lead, lo, hi, substeps, dt)
@@ -92,13 +92,14 @@ def plan_actions(params: SynergyParams, actions: Actions, lead: Array, lo: Array
     return jax.vmap(lambda a: _plan(params, a, lead, lo, hi, substeps, dt))(actions)
 
 
-def check_action(action: Actions) -> int:
-    """Validate one unbatched action for execution; returns its waypoint count ``T >= 2``."""
+def check_action(action: Actions, n_arm: int = robot.N_ARM) -> int:
+    """Validate one unbatched action for execution (``n_arm`` arm joints, default the built-in
+    arm's 7); returns its waypoint count ``T >= 2``."""
     if not isinstance(action, Actions):
         raise ValueError(f"action must be an nbpe.types.Actions, got {type(action).__name__}")
     q = np.shape(action.q_arm)
-    if len(q) != 2 or q[1] != robot.N_ARM:
-        raise ValueError(f"action.q_arm must be [T, {robot.N_ARM}] (one action, unbatched), got "
+    if len(q) != 2 or q[1] != n_arm:
+        raise ValueError(f"action.q_arm must be [T, {n_arm}] (one action, unbatched), got "
                          f"{q}")
     t_n = q[0]
     if t_n < 2:

@@ -2,8 +2,10 @@
 
 One module per concept, every public name re-exported here (``nbpe.robot.<name>``):
 
+- :mod:`nbpe.robot.description`: what nbpe reads of a robot MJCF, found by conventions
+  (:class:`RobotDescription`, :func:`describe`): the built-in arm + SoftHand or a user's robot.
 - :mod:`nbpe.robot.mjcf`: names, loading and attaching the MJCF, :func:`stiffen_hand`,
-  :func:`hand_extras`, :class:`RobotIndex`.
+  :func:`hand_extras`, :class:`RobotIndex`, :func:`describe_file`.
 - :mod:`nbpe.robot.geometry`: :class:`RobotGeometry`, the kinematic tree and sphere model.
 - :mod:`nbpe.robot.kinematics`: forward kinematics, contact Jacobians, IK.
 - :mod:`nbpe.robot.synergy`: :class:`SynergyParams`, eq. 12, hand postures and compliances,
@@ -17,6 +19,7 @@ and the physics use the same numbers. The JAX functions work on one configuratio
 with ``jax.vmap``.
 """
 
+from nbpe.robot.description import RobotDescription, RobotDescriptionError, describe
 from nbpe.robot.geometry import RobotGeometry
 from nbpe.robot.kinematics import (
     chain_poses,
@@ -24,6 +27,7 @@ from nbpe.robot.kinematics import (
     contact_points,
     default_arm_posture,
     forward_kinematics,
+    ready_posture,
     solve_ik,
     sphere_centers,
     wrist_pose,
@@ -51,6 +55,7 @@ from nbpe.robot.mjcf import (
     WRIST_TORQUE,
     RobotIndex,
     attach,
+    describe_file,
     hand_extras,
     load_robot_model,
     robot_index,
@@ -76,11 +81,13 @@ __all__ = [
     "ARM_JOINTS", "BASE_BODY", "COMPLIANT_GROUP", "FINGER_TIPS", "FT_SITE", "GRASP", "HANDS",
     "HAND_JOINTS", "MOTOR", "N_ARM", "N_HAND", "POKE", "POKE_EQ_PREFIX", "PREFIX",
     "RIGID_GROUP", "RIGID_HAND_FACTOR", "ROBOT_XML", "SPRING", "SWEEP_ROOT_BODY", "TENDON",
-    "WRIST_BODY", "WRIST_FORCE", "WRIST_TORQUE", "RobotGeometry", "RobotIndex", "SweepModel",
-    "SynergyParams", "attach", "chain_poses", "contact_jacobian", "contact_points",
-    "default_arm_posture", "forward_kinematics", "hand_compliance", "hand_configuration",
+    "WRIST_BODY", "WRIST_FORCE", "WRIST_TORQUE", "RobotDescription", "RobotDescriptionError",
+    "RobotGeometry", "RobotIndex", "SweepModel", "SynergyParams", "attach", "chain_poses",
+    "contact_jacobian", "contact_points", "default_arm_posture", "describe", "describe_file",
+    "forward_kinematics", "hand_compliance", "hand_configuration",
     "hand_extras", "hand_posture", "inflate_sweep", "joint_offset_norm", "load_robot_model",
-    "rigid_hand_sweep", "robot_index", "robot_spec", "slack_hand_configuration", "solve_ik",
+    "ready_posture", "rigid_hand_sweep", "robot_index", "robot_spec",
+    "slack_hand_configuration", "solve_ik",
     "sphere_centers", "stiffen_hand", "sweep", "synergy_matrices", "tendon_ctrl",
     "wrench_offset_norm", "wrist_pose",
 ]

@@ -1,8 +1,9 @@
 """The robot's kinematic tree and sphere model as a PyTree (:class:`RobotGeometry`), built once
 from a compiled model so the analytic models and the physics use the same numbers.
 
-The sphere model covers the F/T sensor and the hand (:data:`~nbpe.robot.mjcf.SWEEP_ROOT_BODY`
-and distal) with spheres fitted to the collision geoms of groups
+The sphere model covers the F/T sensor and the hand (the description's ``sensor_body``, the
+built-in :data:`~nbpe.robot.mjcf.SWEEP_ROOT_BODY`, and distal) with spheres fitted to the
+collision geoms of groups
 :data:`~nbpe.robot.mjcf.RIGID_GROUP` (sensor, palm) and
 :data:`~nbpe.robot.mjcf.COMPLIANT_GROUP` (finger phalanges): inscribed in them (an inner
 approximation, ``"inscribed"``) or covering them (the union of the spheres contains every geom,
@@ -19,19 +20,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from nbpe.robot.mjcf import (
-    ARM_JOINTS,
-    BASE_BODY,
-    COMPLIANT_GROUP,
-    HAND_JOINTS,
-    N_ARM,
-    N_HAND,
-    PREFIX,
-    RIGID_GROUP,
-    SWEEP_ROOT_BODY,
-    WRIST_BODY,
-    _id,
-)
+from nbpe.robot.description import RobotDescription, describe
+from nbpe.robot.mjcf import COMPLIANT_GROUP, PREFIX, RIGID_GROUP, _id
 from nbpe.types import pytree_dataclass, static_field
 
 Array = jax.Array
@@ -46,7 +36,8 @@ class RobotGeometry:
 
     Bodies are the robot's own (``nb`` of them, root first, parents before children), indexed
     locally; ``body_names`` gives the order. Joint slots index the full joint vector
-    ``concat(q_arm, q_hand)`` ``[26]``; index 26 means "no joint".
+    ``concat(q_arm, q_hand)`` ``[n_arm + NJ]`` (``[26]`` for the built-in robot); index
+    ``n_arm + NJ`` means "no joint".
 
     Attributes:
       body_parent: ``[nb]`` int32 local parent index, -1 for the root.
@@ -55,9 +46,9 @@ class RobotGeometry:
       jnt_q: ``[nb, 2]`` int32 joint-vector index of the body's (up to two) hinge joints.
       jnt_axis, jnt_anchor: ``[nb, 2, 3]`` hinge axis (unit) and anchor in the body frame.
       jnt_ref: ``[nb, 2]`` joint reference angle (MuJoCo ``qpos0``; rotation is ``q - ref``).
-      arm_lower, arm_upper: ``[7]`` arm joint limits (rad).
-      hand_lower, hand_upper: ``[19]`` hand joint limits (rad).
-      arm_axis, arm_anchor: ``[7, 3]`` arm joint axes / anchors in their bodies.
+      arm_lower, arm_upper: ``[n_arm]`` arm joint limits (rad).
+      hand_lower, hand_upper: ``[NJ]`` hand joint limits (rad).
+      arm_axis, arm_anchor: ``[n_arm, 3]`` arm joint axes / anchors in their bodies.
       sphere_body: ``[S]`` int32 local body of each sphere.
       sphere_local: ``[S, 3]`` sphere centre in its body frame (m).
       sphere_radius: ``[S]`` m.
@@ -67,9 +58,9 @@ class RobotGeometry:
       link_body: ``[L]`` int32 local body of each compliant link (one per phalanx, L = 15).
       link_point: ``[L, 3]`` representative contact point (centre of the phalanx capsule axis)
         in the body frame.
-      link_joints: ``[L, 19]`` bool, hand joint j moves link l (j is on the path from the hand
+      link_joints: ``[L, NJ]`` bool, hand joint j moves link l (j is on the path from the hand
         base to l): the sparsity pattern of the contact Jacobian.
-      hand_jnt_body, hand_jnt_slot: ``[19]`` int32 local body and joint slot of each hand joint.
+      hand_jnt_body, hand_jnt_slot: ``[NJ]`` int32 local body and joint slot of each hand joint.
       arm_point_body, arm_point_local, arm_point_radius: ``[K]``, ``[K, 3]``, ``[K]`` points
         with clearance radii bounding the arm links outside the sphere model (capsule end
         points, box corners), for the table check.
@@ -77,6 +68,9 @@ class RobotGeometry:
       wrist_chain: static, local body indices from the root to ``hand_base``.
       arm_chain_pos: static, position in ``wrist_chain`` of each arm joint's body.
       depth_rounds: static, pointer-jumping rounds that cover the tree depth.
+      description: static, the robot's parts by name
+        (:class:`~nbpe.robot.description.RobotDescription`: joint names, the IK seed posture,
+        the primitives' lead directions, the primitives it offers).
     """
 
     body_parent: Array
@@ -110,6 +104,17 @@ class RobotGeometry:
     wrist_chain: tuple[int, ...] = static_field()
     arm_chain_pos: tuple[int, ...] = static_field()
     depth_rounds: int = static_field()
+    description: RobotDescription = static_field()
+
+    @property
+    def n_arm(self) -> int:
+        """Arm joints."""
+        return int(self.arm_lower.shape[0])
+
+    @property
+    def n_hand(self) -> int:
+        """NJ, hand joints."""
+        return int(self.hand_lower.shape[0])
 
     @property
     def num_spheres(self) -> int:
@@ -230,7 +235,9 @@ def _geom_bound_points(model: mujoco.MjModel, g: int) -> list[tuple[np.ndarray, 
 def _build_geometry(model: mujoco.MjModel, prefix: str, spacing: float,
                     cover: SphereCover) -> RobotGeometry:
     body_id = mujoco.mjtObj.mjOBJ_BODY
-    root = _id(model, body_id, BASE_BODY, prefix)
+    desc = describe(model, prefix=prefix)
+    n_arm, n_hand = desc.n_arm, desc.n_hand
+    root = _id(model, body_id, desc.base_body, prefix)
     bodies = _subtree(model, root)
     local = {b: i for i, b in enumerate(bodies)}
     names = tuple(mujoco.mj_id2name(model, body_id, b)[len(prefix):] for b in bodies)
@@ -244,7 +251,7 @@ def _build_geometry(model: mujoco.MjModel, prefix: str, spacing: float,
     data = mujoco.MjData(model)
     mujoco.mj_kinematics(model, data)
 
-    qnames = [prefix + n for n in ARM_JOINTS + HAND_JOINTS]
+    qnames = [prefix + n for n in desc.arm_joints + desc.hand_joints]
     qindex = {}
     for k, n in enumerate(qnames):
         j = _id(model, mujoco.mjtObj.mjOBJ_JOINT, n[len(prefix):], prefix)
@@ -275,40 +282,42 @@ def _build_geometry(model: mujoco.MjModel, prefix: str, spacing: float,
         for s, j in enumerate(joints):
             if j not in qindex:
                 name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j)
-                raise ValueError(f"robot joint {name!r} is not in ARM_JOINTS + HAND_JOINTS")
+                raise ValueError(f"robot joint {name!r} is neither an arm nor a hand joint")
             jnt_q[i, s] = qindex[j]
             jnt_axis[i, s] = model.jnt_axis[j]
             jnt_anchor[i, s] = model.jnt_pos[j]
             jnt_ref[i, s] = model.qpos0[model.jnt_qposadr[j]]
 
-    jid = [_id(model, mujoco.mjtObj.mjOBJ_JOINT, n, prefix) for n in ARM_JOINTS + HAND_JOINTS]
+    jid = [_id(model, mujoco.mjtObj.mjOBJ_JOINT, n, prefix)
+           for n in desc.arm_joints + desc.hand_joints]
     lower = model.jnt_range[jid, 0]
     upper = model.jnt_range[jid, 1]
     if not np.all(model.jnt_limited[jid]):
         raise ValueError("all robot joints must have limits")
 
-    wrist = local[_id(model, body_id, WRIST_BODY, prefix)]
+    wrist = local[_id(model, body_id, desc.wrist_body, prefix)]
     chain = [wrist]
     while parent[chain[-1]] >= 0:
         chain.append(int(parent[chain[-1]]))
     chain = tuple(reversed(chain))
     chain_q = jnt_q[list(chain)]
-    if np.any(chain_q[:, 1] < nq) or np.any((chain_q[:, 0] >= N_ARM) & (chain_q[:, 0] < nq)):
+    if np.any(chain_q[:, 1] < nq) or np.any((chain_q[:, 0] >= n_arm) & (chain_q[:, 0] < nq)):
         raise ValueError("bodies from the base to the wrist may carry only one arm joint each")
     arm_chain_pos, arm_axis, arm_anchor = [], [], []
-    for k in range(N_ARM):
+    for k in range(n_arm):
         hits = [(c, s) for c, i in enumerate(chain) for s in range(2) if jnt_q[i, s] == k]
         if len(hits) != 1 or (jnt_q[chain[hits[0][0]]] < nq).sum() != 1:
-            raise ValueError(f"arm joint {ARM_JOINTS[k]!r} must be the only joint of a body on "
+            raise ValueError(f"arm joint {desc.arm_joints[k]!r} must be the only joint of a "
+                             "body on "
                              "the base-to-wrist chain")
         c, s = hits[0]
         arm_chain_pos.append(c)
         arm_axis.append(jnt_axis[chain[c], s])
         arm_anchor.append(jnt_anchor[chain[c], s])
 
-    sweep_root = _id(model, body_id, SWEEP_ROOT_BODY, prefix)
+    sweep_root = _id(model, body_id, desc.sensor_body, prefix)
     sweep_bodies = set(_subtree(model, sweep_root))
-    hand_bodies = set(_subtree(model, _id(model, body_id, WRIST_BODY, prefix)))
+    hand_bodies = set(_subtree(model, _id(model, body_id, desc.wrist_body, prefix)))
     s_body, s_local, s_radius, s_rigid, s_link, s_hand = [], [], [], [], [], []
     link_body, link_point, a_body, a_local, a_radius = [], [], [], [], []
     link_of_body: dict[int, int] = {}
@@ -341,13 +350,13 @@ def _build_geometry(model: mujoco.MjModel, prefix: str, spacing: float,
     if not link_body:
         raise ValueError("robot has no compliant (group 3) geoms")
 
-    hand_body = np.zeros(N_HAND, np.int32)
-    hand_slot = np.zeros(N_HAND, np.int32)
+    hand_body = np.zeros(n_hand, np.int32)
+    hand_slot = np.zeros(n_hand, np.int32)
     for i in range(nb):
         for s in range(2):
-            if N_ARM <= jnt_q[i, s] < nq:
-                hand_body[jnt_q[i, s] - N_ARM], hand_slot[jnt_q[i, s] - N_ARM] = i, s
-    link_joints = np.zeros((len(link_body), N_HAND), bool)
+            if n_arm <= jnt_q[i, s] < nq:
+                hand_body[jnt_q[i, s] - n_arm], hand_slot[jnt_q[i, s] - n_arm] = i, s
+    link_joints = np.zeros((len(link_body), n_hand), bool)
     for li, b in enumerate(link_body):
         while b >= 0:
             link_joints[li, hand_body == b] = True
@@ -358,8 +367,8 @@ def _build_geometry(model: mujoco.MjModel, prefix: str, spacing: float,
     return RobotGeometry(
         body_parent=i32(parent), body_pos=f32(pos), body_quat=f32(quat), jnt_q=i32(jnt_q),
         jnt_axis=f32(jnt_axis), jnt_anchor=f32(jnt_anchor), jnt_ref=f32(jnt_ref),
-        arm_lower=f32(lower[:N_ARM]), arm_upper=f32(upper[:N_ARM]),
-        hand_lower=f32(lower[N_ARM:]), hand_upper=f32(upper[N_ARM:]),
+        arm_lower=f32(lower[:n_arm]), arm_upper=f32(upper[:n_arm]),
+        hand_lower=f32(lower[n_arm:]), hand_upper=f32(upper[n_arm:]),
         arm_axis=f32(arm_axis), arm_anchor=f32(arm_anchor),
         sphere_body=i32(s_body), sphere_local=f32(s_local), sphere_radius=f32(s_radius),
         rigid=jnp.asarray(np.asarray(s_rigid, bool)), link=i32(s_link),
@@ -371,4 +380,5 @@ def _build_geometry(model: mujoco.MjModel, prefix: str, spacing: float,
         arm_point_radius=f32(a_radius),
         body_names=names, wrist_chain=chain, arm_chain_pos=tuple(arm_chain_pos),
         depth_rounds=max(1, math.ceil(math.log2(int(depth.max()) + 1))),
+        description=desc,
     )

@@ -1,8 +1,9 @@
 """JAX forward kinematics, contact Jacobians and damped-least-squares IK of the robot.
 
 All functions take a :class:`~nbpe.robot.geometry.RobotGeometry` and one configuration; batch
-them with ``jax.vmap``. Joint vectors: ``q_arm [7]`` in ``ARM_JOINTS`` order, ``q_hand [19]`` in
-``HAND_JOINTS`` order, radians. Poses are ``[7]`` position + wxyz quaternion (``nbpe.se3``).
+them with ``jax.vmap``. Joint vectors: ``q_arm [n_arm]`` and ``q_hand [NJ]`` in the order of
+``geom.description.arm_joints`` / ``hand_joints`` (the built-in robot: ``ARM_JOINTS [7]``,
+``HAND_JOINTS [19]``), radians. Poses are ``[7]`` position + wxyz quaternion (``nbpe.se3``).
 
 Hand frame (body ``hand_base``, the "wrist" of ``nbpe.types.Actions``): z along the fingers,
 x = palm normal (the side the fingers close towards), y towards the thumb.
@@ -18,16 +19,15 @@ import jax.numpy as jnp
 
 from nbpe import se3
 from nbpe.robot.geometry import RobotGeometry
-from nbpe.robot.mjcf import N_ARM, N_HAND
 
 Array = jax.Array
 
 
-def _check_q(q_arm: Array, q_hand: Array | None = None) -> None:
-    if q_arm.shape[-1:] != (N_ARM,):
-        raise ValueError(f"q_arm must end in [{N_ARM}], got shape {q_arm.shape}")
-    if q_hand is not None and q_hand.shape[-1:] != (N_HAND,):
-        raise ValueError(f"q_hand must end in [{N_HAND}], got shape {q_hand.shape}")
+def _check_q(geom: RobotGeometry, q_arm: Array, q_hand: Array | None = None) -> None:
+    if q_arm.shape[-1:] != (geom.n_arm,):
+        raise ValueError(f"q_arm must end in [{geom.n_arm}], got shape {q_arm.shape}")
+    if q_hand is not None and q_hand.shape[-1:] != (geom.n_hand,):
+        raise ValueError(f"q_hand must end in [{geom.n_hand}], got shape {q_hand.shape}")
 
 
 def _hinge(axis: Array, anchor: Array, angle: Array) -> Array:
@@ -54,10 +54,10 @@ def forward_kinematics(geom: RobotGeometry, q_arm: Array, q_hand: Array) -> Arra
     """World poses of all robot bodies (``geom.body_names`` order). ``[nb, 7]``.
 
     Args:
-      q_arm: ``[7]`` rad. q_hand: ``[19]`` rad. (One configuration; ``vmap`` for batches.)
+      q_arm: ``[n_arm]`` rad. q_hand: ``[NJ]`` rad. (One configuration; ``vmap`` for batches.)
     """
     q_arm, q_hand = jnp.asarray(q_arm), jnp.asarray(q_hand)
-    _check_q(q_arm, q_hand)
+    _check_q(geom, q_arm, q_hand)
     poses = _local_poses(geom, jnp.concatenate([q_arm, q_hand]))
     anc = geom.body_parent
     # Pointer jumping: after round k each pose is relative to its 2^k-th ancestor, so
@@ -72,13 +72,13 @@ def forward_kinematics(geom: RobotGeometry, q_arm: Array, q_hand: Array) -> Arra
 
 def chain_poses(geom: RobotGeometry, q_arm: Array) -> Array:
     """World poses of the base-to-wrist chain bodies (``geom.wrist_chain`` order, the last one
-    ``hand_base``) for arm joints ``q_arm [7]`` (rad). ``[len(wrist_chain), 7]``.
+    wrist body) for arm joints ``q_arm [n_arm]`` (rad). ``[len(wrist_chain), 7]``.
 
     Cheaper than :func:`forward_kinematics` when only the arm matters: the hand joints do not
     move these bodies."""
     q_arm = jnp.asarray(q_arm, jnp.float32)
-    _check_q(q_arm)
-    q_full = jnp.concatenate([q_arm, jnp.zeros((N_HAND,), q_arm.dtype)])
+    _check_q(geom, q_arm)
+    q_full = jnp.concatenate([q_arm, jnp.zeros((geom.n_hand,), q_arm.dtype)])
     local = _local_poses(geom, q_full, jnp.asarray(geom.wrist_chain, jnp.int32))
     # A plain sequential product over the ~10 static chain links is cheaper under vmap than a
     # parallel prefix scan.
@@ -106,29 +106,29 @@ def contact_points(geom: RobotGeometry, q_arm: Array, q_hand: Array) -> Array:
 
 
 def _contact_jacobian(geom: RobotGeometry, poses: Array, q_hand: Array) -> Array:
-    """Geometric Jacobian ``[L, 3, 19]`` of the link contact points from body poses ``[nb, 7]``:
+    """Geometric Jacobian ``[L, 3, NJ]`` of the link contact points from body poses ``[nb, 7]``:
     column j is ``axis_j x (p_l - anchor_j)`` for the joints that move link l, else 0."""
     body, slot = geom.hand_jnt_body, geom.hand_jnt_slot
     # A joint in slot 0 of a two-joint body (abduction before MCP flexion) turns about its axis
     # in the frame before the slot-1 joint: undo that joint to get it.
-    q_ext = jnp.concatenate([jnp.zeros((N_ARM,), jnp.float32), q_hand.astype(jnp.float32),
+    q_ext = jnp.concatenate([jnp.zeros((geom.n_arm,), jnp.float32), q_hand.astype(jnp.float32),
                              jnp.zeros((1,), jnp.float32)])
     angle1 = q_ext[geom.jnt_q[body, 1]] - geom.jnt_ref[body, 1]
     h1 = _hinge(geom.jnt_axis[body, 1], geom.jnt_anchor[body, 1], angle1)
     frame = jnp.where((slot == 0)[:, None], se3.pose_compose(poses[body], se3.pose_inverse(h1)),
                       poses[body])
-    axis = se3.quat_rotate(frame[:, 3:], geom.jnt_axis[body, slot])  # [19, 3]
+    axis = se3.quat_rotate(frame[:, 3:], geom.jnt_axis[body, slot])  # [NJ, 3]
     anchor = se3.quat_rotate(frame[:, 3:], geom.jnt_anchor[body, slot]) + frame[:, :3]
     link = poses[geom.link_body]
     point = se3.quat_rotate(link[:, 3:], geom.link_point) + link[:, :3]  # [L, 3]
-    cols = jnp.cross(axis[None], point[:, None] - anchor[None])  # [L, 19, 3]
+    cols = jnp.cross(axis[None], point[:, None] - anchor[None])  # [L, NJ, 3]
     return jnp.swapaxes(jnp.where(geom.link_joints[..., None], cols, 0.0), -1, -2)
 
 
 def contact_jacobian(geom: RobotGeometry, q_arm: Array, q_hand: Array) -> Array:
-    """``d contact_points / d q_hand``. ``[L, 3, 19]``: a force ``f [3]`` on link ``l`` gives
+    """``d contact_points / d q_hand``. ``[L, 3, NJ]``: a force ``f [3]`` on link ``l`` gives
     hand joint torques ``J[l].T @ f``. (The geometric Jacobian, equal to ``jax.jacfwd`` of
-    :func:`contact_points` but one FK instead of 19.)"""
+    :func:`contact_points` but one FK instead of NJ.)"""
     q_hand = jnp.asarray(q_hand, jnp.float32)
     return _contact_jacobian(geom, forward_kinematics(geom, q_arm, q_hand), q_hand)
 
@@ -150,7 +150,8 @@ def _chain_frames(geom: RobotGeometry, q_arm: Array) -> tuple[Array, Array]:
     which keeps its compile time and run time down. Same kinematics as :func:`_local_poses`.
     """
     chain = jnp.asarray(geom.wrist_chain, jnp.int32)
-    q_ext = jnp.concatenate([q_arm.astype(jnp.float32), jnp.zeros((N_HAND + 1,), jnp.float32)])
+    q_ext = jnp.concatenate([q_arm.astype(jnp.float32),
+                             jnp.zeros((geom.n_hand + 1,), jnp.float32)])
     slot = 0  # chain bodies carry at most one (arm) joint, in slot 0
     angle = q_ext[geom.jnt_q[chain, slot]] - geom.jnt_ref[chain, slot]
     axis, anchor = geom.jnt_axis[chain, slot], geom.jnt_anchor[chain, slot]
@@ -167,7 +168,7 @@ def _chain_frames(geom: RobotGeometry, q_arm: Array) -> tuple[Array, Array]:
 
 
 def _arm_jacobian(geom: RobotGeometry, rot: Array, pos: Array) -> Array:
-    """Geometric Jacobian ``[6, 7]`` (linear; angular, world frame) of the wrist origin, from
+    """Geometric Jacobian ``[6, n_arm]`` (linear; angular, world frame) of the wrist origin, from
     the chain frames of :func:`_chain_frames`."""
     idx = jnp.asarray(geom.arm_chain_pos)
     axis = jnp.einsum("nij,nj->ni", rot[idx], geom.arm_axis)
@@ -199,7 +200,8 @@ def _ik_one(geom: RobotGeometry, target: Array, q0: Array, q_rest: Array, iters:
         # bounded near singularities and for unreachable targets (no NaN, just no convergence).
         jjt = jac @ jac.T + (damping**2) * eye6
         if null_gain:
-            # Redundancy (7 joints, 6 constraints): pull towards q_rest inside the null space.
+            # Redundancy (n_arm > 6 joints, 6 constraints): pull towards q_rest inside the
+            # null space.
             pinv = jac.T @ jnp.linalg.solve(jjt, eye6)
             dq = pinv @ err + null_gain * (q_rest - q - pinv @ (jac @ (q_rest - q)))
         else:
@@ -233,16 +235,17 @@ def solve_ik(geom: RobotGeometry, target_wrist: Array, q_init: Array, *, iters: 
 
     Args:
       target_wrist: ``[A, 7]`` target wrist poses, world frame.
-      q_init: ``[A, 7]`` or ``[7]`` starting arm joints (rad).
+      q_init: ``[A, n_arm]`` or ``[n_arm]`` starting arm joints (rad).
       iters: DLS iterations (static).
       damping: DLS damping lambda (m); larger is slower but steadier.
       null_gain: per-iteration pull towards ``q_rest`` in the Jacobian's null space.
-      q_rest: ``[7]`` or ``[A, 7]`` rest posture for the null-space pull; default ``q_init``.
+      q_rest: ``[n_arm]`` or ``[A, n_arm]`` rest posture for the null-space pull; default
+        ``q_init``.
       max_step: per-iteration clip of the position (m) and rotation (rad) error.
       pos_tol, rot_tol: success thresholds (m, rad): 1 mm and 1 degree by default.
 
     Returns:
-      ``q [A, 7]`` (always finite and within limits), ``ok [A]`` bool (residual within both
+      ``q [A, n_arm]`` (always finite and within limits), ``ok [A]`` bool (residual within both
       tolerances), ``pos_err [A]`` (m), ``rot_err [A]`` (rad). Unreachable targets come back
       with ``ok = False``.
     """
@@ -254,9 +257,9 @@ def solve_ik(geom: RobotGeometry, target_wrist: Array, q_init: Array, *, iters: 
     if damping <= 0:
         raise ValueError(f"damping must be positive, got {damping}")
     n = target_wrist.shape[0]
-    q_init = jnp.broadcast_to(jnp.asarray(q_init, jnp.float32), (n, N_ARM))
+    q_init = jnp.broadcast_to(jnp.asarray(q_init, jnp.float32), (n, geom.n_arm))
     q_rest = q_init if q_rest is None else jnp.broadcast_to(
-        jnp.asarray(q_rest, jnp.float32), (n, N_ARM))
+        jnp.asarray(q_rest, jnp.float32), (n, geom.n_arm))
     q_init = jnp.clip(q_init, geom.arm_lower, geom.arm_upper)
     return _solve_ik(geom, target_wrist, q_init, q_rest, iters=int(iters), damping=float(damping),
                      null_gain=float(null_gain), max_step=tuple(float(v) for v in max_step),
@@ -264,6 +267,12 @@ def solve_ik(geom: RobotGeometry, target_wrist: Array, q_init: Array, *, iters: 
 
 
 def default_arm_posture() -> Array:
-    """A "ready" arm posture (rad) with the hand in front of the base, palm down: the IK seed
-    used by ``nbpe.actions``. ``[7]``."""
+    """The built-in arm's "ready" posture (rad) with the hand in front of the base, palm down
+    (the ``nbpe_ready_arm`` numeric of its MJCF). ``[7]``."""
     return jnp.asarray([0.0, 0.6, 0.0, 1.2, 0.0, 0.9, 0.0], jnp.float32)
+
+
+def ready_posture(geom: RobotGeometry) -> Array:
+    """The robot's "ready" arm posture (rad), the IK seed of ``nbpe.actions``: its MJCF's
+    ``nbpe_ready_arm`` (:mod:`nbpe.robot.description`). ``[n_arm]``."""
+    return jnp.asarray(geom.description.ready_arm, jnp.float32)

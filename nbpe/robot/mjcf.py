@@ -1,9 +1,12 @@
-"""Robot MJCF: names, loading the arm + SoftHand file, attaching it to a scene, the rigid-hand
-variant (:func:`stiffen_hand`) and the element indices of a compiled model (:class:`RobotIndex`).
+"""Robot MJCF: names, loading the robot file, attaching it to a scene, the rigid-hand variant
+(:func:`stiffen_hand`) and the element indices of a compiled model (:class:`RobotIndex`).
 
-The robot is ``assets/robot/lwr4_softhand.xml`` (a 7-DoF arm with KUKA LWR 4+ proportions, a
-wrist force/torque sensor and a 19-joint right Pisa/IIT SoftHand; the file's header documents
-every number). In a compiled model every robot name carries :data:`PREFIX`.
+The built-in robot is ``assets/robot/lwr4_softhand.xml`` (a 7-DoF arm with KUKA LWR 4+
+proportions, a wrist force/torque sensor and a 19-joint right Pisa/IIT SoftHand; the file's
+header documents every number); the constants below are its names. Any other MJCF that follows
+the conventions of :mod:`nbpe.robot.description` can stand in for it (``robot_xml=``); its
+parts are then found in the compiled model (:func:`~nbpe.robot.description.describe`). In a
+compiled model every robot name carries :data:`PREFIX`.
 """
 
 from __future__ import annotations
@@ -16,6 +19,8 @@ from functools import partial
 
 import mujoco
 import numpy as np
+
+from nbpe.robot.description import RobotDescription, describe
 
 ROBOT_XML = (pathlib.Path(__file__).resolve().parents[2] / "assets" / "robot"
              / "lwr4_softhand.xml")
@@ -52,10 +57,15 @@ RIGID_HAND_FACTOR = 100.0
 """Default factor by which :func:`stiffen_hand` scales the hand's joint dynamics."""
 
 
-def _load_robot_file() -> mujoco.MjSpec:
-    if not ROBOT_XML.is_file():
-        raise FileNotFoundError(f"robot MJCF not found: {ROBOT_XML}")
-    return mujoco.MjSpec.from_file(str(ROBOT_XML))
+def _robot_path(robot_xml: str | pathlib.Path | None) -> pathlib.Path:
+    return ROBOT_XML if robot_xml is None else pathlib.Path(robot_xml)
+
+
+def _load_robot_file(robot_xml: str | pathlib.Path | None = None) -> mujoco.MjSpec:
+    path = _robot_path(robot_xml)
+    if not path.is_file():
+        raise FileNotFoundError(f"robot MJCF not found: {path}")
+    return mujoco.MjSpec.from_file(str(path))
 
 
 def _as_base_pose(base_pose) -> np.ndarray:
@@ -69,8 +79,11 @@ def _as_base_pose(base_pose) -> np.ndarray:
     return np.concatenate([pose[:3], pose[3:] / norm])
 
 
-def attach(spec: mujoco.MjSpec, *, base_pose) -> None:
+def attach(spec: mujoco.MjSpec, *, base_pose,
+           robot_xml: str | pathlib.Path | None = None) -> None:
     """Add the arm + hand to a scene spec, its base at ``base_pose`` ([7], world frame).
+
+    ``robot_xml``: the robot's MJCF (default :data:`ROBOT_XML`, the built-in robot).
 
     Usable as a ``nbpe.scene.build_spec`` extra (``functools.partial(attach, base_pose=...)``).
     Every robot name gets :data:`PREFIX`. The scene keeps its own ``<option>``; the robot is
@@ -79,7 +92,7 @@ def attach(spec: mujoco.MjSpec, *, base_pose) -> None:
     ``contype = 1`` (table, object) but not each other.
     """
     pose = _as_base_pose(base_pose)
-    child = _load_robot_file()
+    child = _load_robot_file(robot_xml)
     # The parent's options win on attach; copy them into the child so no conflict is reported.
     child.option.timestep = spec.option.timestep
     child.option.integrator = spec.option.integrator
@@ -88,7 +101,8 @@ def attach(spec: mujoco.MjSpec, *, base_pose) -> None:
 
 
 def robot_spec(*, base_pose=(0, 0, 0, 1, 0, 0, 0), fixed_arm: bool = False,
-               hand: str = "soft") -> mujoco.MjSpec:
+               hand: str = "soft", robot_xml: str | pathlib.Path | None = None
+               ) -> mujoco.MjSpec:
     """A spec holding only the robot (no table), names prefixed like in a scene.
 
     Args:
@@ -96,31 +110,48 @@ def robot_spec(*, base_pose=(0, 0, 0, 1, 0, 0, 0), fixed_arm: bool = False,
       fixed_arm: remove the arm joints and their actuators (the hand alone on a fixed mount),
         for tests of the hand.
       hand: ``"soft"`` (the SoftHand) or ``"rigid"`` (:func:`stiffen_hand` applied).
+      robot_xml: the robot's MJCF (default: the built-in robot).
     """
-    extras = hand_extras(hand)
-    robot_file = _load_robot_file()
-    spec = mujoco.MjSpec()
-    spec.modelname = "nbpe_robot"
-    spec.option.timestep = robot_file.option.timestep
-    spec.option.integrator = robot_file.option.integrator
-    attach(spec, base_pose=base_pose)
+    extras = hand_extras(hand, robot_xml=robot_xml)
+    spec = _bare_robot_spec(base_pose, robot_xml)
     if fixed_arm:
-        for name in ARM_JOINTS:
-            spec.delete(spec.actuator(PREFIX + name))
-            spec.delete(spec.joint(PREFIX + name))
+        desc = describe(spec.compile()) if robot_xml is not None else None
+        for act, joint in (zip(desc.arm_actuators, desc.arm_joints, strict=True) if desc
+                           else zip(ARM_JOINTS, ARM_JOINTS, strict=True)):
+            spec.delete(spec.actuator(PREFIX + act))
+            spec.delete(spec.joint(PREFIX + joint))
     for extra in extras:
         extra(spec)
     return spec
 
 
+def _bare_robot_spec(base_pose, robot_xml: str | pathlib.Path | None) -> mujoco.MjSpec:
+    robot_file = _load_robot_file(robot_xml)
+    spec = mujoco.MjSpec()
+    spec.modelname = "nbpe_robot"
+    spec.option.timestep = robot_file.option.timestep
+    spec.option.integrator = robot_file.option.integrator
+    attach(spec, base_pose=base_pose, robot_xml=robot_xml)
+    return spec
+
+
 def load_robot_model(*, base_pose=(0, 0, 0, 1, 0, 0, 0), fixed_arm: bool = False,
-                     hand: str = "soft") -> mujoco.MjModel:
+                     hand: str = "soft", robot_xml: str | pathlib.Path | None = None
+                     ) -> mujoco.MjModel:
     """Compiled :func:`robot_spec`."""
-    return robot_spec(base_pose=base_pose, fixed_arm=fixed_arm, hand=hand).compile()
+    return robot_spec(base_pose=base_pose, fixed_arm=fixed_arm, hand=hand,
+                      robot_xml=robot_xml).compile()
+
+
+def describe_file(robot_xml: str | pathlib.Path | None = None) -> RobotDescription:
+    """The :class:`~nbpe.robot.description.RobotDescription` of a robot MJCF (compiled alone,
+    names without prefix); ``RobotDescriptionError`` lists what it misses."""
+    return describe(_bare_robot_spec((0, 0, 0, 1, 0, 0, 0), robot_xml).compile())
 
 
 def stiffen_hand(spec: mujoco.MjSpec, *, factor: float = RIGID_HAND_FACTOR,
-                 prefix: str = PREFIX) -> None:
+                 prefix: str = PREFIX, joints: tuple[str, ...] = HAND_JOINTS,
+                 motor: str = MOTOR) -> None:
     """Make the SoftHand rigid in ``spec`` (in place): the same hand, geometry and synergy
     closure, but contact no longer deflects its fingers.
 
@@ -159,33 +190,41 @@ def stiffen_hand(spec: mujoco.MjSpec, *, factor: float = RIGID_HAND_FACTOR,
     Args:
       spec: a spec with the robot attached under ``prefix``.
       factor: ``k >= 1``.
+      joints, motor: the hand joints and the synergy actuator (default the SoftHand's; another
+        robot's come from its :class:`~nbpe.robot.description.RobotDescription`).
     """
     if not (isinstance(factor, int | float) and math.isfinite(factor) and factor >= 1.0):
         raise ValueError(f"factor must be finite and >= 1, got {factor!r}")
-    for name in HAND_JOINTS:
+    for name in joints:
         joint = spec.joint(prefix + name)
         if joint is None:
             raise ValueError(f"spec has no joint {prefix + name!r}: attach the robot first")
         joint.stiffness = np.asarray(joint.stiffness) * factor
         joint.damping = np.asarray(joint.damping) * factor
         joint.armature = float(joint.armature) * factor
-    motor = spec.actuator(prefix + MOTOR)
-    if motor is None:
-        raise ValueError(f"spec has no actuator {prefix + MOTOR!r}: attach the robot first")
-    gain, bias = np.array(motor.gainprm), np.array(motor.biasprm)
+    act = spec.actuator(prefix + motor)
+    if act is None:
+        raise ValueError(f"spec has no actuator {prefix + motor!r}: attach the robot first")
+    gain, bias = np.array(act.gainprm), np.array(act.biasprm)
     gain[0] *= factor
     bias[1:3] *= factor  # position actuator: bias = (0, -kp, -kv)
-    motor.gainprm, motor.biasprm = gain, bias
-    motor.forcerange = np.asarray(motor.forcerange) * factor
+    act.gainprm, act.biasprm = gain, bias
+    act.forcerange = np.asarray(act.forcerange) * factor
 
 
-def hand_extras(hand: str, *, factor: float = RIGID_HAND_FACTOR
+def hand_extras(hand: str, *, factor: float = RIGID_HAND_FACTOR,
+                robot_xml: str | pathlib.Path | None = None
                 ) -> tuple[Callable[[mujoco.MjSpec], None], ...]:
-    """Spec extras that build ``hand`` (:data:`HANDS`): none for ``"soft"``,
-    :func:`stiffen_hand` for ``"rigid"``."""
+    """Spec extras that build ``hand`` (:data:`HANDS`) of the robot ``robot_xml`` (default
+    the built-in): none for ``"soft"``, :func:`stiffen_hand` for ``"rigid"``."""
     if hand not in HANDS:
         raise ValueError(f"hand must be one of {HANDS}, got {hand!r}")
-    return () if hand == "soft" else (partial(stiffen_hand, factor=factor),)
+    if hand == "soft":
+        return ()
+    if robot_xml is None:
+        return (partial(stiffen_hand, factor=factor),)
+    desc = describe_file(robot_xml)
+    return (partial(stiffen_hand, factor=factor, joints=desc.hand_joints, motor=desc.motor),)
 
 
 def _id(model: mujoco.MjModel, objtype: mujoco.mjtObj, name: str, prefix: str) -> int:
@@ -200,11 +239,13 @@ def _id(model: mujoco.MjModel, objtype: mujoco.mjtObj, name: str, prefix: str) -
 class RobotIndex:
     """Indices of the robot's elements in one compiled model (for MjData / mjx.Data access).
 
-    ``arm_qpos [7]``, ``hand_qpos [19]``, ``arm_dof [7]``, ``hand_dof [19]``, ``arm_actuators
-    [7]`` (position targets in rad), ``motor`` (the synergy actuator; ctrl = tendon length target,
-    see :func:`tendon_ctrl`), ``poke_eq [19]`` (equality ids that lock the poke posture; turn on
-    via ``eq_active``), ``force_adr`` / ``torque_adr`` (``sensordata`` slices of 3), ``wrist_body``
-    and ``tip_sites [5]`` (see :data:`FINGER_TIPS`).
+    ``arm_qpos [n_arm]``, ``hand_qpos [NJ]``, ``arm_dof [n_arm]``, ``hand_dof [NJ]``,
+    ``arm_actuators [n_arm]`` (position targets in rad), ``motor`` (the synergy actuator; ctrl =
+    tendon length target, see :func:`tendon_ctrl`), ``poke_eq [NJ]`` (equality ids that lock the
+    poke posture, empty for a robot without one; turn on via ``eq_active``), ``force_adr`` /
+    ``torque_adr`` (``sensordata`` slices of 3), ``wrist_body`` and ``tip_sites`` (the
+    SoftHand's :data:`FINGER_TIPS`; sites named ``*_tip`` below the wrist). The built-in robot
+    has ``n_arm = 7``, ``NJ = 19``.
     """
 
     arm_qpos: tuple[int, ...]
@@ -221,25 +262,24 @@ class RobotIndex:
 
 
 def robot_index(model: mujoco.MjModel, *, prefix: str = PREFIX) -> RobotIndex:
-    """Look up the robot's elements in ``model``. A fixed-arm model has empty arm entries."""
-    jt, act = mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_ACTUATOR
-    arm = [mujoco.mj_name2id(model, jt, prefix + n) for n in ARM_JOINTS]
-    arm = [j for j in arm if j >= 0]
-    hand = [_id(model, jt, n, prefix) for n in HAND_JOINTS]
-    arm_act = [mujoco.mj_name2id(model, act, prefix + n) for n in ARM_JOINTS]
-    sens = mujoco.mjtObj.mjOBJ_SENSOR
+    """Look up the robot's elements in ``model`` (:func:`~nbpe.robot.description.describe`).
+    A fixed-arm model has empty arm entries."""
+    desc = describe(model, prefix=prefix, require_arm=False)
+    obj = mujoco.mjtObj
+    arm = [_id(model, obj.mjOBJ_JOINT, n, prefix) for n in desc.arm_joints]
+    hand = [_id(model, obj.mjOBJ_JOINT, n, prefix) for n in desc.hand_joints]
+    sens = obj.mjOBJ_SENSOR
     return RobotIndex(
         arm_qpos=tuple(int(model.jnt_qposadr[j]) for j in arm),
         hand_qpos=tuple(int(model.jnt_qposadr[j]) for j in hand),
         arm_dof=tuple(int(model.jnt_dofadr[j]) for j in arm),
         hand_dof=tuple(int(model.jnt_dofadr[j]) for j in hand),
-        arm_actuators=tuple(a for a in arm_act if a >= 0),
-        motor=_id(model, act, MOTOR, prefix),
-        poke_eq=tuple(_id(model, mujoco.mjtObj.mjOBJ_EQUALITY, POKE_EQ_PREFIX + n, prefix)
-                      for n in HAND_JOINTS),
-        force_adr=int(model.sensor_adr[_id(model, sens, WRIST_FORCE, prefix)]),
-        torque_adr=int(model.sensor_adr[_id(model, sens, WRIST_TORQUE, prefix)]),
-        wrist_body=_id(model, mujoco.mjtObj.mjOBJ_BODY, WRIST_BODY, prefix),
-        tip_sites=tuple(_id(model, mujoco.mjtObj.mjOBJ_SITE, n, prefix) for n in FINGER_TIPS),
+        arm_actuators=tuple(_id(model, obj.mjOBJ_ACTUATOR, n, prefix)
+                            for n in desc.arm_actuators),
+        motor=_id(model, obj.mjOBJ_ACTUATOR, desc.motor, prefix),
+        poke_eq=tuple(_id(model, obj.mjOBJ_EQUALITY, n, prefix) for n in desc.poke_equalities),
+        force_adr=int(model.sensor_adr[_id(model, sens, desc.force_sensor, prefix)]),
+        torque_adr=int(model.sensor_adr[_id(model, sens, desc.torque_sensor, prefix)]),
+        wrist_body=_id(model, obj.mjOBJ_BODY, desc.wrist_body, prefix),
+        tip_sites=tuple(_id(model, obj.mjOBJ_SITE, n, prefix) for n in desc.tip_sites),
     )
-

@@ -14,7 +14,6 @@ import numpy as np
 from nbpe import se3
 from nbpe.robot.geometry import RobotGeometry
 from nbpe.robot.kinematics import _contact_jacobian, forward_kinematics
-from nbpe.robot.mjcf import N_ARM
 from nbpe.robot.synergy import POKE, SynergyParams, hand_compliance, hand_posture
 from nbpe.types import Actions, Sweep
 
@@ -26,7 +25,7 @@ def sweep(geom: RobotGeometry, params: SynergyParams, actions_one: Actions, *,
     """Sphere model, labels and contact Jacobians along one (unbatched) action.
 
     Args:
-      actions_one: ``primitive []``, ``wrist [T, 7]``, ``sigma [T]``, ``q_arm [T, 7]``
+      actions_one: ``primitive []``, ``wrist [T, 7]``, ``sigma [T]``, ``q_arm [T, n_arm]``
         (``valid`` is ignored). The arm follows ``q_arm``; the hand takes its contact-free
         configuration q0(t) (:func:`hand_posture`).
       rigid_hand: the hand made rigid (:func:`stiffen_hand`): every sphere is rigid for every
@@ -38,8 +37,8 @@ def sweep(geom: RobotGeometry, params: SynergyParams, actions_one: Actions, *,
       (spring) or ``A`` (grasp).
     """
     q_arm = jnp.asarray(actions_one.q_arm, jnp.float32)
-    if q_arm.ndim != 2 or q_arm.shape[-1] != N_ARM:
-        raise ValueError(f"actions_one.q_arm must be [T, {N_ARM}] (unbatched), got "
+    if q_arm.ndim != 2 or q_arm.shape[-1] != geom.n_arm:
+        raise ValueError(f"actions_one.q_arm must be [T, {geom.n_arm}] (unbatched), got "
                          f"{q_arm.shape}")
     primitive = jnp.asarray(actions_one.primitive, jnp.int32)
     q_hand = hand_posture(params, primitive, actions_one.sigma)  # [T, NJ]

@@ -15,7 +15,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from nbpe.robot.mjcf import HAND_JOINTS, MOTOR, N_HAND, POKE_EQ_PREFIX, PREFIX, TENDON, _id
+from nbpe.robot.description import describe
+from nbpe.robot.mjcf import PREFIX, _id
 from nbpe.types import pytree_dataclass
 
 Array = jax.Array
@@ -29,11 +30,12 @@ class SynergyParams:
     """Adaptive-synergy parameters of the hand, read from the MJCF.
 
     Attributes:
-      E: ``[19]`` joint stiffness (diagonal of E), N*m/rad.
-      R: ``[19]`` tendon transmission ratios (tendon length per joint angle), m/rad.
+      E: ``[NJ]`` joint stiffness (diagonal of E), N*m/rad (``NJ = 19`` for the SoftHand).
+      R: ``[NJ]`` tendon transmission ratios (tendon length per joint angle), m/rad.
       sigma_scale: ``[]`` tendon displacement (m) at synergy value sigma = 1 (closed hand).
-      q_open: ``[19]`` spring rest posture (the open hand), rad.
-      q_poke: ``[19]`` poke posture (fist with the index extended), rad.
+      q_open: ``[NJ]`` spring rest posture (the open hand), rad.
+      q_poke: ``[NJ]`` poke posture (fist with the index extended), rad; ``q_open`` for a
+        robot without poke equalities (it offers no poke primitive).
       ctrl_slack: ``[]`` motor ctrl (tendon length target, m) that leaves the tendon slack.
     """
 
@@ -48,15 +50,17 @@ class SynergyParams:
     def from_mjmodel(cls, model: mujoco.MjModel, *, prefix: str = PREFIX) -> SynergyParams:
         """Read E (joint stiffness), R (tendon coefficients), the open posture (springref), the
         poke posture (poke equality constants) and sigma_scale (motor ctrlrange top minus the
-        open-hand tendon length) from ``model``."""
-        jid = [_id(model, mujoco.mjtObj.mjOBJ_JOINT, n, prefix) for n in HAND_JOINTS]
+        open-hand tendon length) from ``model``; the parts are found by
+        :func:`~nbpe.robot.description.describe`."""
+        desc = describe(model, prefix=prefix, require_arm=False)
+        jid = [_id(model, mujoco.mjtObj.mjOBJ_JOINT, n, prefix) for n in desc.hand_joints]
         qadr = model.jnt_qposadr[jid]
         stiffness = model.jnt_stiffness[jid]
         if np.any(stiffness <= 0):
             raise ValueError("every hand joint needs a positive stiffness")
         q_open = model.qpos_spring[qadr]
-        tendon = _id(model, mujoco.mjtObj.mjOBJ_TENDON, TENDON, prefix)
-        coef = np.zeros(N_HAND)
+        tendon = _id(model, mujoco.mjtObj.mjOBJ_TENDON, desc.tendon, prefix)
+        coef = np.zeros(len(jid))
         pos_of = {j: k for k, j in enumerate(jid)}
         for w in range(model.tendon_adr[tendon], model.tendon_adr[tendon] +
                        model.tendon_num[tendon]):
@@ -65,21 +69,20 @@ class SynergyParams:
             if model.wrap_objid[w] not in pos_of:
                 raise ValueError("synergy tendon couples a joint outside the hand")
             coef[pos_of[model.wrap_objid[w]]] = model.wrap_prm[w]
-        motor = _id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, MOTOR, prefix)
+        motor = _id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, desc.motor, prefix)
         if model.actuator_trnid[motor, 0] != tendon:
-            raise ValueError(f"{MOTOR!r} must drive the {TENDON!r} tendon")
+            raise ValueError(f"{desc.motor!r} must drive the {desc.tendon!r} tendon")
         ctrl_lo, ctrl_hi = model.actuator_ctrlrange[motor]
         open_len = float(coef @ q_open)
-        q_poke = np.array([model.eq_data[_id(model, mujoco.mjtObj.mjOBJ_EQUALITY,
-                                             POKE_EQ_PREFIX + n, prefix), 0]
-                           for n in HAND_JOINTS])
+        q_poke = np.array([model.eq_data[_id(model, mujoco.mjtObj.mjOBJ_EQUALITY, n, prefix), 0]
+                           for n in desc.poke_equalities]) if desc.poke_equalities else q_open
         f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
         return cls(E=f32(stiffness), R=f32(coef), sigma_scale=f32(ctrl_hi - open_len),
                    q_open=f32(q_open), q_poke=f32(q_poke), ctrl_slack=f32(ctrl_lo))
 
 
 def synergy_matrices(params: SynergyParams) -> tuple[Array, Array]:
-    """``A [19, 19]`` (rad per N*m) and ``B [19]`` (rad per m of tendon) of eq. 12."""
+    """``A [NJ, NJ]`` (rad per N*m) and ``B [NJ]`` (rad per m of tendon) of eq. 12."""
     e_inv = 1.0 / params.E
     er = e_inv * params.R  # E^-1 R^T, [NJ]
     ree = jnp.dot(params.R, er)  # R E^-1 R^T, scalar (one synergy)
@@ -92,8 +95,8 @@ def hand_configuration(params: SynergyParams, sigma: Array, tau: Array) -> Array
 
     Args:
       sigma: ``[...]`` synergy value (0 open, 1 closed).
-      tau: ``[..., 19]`` joint torques ``J^T f_c`` (N*m).
-    Returns: ``[..., 19]`` rad.
+      tau: ``[..., NJ]`` joint torques ``J^T f_c`` (N*m).
+    Returns: ``[..., NJ]`` rad.
     """
     a, b = synergy_matrices(params)
     sigma = jnp.asarray(sigma, jnp.float32)
@@ -101,13 +104,13 @@ def hand_configuration(params: SynergyParams, sigma: Array, tau: Array) -> Array
 
 
 def slack_hand_configuration(params: SynergyParams, tau: Array) -> Array:
-    """Slack tendon (spring primitive): ``q = q_open + E^-1 tau``. ``[..., 19]``."""
+    """Slack tendon (spring primitive): ``q = q_open + E^-1 tau``. ``[..., NJ]``."""
     return params.q_open + jnp.asarray(tau) / params.E
 
 
 def hand_posture(params: SynergyParams, primitive: Array, sigma: Array) -> Array:
     """Contact-free hand configuration q0 of a primitive at synergy value ``sigma [...]``:
-    open (spring), ``q_open + B sigma_scale sigma`` (grasp) or the poke posture. ``[..., 19]``."""
+    open (spring), ``q_open + B sigma_scale sigma`` (grasp) or the poke posture. ``[..., NJ]``."""
     _, b = synergy_matrices(params)
     sigma = jnp.asarray(sigma, jnp.float32)[..., None]
     grasp = params.q_open + params.sigma_scale * sigma * b
@@ -118,7 +121,7 @@ def hand_posture(params: SynergyParams, primitive: Array, sigma: Array) -> Array
 
 
 def hand_compliance(params: SynergyParams, primitive: Array) -> Array:
-    """Joint deflection per unit joint torque in a primitive's hand mode. ``[19, 19]``:
+    """Joint deflection per unit joint torque in a primitive's hand mode. ``[NJ, NJ]``:
     ``E^-1`` (slack tendon, spring), ``A`` (held tendon, grasp), 0 (locked poke fist)."""
     a, _ = synergy_matrices(params)
     slack = jnp.diag(1.0 / params.E)
