@@ -191,7 +191,7 @@ def _sigma_profile(primitive: Array, config: ActionConfig) -> Array:
 
 def _ik_along(geom: RobotGeometry, wrist: Array, config: ActionConfig) -> tuple[Array, Array]:
     """IK for ``wrist [A, T, 7]``: the pre-action pose from the default posture, then each
-    waypoint warm-started from the previous one. Returns ``q [A, T, 7]``, ``ok [A, T]``."""
+    waypoint warm-started from the previous one. Returns ``q [A, T, n_arm]``, ``ok [A, T]``."""
     q0, ok0, _, _ = robot.solve_ik(geom, wrist[:, 0], robot.ready_posture(geom),
                                    iters=config.ik_iters_first, damping=config.ik_damping)
 

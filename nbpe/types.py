@@ -83,7 +83,8 @@ class Actions:
       primitive: ``[A]`` int32, index into ``nbpe.actions.PRIMITIVES``.
       wrist: ``[A, T, 7]`` wrist (hand base) pose per waypoint, world frame.
       sigma: ``[A, T]`` synergy (motor) value per waypoint, 0 = open, 1 = closed.
-      q_arm: ``[A, T, 7]`` arm joint angles (rad) realising ``wrist`` (from IK).
+      q_arm: ``[A, T, n_arm]`` arm joint angles (rad) realising ``wrist`` (from IK; 7 for the
+        built-in arm).
       valid: ``[A]`` bool, reachable and collision-free at the pre-action pose.
     """
 

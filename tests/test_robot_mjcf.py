@@ -217,3 +217,23 @@ def test_estimate_plan_update_with_the_new_robot(tmp_path):
     assert s.step == 1
     w = np.exp(np.asarray(s.log_w, np.float64))
     assert np.all(np.isfinite(s.log_w[np.isfinite(s.log_w)])) and w.sum() == pytest.approx(1.0)
+
+
+def test_rigid_variant_of_the_new_robot():
+    """``hand="rigid"`` stiffens the new robot's own hand joints and motor (its names come from
+    its description), and the unloaded closure stays where the soft one is (eq. 12's ``B`` is
+    invariant under ``E -> k E``)."""
+    soft = robot.load_robot_model(robot_xml=ROBOT)
+    rigid = robot.load_robot_model(robot_xml=ROBOT, hand="rigid")
+    desc = robot.describe_file(ROBOT)
+    for n in desc.hand_joints:
+        j = robot.PREFIX + n
+        assert rigid.joint(j).stiffness[0] == pytest.approx(
+            robot.RIGID_HAND_FACTOR * soft.joint(j).stiffness[0])
+    motor = robot.PREFIX + desc.motor
+    assert rigid.actuator(motor).gainprm[0] == pytest.approx(
+        robot.RIGID_HAND_FACTOR * soft.actuator(motor).gainprm[0])
+    p_soft = robot.SynergyParams.from_mjmodel(soft)
+    p_rigid = robot.SynergyParams.from_mjmodel(rigid)
+    np.testing.assert_allclose(robot.hand_posture(p_rigid, robot.GRASP, 1.0),
+                               robot.hand_posture(p_soft, robot.GRASP, 1.0), rtol=1e-5)

@@ -51,9 +51,6 @@
     is the poke posture: index 0; middle/ring/little MCP 1.5, PIP 1.6, DIP 1.0; thumb 1.0/0.7/0.6.
   Masses: palm 0.35 kg, phalanges 0.01 kg each (SoftHand ~0.5 kg).
 
-  READY POSTURE: the custom numeric `nbpe_ready_arm` (rad) is the IK's seed, the hand in front
-  of the base, palm down (nbpe.robot.description).
-
   GEOMETRY: convex primitives only (boxes, capsules) so MJX can collide them. Geom group 2 =
   rigid links (arm, sensor, palm), group 3 = compliant finger phalanges; the depth camera ignores
   both. contype = 2, conaffinity = 1: robot geoms collide with the table and the object (default
@@ -62,9 +59,6 @@
 <mujoco model="lwr4_softhand">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="0.002" integrator="implicitfast"/>
-  <custom>
-    <numeric name="nbpe_ready_arm" data="0 0.6 0 1.2 0 0.9 0"/>
-  </custom>
 
   <default>
     <geom contype="2" conaffinity="1" condim="3" friction="0.8 0.02 0.001" rgba="0.8 0.45 0.1 1"/>

@@ -4,8 +4,8 @@ pose) pairs at once in ``mujoco.mjx`` (:func:`make_mjx_rollout`, for validating 
 model of :mod:`nbpe.gain` and calibrating the thresholds).
 
 One action (``nbpe.types.Actions`` without the leading axis: ``primitive []``, ``wrist [T, 7]``,
-``sigma [T]``, ``q_arm [T, 7]``) is executed against the *true* object, a free body with its mass
-on the table. Both engines use the same model (:func:`build_execution_model`), plan and
+``sigma [T]``, ``q_arm [T, n_arm]``) is executed against the *true* object, a free body with its
+mass on the table. Both engines use the same model (:func:`build_execution_model`), plan and
 controller (:mod:`nbpe.execute.plan`) and stopping rule (:mod:`nbpe.stop_rule`):
 
 **Free-space segment.** The paper (§III-E) delegates the motion from the current robot state to

@@ -189,7 +189,7 @@ def execute_action(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeomet
         executed configurations is :func:`executed_sweep`).
       params: synergy parameters of the same model.
       action_one: one action (``primitive []``, ``wrist [T, 7]``, ``sigma [T]``,
-        ``q_arm [T, 7]``).
+        ``q_arm [T, n_arm]``).
       config: controller, thresholds and references.
       key: PRNG key for the measurement noise (required iff ``config.noisy``).
     Returns: :class:`ExecutionResult`.

@@ -29,7 +29,8 @@ Any of the names above can be replaced in the file by ``<custom><text name="nbpe
 data="<name>"/></custom>`` with role ``wrist_body``, ``sensor_body``, ``ft_site``,
 ``force_sensor``, ``torque_sensor``, ``tendon``, ``motor`` or ``poke_prefix``. Optional
 numerics: ``nbpe_ready_arm`` (one value per arm joint, rad: the IK's seed posture, the hand in
-front of the base; default the joints' ``qpos0`` clipped to their limits), ``nbpe_lead`` (9
+front of the base; default :data:`BUILTIN_READY_ARM` for the built-in arm's joints, else the
+joints' ``qpos0`` clipped to their limits), ``nbpe_lead`` (9
 values: the hand-frame direction that leads along the approach for spring, grasp and poke;
 default ``-x``, ``+x``, ``+z``, the SoftHand's back, palm and index tip), and the text
 ``nbpe_primitives`` (space-separated subset of spring, grasp, poke; default all the robot
@@ -51,6 +52,9 @@ ROLE_DEFAULTS = {"wrist_body": "hand_base", "sensor_body": "ft_sensor", "ft_site
                  "force_sensor": "wrist_force", "torque_sensor": "wrist_torque",
                  "tendon": "synergy", "motor": "synergy_motor", "poke_prefix": "poke_"}
 """The conventional name of each role (``nbpe_<role>`` custom texts override them)."""
+BUILTIN_READY_ARM = {tuple(f"lwr_a{i}" for i in range(1, 8)): (0.0, 0.6, 0.0, 1.2, 0.0, 0.9, 0.0)}
+"""The built-in arm's ready posture (rad; its MJCF names the arm joints ``lwr_a1 .. lwr_a7``):
+the hand in front of the base, palm down."""
 RIGID_GROUP, COMPLIANT_GROUP = 2, 3
 _SPHERE_TYPES = tuple(int(t) for t in (mujoco.mjtGeom.mjGEOM_SPHERE,
                                         mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_BOX))
@@ -280,7 +284,10 @@ def discover(model: mujoco.MjModel, *, prefix: str = "robot/", require_arm: bool
                             "a capsule")
 
     ready = _numeric(model, prefix, "ready_arm") if arm else np.zeros(0)
-    if ready is None:
+    builtin = BUILTIN_READY_ARM.get(tuple(jname(j) for j in arm))
+    if ready is None and builtin is not None:
+        ready = np.asarray(builtin)
+    elif ready is None:
         ready = np.clip(model.qpos0[model.jnt_qposadr[arm]], model.jnt_range[arm, 0],
                         model.jnt_range[arm, 1]) if arm else np.zeros(0)
     elif ready.shape != (len(arm),):

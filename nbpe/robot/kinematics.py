@@ -268,7 +268,7 @@ def solve_ik(geom: RobotGeometry, target_wrist: Array, q_init: Array, *, iters: 
 
 def default_arm_posture() -> Array:
     """The built-in arm's "ready" posture (rad) with the hand in front of the base, palm down
-    (the ``nbpe_ready_arm`` numeric of its MJCF). ``[7]``."""
+    (``nbpe.robot.description.BUILTIN_READY_ARM``). ``[7]``."""
     return jnp.asarray([0.0, 0.6, 0.0, 1.2, 0.0, 0.9, 0.0], jnp.float32)
 
 
