@@ -237,3 +237,29 @@ def test_rigid_variant_of_the_new_robot():
     p_rigid = robot.SynergyParams.from_mjmodel(rigid)
     np.testing.assert_allclose(robot.hand_posture(p_rigid, robot.GRASP, 1.0),
                                robot.hand_posture(p_soft, robot.GRASP, 1.0), rtol=1e-5)
+
+
+def test_run_with_a_robot_without_poke(tmp_path):
+    """A robot without poke equalities runs with the primitives it offers; asking it for a
+    poke is refused."""
+    text = ROBOT.read_text()
+    start, end = text.index("<equality>"), text.index("</equality>") + len("</equality>")
+    no_poke = tmp_path / "no_poke.xml"
+    no_poke.write_text(text[:start] + text[end:])
+    out = tmp_path / "run"
+    assert cli.main(["run", "--robot", str(no_poke), "--out", str(out), "--no-figures",
+                     "--quiet", *RUN_FLAGS]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["config"]["primitives"] == ["spring", "grasp"]
+    assert {s["primitive"] for s in metrics["steps"]} <= {"spring", "grasp"}
+    from nbpe import episode
+    from nbpe import scene as scene_mod
+    from nbpe.pipeline import Pipeline
+
+    cfg = episode.auto_config(robot=str(no_poke), n_hypotheses=8, n_points=50, n_candidates=8,
+                              n_waypoints=8, prior_steps=20)
+    pipe = Pipeline.from_scene(scene_mod.default_scene(), cfg, seed=3)
+    state0 = pipe.observe(pipe.capture(pipe.world.new_data(), key=jax.random.PRNGKey(0)),
+                          key=jax.random.PRNGKey(1))
+    with pytest.raises(ValueError, match="does not offer"):
+        pipe.plan(state0, key=jax.random.PRNGKey(2))

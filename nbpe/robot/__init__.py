@@ -1,4 +1,5 @@
-"""Arm + SoftHand: MJCF assembly, JAX kinematics, sphere model, IK and the adaptive-synergy model.
+"""The robot (the built-in arm + SoftHand or a user's MJCF): MJCF assembly, JAX kinematics, sphere
+model, IK and the adaptive-synergy model.
 
 One module per concept, every public name re-exported here (``nbpe.robot.<name>``):
 
