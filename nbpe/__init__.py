@@ -44,8 +44,8 @@ _EXPORTS: dict[str, str] = {
         "nbpe.actions": ("PRIMITIVES", "ActionConfig", "sample_candidates"),
         "nbpe.belief": (
             "Belief", "BeliefCollapsed", "OccupancyEvidence", "PoseSpread", "SpreadCriterion",
-            "best_pose", "cell_table", "check_belief", "effective_sample_size", "entropy",
-            "make_belief", "mass_within", "mean_pose", "occupancy_log_ratio",
+            "best_pose", "cell_table", "check_belief", "densest_pose", "effective_sample_size",
+            "entropy", "make_belief", "mass_within", "mean_pose", "occupancy_log_ratio",
             "occupancy_posterior", "pose_spread", "prune", "reweight_by_occupancy",
         ),
         "nbpe.episode": ("EpisodeConfig", "EpisodeResult", "auto_config", "run_episode"),
@@ -72,6 +72,9 @@ _EXPORTS: dict[str, str] = {
         "nbpe.pipeline": (
             "LoopState", "Outcome", "Pipeline", "Plan", "PriorStages", "World", "choose",
             "realised_gain",
+        ),
+        "nbpe.physics_check": (
+            "PhysicsCheck", "PhysicsCheckResult", "check_outcome", "stop_log_likelihood",
         ),
         "nbpe.prior": (
             "PriorConfig", "PriorSample", "overlap_score", "prior_log_weights", "sample_prior",

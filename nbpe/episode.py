@@ -167,7 +167,7 @@ class EpisodeConfig:
     refine: refine_mod.RefineConfig | None = None
     look_again: motion_mod.MotionConfig | None = motion_mod.MotionConfig()
     spread_stop: belief_mod.SpreadCriterion | None = belief_mod.SpreadCriterion()
-    physics_check: physics_check_mod.PhysicsCheck | None = None
+    physics_check: physics_check_mod.PhysicsCheck | None = physics_check_mod.PhysicsCheck()
     estimator: Literal["best", "densest"] = "best"
 
     def __post_init__(self) -> None:

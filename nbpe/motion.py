@@ -92,7 +92,7 @@ class MotionConfig:
     min_points: int = 30
     table_z: float = 0.0
     table_crop: float = 0.005
-    relocalise: Literal["reset", "transport"] = "reset"
+    relocalise: Literal["reset", "transport"] = "transport"
 
     def __post_init__(self) -> None:
         if self.relocalise not in RELOCALISE_MODES:
