@@ -122,7 +122,7 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--physics-check", action=argparse.BooleanOptionalAction, default=None,
                     help="replay each action in physics at the top hypotheses "
                          "(EpisodeConfig.physics_check; default: nbpe run's)")
-    ap.add_argument("--estimator", choices=("best", "densest"), default=None,
+    ap.add_argument("--estimator", choices=("best", "densest", "mode_mean"), default=None,
                     help="the reported pose (EpisodeConfig.estimator; default: nbpe run's)")
     ap.add_argument("--relocalise", choices=("reset", "transport"), default=None,
                     help="after a detected motion: build the belief again or move it "
@@ -312,12 +312,12 @@ def evaluation_record(result: Any) -> dict[str, Any]:
         # Both estimators' errors per snapshot (whichever the episode reports): the tight
         # success of each, from one run.
         "errors_by_estimator": {name: [list(s.errors[name]) for s in result.snapshots]
-                                for name in ("best", "densest")},
+                                for name in result.snapshots[-1].errors},
         "success_tight_by_estimator": {
             name: float(result.snapshots[-1].errors[name][0] < TIGHT_POSITION
                         and result.snapshots[-1].errors[name][1] < TIGHT_ROTATION_DEG
                         and len(result.steps) <= cfg.max_actions)
-            for name in ("best", "densest")},
+            for name in result.snapshots[-1].errors},
     })
     return rec
 

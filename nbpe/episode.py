@@ -40,6 +40,7 @@ Array = jax.Array
 
 
 FINGER_STOPS = ("touch", "joint_offset")
+ESTIMATORS = ("best", "densest", "mode_mean")
 
 
 _SMALL_SPHERE = 0.01  # m: the SoftHand's phalanx spheres are 8-10 mm, its palm and wrist 15-20 mm
@@ -122,7 +123,9 @@ class EpisodeConfig:
         ``None``: the entropy threshold alone. Either criterion stops the loop.
       estimator: the pose the episode reports (:func:`estimate`): the heaviest hypothesis
         (``"best"``) or the centre of the heaviest 5 mm / 5 deg ball of hypotheses
-        (``"densest"``), which a flat belief does not hand to one outlying particle.
+        (``"densest"``), which a flat belief does not hand to one outlying particle, or the
+        weighted mean of the heaviest 1 cm / 15 deg mode (``"mode_mean"``), finer than the
+        particles once the evidence has gathered the weight there.
       physics_check: after each action, replay it in the executor's physics at the belief's
         heaviest hypotheses and weigh each by whether physics' stop there agrees with the
         observed one (``nbpe.physics_check.PhysicsCheck``); the update's fast-model evidence is
@@ -168,7 +171,7 @@ class EpisodeConfig:
     look_again: motion_mod.MotionConfig | None = motion_mod.MotionConfig()
     spread_stop: belief_mod.SpreadCriterion | None = belief_mod.SpreadCriterion()
     physics_check: physics_check_mod.PhysicsCheck | None = physics_check_mod.PhysicsCheck()
-    estimator: Literal["best", "densest"] = "best"
+    estimator: Literal["best", "densest", "mode_mean"] = "best"
 
     def __post_init__(self) -> None:
         for name in ("n_hypotheses", "n_points", "n_candidates", "n_waypoints", "prior_steps",
@@ -201,8 +204,8 @@ class EpisodeConfig:
         if self.finger_stop not in FINGER_STOPS:
             raise ValueError(f"EpisodeConfig.finger_stop must be one of {FINGER_STOPS}, got "
                              f"{self.finger_stop!r}")
-        if self.estimator not in ("best", "densest"):
-            raise ValueError(f"EpisodeConfig.estimator must be 'best' or 'densest', got "
+        if self.estimator not in ESTIMATORS:
+            raise ValueError(f"EpisodeConfig.estimator must be one of {ESTIMATORS}, got "
                              f"{self.estimator!r}")
         if self.robot is not None and (not isinstance(self.robot, str) or not self.robot):
             raise ValueError(f"EpisodeConfig.robot must be None or an MJCF path, got "
@@ -412,29 +415,33 @@ def _object_pose(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
 
 
 def estimate(b: belief_mod.Belief, symmetry: se3.Symmetry,
-             estimator: Literal["best", "densest"] = "best") -> np.ndarray:
-    """``[7]`` the belief's pose estimate: the heaviest hypothesis (``"best"``) or the centre
-    of the heaviest 5 mm / 5 deg ball (``"densest"``, ``nbpe.belief.densest_pose``)."""
+             estimator: Literal["best", "densest", "mode_mean"] = "best") -> np.ndarray:
+    """``[7]`` the belief's pose estimate: the heaviest hypothesis (``"best"``), the centre
+    of the heaviest 5 mm / 5 deg ball (``"densest"``, ``nbpe.belief.densest_pose``) or the
+    weighted mean of the heaviest 1 cm / 15 deg mode (``"mode_mean"``,
+    ``nbpe.belief.mode_mean_pose``)."""
     if estimator == "densest":
         return np.asarray(belief_mod.densest_pose(b, symmetry)[0])
+    if estimator == "mode_mean":
+        return np.asarray(belief_mod.mode_mean_pose(b, symmetry))
     if estimator != "best":
-        raise ValueError(f"estimator must be 'best' or 'densest', got {estimator!r}")
+        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
     return np.asarray(belief_mod.best_pose(b))
 
 
 def snapshot(b: belief_mod.Belief, true_pose: np.ndarray, symmetry: se3.Symmetry, *,
-             estimator: Literal["best", "densest"] = "best") -> BeliefSnapshot:
+             estimator: Literal["best", "densest", "mode_mean"] = "best") -> BeliefSnapshot:
     """The belief now; the pose error of its :func:`estimate` is taken modulo the object's
     symmetries (a box turned over, a bottle turned about its axis are the same pose), the
     position at the centroid."""
     errors = {}
-    for name in ("best", "densest"):
+    for name in ESTIMATORS:
         pos_err, rot_err = se3.pose_error_sym(jnp.asarray(true_pose, jnp.float32),
                                               jnp.asarray(estimate(b, symmetry, name)),
                                               symmetry)
         errors[name] = (float(pos_err), float(np.degrees(float(rot_err))))
     if estimator not in errors:
-        raise ValueError(f"estimator must be 'best' or 'densest', got {estimator!r}")
+        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
     spread = belief_mod.pose_spread(b, symmetry)
     return BeliefSnapshot(
         poses=np.asarray(b.poses), log_w=np.asarray(b.log_w),

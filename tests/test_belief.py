@@ -424,3 +424,36 @@ def test_densest_pose_against_a_brute_force_loop(axis):
     i = int(np.argmax(mass + 1e-6 * w))  # equal balls: the heavier centre
     assert float(m) == pytest.approx(mass[i], abs=1e-5)
     np.testing.assert_allclose(np.asarray(pose), np.asarray(b.poses)[i], atol=1e-7)
+
+
+def test_mode_mean_pose_is_the_weighted_mean_of_the_heaviest_mode():
+    """Two modes: the heavier one's members average to its weighted mean (small spreads, so
+    the normalised quaternion sum is the mean); the lighter mode is ignored; equal under a
+    symmetric copy of one member."""
+    from nbpe import se3
+
+    rng = np.random.default_rng(5)
+    near = Rotation.from_rotvec(np.array([[0, 0, a] for a in np.radians([-4.0, 0.0, 6.0])]))
+    far = Rotation.from_rotvec(np.array([[0, 0, np.radians(90.0)]]))
+    q = np.concatenate([near.as_quat(), far.as_quat()])[:, [3, 0, 1, 2]]
+    pos = np.concatenate([rng.normal(size=(3, 3)) * 0.002, [[0.05, 0.0, 0.0]]])
+    poses = np.concatenate([pos, q], axis=1).astype(np.float32)
+    w = np.array([0.3, 0.2, 0.2, 0.3])
+    sym = se3.Symmetry(quats=np.array([[1.0, 0, 0, 0], [0.0, 1.0, 0, 0]]), axis=None,
+                       center=np.zeros(3))
+    surf = SurfaceModel(points=np.zeros((4, 3), np.float32),
+                        normals=np.tile(np.float32([0, 0, 1]), (4, 1)))
+    b = bm.make_belief(poses, np.log(w).astype(np.float32), surf, SPEC)
+    got = np.asarray(bm.mode_mean_pose(b, sym, position=0.01, rotation_deg=15.0))
+    wm = w[:3] / w[:3].sum()
+    np.testing.assert_allclose(got[:3], (wm[:, None] * pos[:3]).sum(0), atol=1e-6)
+    want_yaw = float((wm * np.radians([-4.0, 0.0, 6.0])).sum())
+    got_yaw = Rotation.from_quat(got[[4, 5, 6, 3]]).as_rotvec()[2]
+    assert got_yaw == pytest.approx(want_yaw, abs=2e-4)
+    # A member replaced by its symmetric copy (turned half about x) gives the same mean.
+    flipped = poses.copy()
+    flipped[1, 3:] = np.asarray(se3.quat_mul(poses[1, 3:], np.float32([0, 1, 0, 0])))
+    b2 = bm.make_belief(flipped, np.log(w).astype(np.float32), surf, SPEC)
+    got2 = np.asarray(bm.mode_mean_pose(b2, sym, position=0.01, rotation_deg=15.0))
+    pe, re = se3.pose_error_sym(got, got2, sym)
+    assert float(pe) < 1e-5 and float(re) < 1e-3

@@ -32,6 +32,7 @@ from nbpe.belief.spread import (
     SpreadCriterion,
     densest_pose,
     mass_within,
+    mode_mean_pose,
     pose_spread,
 )
 
@@ -39,6 +40,6 @@ __all__ = [
     "Belief", "BeliefCollapsed", "CellTable", "OccupancyEvidence", "PoseSpread",
     "SpreadCriterion", "best_pose", "cell_table", "check_belief", "densest_pose",
     "effective_sample_size", "entropy", "hypotheses_of", "log_normalize", "make_belief",
-    "mass_within", "mean_pose", "normals_of", "occupancy_log_ratio", "occupancy_posterior",
-    "pose_spread", "prune", "reweight_by_occupancy",
+    "mass_within", "mean_pose", "mode_mean_pose", "normals_of", "occupancy_log_ratio",
+    "occupancy_posterior", "pose_spread", "prune", "reweight_by_occupancy",
 ]

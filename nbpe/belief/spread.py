@@ -204,3 +204,57 @@ def densest_pose(belief: Belief, symmetry: se3.Symmetry, *, position: float = 0.
                     jnp.asarray(symmetry.center, jnp.float32),
                     jnp.asarray(position, jnp.float32),
                     jnp.asarray(np.radians(rotation_deg), jnp.float32))
+
+
+@jax.jit
+def _mode_mean(poses: Array, log_w: Array, quats: Array, axis: Array, has_axis: Array,
+               center: Array, position: Array, rotation: Array) -> Array:
+    w = _weights(log_w)
+    q = se3.quat_normalize(se3.quaternion(poses))
+    c = se3.position(poses) + se3.quat_rotate(q, center)
+    pos_d = jnp.linalg.norm(c[:, None] - c[None], axis=-1)
+    close = (pos_d <= position) & (_pairwise_rotation(q, quats, axis, has_axis) <= rotation)
+    mass = close.astype(w.dtype) @ w
+    i = jnp.argmax(jnp.where(w > 0, mass + 1e-6 * w, -1.0))
+    wm = jnp.where(close[i], w, 0.0)
+    wm = jnp.where(jnp.sum(wm) > 0, wm, jnp.zeros_like(wm).at[i].set(1.0))
+    wm = wm / jnp.sum(wm)
+    # Each member's rotation as the symmetric copy nearest the mode's centre, sign-aligned.
+    cand = se3.quat_mul(q[:, None, :], quats[None])                  # [H, K, 4]
+    dots = jnp.abs(jnp.sum(cand * q[i][None, None], axis=-1))        # [H, K]
+    best = jnp.take_along_axis(cand, jnp.argmax(dots, axis=1)[:, None, None], axis=1)[:, 0]
+    best = best * jnp.sign(jnp.sum(best * q[i][None], axis=-1, keepdims=True) + 1e-12)
+    q_mean = se3.quat_normalize(jnp.sum(wm[:, None] * best, axis=0))
+    # About a symmetry axis the turn is arbitrary: keep the centre's rotation there.
+    q_mean = jnp.where(has_axis, q[i], q_mean)
+    c_mean = jnp.sum(wm[:, None] * c, axis=0)
+    return se3.make_pose(c_mean - se3.quat_rotate(q_mean, center), q_mean)
+
+
+def mode_mean_pose(belief: Belief, symmetry: se3.Symmetry, *, position: float = 0.01,
+                   rotation_deg: float = 15.0) -> Array:
+    """The weighted mean of the belief's heaviest mode: the hypotheses within ``position``
+    (m, at the centroid) and ``rotation_deg`` of the hypothesis whose such ball holds the most
+    weight, each rotation taken as its symmetric copy nearest that centre (for a body of
+    revolution the centre's rotation is kept, the centroids averaged).
+
+    Particles are a few degrees apart after the prior; once the evidence has gathered the
+    weight into one mode around the truth, its mean lies closer to the truth than the nearest
+    particle. ``[7]``.
+    """
+    if not isinstance(belief, Belief):
+        raise ValueError(f"mode_mean_pose: belief must be a Belief, got "
+                         f"{type(belief).__name__}")
+    if not isinstance(symmetry, se3.Symmetry):
+        raise ValueError(f"mode_mean_pose: symmetry must be an nbpe.se3.Symmetry, got "
+                         f"{type(symmetry).__name__}")
+    if not (position > 0 and rotation_deg > 0):
+        raise ValueError(f"mode_mean_pose: position and rotation_deg must be positive, got "
+                         f"{position}, {rotation_deg}")
+    has_axis = symmetry.axis is not None
+    axis = symmetry.axis if has_axis else (0.0, 0.0, 1.0)
+    return _mode_mean(belief.poses, belief.log_w, jnp.asarray(symmetry.quats, jnp.float32),
+                      jnp.asarray(axis, jnp.float32), jnp.asarray(has_axis),
+                      jnp.asarray(symmetry.center, jnp.float32),
+                      jnp.asarray(position, jnp.float32),
+                      jnp.asarray(np.radians(rotation_deg), jnp.float32))
