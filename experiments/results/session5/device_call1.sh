@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Session 5, device call 1: the loop at main's defaults (A) and with the physics check and the
-# transported belief after a detected motion (B), on five settings, 10 seeds each, on the
+# Session 5, device call 1: the loop without the physics check (A) and at main's defaults (B:
+# the physics check, the transported belief after a detected motion), five settings, on the
 # device machine's CPUs (JAX on the CPU: the CPU default sizes), pinned workers; results in
 # $OUT/r. From the project root, with the wheels in .whl/ (carry [".whl"]).
 set -u
@@ -14,8 +14,8 @@ python3 -c "import jax, mujoco; print(jax.__version__, mujoco.__version__, jax.d
   > "$R/versions.txt" 2>&1
 S=knob_hidden,mug_visible,tall_bottle,thin_plate,bottle_hidden
 P="python3 experiments/eval_pool.py --settings $S --seeds ${SEEDS:-10} --deadline ${DEADLINE:-380}"
-$P --workers 7 --cpu-offset 1 --out "$R/A_main" > "$R/A.log" 2>&1 &
-$P --workers 8 --cpu-offset 8 --out "$R/B_physics_transport" -- --physics-check \
-  --relocalise transport > "$R/B.log" 2>&1 &
+$P --workers 7 --cpu-offset 1 --out "$R/A_no_physics_check" -- --no-physics-check \
+  > "$R/A.log" 2>&1 &
+$P --workers 8 --cpu-offset 8 --out "$R/B_main" > "$R/B.log" 2>&1 &
 wait
 tail -n 2 "$R"/*.log
