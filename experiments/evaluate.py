@@ -286,6 +286,12 @@ def evaluation_record(result: Any) -> dict[str, Any]:
         # The second look (EpisodeConfig.look_again): whether a motion was detected after each
         # action (None: no second look), beside the true displacement ``displacement``.
         "motion_detected": [s.motion_detected for s in result.steps],
+        # The physics check's replays: the share of the replayed weight whose stop agreed with
+        # the observed one, per action (None: no check).
+        "physics_agreement": [None if math.isnan(s.physics_checked_mass)
+                              or s.physics_checked_mass <= 0
+                              else s.physics_agreeing_mass / s.physics_checked_mass
+                              for s in result.steps],
         "ess": [s.ess for s in result.snapshots],
         "true_mass": mass,
         "true_mass_initial": mass[0],

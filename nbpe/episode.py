@@ -347,6 +347,10 @@ class StepRecord:
     ess_before_move: float = float("nan")
     motion_detected: bool | None = None
     motion_estimate: float = float("nan")
+    # The physics check (EpisodeConfig.physics_check): weight of the replayed hypotheses and of
+    # those whose replayed stop agreed with the observed one, before the check (NaN: none).
+    physics_checked_mass: float = float("nan")
+    physics_agreeing_mass: float = float("nan")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -523,6 +527,7 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
         outcome = Outcome.from_execution(ex)
         measured = pipe.measured_sweep(plan.action, outcome)
         state = pipe.bayes_update(state, plan, outcome, sweep=measured)
+        checked = state.checked
         timings["update_s"] = time.perf_counter() - t0
         collapsed = False
         try:
@@ -570,6 +575,8 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
             hand_path=np.asarray(measured.centers),
             sphere_radii=np.asarray(world.geom.sphere_radius),
             predicted_stop=np.asarray(plan.predicted_stop),
+            physics_checked_mass=float("nan") if checked is None else checked.checked_mass,
+            physics_agreeing_mass=float("nan") if checked is None else checked.agreeing_mass,
         ))
         if collapsed:
             termination = "belief collapsed (every hypothesis contradicted by the measurement)"
