@@ -6,27 +6,31 @@ position-controlled arm joints. It finds all of them in the robot's MJCF by the 
 :mod:`nbpe.robot.description` (summarised below); :func:`robot_file_problems` lists, for a
 user's MJCF, every part that is missing or of the wrong kind, and :func:`check_robot_file`
 accepts a file that has them all. The built-in ``assets/robot/lwr4_softhand.xml`` (7-DoF arm +
-19-joint SoftHand) and ``assets/robots/arm6_gripper2.xml`` (6-DoF arm + two-finger
-tendon-driven gripper) meet them. Names are as in the file (nbpe prefixes them with
-``robot/`` when it attaches the robot to a scene).
+19-joint SoftHand), ``assets/robots/arm6_gripper2.xml`` (6-DoF arm + two-finger tendon-driven
+compliant gripper) and ``assets/robots/arm6_rigid_gripper.xml`` (the same arm + a rigid
+two-finger gripper with position-controlled fingers) meet them. Names are as in the file (nbpe
+prefixes them with ``robot/`` when it attaches the robot to a scene).
 
 Requirements:
 
 - arm: one top-level body (the base); the hinge joints on the chain from it to the wrist body
   ``hand_base`` are the arm joints, base first (6 or 7, any number >= 1), one per body, each
   with limits and a ``position`` actuator;
-- hand: every joint below the wrist is a hand joint, a hinge with limits, positive
-  ``stiffness`` (``E`` of eq. 12) and a ``springref`` (the open posture); a fixed tendon
-  ``synergy`` over hand joints only (``R``), a position actuator ``synergy_motor`` on it with
-  ``ctrlrange = [slack, closed]`` tendon lengths. A rigid gripper is the same with stiff joints
-  (``EpisodeConfig.hand = "rigid"`` scales them, ``nbpe.robot.stiffen_hand``); grippers whose
-  fingers have their own position actuators are not supported: couple them by the tendon;
-- poke (optional): a joint equality ``poke_<joint>`` per hand joint (``polycoef[0]`` the locked
-  posture); without them the robot offers only spring and grasp;
+- hand: every joint below the wrist is a hand joint, a hinge with limits, driven one of two
+  ways. A synergy hand (the SoftHand, a tendon-driven gripper): positive ``stiffness`` (``E``
+  of eq. 12) and a ``springref`` (the open posture) per joint, a fixed tendon ``synergy`` over
+  hand joints only (``R``) and a position actuator ``synergy_motor`` on it with
+  ``ctrlrange = [slack, closed]`` tendon lengths (``EpisodeConfig.hand = "rigid"`` stiffens
+  it, ``nbpe.robot.stiffen_hand``); optional joint equalities ``poke_<joint>`` per hand joint
+  (``polycoef[0]`` the locked poke posture; without them: spring and grasp only). A rigid
+  gripper: no ``synergy`` tendon, a position actuator on every hand joint and the numerics
+  ``nbpe_hand_closed`` (and ``nbpe_hand_open``, default ``qpos0``), one value per hand joint;
+  it offers grasp and poke (the closed gripper), no spring, and counts as rigid everywhere;
+  the MJX rollouts (``nbpe.execute.make_mjx_rollout``) do not support it;
 - wrist F/T: a site ``ft_site`` with a force sensor ``wrist_force`` and a torque sensor
   ``wrist_torque`` on it, and the F/T sensor body ``ft_sensor`` (the wrist or an ancestor);
 - sphere model: collision geoms (sphere, capsule, box) in group 2 (rigid links: F/T sensor,
-  palm) and capsules in group 3 (compliant phalanges) under ``ft_sensor``;
+  palm) and capsules in group 3 (phalanges, finger links) under ``ft_sensor``;
 - optional ``<custom>`` entries: texts ``nbpe_<role>`` rename a part (``wrist_body``,
   ``sensor_body``, ``ft_site``, ``force_sensor``, ``torque_sensor``, ``tendon``, ``motor``,
   ``poke_prefix``); numerics ``nbpe_ready_arm`` (the IK's seed posture, one value per arm joint,

@@ -263,3 +263,54 @@ def test_run_with_a_robot_without_poke(tmp_path):
                           key=jax.random.PRNGKey(1))
     with pytest.raises(ValueError, match="does not offer"):
         pipe.plan(state0, key=jax.random.PRNGKey(2))
+
+
+RIGID = ROBOT.with_name("arm6_rigid_gripper.xml")
+
+
+def test_position_controlled_gripper(tmp_path):
+    """A rigid gripper with a position actuator per finger: described as hand kind
+    ``"position"`` (grasp and poke, no spring), its fingers reach the planned postures in
+    MuJoCo, the fast model counts it rigid, and ``nbpe run --robot`` runs with it."""
+    desc = robot.describe_file(RIGID)
+    assert desc.hand_kind == "position" and desc.primitives == ("grasp", "poke")
+    assert desc.hand_actuators == desc.hand_joints == ("finger_a", "finger_b")
+    model = robot.load_robot_model(robot_xml=RIGID, fixed_arm=True)
+    params = robot.SynergyParams.from_mjmodel(model)
+    idx = robot.robot_index(model)
+    assert idx.motor == -1
+    for primitive, sigma, want in ((robot.GRASP, 0.0, desc.hand_open),
+                                   (robot.GRASP, 0.5, np.add(desc.hand_open, desc.hand_closed) / 2),
+                                   (robot.GRASP, 1.0, desc.hand_closed),
+                                   (robot.POKE, 0.0, desc.hand_closed)):
+        target = np.asarray(robot.hand_posture(params, primitive, sigma), np.float64)
+        np.testing.assert_allclose(target, want, atol=1e-6)
+        data = mujoco.MjData(model)
+        data.ctrl[list(idx.hand_actuators)] = target
+        for _ in range(500):
+            mujoco.mj_step(model, data)
+        np.testing.assert_allclose(data.qpos[list(idx.hand_qpos)], target, atol=0.01)
+    geom = robot.RobotGeometry.from_mjmodel(robot.load_robot_model(robot_xml=RIGID))
+    t = 3
+    action = robot.sweep(geom, params, _one_action(geom, t, robot.GRASP))
+    assert bool(np.all(np.asarray(action.rigid))) and not np.any(np.asarray(action.compliance))
+    out = tmp_path / "run"
+    assert cli.main(["run", "--robot", str(RIGID), "--out", str(out), "--no-figures",
+                     "--quiet", *RUN_FLAGS]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["config"]["primitives"] == ["grasp", "poke"]
+    assert metrics["steps"] and np.all(np.isfinite(metrics["entropy"]))
+    with pytest.raises(ValueError, match="MJX rollouts support synergy hands only"):
+        from nbpe import scene as scene_mod
+
+        execute.make_mjx_rollout(execute.build_execution_model(scene_mod.default_scene(),
+                                                               robot_xml=RIGID), params)
+
+
+def _one_action(geom, t, primitive):
+    from nbpe.types import Actions
+
+    q = np.tile(np.asarray(robot.ready_posture(geom)), (t, 1))
+    return Actions(primitive=jnp.int32(primitive), wrist=jnp.zeros((t, 7)),
+                   sigma=jnp.linspace(0.0, 1.0, t), q_arm=jnp.asarray(q),
+                   valid=jnp.bool_(True))

@@ -129,16 +129,25 @@ def _place(model: mujoco.MjModel, data: mujoco.MjData, lay: ModelAddresses, plan
     data.qvel[list(lay.robot_dofs)] = 0.0
     data.qacc_warmstart[list(lay.robot_dofs)] = 0.0
     data.ctrl[list(idx.arm_actuators)] = plan["arm0"]
-    data.ctrl[idx.motor] = plan["motor0"]
+    _set_hand(data, lay, plan["motor0"])
     data.eq_active[list(idx.poke_eq)] = bool(plan["poke"])
     mujoco.mj_forward(model, data)
 
 
+def _set_hand(data: mujoco.MjData, lay: ModelAddresses, motor) -> None:
+    """The hand's control: the synergy motor's ctrl ``motor`` (a tendon length), or for a
+    position-controlled gripper its finger targets ``motor [NJ]`` (rad)."""
+    if lay.idx.motor >= 0:
+        data.ctrl[lay.idx.motor] = motor
+    else:
+        data.ctrl[list(lay.idx.hand_actuators)] = motor
+
+
 def _step(model: mujoco.MjModel, data: mujoco.MjData, lay: ModelAddresses, arm: np.ndarray,
-          motor: float) -> None:
+          motor) -> None:
     """One physics step with arm targets ``arm [n_arm]`` (rad) and synergy motor ctrl ``motor``."""
     data.ctrl[list(lay.idx.arm_actuators)] = arm
-    data.ctrl[lay.idx.motor] = motor
+    _set_hand(data, lay, motor)
     mujoco.mj_step(model, data)
 
 
@@ -156,7 +165,7 @@ def _twin_reference(model: mujoco.MjModel, data: mujoco.MjData, lay: ModelAddres
     mujoco.mj_forward(model, twin)
     for _ in range(config.settle_steps):
         _step(model, twin, lay, plan["arm0"], plan["motor0"])
-    n_seg, n_sub = plan["motor"].shape
+    n_seg, n_sub = plan["arm"].shape[:2]
     f = np.zeros((n_seg, n_sub, 3))
     tau = np.zeros((n_seg, n_sub, 3))
     q = np.zeros((n_seg, n_sub, len(lay.idx.hand_qpos)))
@@ -207,6 +216,9 @@ def execute_action(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeomet
     plan = {f.name: np.asarray(getattr(planned, f.name), np.float64)
             for f in dataclasses.fields(planned)}
     plan["poke"] = bool(planned.poke)
+    gripper = lay.idx.motor < 0
+    if gripper:  # the fingers' position targets are the contact-free posture q0(t)
+        plan["motor0"], plan["motor"] = plan["hand0"], plan["q_ref"]
     sigma_q = config.sigma_q(params).astype(np.float64)
     hand, arm_q = list(lay.idx.hand_qpos), list(lay.idx.arm_qpos)
     n_sub = config.substeps
@@ -279,7 +291,8 @@ def execute_action(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeomet
 
     # Hold the measured configuration (the servo stops where the arm is), then measure.
     hold_arm = data.qpos[arm_q].copy()
-    hold_motor = float(data.ctrl[lay.idx.motor])
+    hold_motor = (data.ctrl[list(lay.idx.hand_actuators)].copy() if gripper
+                  else float(data.ctrl[lay.idx.motor]))
     for _ in range(config.hold_steps):
         _step(model, data, lay, hold_arm, hold_motor)
         steps += 1
@@ -287,8 +300,9 @@ def execute_action(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeomet
     all_at_stop = _object_poses(data, lay)
 
     if config.retract:
-        # Open the hand (tendon slack; poke stays locked) and back out along the executed path.
-        slack = float(params.ctrl_slack)
+        # Open the hand (tendon slack, poke stays locked; a gripper opens) and back out along
+        # the executed path.
+        slack = np.asarray(params.q_open, np.float64) if gripper else float(params.ctrl_slack)
         last = min(stop, t_n - 1)
         path = np.concatenate([hold_arm[None], plan["arm0"][None] if last == 0 else
                                np.asarray(action_one.q_arm, np.float64)[last - 1::-1]])

@@ -350,6 +350,9 @@ def make_mjx_rollout(model: mujoco.MjModel, params: SynergyParams,
     from mujoco import mjx
 
     lay = model_addresses(model, config)
+    if lay.idx.motor < 0:
+        raise ValueError("the MJX rollouts support synergy hands only (this robot's gripper is "
+                         "position-controlled); use nbpe.execute.execute_action")
     devices = list(devices) if devices is not None else [jax.devices()[0]]
     if not devices:
         raise ValueError("devices is empty")

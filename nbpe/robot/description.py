@@ -12,12 +12,21 @@ The arm and hand are not given by a list of names: nbpe finds them in the kinema
 - **Hand joints**: every joint below the wrist, in the file's order: hinges with limits and a
   positive ``stiffness`` (``E`` of eq. 12) whose ``springref`` is the open posture. Every other
   joint of the robot is an error.
-- **Hand actuation**: a fixed tendon ``synergy`` over hand joints (``R`` of eq. 12, its
-  coefficients) and a ``position`` actuator ``synergy_motor`` on it whose ``ctrlrange`` is
-  ``[slack, closed]`` (the SoftHand's adaptive synergy; a tendon-driven underactuated gripper
-  the same). A gripper is rigid when its joints are stiff (``nbpe.robot.stiffen_hand``).
-- **Poke posture** (optional): a joint equality ``poke_<joint>`` per hand joint, inactive,
-  ``polycoef[0]`` the locked posture. Without any, the robot offers no ``poke`` primitive.
+- **Hand actuation**, one of two kinds (``RobotDescription.hand_kind``):
+
+  - ``"synergy"``: a fixed tendon ``synergy`` over hand joints (``R`` of eq. 12, its
+    coefficients) and a ``position`` actuator ``synergy_motor`` on it whose ``ctrlrange`` is
+    ``[slack, closed]`` (the SoftHand's adaptive synergy; a tendon-driven underactuated
+    gripper the same); the hand joints need a positive ``stiffness``. Such a hand is made
+    rigid by stiffening it (``nbpe.robot.stiffen_hand``).
+  - ``"position"``: a rigid gripper, no ``synergy`` tendon but a ``position`` actuator on
+    every hand joint; the numeric ``nbpe_hand_closed`` (one value per hand joint, rad) is the
+    closed posture, ``nbpe_hand_open`` the open one (default the joints' ``qpos0``). The
+    fingers follow ``q_open + sigma (q_closed - q_open)``; the hand counts as rigid
+    everywhere. It offers grasp and poke (the closed gripper, tip first), no spring: a spring
+    needs fingers that give.
+- **Poke posture** (synergy hands, optional): a joint equality ``poke_<joint>`` per hand
+  joint, inactive, ``polycoef[0]`` the locked posture. Without any, the hand offers no poke.
 - **Wrist F/T**: a site ``ft_site`` with a ``force`` sensor ``wrist_force`` and a ``torque``
   sensor ``wrist_torque`` on it, and the F/T sensor body ``ft_sensor`` (the wrist or an
   ancestor of it on the arm chain): the sphere model covers it and everything below it.
@@ -79,7 +88,11 @@ class RobotDescription:
       arm_joints: ``[n_arm]`` hinge joints, base to wrist. arm_actuators: their position
         actuators, same order.
       hand_joints: ``[NJ]`` hinge joints below the wrist, in model order.
-      ft_site, force_sensor, torque_sensor, tendon, motor: as in the module docstring.
+      ft_site, force_sensor, torque_sensor: as in the module docstring.
+      hand_kind: ``"synergy"`` or ``"position"`` (module docstring).
+      tendon, motor: the synergy tendon and its actuator (``""`` for a position gripper).
+      hand_actuators: ``[NJ]`` the position gripper's finger actuators (empty for synergy).
+      hand_open, hand_closed: ``[NJ]`` the position gripper's postures (rad; empty for synergy).
       poke_equalities: ``[NJ]`` joint equalities of the poke posture, or empty.
       tip_sites: sites below the wrist whose names end in ``_tip`` (for test loads).
       ready_arm: ``[n_arm]`` the IK's seed posture (rad).
@@ -103,6 +116,10 @@ class RobotDescription:
     ready_arm: tuple[float, ...]
     lead: tuple[tuple[float, float, float], ...]
     primitives: tuple[str, ...]
+    hand_kind: str = "synergy"
+    hand_actuators: tuple[str, ...] = ()
+    hand_open: tuple[float, ...] = ()
+    hand_closed: tuple[float, ...] = ()
 
     @property
     def n_arm(self) -> int:
@@ -236,15 +253,26 @@ def discover(model: mujoco.MjModel, *, prefix: str = "robot/", require_arm: bool
         problems.append(f"joint {jname(j)!r} is neither on the arm chain nor below the wrist")
     if not hand:
         problems.append(f"no hand joints below the wrist body {role['wrist_body']!r}")
+    hand_acts = [[a for a in range(model.nu)
+                  if model.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT
+                  and model.actuator_trnid[a, 0] == j] for j in hand]
+    gripper = bool(hand) and all(len(a) == 1 for a in hand_acts) and mujoco.mj_name2id(
+        model, obj.mjOBJ_TENDON, prefix + role["tendon"]) < 0
     for j in hand:
         if model.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE:
             problems.append(f"hand joint {jname(j)!r} is not a hinge")
         if not model.jnt_limited[j]:
             problems.append(f"hand joint {jname(j)!r} has no limits")
-        if not model.jnt_stiffness[j] > 0:
+        if not gripper and not model.jnt_stiffness[j] > 0:
             problems.append(f"hand joint {jname(j)!r} needs a positive stiffness")
+    if gripper:
+        return _finish_gripper(model, prefix, role, problems, base, wrist, sensor, arm, arm_act,
+                               hand, hand_acts, hand_bodies, robot_bodies)
 
-    tendon = find(obj.mjOBJ_TENDON, role["tendon"], "synergy tendon")
+    tendon = mujoco.mj_name2id(model, obj.mjOBJ_TENDON, prefix + role["tendon"])
+    if tendon < 0:
+        problems.append(f"no synergy tendon {role['tendon']!r} (a rigid gripper instead needs "
+                        "a position actuator on every hand joint)")
     if tendon >= 0:
         adr, num = model.tendon_adr[tendon], model.tendon_num[tendon]
         if np.any(model.wrap_type[adr:adr + num] != mujoco.mjtWrap.mjWRAP_JOINT):
@@ -256,6 +284,8 @@ def discover(model: mujoco.MjModel, *, prefix: str = "robot/", require_arm: bool
                                        or model.actuator_trnid[motor, 0] != tendon):
         problems.append(f"actuator {role['motor']!r} must drive tendon {role['tendon']!r}")
 
+    _check_geoms(model, prefix, role, problems, sensor, robot_bodies)
+    ready, lead_t = _ready_and_lead(model, prefix, arm, problems)
     poke_names = [role["poke_prefix"] + jname(j) for j in hand]
     poke_ids = [mujoco.mj_name2id(model, obj.mjOBJ_EQUALITY, prefix + n) for n in poke_names]
     has_poke = all(i >= 0 for i in poke_ids)
@@ -263,7 +293,68 @@ def discover(model: mujoco.MjModel, *, prefix: str = "robot/", require_arm: bool
         missing = [n for n, i in zip(poke_names, poke_ids, strict=True) if i < 0]
         problems.append(f"no poke equality {missing[0]!r} (a poke posture needs one per hand "
                         "joint)")
+    offered = PRIMITIVE_NAMES if has_poke else PRIMITIVE_NAMES[:2]
+    prims = _primitives(model, prefix, offered, problems, "poke needs the poke equalities")
+    if problems:
+        return None, problems
+    return RobotDescription(
+        base_body=_name(model, obj.mjOBJ_BODY, base, prefix), wrist_body=role["wrist_body"],
+        sensor_body=role["sensor_body"], arm_joints=tuple(jname(j) for j in arm),
+        arm_actuators=tuple(arm_act), hand_joints=tuple(jname(j) for j in hand),
+        ft_site=role["ft_site"], force_sensor=role["force_sensor"],
+        torque_sensor=role["torque_sensor"], tendon=role["tendon"], motor=role["motor"],
+        poke_equalities=tuple(poke_names) if has_poke else (),
+        tip_sites=_tips(model, prefix, hand_bodies), ready_arm=ready, lead=lead_t,
+        primitives=prims), []
 
+
+def _finish_gripper(model: mujoco.MjModel, prefix: str, role: dict[str, str],
+                    problems: list[str], base: int, wrist: int, sensor: int, arm: list[int],
+                    arm_act: list[str], hand: list[int], hand_acts: list[list[int]],
+                    hand_bodies: list[int], robot_bodies: list[int]
+                    ) -> tuple[RobotDescription | None, list[str]]:
+    """The rest of :func:`discover` for a position-controlled (rigid) gripper."""
+    obj = mujoco.mjtObj
+    _check_geoms(model, prefix, role, problems, sensor, robot_bodies)
+    ready, lead_t = _ready_and_lead(model, prefix, arm, problems)
+    lo, hi = model.jnt_range[hand, 0], model.jnt_range[hand, 1]
+    postures = {}
+    for key, default in (("open", model.qpos0[model.jnt_qposadr[hand]]), ("closed", None)):
+        q = _numeric(model, prefix, f"hand_{key}")
+        if q is None and default is None:
+            problems.append(f"a position-controlled gripper needs the numeric 'nbpe_hand_{key}' "
+                            f"({len(hand)} values, one per hand joint)")
+            continue
+        q = np.clip(default, lo, hi) if q is None else q
+        if q.shape != (len(hand),):
+            problems.append(f"numeric 'nbpe_hand_{key}' must hold {len(hand)} values (one per "
+                            f"hand joint), has {q.size}")
+        elif np.any(q < lo) or np.any(q > hi):
+            problems.append(f"numeric 'nbpe_hand_{key}' lies outside the hand joints' limits")
+        postures[key] = tuple(float(v) for v in q)
+    if postures.get("open") == postures.get("closed"):
+        problems.append("the gripper's open and closed postures are the same")
+    prims = _primitives(model, prefix, PRIMITIVE_NAMES[1:], problems,
+                        "a rigid gripper has no spring")
+    if problems:
+        return None, problems
+    name = lambda kind, i: _name(model, kind, i, prefix)  # noqa: E731
+    return RobotDescription(
+        base_body=name(obj.mjOBJ_BODY, base), wrist_body=role["wrist_body"],
+        sensor_body=role["sensor_body"], arm_joints=tuple(name(obj.mjOBJ_JOINT, j) for j in arm),
+        arm_actuators=tuple(arm_act), hand_joints=tuple(name(obj.mjOBJ_JOINT, j) for j in hand),
+        ft_site=role["ft_site"], force_sensor=role["force_sensor"],
+        torque_sensor=role["torque_sensor"], tendon="", motor="", poke_equalities=(),
+        tip_sites=_tips(model, prefix, hand_bodies), ready_arm=ready, lead=lead_t,
+        primitives=prims, hand_kind="position",
+        hand_actuators=tuple(name(obj.mjOBJ_ACTUATOR, a[0]) for a in hand_acts),
+        hand_open=postures["open"], hand_closed=postures["closed"]), []
+
+
+def _check_geoms(model: mujoco.MjModel, prefix: str, role: dict[str, str], problems: list[str],
+                 sensor: int, robot_bodies: list[int]) -> None:
+    """The sphere model's collision geoms (module docstring)."""
+    obj = mujoco.mjtObj
     if sensor >= 0:
         sub = np.isin(model.geom_bodyid, _subtree(model, sensor))
         for group, what in ((RIGID_GROUP, "rigid (F/T sensor, palm)"),
@@ -283,8 +374,13 @@ def discover(model: mujoco.MjModel, *, prefix: str = "robot/", require_arm: bool
             problems.append(f"compliant geom {_name(model, obj.mjOBJ_GEOM, g, prefix)!r} must be "
                             "a capsule")
 
+
+def _ready_and_lead(model: mujoco.MjModel, prefix: str, arm: list[int], problems: list[str]
+                    ) -> tuple[tuple[float, ...], tuple[tuple[float, float, float], ...]]:
+    """The IK's seed posture and the primitives' lead directions (module docstring)."""
     ready = _numeric(model, prefix, "ready_arm") if arm else np.zeros(0)
-    builtin = BUILTIN_READY_ARM.get(tuple(jname(j) for j in arm))
+    builtin = BUILTIN_READY_ARM.get(tuple(_name(model, mujoco.mjtObj.mjOBJ_JOINT, j, prefix)
+                                          for j in arm))
     if ready is None and builtin is not None:
         ready = np.asarray(builtin)
     elif ready is None:
@@ -302,25 +398,24 @@ def discover(model: mujoco.MjModel, *, prefix: str = "robot/", require_arm: bool
         lead_t = DEFAULT_LEAD
     else:
         lead_t = tuple(tuple(float(v) for v in row) for row in lead.reshape(3, 3))
-    offered = PRIMITIVE_NAMES if has_poke else PRIMITIVE_NAMES[:2]
+    return tuple(float(v) for v in ready), lead_t
+
+
+def _primitives(model: mujoco.MjModel, prefix: str, offered: tuple[str, ...],
+                problems: list[str], why: str) -> tuple[str, ...]:
+    """The primitives of the text ``nbpe_primitives`` (default: all ``offered``)."""
     listed = _custom(model, prefix, "primitives")
     prims = tuple(listed.split()) if listed else offered
     for p in prims:
         if p not in offered:
             problems.append(f"primitive {p!r} in 'nbpe_primitives' is not one the robot offers "
-                            f"{offered} (poke needs the poke equalities)")
+                            f"{offered} ({why})")
     if not prims:
         problems.append("text 'nbpe_primitives' lists no primitive")
-    tips = tuple(_name(model, obj.mjOBJ_SITE, s, prefix) for s in range(model.nsite)
+    return prims
+
+
+def _tips(model: mujoco.MjModel, prefix: str, hand_bodies: list[int]) -> tuple[str, ...]:
+    return tuple(_name(model, mujoco.mjtObj.mjOBJ_SITE, s, prefix) for s in range(model.nsite)
                  if model.site_bodyid[s] in hand_bodies
-                 and _name(model, obj.mjOBJ_SITE, s, prefix).endswith("_tip"))
-    if problems:
-        return None, problems
-    return RobotDescription(
-        base_body=_name(model, obj.mjOBJ_BODY, base, prefix), wrist_body=role["wrist_body"],
-        sensor_body=role["sensor_body"], arm_joints=tuple(jname(j) for j in arm),
-        arm_actuators=tuple(arm_act), hand_joints=tuple(jname(j) for j in hand),
-        ft_site=role["ft_site"], force_sensor=role["force_sensor"],
-        torque_sensor=role["torque_sensor"], tendon=role["tendon"], motor=role["motor"],
-        poke_equalities=tuple(poke_names) if has_poke else (), tip_sites=tips,
-        ready_arm=tuple(float(v) for v in ready), lead=lead_t, primitives=prims), []
+                 and _name(model, mujoco.mjtObj.mjOBJ_SITE, s, prefix).endswith("_tip"))

@@ -151,7 +151,7 @@ def describe_file(robot_xml: str | pathlib.Path | None = None) -> RobotDescripti
 
 def stiffen_hand(spec: mujoco.MjSpec, *, factor: float = RIGID_HAND_FACTOR,
                  prefix: str = PREFIX, joints: tuple[str, ...] = HAND_JOINTS,
-                 motor: str = MOTOR) -> None:
+                 motor: str | None = MOTOR) -> None:
     """Make the SoftHand rigid in ``spec`` (in place): the same hand, geometry and synergy
     closure, but contact no longer deflects its fingers.
 
@@ -191,7 +191,8 @@ def stiffen_hand(spec: mujoco.MjSpec, *, factor: float = RIGID_HAND_FACTOR,
       spec: a spec with the robot attached under ``prefix``.
       factor: ``k >= 1``.
       joints, motor: the hand joints and the synergy actuator (default the SoftHand's; another
-        robot's come from its :class:`~nbpe.robot.description.RobotDescription`).
+        robot's come from its :class:`~nbpe.robot.description.RobotDescription`; ``None``: no
+        synergy actuator, a position-controlled gripper, already rigid).
     """
     if not (isinstance(factor, int | float) and math.isfinite(factor) and factor >= 1.0):
         raise ValueError(f"factor must be finite and >= 1, got {factor!r}")
@@ -202,6 +203,8 @@ def stiffen_hand(spec: mujoco.MjSpec, *, factor: float = RIGID_HAND_FACTOR,
         joint.stiffness = np.asarray(joint.stiffness) * factor
         joint.damping = np.asarray(joint.damping) * factor
         joint.armature = float(joint.armature) * factor
+    if motor is None:
+        return
     act = spec.actuator(prefix + motor)
     if act is None:
         raise ValueError(f"spec has no actuator {prefix + motor!r}: attach the robot first")
@@ -224,6 +227,8 @@ def hand_extras(hand: str, *, factor: float = RIGID_HAND_FACTOR,
     if robot_xml is None:
         return (partial(stiffen_hand, factor=factor),)
     desc = describe_file(robot_xml)
+    if desc.hand_kind == "position":
+        return ()  # the gripper is rigid already
     return (partial(stiffen_hand, factor=factor, joints=desc.hand_joints, motor=desc.motor),)
 
 
@@ -241,7 +246,9 @@ class RobotIndex:
 
     ``arm_qpos [n_arm]``, ``hand_qpos [NJ]``, ``arm_dof [n_arm]``, ``hand_dof [NJ]``,
     ``arm_actuators [n_arm]`` (position targets in rad), ``motor`` (the synergy actuator; ctrl =
-    tendon length target, see :func:`tendon_ctrl`), ``poke_eq [NJ]`` (equality ids that lock the
+    tendon length target, see :func:`tendon_ctrl`; -1 for a position-controlled gripper),
+    ``hand_actuators`` (the gripper's finger position actuators, ``[NJ]``; empty for a synergy
+    hand), ``poke_eq [NJ]`` (equality ids that lock the
     poke posture, empty for a robot without one; turn on via ``eq_active``), ``force_adr`` /
     ``torque_adr`` (``sensordata`` slices of 3), ``wrist_body`` and ``tip_sites`` (the
     SoftHand's :data:`FINGER_TIPS`; sites named ``*_tip`` below the wrist). The built-in robot
@@ -259,6 +266,7 @@ class RobotIndex:
     torque_adr: int
     wrist_body: int
     tip_sites: tuple[int, ...]
+    hand_actuators: tuple[int, ...] = ()
 
 
 def robot_index(model: mujoco.MjModel, *, prefix: str = PREFIX) -> RobotIndex:
@@ -276,10 +284,12 @@ def robot_index(model: mujoco.MjModel, *, prefix: str = PREFIX) -> RobotIndex:
         hand_dof=tuple(int(model.jnt_dofadr[j]) for j in hand),
         arm_actuators=tuple(_id(model, obj.mjOBJ_ACTUATOR, n, prefix)
                             for n in desc.arm_actuators),
-        motor=_id(model, obj.mjOBJ_ACTUATOR, desc.motor, prefix),
+        motor=_id(model, obj.mjOBJ_ACTUATOR, desc.motor, prefix) if desc.motor else -1,
         poke_eq=tuple(_id(model, obj.mjOBJ_EQUALITY, n, prefix) for n in desc.poke_equalities),
         force_adr=int(model.sensor_adr[_id(model, sens, desc.force_sensor, prefix)]),
         torque_adr=int(model.sensor_adr[_id(model, sens, desc.torque_sensor, prefix)]),
         wrist_body=_id(model, obj.mjOBJ_BODY, desc.wrist_body, prefix),
         tip_sites=tuple(_id(model, obj.mjOBJ_SITE, n, prefix) for n in desc.tip_sites),
+        hand_actuators=tuple(_id(model, obj.mjOBJ_ACTUATOR, n, prefix)
+                             for n in desc.hand_actuators),
     )

@@ -30,7 +30,8 @@ def sweep(geom: RobotGeometry, params: SynergyParams, actions_one: Actions, *,
         configuration q0(t) (:func:`hand_posture`).
       rigid_hand: the hand made rigid (:func:`stiffen_hand`): every sphere is rigid for every
         primitive (:func:`rigid_hand_sweep`), so a touch anywhere stops the action on the
-        wrench threshold, like a rigid gripper with an F/T sensor.
+        wrench threshold, like a rigid gripper with an F/T sensor. A position-controlled
+        gripper (``geom.description.hand_kind == "position"``) is always rigid.
       margin: added to every sphere radius (m; :func:`inflate_sweep`).
     Returns: :class:`nbpe.types.Sweep`; for poke (or ``rigid_hand``) every sphere is rigid
       (the locked fist) and ``compliance`` is 0; otherwise ``compliance`` is ``E^-1``
@@ -60,7 +61,8 @@ def sweep(geom: RobotGeometry, params: SynergyParams, actions_one: Actions, *,
         compliance=hand_compliance(params, primitive),
     )
     out = inflate_sweep(out, margin)
-    return rigid_hand_sweep(out) if rigid_hand else out
+    rigid = rigid_hand or geom.description.hand_kind == "position"
+    return rigid_hand_sweep(out) if rigid else out
 
 
 def inflate_sweep(sweep_one: Sweep, margin: float) -> Sweep:

@@ -53,6 +53,8 @@ class SynergyParams:
         open-hand tendon length) from ``model``; the parts are found by
         :func:`~nbpe.robot.description.describe`."""
         desc = describe(model, prefix=prefix, require_arm=False)
+        if desc.hand_kind == "position":
+            return cls._of_gripper(desc)
         jid = [_id(model, mujoco.mjtObj.mjOBJ_JOINT, n, prefix) for n in desc.hand_joints]
         qadr = model.jnt_qposadr[jid]
         stiffness = model.jnt_stiffness[jid]
@@ -79,6 +81,19 @@ class SynergyParams:
         f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
         return cls(E=f32(stiffness), R=f32(coef), sigma_scale=f32(ctrl_hi - open_len),
                    q_open=f32(q_open), q_poke=f32(q_poke), ctrl_slack=f32(ctrl_lo))
+
+    @classmethod
+    def _of_gripper(cls, desc) -> SynergyParams:
+        """A position-controlled gripper as the synergy model's special case: with ``E = 1``,
+        ``R = d = q_closed - q_open`` and ``sigma_scale = d^T d``, eq. 12's unloaded posture
+        ``q_open + B sigma_scale sigma`` is ``q_open + sigma d`` (``B = d / d^T d``), the
+        fingers' position targets; the poke posture is the closed gripper. ``E`` is nominal:
+        the gripper counts as rigid (``nbpe.robot.sweep``), so its compliance is never used."""
+        q_open = np.asarray(desc.hand_open, np.float64)
+        d = np.asarray(desc.hand_closed, np.float64) - q_open
+        f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+        return cls(E=f32(np.ones_like(d)), R=f32(d), sigma_scale=f32(d @ d), q_open=f32(q_open),
+                   q_poke=f32(desc.hand_closed), ctrl_slack=f32(0.0))
 
 
 def synergy_matrices(params: SynergyParams) -> tuple[Array, Array]:
