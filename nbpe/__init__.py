@@ -83,8 +83,8 @@ _EXPORTS: dict[str, str] = {
         "nbpe.refine": ("RefineConfig", "RefineStats", "resample_move"),
         "nbpe.report": ("write_multi_run", "write_run"),
         "nbpe.robot": (
-            "HANDS", "RobotGeometry", "SweepModel", "SynergyParams", "solve_ik", "stiffen_hand",
-            "sweep",
+            "HANDS", "RobotDescription", "RobotGeometry", "SweepModel", "SynergyParams",
+            "describe", "solve_ik", "stiffen_hand", "sweep",
         ),
         "nbpe.scene": ("ObjectSpec", "Scene", "build_model", "default_scene", "load_scene"),
         "nbpe.se3": ("Symmetry", "adds", "pose_error_sym", "rotation_error_sym"),
