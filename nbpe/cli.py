@@ -144,6 +144,9 @@ def _add_run_arguments(r: argparse.ArgumentParser) -> None:
                    help="planner's model of a finger contact's stop: at the first touch "
                         "(default, as the calibrated executor does) or by the joint offset "
                         "(the paper's eq. 10)")
+    r.add_argument("--no-physics-check", action="store_true",
+                   help="judge the stop by the fast model alone, not by replaying the action "
+                        "in physics at the top hypotheses (faster, less informative)")
     r.add_argument("--no-figures", action="store_true", help="write metrics only")
     r.add_argument("--quiet", action="store_true", help="no progress display")
 
@@ -232,6 +235,8 @@ def _check_run(args: argparse.Namespace) -> _RunPlan:
 
         overrides.update(robot_file.robot_overrides(args.robot))
     config = episode.auto_config(**{k: v for k, v in overrides.items() if v is not None})
+    if args.no_physics_check:
+        config = dataclasses.replace(config, physics_check=None)
     preflight.check_memory(sc, config)
     return _RunPlan(scene=sc, config=config, seed=seed, out=out, figures=not args.no_figures,
                     progress=not args.quiet)
