@@ -58,6 +58,7 @@ _EXPORTS: dict[str, str] = {
             "GainConfig", "GainResult", "make_scorer", "outcome_posteriors", "swept_cells",
             "update_belief",
         ),
+        "nbpe.gentle": ("GentleConfig", "PushResistance", "push_resistance", "wrench_threshold"),
         "nbpe.joint": ("JointGain", "joint_gain", "joint_gain_contact"),
         "nbpe.motion": (
             "MotionConfig", "MotionEstimate", "detect_motion", "relocalise", "transport_belief",

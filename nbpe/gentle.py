@@ -22,6 +22,16 @@ stops a quasi-static push before the object moves; :func:`wrench_threshold` take
 ``safety`` fraction of it for the dynamics (the stop takes effect a few milliseconds after the
 rule fires, while the hand still moves), never below the F/T noise floor (else noise alone
 stops actions) nor above the configured threshold.
+
+A threshold does not bound the impulse of the first touch: the force jumps from zero to
+newtons within one 2 ms step when the hand arrives fast. The energy barrier does: tipping
+about the nearest support edge lifts the centre of mass by ``dz = sqrt(r_min^2 + c^2) - c``
+(``c`` its height), so an object spun about that edge at ``omega`` tips over only if
+``I_e omega^2 / 2 > m g dz`` (``I_e``: the moment of inertia about the edge). A contact at the
+top moving at ``v`` spins it at ``v / h_top``: :attr:`PushResistance.tip_speed` ``= h_top
+sqrt(2 m g dz / I_e)`` is the hand speed that, fully imparted there, knocks it over, and
+:func:`max_speed` limits the executor's hand to ``speed_factor`` times it
+(``ExecConfig.max_speed``).
 """
 
 from __future__ import annotations
@@ -39,7 +49,7 @@ from nbpe.execute.config import ExecConfig
 from nbpe.objects import ObjectModel
 
 __all__ = ["GentleConfig", "PushResistance", "episode_config", "gentle_exec_config",
-           "noise_floor", "push_resistance", "scene_friction", "wrench_threshold"]
+           "max_speed", "noise_floor", "push_resistance", "scene_friction", "wrench_threshold"]
 
 GRAVITY = 9.81
 """m/s^2, the scene's gravity (MuJoCo's default)."""
@@ -59,17 +69,27 @@ class GentleConfig:
         differ from the contact-free twin's by solver tolerance only).
       support_tolerance: m, the object's points within this height of its lowest point rest
         on the table (the support polygon).
+      speed_factor: the hand's speed limit is this multiple of the least tip speed
+        (``None``: no speed limit, the threshold alone).
+      min_speed: m/s, the speed limit's floor (an object that tips at any speed would
+        otherwise stop the hand).
     """
 
     safety: float = 0.5
     noise_sigmas: float = 6.0
     min_threshold: float = 0.05
     support_tolerance: float = 0.002
+    speed_factor: float | None = 1.0
+    min_speed: float = 0.02
 
     def __post_init__(self) -> None:
         if not 0.0 < self.safety <= 1.0:
             raise ValueError(f"GentleConfig.safety must lie in (0, 1], got {self.safety}")
-        for name in ("noise_sigmas", "min_threshold", "support_tolerance"):
+        if self.speed_factor is not None and not (isinstance(self.speed_factor, int | float)
+                                                  and 0 < self.speed_factor < math.inf):
+            raise ValueError(f"GentleConfig.speed_factor must be None or positive and finite, "
+                             f"got {self.speed_factor!r}")
+        for name in ("noise_sigmas", "min_threshold", "support_tolerance", "min_speed"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and v > 0 and math.isfinite(v)):
                 raise ValueError(f"GentleConfig.{name} must be positive and finite, got {v!r}")
@@ -88,6 +108,8 @@ class PushResistance:
         boundary (0 if it lies outside: the object is not stable).
       slide: N, ``mu m g``.
       tip: N, ``m g r_min / height``: the least force that tips it, pushed at its top.
+      tip_speed: m/s, ``height sqrt(2 m g dz / I_e)``: the speed of a contact at the top that,
+        fully imparted, tips it over the nearest support edge (0 if it is not stable).
     """
 
     mass: float
@@ -97,6 +119,7 @@ class PushResistance:
     lever: float
     slide: float
     tip: float
+    tip_speed: float
 
     @property
     def force(self) -> float:
@@ -115,18 +138,21 @@ def _rotate(quat: np.ndarray, v: np.ndarray) -> np.ndarray:
     return v @ mat.reshape(3, 3).T
 
 
-def _lever(points_xy: np.ndarray, com_xy: np.ndarray) -> float:
+def _nearest_edge(points_xy: np.ndarray, com_xy: np.ndarray) -> tuple[float, np.ndarray]:
     """Distance (m) from ``com_xy [2]`` to the boundary of the convex hull of ``points_xy
-    [N, 2]``; 0 if it lies outside or the hull is degenerate (a line or a point)."""
+    [N, 2]`` and the outward unit normal ``[2]`` of the nearest edge; ``(0, any)`` if it lies
+    outside or the hull is degenerate (a line or a point)."""
+    none = (0.0, np.array([1.0, 0.0]))
     if len(points_xy) < 3:
-        return 0.0
+        return none
     try:
         hull = ConvexHull(points_xy)
     except Exception:  # qhull: collinear or coincident support points
-        return 0.0
+        return none
     # Each facet: n . x + c <= 0 inside, |n| = 1; the distance to the boundary is min(-n.x - c).
     d = -(hull.equations[:, :2] @ com_xy + hull.equations[:, 2])
-    return max(0.0, float(d.min()))
+    k = int(np.argmin(d))
+    return (max(0.0, float(d[k])), hull.equations[k, :2]) if d[k] > 0 else none
 
 
 def push_resistance(obj: ObjectModel, pose: Sequence[float], friction: float, *,
@@ -145,12 +171,23 @@ def push_resistance(obj: ObjectModel, pose: Sequence[float], friction: float, *,
     com = _rotate(pose[3:], np.asarray(obj.mesh.center_mass, np.float64)[None])[0] + pose[:3]
     z0 = float(world[:, 2].min())
     support = world[world[:, 2] <= z0 + support_tolerance, :2]
-    lever = _lever(support, com[:2])
+    lever, normal = _nearest_edge(support, com[:2])
     height = float(world[:, 2].max()) - z0
+    com_height = float(com[2]) - z0
     weight = obj.mass * GRAVITY
+    # The moment of inertia about the nearest edge (uniform solid, as the scene's body).
+    mesh = obj.mesh.copy()
+    mesh.density = obj.mass / mesh.volume
+    mat = _rotate(pose[3:], np.eye(3)).T  # object -> world rotation
+    inertia = mat @ np.asarray(mesh.moment_inertia, np.float64) @ mat.T
+    axis = np.array([-normal[1], normal[0], 0.0])
+    arm2 = lever**2 + com_height**2
+    edge_inertia = float(axis @ inertia @ axis) + obj.mass * arm2
+    rise = math.sqrt(arm2) - com_height
+    tip_speed = height * math.sqrt(2.0 * weight * rise / edge_inertia) if lever > 0 else 0.0
     return PushResistance(mass=float(obj.mass), friction=float(friction), height=height,
-                          com_height=float(com[2]) - z0, lever=lever,
-                          slide=float(friction) * weight, tip=weight * lever / height)
+                          com_height=com_height, lever=lever, slide=float(friction) * weight,
+                          tip=weight * lever / height, tip_speed=tip_speed)
 
 
 def scene_friction(model: mujoco.MjModel, object_geoms: Sequence[int], table_geom: int) -> float:
@@ -189,12 +226,24 @@ def wrench_threshold(resistances: Sequence[PushResistance], config: ExecConfig,
     return float(min(cap, max(noise_floor(config, gentle), gentle.safety * force)))
 
 
+def max_speed(resistances: Sequence[PushResistance],
+              gentle: GentleConfig = GentleConfig()) -> float | None:
+    """m/s, the hand's speed limit (``ExecConfig.max_speed``): ``speed_factor`` times the least
+    tip speed over ``resistances``, at least ``min_speed``; ``None`` without a factor."""
+    if not resistances:
+        raise ValueError("max_speed needs at least one object's resistance")
+    if gentle.speed_factor is None:
+        return None
+    return max(gentle.min_speed, gentle.speed_factor * min(r.tip_speed for r in resistances))
+
+
 def gentle_exec_config(config: ExecConfig, objects: Sequence[ObjectModel],
                        poses: Sequence[Sequence[float]], model: mujoco.MjModel,
                        gentle: GentleConfig = GentleConfig()) -> ExecConfig:
-    """``config`` with the wrench threshold of :func:`wrench_threshold` for ``objects`` at
-    ``poses`` in the scene ``model`` (its friction between each object body's geoms and the
-    table). The objects' bodies are ``nbpe.scene.object_body(k)`` in order."""
+    """``config`` with the wrench threshold of :func:`wrench_threshold` and the speed limit of
+    :func:`max_speed` for ``objects`` at ``poses`` in the scene ``model`` (its friction between
+    each object body's geoms and the table); a limit already in ``config`` is kept if lower.
+    The objects' bodies are ``nbpe.scene.object_body(k)`` in order."""
     from nbpe import scene as scene_mod  # the scene package imports objects; keep it lazy
 
     table = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, scene_mod.TABLE_GEOM)
@@ -206,16 +255,20 @@ def gentle_exec_config(config: ExecConfig, objects: Sequence[ObjectModel],
         geoms = np.flatnonzero(model.geom_bodyid == body)
         mu = scene_friction(model, geoms, table)
         res.append(push_resistance(obj, pose, mu, support_tolerance=gentle.support_tolerance))
-    return dataclasses.replace(config, wrench_threshold=wrench_threshold(res, config, gentle))
+    speed = max_speed(res, gentle)
+    if config.max_speed is not None:
+        speed = config.max_speed if speed is None else min(speed, config.max_speed)
+    return dataclasses.replace(config, wrench_threshold=wrench_threshold(res, config, gentle),
+                               max_speed=speed)
 
 
 def episode_config(config: Any, objects: Sequence[ObjectModel], scene: Any,
                    model: mujoco.MjModel) -> Any:
     """The episode's configuration (``nbpe.EpisodeConfig``) with its executor's wrench
-    threshold set from the scene's objects (:func:`gentle_exec_config` with
+    threshold and speed limit set from the scene's objects (:func:`gentle_exec_config` with
     ``config.gentle``) once, before the loop starts; the executor and every consumer of
-    ``config.execute`` then read that one value. ``config.gentle = None``: unchanged (the
-    fixed ``ExecConfig.wrench_threshold``)."""
+    ``config.execute`` then read those values. ``config.gentle = None``: unchanged (the
+    fixed ``ExecConfig.wrench_threshold``, no speed limit)."""
     if config.gentle is None:
         return config
     poses = [o.pose for o in scene.object_specs]

@@ -145,7 +145,8 @@ class Plan:
       index: the chosen candidate.
       action: that candidate, without the leading ``A`` axis: ``wrist [T, 7]``,
         ``q_arm [T, 7]``, ``sigma [T]``, ``primitive []`` (``nbpe.types.Actions``).
-      n_valid: candidates that passed the IK and collision checks.
+      n_valid: candidates that passed the IK and collision checks and the scorer's
+        (``GainResult.valid``).
       timings: wall seconds of ``candidates_s`` (sampling and IK) and ``scoring_s``.
     """
 
@@ -404,7 +405,7 @@ class Pipeline:
         timings = {"candidates_s": t1 - t0, "scoring_s": time.perf_counter() - t1}
         return Plan(candidates=cands, scores=res, index=index,
                     action=jax.tree.map(lambda x: x[index], cands),
-                    n_valid=int(np.sum(np.asarray(cands.valid))), timings=timings)
+                    n_valid=int(np.sum(np.asarray(res.valid))), timings=timings)
 
     # ---------------------------------------------------------------- execute
 
@@ -471,8 +472,8 @@ def choose(result: gain.GainResult, candidates: Actions, planner: str, *, key: A
     """Index of the candidate a planner executes: ``"information_gain"`` and ``"touch_only"``
     take eq. 19's argmax (the latter's scores come from its own measurement model),
     ``"random"`` a uniform valid candidate (``key``), ``"ignore_stop"`` the largest gain of the
-    never-stopping outcome alone."""
-    valid = np.asarray(candidates.valid)
+    never-stopping outcome alone. Valid: ``result.valid`` (the scorer's checks too)."""
+    valid = np.asarray(result.valid)
     if planner == "random":
         idx = np.flatnonzero(valid)
         if idx.size == 0:

@@ -88,7 +88,8 @@ def results(runs):
                                          ("wrench_threshold", 0.0), ("q_thres", -1.0),
                                          ("joint_sigma", float("nan")), ("reference", "x"),
                                          ("monitor", "sometimes"), ("joint_noise", -0.1),
-                                         ("max_geom_pairs", 0)])
+                                         ("max_geom_pairs", 0), ("max_speed", 0.0),
+                                         ("max_speed", float("inf"))])
 def test_config_rejects_bad_values(field, value):
     with pytest.raises(ValueError, match=field):
         execute.ExecConfig(**{field: value})
@@ -221,6 +222,28 @@ def test_far_action_completes_without_disturbing(results):
     assert np.nanmax(r.wrench_offset) < 1e-4 and np.nanmax(r.joint_offset) < 1e-4
     assert r.displacement_pos < 1e-4 and r.displacement_angle < 1e-3
     assert np.all(np.isfinite(r.q_arm)) and np.all(np.isfinite(r.q_hand))
+
+
+def test_max_speed_paces_the_action_with_the_fewest_substeps(world):
+    """``max_speed`` runs an action with the least substep count at which no sphere of the
+    nominal sweep moves faster (brute force over the sweep), and only where it is needed."""
+    geom, params, dt = world["geom"], world["params"], world["model"].opt.timestep
+    one = _one(world["acts"], 3)  # the grasp closing in the air: fingertips faster than the wrist
+    centers = np.asarray(robot.sweep(geom, params, one).centers, np.float64)
+    step = np.linalg.norm(np.diff(centers, axis=0), axis=-1).max()  # m in the fastest segment
+    unpaced = step / (CFG.substeps * dt)
+    assert execute.paced_substeps(geom, params, one, CFG, dt) == CFG.substeps
+    loose = dataclasses.replace(CFG, max_speed=2 * unpaced)
+    assert execute.paced_substeps(geom, params, one, loose, dt) == CFG.substeps
+    limit = dataclasses.replace(CFG, max_speed=unpaced / 3)
+    n = execute.paced_substeps(geom, params, one, limit, dt)
+    assert step / (n * dt) <= limit.max_speed * (1 + 1e-9) < step / ((n - 1) * dt)
+    paced, plain = _run(world, 3, config=limit), _run(world, 3)
+    assert (paced.substeps, plain.substeps) == (n, CFG.substeps)
+    assert paced.reason == plain.reason == "completed"
+    assert paced.steps - plain.steps == (T - 1) * (n - CFG.substeps) * 2  # the path and retract
+    with pytest.raises(ValueError, match="max_speed"):
+        execute.make_mjx_rollout(world["model"], params, limit)
 
 
 def test_synergy_reference_sees_the_closing_lag(world):

@@ -6,14 +6,16 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
 import trimesh
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from nbpe import gentle, scene
+from nbpe import actions, execute, gentle, robot, scene
 from nbpe.episode import EpisodeConfig
 from nbpe.execute import ExecConfig
 from nbpe.objects import ObjectModel
@@ -46,6 +48,12 @@ def test_cylinder_resistance_is_the_analytic_one():
     assert r.tip == pytest.approx(weight * 0.03 * _POLYGON / 0.2, rel=1e-6)
     assert r.force == min(r.slide, r.tip)
     assert r.tip_at(0.1) == pytest.approx(2 * r.tip)
+    # A solid cylinder about a horizontal axis through its centre: m (3 r^2 + h^2) / 12; the
+    # 64-gon's inertia is a fraction of a percent below the circle's.
+    lever, c = 0.03 * _POLYGON, 0.1
+    edge = 0.15 * (3 * 0.03**2 + 0.2**2) / 12 + 0.15 * (lever**2 + c**2)
+    rise = math.hypot(lever, c) - c
+    assert r.tip_speed == pytest.approx(0.2 * math.sqrt(2 * weight * rise / edge), rel=5e-3)
 
 
 def test_lying_cylinder_rolls_more_easily_than_it_tips_upright():
@@ -78,6 +86,25 @@ def test_threshold_monotone_in_mass_height_and_base(mass, ratio, radius, height,
     assert heavier >= base
     assert taller <= base
     assert narrower <= base
+
+
+@settings(max_examples=30, deadline=None)
+@given(mass=st.floats(0.02, 3.0), ratio=st.floats(1.05, 4.0), radius=st.floats(0.01, 0.08),
+       height=st.floats(0.02, 0.3))
+def test_speed_limit_is_geometric_and_grows_with_the_base(mass, ratio, radius, height):
+    """The tip speed of a uniform solid does not depend on its mass; for an object taller than
+    wide (where a touch at the top spins it rather than shoves it) it grows with the base; the
+    limit is finite and at least ``min_speed``."""
+    gc = gentle.GentleConfig()
+    assume(height >= 2 * radius * ratio)
+    base = gentle.push_resistance(_cylinder(radius, height, mass), _UPRIGHT, 0.8)
+    heavier = gentle.push_resistance(_cylinder(radius, height, mass * ratio), _UPRIGHT, 0.8)
+    wider = gentle.push_resistance(_cylinder(radius * ratio, height, mass), _UPRIGHT, 0.8)
+    assert heavier.tip_speed == pytest.approx(base.tip_speed, rel=1e-6)
+    assert wider.tip_speed > base.tip_speed
+    v = gentle.max_speed([base], gc)
+    assert math.isfinite(v) and v >= gc.min_speed
+    assert gentle.max_speed([base], gentle.GentleConfig(speed_factor=None)) is None
 
 
 def test_noise_floor_follows_the_ft_noise_and_caps_hold():
@@ -150,22 +177,122 @@ def test_derived_force_moves_the_object_in_mujoco(name, kwargs, where):
     assert pos > _MOVED_POS or deg > _MOVED_DEG, (name, pos, deg)
 
 
+def _spin(model: mujoco.MjModel, r: gentle.PushResistance, omega: float) -> float:
+    """Start the settled object turning at ``omega`` (rad/s) about the support edge nearest
+    its centre of mass (the +y edge of a +y push, as in :func:`_push`) and let it go for
+    ``_HOLD_S`` seconds: its final tilt from upright (deg)."""
+    data = mujoco.MjData(model)
+    body = model.body(scene.OBJECT_BODY).id
+    for _ in range(200):
+        mujoco.mj_step(model, data)
+    mujoco.mj_forward(model, data)
+    # The edge at +y (the bottle's and the plate's nearest edges lie across y), axis -x: a
+    # positive omega turns the top towards +y.
+    edge = np.array([data.xipos[body][0], data.xipos[body][1] + r.lever, 0.0])
+    w = np.array([-omega, 0.0, 0.0])
+    data.qvel[:3] = np.cross(w, data.xpos[body] - edge)  # the body origin's velocity
+    data.qvel[3:6] = data.xmat[body].reshape(3, 3).T @ w  # body-frame angular velocity
+    for _ in range(int(_HOLD_S / model.opt.timestep)):
+        mujoco.mj_step(model, data)
+    z = data.xmat[body].reshape(3, 3)[:, 2]
+    return math.degrees(math.acos(min(1.0, float(z[2]))))
+
+
+@pytest.mark.parametrize("name,kwargs", [
+    ("tall bottle", dict(object="bottle", mass=0.15, scale=0.8)),
+    ("thin plate", "plate"),
+])
+def test_tip_speed_is_the_energy_barrier_in_mujoco(name, kwargs):
+    """Spun about its nearest support edge at the angular speed of ``tip_speed`` at its top
+    (``tip_speed / height``), the object falls back below it and tips over above it."""
+    if kwargs == "plate":
+        mesh = trimesh.creation.box(extents=[0.12, 0.01, 0.08])
+        mesh.apply_translation([0.0, 0.0, 0.04])
+        kwargs = dict(object=_write_mesh(mesh, "plate"), mass=0.1)
+    sc = scene.Scene(**kwargs)
+    model = scene.build_model(sc)
+    r = gentle.push_resistance(sc.load_objects()[0], sc.object_pose, 0.8)
+    omega = r.tip_speed / r.height
+    assert _spin(model, r, _BELOW * omega) < _STILL_TILT_DEG, name
+    assert _spin(model, r, _ABOVE * omega) > _MOVED_DEG, name
+
+
+_STILL_TILT_DEG = 5.0  # deg: fell back upright (it may still rock a little)
+
+
+def _write_mesh(mesh: trimesh.Trimesh, name: str) -> str:
+    import tempfile
+
+    path = f"{tempfile.mkdtemp()}/{name}.stl"
+    mesh.export(path)
+    return path
+
+
 # ------------------------------------------------------------- one source of truth per episode
 
 def test_episode_sets_the_threshold_once_from_the_object():
-    """The world's config holds the derived threshold (the executor and the plan export read
-    it); nothing else of the executor's or the planner's model changes, and ``gentle=None``
-    keeps the fixed threshold."""
+    """The world's config holds the derived threshold and speed limit (the executor and the
+    plan export read them); nothing else of the executor's or the planner's model changes, and
+    ``gentle=None`` keeps the fixed threshold. In the default scene (the mug) the limit is
+    above the hand's top speed in every primitive: its actions run at the default pace."""
     cfg = EpisodeConfig(n_points=40)
     sc = scene.default_scene()
     world = World.build(sc, cfg)
     model = scene.build_model(sc)
     geoms = np.flatnonzero(model.geom_bodyid == model.body(scene.OBJECT_BODY).id)
     mu = gentle.scene_friction(model, geoms, model.geom(scene.TABLE_GEOM).id)
-    expected = gentle.wrench_threshold(
-        [gentle.push_resistance(sc.load_objects()[0], sc.object_pose, mu)], cfg.execute)
-    assert world.config.execute == dataclasses.replace(cfg.execute, wrench_threshold=expected)
+    res = gentle.push_resistance(sc.load_objects()[0], sc.object_pose, mu)
+    expected = gentle.wrench_threshold([res], cfg.execute)
+    speed = gentle.max_speed([res])
+    assert world.config.execute == dataclasses.replace(cfg.execute, wrench_threshold=expected,
+                                                       max_speed=speed)
     assert expected < cfg.execute.wrench_threshold
     assert world.config.gain_config(world.geom) == cfg.gain_config(world.geom)
     fixed = dataclasses.replace(cfg, gentle=None)
     assert World.build(sc, fixed).config == fixed
+
+    acfg = actions.ActionConfig()
+    n = 3
+    acts = actions.build_actions(
+        world.geom, world.params, jnp.asarray([robot.SPRING, robot.GRASP, robot.POKE]),
+        jnp.asarray([[0.0, -0.05, 0.06]] * n, jnp.float32),
+        jnp.asarray([[0.0, 1.0, 0.0]] * n, jnp.float32), jnp.zeros(n, jnp.float32),
+        config=acfg)
+    dt = world.model.opt.timestep
+    for i in range(n):
+        one = jax.tree.map(lambda x, i=i: x[i], acts)
+        assert execute.paced_substeps(world.geom, world.params, one, world.config.execute,
+                                      dt) == cfg.execute.substeps
+
+
+# ------------------------------------------------------------- no action starts in the object
+
+def test_scorer_refuses_actions_placed_into_the_object():
+    """An action whose pre-action pose lies in the object under the belief (``p_stop[0]`` above
+    ``GainConfig.max_start_contact``) is invalid for the scorer and for every planner."""
+    from nbpe import episode, pipeline
+
+    cfg = episode.auto_config(backend="cpu", n_hypotheses=16, n_points=80, n_candidates=8,
+                              n_waypoints=8, prior_steps=30, max_actions=1, look_again=None,
+                              spread_stop=None)
+    pipe = pipeline.Pipeline.from_scene(scene.default_scene(), cfg, seed=0)
+    w = pipe.world
+    k_view, k_prior, k_plan, k_choose = episode.episode_keys(0)
+    state = pipe.observe(pipe.capture(w.new_data(), key=k_view), key=k_prior)
+    cands = pipe.candidates(state.belief, state.log_odds, key=k_plan)
+    # One more: a poke that starts at the mug's centre (inside it under every hypothesis).
+    inside = actions.build_actions(
+        w.geom, w.params, jnp.asarray([robot.POKE]), jnp.asarray([[0.0, 0.0, 0.05]], jnp.float32),
+        jnp.asarray([[0.0, 1.0, 0.0]], jnp.float32), jnp.zeros(1, jnp.float32),
+        config=actions.ActionConfig(n_waypoints=8, standoff=0.0, through=0.05))
+    both = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), cands, inside)
+    valid = jnp.ones(len(both.primitive), bool)  # IK validity aside: the scorer's own check
+    res = pipe.scorer(state.belief, state.log_odds, both, valid)
+    limit = pipe.gain_config.max_start_contact
+    assert limit is not None
+    p0 = np.asarray(res.p_stop)[:, 0]
+    np.testing.assert_array_equal(np.asarray(res.valid), p0 <= limit)
+    assert p0[-1] > 0.5 and not bool(res.valid[-1])
+    for planner in ("information_gain", "random", "ignore_stop"):
+        i = pipeline.choose(res, both, planner, key=k_choose)
+        assert bool(res.valid[i]), planner

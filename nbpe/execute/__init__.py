@@ -64,7 +64,12 @@ model and its addresses), :mod:`~nbpe.execute.plan`, :mod:`~nbpe.execute.c_engin
 :mod:`nbpe.validation`.
 """
 
-from nbpe.execute.c_engine import ExecutionResult, execute_action, executed_sweep
+from nbpe.execute.c_engine import (
+    ExecutionResult,
+    execute_action,
+    executed_sweep,
+    paced_substeps,
+)
 from nbpe.execute.config import REASONS, ExecConfig
 from nbpe.execute.mjx_engine import MjxRolloutResult, make_mjx_rollout
 from nbpe.execute.model import build_execution_model
@@ -78,4 +83,5 @@ __all__ = [
     "execute_action",
     "executed_sweep",
     "make_mjx_rollout",
+    "paced_substeps",
 ]

@@ -24,7 +24,8 @@ from nbpe.robot import RobotGeometry, SynergyParams
 from nbpe.stop_rule import REASONS
 from nbpe.types import Actions, Sweep
 
-__all__ = ["ExecutionResult", "execute_action", "executed_sweep", "robot_object_contact"]
+__all__ = ["ExecutionResult", "execute_action", "executed_sweep", "paced_substeps",
+           "robot_object_contact"]
 
 Array = jax.Array
 
@@ -50,6 +51,8 @@ class ExecutionResult:
       displacement_pos_at_stop, displacement_angle_at_stop: the same, ``hold_steps`` after the
         stop (before the retract; what the MJX rollouts measure).
       steps: physics steps simulated (without the twin run).
+      substeps: physics steps per waypoint segment this action ran with
+        (:func:`paced_substeps`: ``config.substeps`` unless ``config.max_speed`` slowed it).
       objects_before, objects_after: ``[K, 7]`` every object's pose (scenes with several
         objects: ``nbpe.scene.object_body`` order), before and at the end; row 0 is "the
         object" of the fields above.
@@ -79,11 +82,25 @@ class ExecutionResult:
     displacements_angle: np.ndarray
     displacements_pos_at_stop: np.ndarray
     displacements_angle_at_stop: np.ndarray
+    substeps: int
 
     @property
     def stopped(self) -> bool:
         """Whether the action stopped before completing."""
         return self.reason != "completed"
+
+
+def paced_substeps(geom: RobotGeometry, params: SynergyParams, action_one: Actions,
+                   config: ExecConfig, dt: float) -> int:
+    """Physics steps per segment for ``action_one`` under ``config.max_speed`` (m/s): the
+    least count ``>= config.substeps`` at which no sphere of the nominal sweep moves faster
+    than the limit, ``ceil(max_t,s ||c[t, s] - c[t - 1, s]|| / (max_speed * dt))`` (one count
+    for the whole action: the segments keep equal durations). ``dt``: the physics step (s)."""
+    if config.max_speed is None:
+        return int(config.substeps)
+    centers = np.asarray(robot.sweep(geom, params, action_one).centers, np.float64)  # [T,S,3]
+    step = float(np.linalg.norm(np.diff(centers, axis=0), axis=-1).max(initial=0.0))  # m
+    return max(int(config.substeps), math.ceil(step / (config.max_speed * dt) - 1e-9))
 
 
 def _object_pose(data: mujoco.MjData, lay: ModelAddresses) -> np.ndarray:
@@ -211,6 +228,8 @@ def execute_action(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeomet
     if (geom.n_arm, geom.n_hand) != (n_arm, n_hand):
         raise ValueError(f"geom describes {geom.n_arm} arm and {geom.n_hand} hand joints, the "
                          f"model's robot {n_arm} and {n_hand}")
+    config = dataclasses.replace(config, substeps=paced_substeps(geom, params, action_one, config,
+                                                                 lay.timestep))
     planned = plan_action(params, action_one, lay.lead, lay.ctrl_lo, lay.ctrl_hi,
                           substeps=config.substeps, dt=lay.timestep)
     plan = {f.name: np.asarray(getattr(planned, f.name), np.float64)
@@ -327,7 +346,8 @@ def execute_action(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeomet
         displacement_pos_at_stop=s_pos, displacement_angle_at_stop=s_ang, steps=steps,
         objects_before=all_before, objects_after=all_after,
         displacements_pos=d_all[:, 0], displacements_angle=d_all[:, 1],
-        displacements_pos_at_stop=s_all[:, 0], displacements_angle_at_stop=s_all[:, 1])
+        displacements_pos_at_stop=s_all[:, 0], displacements_angle_at_stop=s_all[:, 1],
+        substeps=n_sub)
 
 
 def executed_sweep(geom: RobotGeometry, params: SynergyParams, action_one: Actions,

@@ -21,6 +21,13 @@ class ExecConfig:
 
     Attributes:
       substeps: physics steps per waypoint segment (2 ms each with the scene's timestep).
+      max_speed: m/s, the fastest any robot sphere may move along the nominal path (``None``:
+        no limit). The C engine runs an action whose sphere centres move more than
+        ``max_speed * substeps * dt`` in a segment with proportionally more substeps
+        (:func:`nbpe.execute.paced_substeps`), the same for every segment of it, so the hand
+        meets the object slowly enough not to knock it over (an episode with
+        ``EpisodeConfig.gentle`` sets it from the object: ``nbpe.gentle``). The MJX rollouts,
+        one substep count for a whole batch, refuse a config with a limit.
       settle_steps: steps holding the pre-action configuration before the action (and after the
         retract).
       hold_steps: steps holding the measured configuration after a stop (or the end) before the
@@ -54,6 +61,7 @@ class ExecConfig:
     """
 
     substeps: int = 25
+    max_speed: float | None = None
     settle_steps: int = 100
     hold_steps: int = 50
     # Calibrated in MJX on the default scene with F/T noise and joint noise = joint_sigma
@@ -94,6 +102,11 @@ class ExecConfig:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and v > 0 and math.isfinite(v)):
                 raise ValueError(f"ExecConfig.{name} must be positive and finite, got {v!r}")
+        if self.max_speed is not None and not (isinstance(self.max_speed, int | float)
+                                               and self.max_speed > 0
+                                               and math.isfinite(self.max_speed)):
+            raise ValueError(f"ExecConfig.max_speed must be None or positive and finite (m/s), "
+                             f"got {self.max_speed!r}")
         for name in ("ft_noise_force", "ft_noise_torque", "joint_noise"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and v >= 0 and math.isfinite(v)):

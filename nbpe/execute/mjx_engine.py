@@ -349,6 +349,9 @@ def make_mjx_rollout(model: mujoco.MjModel, params: SynergyParams,
     """
     from mujoco import mjx
 
+    if config.max_speed is not None:
+        raise ValueError("make_mjx_rollout runs one substep count for the whole batch: "
+                         "ExecConfig.max_speed (the C engine's per-action pacing) must be None")
     lay = model_addresses(model, config)
     if lay.idx.motor < 0:
         raise ValueError("the MJX rollouts support synergy hands only (this robot's gripper is "

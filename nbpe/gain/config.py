@@ -65,6 +65,11 @@ class GainConfig:
         are fastest there), 32 on accelerators.
       impact_weight: weight (nats per unit probability) of the expected rigid-contact stop in the
         impact-aware score ``gain - impact_weight * impact``; 0 = the paper's criterion.
+      max_start_contact: an action is valid only if its probability of stopping at waypoint 0,
+        ``p_stop[0]`` (the hand placed at its pre-action pose already in contact), is at most
+        this. A real hand reaches that pose through what the belief says may be the object,
+        and the executor places it there in one step: either way it knocks the object before
+        the stopping rule can act. ``None``: no such check (the paper's criterion).
       sensor: occupancy sensor model; ``beta`` is eq. 9's false-positive rate.
       max_radius: largest robot sphere radius (m) the static stencil covers; larger spheres are
         clipped to it and flagged.
@@ -112,6 +117,7 @@ class GainConfig:
     q_thres: float = Q_THRES
     chunk_size: int | None = None
     impact_weight: float = 0.0
+    max_start_contact: float | None = 0.01
     sensor: SensorModel = SensorModel()
     max_radius: float = 0.02
     field_dtype: Literal["int8", "int16", "int32"] = "int8"
@@ -151,6 +157,9 @@ class GainConfig:
         if not (np.isfinite(self.impact_weight) and self.impact_weight >= 0):
             raise ValueError(f"GainConfig.impact_weight must be finite and >= 0, got "
                              f"{self.impact_weight}")
+        if self.max_start_contact is not None and not 0.0 <= self.max_start_contact <= 1.0:
+            raise ValueError(f"GainConfig.max_start_contact must be None or in [0, 1], got "
+                             f"{self.max_start_contact}")
         if not (np.isfinite(self.max_radius) and self.max_radius > 0):
             raise ValueError(f"GainConfig.max_radius must be positive (m), got {self.max_radius}")
         rc = tuple((float(r), int(n)) for r, n in self.radius_classes)
@@ -212,7 +221,8 @@ class GainResult:
       impact: ``[A]`` probability that the action stops on a rigid contact.
       expected_stop: ``[A]`` expected stop timestep ``sum_tau tau p_stop(tau)``.
       truncated: ``[A]`` bool, a sphere radius exceeded ``max_radius`` and was clipped.
-      valid: ``[A]`` bool, the validity the argmax respected.
+      valid: ``[A]`` bool, the validity the argmax respected: the candidates' own, and
+        ``p_stop[:, 0] <= max_start_contact``.
       best: ``[]`` int32 index of the best valid action (eq. 19; 0 if none is valid).
     """
 

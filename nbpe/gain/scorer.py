@@ -154,6 +154,8 @@ def _score(belief: Belief, log_odds: Array, actions: Any, valid: Array,
         fn = jax.shard_map(fn, mesh=mesh, in_specs=(P(), P(), P("a")), out_specs=P("a"),
                            check_vma=False)
     out = jax.tree.map(lambda x: x[:a], fn(ctx, sweep_args, padded))
+    if config.max_start_contact is not None:  # not placed into the object at the start
+        valid = valid & (out["p_stop"][:, 0] <= config.max_start_contact)
     score = jnp.where(valid, out["gain"] - config.impact_weight * out["impact"], -jnp.inf)
     return GainResult(
         gain=out["gain"], score=score, kl=out["kl"], p_stop=out["p_stop"],
