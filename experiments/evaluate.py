@@ -129,6 +129,10 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                          "(MotionConfig.relocalise; default: nbpe run's)")
     ap.add_argument("--spread-stop", action=argparse.BooleanOptionalAction, default=None,
                     help="stop once the pose spread is small (default: nbpe run's)")
+    ap.add_argument("--gentle", action=argparse.BooleanOptionalAction, default=None,
+                    help="--no-gentle: the fixed 3 N wrench threshold, no speed limit and no "
+                         "start-contact check (EpisodeConfig.gentle = None, "
+                         "GainConfig.max_start_contact = None; default: nbpe run's)")
     args = ap.parse_args(argv)
     if args.seeds is None:
         args.seeds = 2 if args.quick else 10
@@ -164,7 +168,7 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
     # of the same configuration, and a log made with other ones is refused like other sizes.
     for name in ("measurement", "contact_window", "finger_stop", "collision_scale",
                  "sphere_margin", "planner", "refine", "spread_stop", "physics_check",
-                 "relocalise", "estimator"):
+                 "relocalise", "estimator", "gentle"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)
     return sizes
@@ -209,6 +213,11 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
         switches["look_again"] = motion.MotionConfig(relocalise=opts.pop("relocalise"))
     if "spread_stop" in opts:
         switches["spread_stop"] = belief.SpreadCriterion() if opts.pop("spread_stop") else None
+    if "gentle" in opts and not opts.pop("gentle"):
+        from nbpe import gain
+
+        switches["gentle"] = None
+        switches["gain"] = gain.GainConfig(max_start_contact=None)
     return episode.auto_config(backend="cpu", **opts, **switches,
                                entropy_threshold=entropy_threshold)
 
