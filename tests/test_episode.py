@@ -126,8 +126,9 @@ def test_planners_choose_among_valid_candidates():
     import jax
 
     kl = np.array([[0.0, 5.0], [0.0, 0.2], [0.0, 0.9], [0.0, 0.1]])
-    res = types.SimpleNamespace(kl=kl, best=3)
-    cands = types.SimpleNamespace(valid=np.array([False, True, True, True]))
+    valid = np.array([False, True, True, True])  # the scorer's validity (GainResult.valid)
+    res = types.SimpleNamespace(kl=kl, best=3, valid=valid)
+    cands = types.SimpleNamespace(valid=valid)
     assert pipeline.choose(res, cands, "information_gain", key=jax.random.key(0)) == 3
     # the never-stopping outcome's gain, among valid candidates only (index 0 is invalid)
     assert pipeline.choose(res, cands, "ignore_stop", key=jax.random.key(0)) == 2
