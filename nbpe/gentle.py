@@ -73,6 +73,9 @@ class GentleConfig:
         (``None``: no speed limit, the threshold alone).
       min_speed: m/s, the speed limit's floor (an object that tips at any speed would
         otherwise stop the hand).
+      lead_in: ``ExecConfig.lead_in``: when placing the robot at an action's pre-action pose
+        would penetrate the object, approach it over up to this many segments under the
+        stopping rule instead (the placement would knock the object aside unchecked).
     """
 
     safety: float = 0.5
@@ -81,6 +84,7 @@ class GentleConfig:
     support_tolerance: float = 0.002
     speed_factor: float | None = 1.0
     min_speed: float = 0.02
+    lead_in: int = 6
 
     def __post_init__(self) -> None:
         if not 0.0 < self.safety <= 1.0:
@@ -89,6 +93,8 @@ class GentleConfig:
                                                   and 0 < self.speed_factor < math.inf):
             raise ValueError(f"GentleConfig.speed_factor must be None or positive and finite, "
                              f"got {self.speed_factor!r}")
+        if not isinstance(self.lead_in, int) or self.lead_in < 0:
+            raise ValueError(f"GentleConfig.lead_in must be an int >= 0, got {self.lead_in!r}")
         for name in ("noise_sigmas", "min_threshold", "support_tolerance", "min_speed"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and v > 0 and math.isfinite(v)):
@@ -240,9 +246,10 @@ def max_speed(resistances: Sequence[PushResistance],
 def gentle_exec_config(config: ExecConfig, objects: Sequence[ObjectModel],
                        poses: Sequence[Sequence[float]], model: mujoco.MjModel,
                        gentle: GentleConfig = GentleConfig()) -> ExecConfig:
-    """``config`` with the wrench threshold of :func:`wrench_threshold` and the speed limit of
-    :func:`max_speed` for ``objects`` at ``poses`` in the scene ``model`` (its friction between
-    each object body's geoms and the table); a limit already in ``config`` is kept if lower.
+    """``config`` with the wrench threshold of :func:`wrench_threshold`, the speed limit of
+    :func:`max_speed` and ``gentle.lead_in`` for ``objects`` at ``poses`` in the scene
+    ``model`` (its friction between each object body's geoms and the table); a limit already
+    in ``config`` is kept if lower.
     The objects' bodies are ``nbpe.scene.object_body(k)`` in order."""
     from nbpe import scene as scene_mod  # the scene package imports objects; keep it lazy
 
@@ -259,7 +266,7 @@ def gentle_exec_config(config: ExecConfig, objects: Sequence[ObjectModel],
     if config.max_speed is not None:
         speed = config.max_speed if speed is None else min(speed, config.max_speed)
     return dataclasses.replace(config, wrench_threshold=wrench_threshold(res, config, gentle),
-                               max_speed=speed)
+                               max_speed=speed, lead_in=max(config.lead_in, gentle.lead_in))
 
 
 def episode_config(config: Any, objects: Sequence[ObjectModel], scene: Any,

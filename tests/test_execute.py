@@ -246,6 +246,31 @@ def test_max_speed_paces_the_action_with_the_fewest_substeps(world):
         execute.make_mjx_rollout(world["model"], params, limit)
 
 
+def test_lead_in_approaches_a_start_inside_the_object_under_the_stopping_rule(world):
+    """A poke whose pre-action pose is 1 cm inside the box: placed there, the box is shoved
+    aside before the rule runs; with ``lead_in`` the hand approaches along the path from a
+    contact-free start and the rule stops it on the way, reported as a stop at waypoint 0."""
+    geom, params = world["geom"], world["params"]
+    inside = actions.build_actions(
+        geom, params, jnp.asarray([robot.POKE]), jnp.asarray([[0.0, 0.0, 0.05]], jnp.float32),
+        jnp.asarray([[0.0, 0.0, -1.0]], jnp.float32), jnp.asarray([-np.pi], jnp.float32),
+        config=actions.ActionConfig(n_waypoints=T, standoff=0.0, through=0.02))
+    one = _one(inside, 0)
+
+    def run(config):
+        data = mujoco.MjData(world["model"])
+        mujoco.mj_copyData(data, world["model"], world["rest"])
+        return execute.execute_action(world["model"], data, geom, params, one, config=config)
+
+    placed = run(CFG)
+    led = run(dataclasses.replace(CFG, lead_in=4))
+    assert placed.contact[0] and led.contact[0]
+    assert (led.stop_time, led.reason) == (0, "wrench")
+    assert led.wrench_offset.shape == (T,) and led.q_arm.shape == (T, robot.N_ARM)
+    assert np.all(np.isfinite(led.q_arm[0])) and np.all(np.isnan(led.q_arm[1:]))
+    assert led.displacement_pos < 1e-3 < placed.displacement_pos
+
+
 def test_synergy_reference_sees_the_closing_lag(world):
     """The static references of ``reference="synergy"``: far from everything, the closing
     grasp's viscous lag behind eq. 12's posture already reads as a joint offset (why "twin" is

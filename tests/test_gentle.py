@@ -244,8 +244,9 @@ def test_episode_sets_the_threshold_once_from_the_object():
     res = gentle.push_resistance(sc.load_objects()[0], sc.object_pose, mu)
     expected = gentle.wrench_threshold([res], cfg.execute)
     speed = gentle.max_speed([res])
-    assert world.config.execute == dataclasses.replace(cfg.execute, wrench_threshold=expected,
-                                                       max_speed=speed)
+    assert world.config.execute == dataclasses.replace(
+        cfg.execute, wrench_threshold=expected, max_speed=speed,
+        lead_in=gentle.GentleConfig().lead_in)
     assert expected < cfg.execute.wrench_threshold
     assert world.config.gain_config(world.geom) == cfg.gain_config(world.geom)
     fixed = dataclasses.replace(cfg, gentle=None)

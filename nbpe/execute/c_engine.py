@@ -219,7 +219,88 @@ def execute_action(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeomet
       config: controller, thresholds and references.
       key: PRNG key for the measurement noise (required iff ``config.noisy``).
     Returns: :class:`ExecutionResult`.
+
+    The robot is placed at the pre-action configuration in one step (the free-space motion
+    there is not simulated). With ``config.lead_in > 0``, if that placement would penetrate an
+    object (a real robot would have touched it on its way there), the action starts up to
+    ``lead_in`` segments earlier along its own path (waypoint 0 extrapolated backwards in
+    joint space, the first such start that is contact-free) and those segments run under the
+    stopping rule too: a stop there is reported as a stop at waypoint 0, and the arrays keep
+    the action's own ``T`` waypoints.
     """
+    check_action(action_one, len(model_addresses(model, config).idx.arm_qpos))
+    lead = _lead_in(model, data, params, action_one, config) if config.lead_in > 0 else 0
+    if lead == 0:
+        return _execute(model, data, geom, params, action_one, config, key)
+    return _without_lead_in(_execute(model, data, geom, params, _extended(action_one, lead),
+                                     config, key), lead)
+
+
+def _extended(action_one: Actions, lead: int) -> Actions:
+    """``action_one`` with ``lead`` waypoints before waypoint 0 along its first segment's
+    direction (joint angles and wrist position extrapolated; synergy and orientation held)."""
+    steps = np.arange(lead, 0, -1, dtype=np.float64)[:, None]  # lead .. 1
+    q = np.asarray(action_one.q_arm, np.float64)
+    w = np.asarray(action_one.wrist, np.float64)
+    q_pre = q[0] - steps * (q[1] - q[0])
+    w_pre = np.concatenate([w[0, :3] - steps * (w[1, :3] - w[0, :3]),
+                            np.broadcast_to(w[0, 3:], (lead, 4))], axis=1)
+    sigma = np.asarray(action_one.sigma)
+    return dataclasses.replace(
+        action_one,
+        q_arm=jnp.asarray(np.concatenate([q_pre, q]), jnp.asarray(action_one.q_arm).dtype),
+        wrist=jnp.asarray(np.concatenate([w_pre, w]), jnp.asarray(action_one.wrist).dtype),
+        sigma=jnp.asarray(np.concatenate([np.full(lead, sigma[0]), sigma]),
+                          jnp.asarray(action_one.sigma).dtype))
+
+
+def _lead_in(model: mujoco.MjModel, data: mujoco.MjData, params: SynergyParams,
+             action_one: Actions, config: ExecConfig) -> int:
+    """Segments to start before waypoint 0: 0 if placing the robot there is contact-free,
+    else the fewest (up to ``config.lead_in``) whose start is; ``config.lead_in`` if none."""
+    lay = model_addresses(model, config)
+    scratch = mujoco.MjData(model)
+    for lead in range(config.lead_in + 1):
+        act = action_one if lead == 0 else _extended(action_one, lead)
+        planned = plan_action(params, act, lay.lead, lay.ctrl_lo, lay.ctrl_hi,
+                              substeps=config.substeps, dt=lay.timestep)
+        plan = {f.name: np.asarray(getattr(planned, f.name), np.float64)
+                for f in dataclasses.fields(planned)}
+        plan["poke"] = bool(planned.poke)
+        if lay.idx.motor < 0:
+            plan["motor0"] = plan["hand0"]
+        mujoco.mj_copyData(scratch, model, data)
+        _place(model, scratch, lay, plan)
+        if not robot_object_contact(scratch, lay):
+            return lead
+    return config.lead_in
+
+
+def _without_lead_in(r: ExecutionResult, lead: int) -> ExecutionResult:
+    """The result of an extended action as one of the action itself: waypoint ``t + lead``
+    becomes ``t``; a stop before waypoint 0 is a stop at 0 with that reading's values."""
+    t_ext = len(r.wrench_offset)
+    t_n = t_ext - lead
+    stop = max(0, r.stop_time - lead)
+
+    def cut(a: np.ndarray) -> np.ndarray:
+        out = np.array(a[lead:], copy=True)
+        if r.stop_time < lead:  # stopped on the way: that reading is waypoint 0's
+            out[0] = a[r.stop_time]
+        return out
+
+    contact = np.array(r.contact[lead:], copy=True)
+    contact[0] |= bool(np.any(r.contact[:lead + 1]))
+    return dataclasses.replace(
+        r, stop_time=t_n if r.stop_time == t_ext else stop, wrench_offset=cut(r.wrench_offset),
+        joint_offset=cut(r.joint_offset), contact=contact, q_arm=cut(r.q_arm),
+        q_hand=cut(r.q_hand))
+
+
+def _execute(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeometry,
+             params: SynergyParams, action_one: Actions, config: ExecConfig,
+             key: Array | None) -> ExecutionResult:
+    """:func:`execute_action` of ``action_one`` as it is (no lead-in)."""
     lay = model_addresses(model, config)
     n_arm, n_hand = len(lay.idx.arm_qpos), len(lay.idx.hand_qpos)
     t_n = check_action(action_one, n_arm)

@@ -28,6 +28,10 @@ class ExecConfig:
         meets the object slowly enough not to knock it over (an episode with
         ``EpisodeConfig.gentle`` sets it from the object: ``nbpe.gentle``). The MJX rollouts,
         one substep count for a whole batch, refuse a config with a limit.
+      lead_in: up to this many segments of approach before waypoint 0 when placing the robot
+        at the pre-action configuration would penetrate an object (see
+        :func:`nbpe.execute.execute_action`); 0: placed there regardless (an object in the way
+        is knocked aside by the placement, before the stopping rule runs).
       settle_steps: steps holding the pre-action configuration before the action (and after the
         retract).
       hold_steps: steps holding the measured configuration after a stop (or the end) before the
@@ -62,6 +66,7 @@ class ExecConfig:
 
     substeps: int = 25
     max_speed: float | None = None
+    lead_in: int = 0
     settle_steps: int = 100
     hold_steps: int = 50
     # Calibrated in MJX on the default scene with F/T noise and joint noise = joint_sigma
@@ -88,6 +93,8 @@ class ExecConfig:
             v = getattr(self, name)
             if not isinstance(v, int | np.integer) or v < 1:
                 raise ValueError(f"ExecConfig.{name} must be a positive int, got {v!r}")
+        if not isinstance(self.lead_in, int | np.integer) or self.lead_in < 0:
+            raise ValueError(f"ExecConfig.lead_in must be an int >= 0, got {self.lead_in!r}")
         if not isinstance(self.settle_steps, int | np.integer) or self.settle_steps < 1:
             raise ValueError(f"ExecConfig.settle_steps must be an int >= 1, got "
                              f"{self.settle_steps!r}")
