@@ -400,7 +400,12 @@ def test_properties(seed, prune, measurement):
     assert np.all(np.diff(surv, axis=1) <= 1e-6)
     np.testing.assert_allclose(surv[:, -1], 0.0, atol=1e-7)
     np.testing.assert_allclose(surv, 1.0 - np.cumsum(np.asarray(res.p_stop), 1), atol=1e-5)
-    assert np.all(np.isfinite(np.asarray(res.score)))
+    # Valid actions score finitely; an action invalid for the scorer (e.g. one likely to start
+    # inside the object, GainConfig.max_start_contact) scores -inf and is never the best.
+    score, valid = np.asarray(res.score), np.asarray(res.valid)
+    assert np.all(np.isfinite(score[valid]))
+    assert np.all(score[~valid] == -np.inf)
+    assert not valid.any() or bool(valid[int(res.best)])
     raw = _raw_kl(belief, log_odds, actions, config_for(measurement))
     assert raw.min() >= -KL_ROUNDOFF, raw.min()
     np.testing.assert_allclose(np.maximum(raw, 0.0), np.asarray(res.kl), atol=1e-6)
