@@ -438,19 +438,19 @@ def snapshot(b: belief_mod.Belief, true_pose: np.ndarray, symmetry: se3.Symmetry
     """The belief now; the pose error of its :func:`estimate` is taken modulo the object's
     symmetries (a box turned over, a bottle turned about its axis are the same pose), the
     position at the centroid."""
-    errors = {}
-    for name in ESTIMATORS:
-        pos_err, rot_err = se3.pose_error_sym(jnp.asarray(true_pose, jnp.float32),
-                                              jnp.asarray(estimate(b, symmetry, name)),
-                                              symmetry)
-        errors[name] = (float(pos_err), float(np.degrees(float(rot_err))))
-    if estimator not in errors:
+    if estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
+    true = jnp.asarray(true_pose, jnp.float32)
+    estimates = {name: estimate(b, symmetry, name) for name in ESTIMATORS}
+    errors = {}
+    for name, est in estimates.items():
+        pos_err, rot_err = se3.pose_error_sym(true, jnp.asarray(est), symmetry)
+        errors[name] = (float(pos_err), float(np.degrees(float(rot_err))))
     spread = belief_mod.pose_spread(b, symmetry)
     return BeliefSnapshot(
         poses=np.asarray(b.poses), log_w=np.asarray(b.log_w),
         entropy=float(belief_mod.entropy(b)), ess=float(belief_mod.effective_sample_size(b)),
-        estimate=estimate(b, symmetry, estimator), position_error=errors[estimator][0],
+        estimate=estimates[estimator], position_error=errors[estimator][0],
         rotation_error_deg=errors[estimator][1],
         position_spread=float(spread.position), rotation_spread_deg=float(spread.rotation_deg),
         errors=errors,

@@ -33,7 +33,6 @@ the model of the arm, hand and object (friction, mass); ``eps`` is the knob for 
 from __future__ import annotations
 
 import dataclasses
-import time
 from typing import Any
 
 import jax
@@ -41,10 +40,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from nbpe.belief import Belief
-from nbpe.execute import ExecConfig, execute_action
+from nbpe.belief import Belief, log_normalize
+from nbpe.execute import ExecConfig
 from nbpe.robot import RobotGeometry, SynergyParams
 from nbpe.types import Actions, replace
+from nbpe.validation import make_c_rollout
 
 __all__ = ["PhysicsCheck", "PhysicsCheckResult", "check_outcome", "stop_log_likelihood"]
 
@@ -122,11 +122,9 @@ def stop_log_likelihood(observed_stop: int, physics_stop: Any, n_waypoints: int,
     return np.where(stopped, np.log(eps + (1.0 - eps) * close), np.log(eps))
 
 
-def _choose(log_w: np.ndarray, top_k: int, mass: float) -> np.ndarray:
-    """The heaviest finite hypotheses, at most ``top_k``, until they hold ``mass``."""
-    w = np.exp(log_w - np.max(log_w[np.isfinite(log_w)]))
-    w = np.where(np.isfinite(log_w), w, 0.0)
-    w = w / w.sum()
+def _choose(w: np.ndarray, top_k: int, mass: float) -> np.ndarray:
+    """The heaviest hypotheses of normalised weights ``w [H]`` with positive weight, at most
+    ``top_k``, until they hold ``mass``."""
     order = np.argsort(-w, kind="stable")
     order = order[w[order] > 0][:top_k]
     cum = np.cumsum(w[order])
@@ -159,29 +157,20 @@ def check_outcome(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
     log_w = np.asarray(belief.log_w, np.float64)
     if not np.any(np.isfinite(log_w)):
         raise ValueError("check_outcome: every hypothesis has zero weight")
-    poses = np.asarray(belief.poses, np.float64)
-    chosen = _choose(log_w, config.top_k, config.mass)
+    w = np.exp(np.asarray(log_normalize(belief.log_w), np.float64))
+    chosen = _choose(w, config.top_k, config.mass)
     quiet = dataclasses.replace(exec_config, ft_noise_force=0.0, ft_noise_torque=0.0,
                                 joint_noise=0.0)
-    one = jax.tree.map(np.asarray, action_one)
-    jnt = model.body("object").jntadr[0]
-    qadr, vadr = int(model.jnt_qposadr[jnt]), int(model.jnt_dofadr[jnt])
-    t0 = time.perf_counter()
-    stops = np.empty(chosen.size, np.int64)
-    for k, i in enumerate(chosen):
-        data = mujoco.MjData(model)
-        data.qpos[qadr:qadr + 7] = poses[i]
-        data.qvel[vadr:vadr + 6] = 0.0
-        mujoco.mj_forward(model, data)
-        stops[k] = int(execute_action(model, data, geom, params, one, config=quiet).stop_time)
-    wall = time.perf_counter() - t0
+    # The validation's C rollout: the executor itself, one fresh MjData per hypothesis.
+    rollout = make_c_rollout(model, geom, params, quiet)
+    one = jax.tree.map(lambda x: np.asarray(x)[None], action_one)
+    stops = np.asarray(rollout(one, np.zeros(chosen.size, np.int64),
+                               np.asarray(belief.poses, np.float64)[chosen]).stop_time, np.int64)
+    wall = float(rollout.stats["wall_s"])
     ll_checked = stop_log_likelihood(observed_stop, stops, t_n, eps=config.eps,
                                      sigma=config.sigma, window=config.window)
     log_lik = np.zeros(log_w.shape)  # unchecked: as an exact agreement
     log_lik[chosen] = ll_checked
-    w = np.exp(log_w - np.max(log_w[np.isfinite(log_w)]))
-    w = np.where(np.isfinite(log_w), w, 0.0)
-    w = w / w.sum()
     new = log_w + log_lik
     new = new - np.logaddexp.reduce(new[np.isfinite(new)])
     agree = ll_checked > np.log(0.5)

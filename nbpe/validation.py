@@ -1,7 +1,7 @@
 """Validating the fast stop model of :mod:`nbpe.gain` against physics: stop agreement
 statistics over (action, hypothesis) pairs, and a C-engine rollout with the MJX rollout's
-interface (experiment tooling for experiments/validate_stop_model.py and
-calibrate_thresholds.py, not part of the closed loop).
+interface (experiments/validate_stop_model.py and calibrate_thresholds.py; the closed loop's
+physics check, ``nbpe.physics_check``, replays the executed action with it).
 
 A pair agrees when physics and the fast model both stop within ``window`` waypoints of each
 other, or neither stops (``stop_time = T``).

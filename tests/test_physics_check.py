@@ -34,12 +34,11 @@ def test_stop_log_likelihood_brute_force(sigma):
 
 
 def test_choose_takes_the_heaviest_until_the_mass():
-    with np.errstate(divide="ignore"):
-        log_w = np.log(np.array([0.05, 0.5, 0.3, 0.15, 0.0]))
-    np.testing.assert_array_equal(_choose(log_w, 10, 0.79), [1, 2])
-    np.testing.assert_array_equal(_choose(log_w, 10, 0.81), [1, 2, 3])
-    np.testing.assert_array_equal(_choose(log_w, 2, 1.0), [1, 2])
-    assert 4 not in _choose(log_w, 10, 1.0)  # zero weight is never replayed
+    w = np.array([0.05, 0.5, 0.3, 0.15, 0.0])
+    np.testing.assert_array_equal(_choose(w, 10, 0.79), [1, 2])
+    np.testing.assert_array_equal(_choose(w, 10, 0.81), [1, 2, 3])
+    np.testing.assert_array_equal(_choose(w, 2, 1.0), [1, 2])
+    assert 4 not in _choose(w, 10, 1.0)  # zero weight is never replayed
 
 
 @pytest.mark.parametrize("bad", [dict(top_k=0), dict(mass=0.0), dict(window=-1), dict(sigma=-1.0),

@@ -162,18 +162,45 @@ def mass_within(belief: Belief, pose: Array, symmetry: se3.Symmetry, *, position
                         jnp.asarray(np.radians(rotation_deg), jnp.float32))
 
 
-@jax.jit
-def _densest(poses: Array, log_w: Array, quats: Array, axis: Array, has_axis: Array,
-             center: Array, position: Array, rotation: Array) -> tuple[Array, Array]:
+def _heaviest_ball(poses: Array, log_w: Array, quats: Array, axis: Array, has_axis: Array,
+                   center: Array, position: Array, rotation: Array) -> tuple:
+    """The hypothesis ``i`` whose ball (``position`` m at the centroid, ``rotation`` rad,
+    modulo the symmetries) holds the most weight: ``(i, mass [H], close [H, H], w [H],
+    q [H, 4] unit, c [H, 3] world centroids)``. Equal masses go to the heavier centre; a
+    collapsed belief to the first slot."""
     w = _weights(log_w)
     q = se3.quat_normalize(se3.quaternion(poses))
     c = se3.position(poses) + se3.quat_rotate(q, center)
     pos_d = jnp.linalg.norm(c[:, None] - c[None], axis=-1)
     close = (pos_d <= position) & (_pairwise_rotation(q, quats, axis, has_axis) <= rotation)
     mass = close.astype(w.dtype) @ w
-    # Ties (equal mass) go to the heavier hypothesis; a collapsed belief to the first slot.
     i = jnp.argmax(jnp.where(w > 0, mass + 1e-6 * w, -1.0))
-    return poses[i], mass[i]
+    return i, mass, close, w, q, c
+
+
+def _ball_args(name: str, belief: Belief, symmetry: se3.Symmetry, position: float,
+               rotation_deg: float) -> tuple:
+    """Checked arguments of the ball estimators, as the jitted functions take them."""
+    if not isinstance(belief, Belief):
+        raise ValueError(f"{name}: belief must be a Belief, got {type(belief).__name__}")
+    if not isinstance(symmetry, se3.Symmetry):
+        raise ValueError(f"{name}: symmetry must be an nbpe.se3.Symmetry, got "
+                         f"{type(symmetry).__name__}")
+    if not (position > 0 and rotation_deg > 0):
+        raise ValueError(f"{name}: position and rotation_deg must be positive, got "
+                         f"{position}, {rotation_deg}")
+    has_axis = symmetry.axis is not None
+    axis = symmetry.axis if has_axis else (0.0, 0.0, 1.0)
+    return (belief.poses, belief.log_w, jnp.asarray(symmetry.quats, jnp.float32),
+            jnp.asarray(axis, jnp.float32), jnp.asarray(has_axis),
+            jnp.asarray(symmetry.center, jnp.float32), jnp.asarray(position, jnp.float32),
+            jnp.asarray(np.radians(rotation_deg), jnp.float32))
+
+
+@jax.jit
+def _densest(*args: Array) -> tuple[Array, Array]:
+    i, mass, *_ = _heaviest_ball(*args)
+    return args[0][i], mass[i]
 
 
 def densest_pose(belief: Belief, symmetry: se3.Symmetry, *, position: float = 0.005,
@@ -189,33 +216,13 @@ def densest_pose(belief: Belief, symmetry: se3.Symmetry, *, position: float = 0.
     Returns:
       ``(pose [7], mass [])``.
     """
-    if not isinstance(belief, Belief):
-        raise ValueError(f"densest_pose: belief must be a Belief, got {type(belief).__name__}")
-    if not isinstance(symmetry, se3.Symmetry):
-        raise ValueError(f"densest_pose: symmetry must be an nbpe.se3.Symmetry, got "
-                         f"{type(symmetry).__name__}")
-    if not (position > 0 and rotation_deg > 0):
-        raise ValueError(f"densest_pose: position and rotation_deg must be positive, got "
-                         f"{position}, {rotation_deg}")
-    has_axis = symmetry.axis is not None
-    axis = symmetry.axis if has_axis else (0.0, 0.0, 1.0)
-    return _densest(belief.poses, belief.log_w, jnp.asarray(symmetry.quats, jnp.float32),
-                    jnp.asarray(axis, jnp.float32), jnp.asarray(has_axis),
-                    jnp.asarray(symmetry.center, jnp.float32),
-                    jnp.asarray(position, jnp.float32),
-                    jnp.asarray(np.radians(rotation_deg), jnp.float32))
+    return _densest(*_ball_args("densest_pose", belief, symmetry, position, rotation_deg))
 
 
 @jax.jit
-def _mode_mean(poses: Array, log_w: Array, quats: Array, axis: Array, has_axis: Array,
-               center: Array, position: Array, rotation: Array) -> Array:
-    w = _weights(log_w)
-    q = se3.quat_normalize(se3.quaternion(poses))
-    c = se3.position(poses) + se3.quat_rotate(q, center)
-    pos_d = jnp.linalg.norm(c[:, None] - c[None], axis=-1)
-    close = (pos_d <= position) & (_pairwise_rotation(q, quats, axis, has_axis) <= rotation)
-    mass = close.astype(w.dtype) @ w
-    i = jnp.argmax(jnp.where(w > 0, mass + 1e-6 * w, -1.0))
+def _mode_mean(*args: Array) -> Array:
+    quats, has_axis, center = args[2], args[4], args[5]
+    i, _, close, w, q, c = _heaviest_ball(*args)
     wm = jnp.where(close[i], w, 0.0)
     wm = jnp.where(jnp.sum(wm) > 0, wm, jnp.zeros_like(wm).at[i].set(1.0))
     wm = wm / jnp.sum(wm)
@@ -242,19 +249,4 @@ def mode_mean_pose(belief: Belief, symmetry: se3.Symmetry, *, position: float = 
     weight into one mode around the truth, its mean lies closer to the truth than the nearest
     particle. ``[7]``.
     """
-    if not isinstance(belief, Belief):
-        raise ValueError(f"mode_mean_pose: belief must be a Belief, got "
-                         f"{type(belief).__name__}")
-    if not isinstance(symmetry, se3.Symmetry):
-        raise ValueError(f"mode_mean_pose: symmetry must be an nbpe.se3.Symmetry, got "
-                         f"{type(symmetry).__name__}")
-    if not (position > 0 and rotation_deg > 0):
-        raise ValueError(f"mode_mean_pose: position and rotation_deg must be positive, got "
-                         f"{position}, {rotation_deg}")
-    has_axis = symmetry.axis is not None
-    axis = symmetry.axis if has_axis else (0.0, 0.0, 1.0)
-    return _mode_mean(belief.poses, belief.log_w, jnp.asarray(symmetry.quats, jnp.float32),
-                      jnp.asarray(axis, jnp.float32), jnp.asarray(has_axis),
-                      jnp.asarray(symmetry.center, jnp.float32),
-                      jnp.asarray(position, jnp.float32),
-                      jnp.asarray(np.radians(rotation_deg), jnp.float32))
+    return _mode_mean(*_ball_args("mode_mean_pose", belief, symmetry, position, rotation_deg))
