@@ -173,7 +173,7 @@ def _scorer(config):
 
 @pytest.mark.parametrize(("measurement", "margin", "seed"), [
     ("calibrated", 0.0, 0), ("calibrated", 0.004, 1), ("free_space", 0.004, 2),
-    ("free_space_and_contact", 0.003, 0)])
+    ("free_space_and_contact", 0.003, 2)])
 def test_scorer_matches_brute_force(measurement, margin, seed):
     belief, log_odds, acts, qw = make_problem(seed)
     a_n = acts["centers"].shape[0]
@@ -218,6 +218,39 @@ def test_update_equals_the_scorers_posterior_under_calibrated():
                                    atol=1e-5)
     with pytest.raises(ValueError, match="primitive"):
         gm.update_belief(belief, log_odds, one, 0, SPEC, config, predicted_stop=res.stop_time[0])
+
+
+@pytest.mark.parametrize(("measurement", "margin", "seed"), [
+    ("calibrated", 0.0, 5), ("calibrated", 0.004, 6), ("free_space_and_contact", 0.003, 2)])
+def test_executed_stop_log_likelihood_matches_brute_force(measurement, margin, seed):
+    """The stop evidence of several executed actions at the belief's poses: the brute-force
+    reference's predicted stops and stop likelihoods, summed over the valid actions."""
+    belief, log_odds, acts, qw = make_problem(seed)
+    a_n, t_n = acts["centers"].shape[:2]
+    prim = np.arange(a_n, dtype=np.int32) % 3
+    config = config_for(measurement, outcome_model=_random_model(seed, t_n),
+                        contact_margin=margin, max_radius=0.02)
+    ref = CalibratedReference(SPEC, belief, log_odds, acts, qw, config, primitive=prim)
+    want_stop = ref.score()["stop"]  # [A, H]
+    k = min(3, a_n)
+    rng = np.random.default_rng(seed)
+    taus = np.array([int(rng.choice(want_stop[a])) if a % 2 == 0 else int(rng.integers(0, t_n + 1))
+                     for a in range(k)], np.int32)
+    valid = np.array([True] * (k - 1) + [False])
+    sweeps = _sweep_fn({key: jnp.asarray(v[:k]) for key, v in acts.items()})
+    got = np.asarray(gm.executed_stop_log_likelihood(
+        belief.cells, belief.normals, sweeps, taus, SPEC, config, q_weights=qw,
+        primitive=prim[:k], valid=valid))
+    want = np.zeros(belief.cells.shape[0])
+    for a in range(k - 1):
+        ref.current = a
+        lik = np.stack([ref.contact_lik(int(s), t_n) for s in want_stop[a]])
+        want += np.log(lik[:, taus[a]])
+    np.testing.assert_allclose(got, want, atol=1e-5, rtol=1e-5)
+    assert np.ptp(got) > 0.1  # the poses disagree about the stops (the test can fail)
+    with pytest.raises(ValueError, match="primitive"):
+        gm.executed_stop_log_likelihood(belief.cells, belief.normals, sweeps, taus, SPEC,
+                                        config, q_weights=qw, primitive=prim[:1])
 
 
 # --------------------------------------------------------------------------------------------

@@ -17,17 +17,24 @@ Modules, in the order of the computation:
 - :mod:`~nbpe.gain.scorer`: :func:`make_scorer`, the chunked, sharded scorer and the argmax
   (eq. 19), and :func:`bytes_per_action`;
 - :mod:`~nbpe.gain.update`: one executed action: :func:`update_belief`,
-  :func:`outcome_posteriors`, :func:`swept_cells`, :func:`first_occupancy`;
+  :func:`outcome_posteriors`, :func:`swept_cells`, :func:`first_occupancy`; and the stop
+  evidence of several at any poses, :func:`executed_stop_log_likelihood`;
 - :mod:`~nbpe.gain.checks`: input validation.
 """
 
 from nbpe.gain.config import GainConfig, GainResult, radius_classes_for
 from nbpe.gain.outcome import OutcomeModel, default_outcome_model
 from nbpe.gain.scorer import bytes_per_action, make_scorer
-from nbpe.gain.update import first_occupancy, outcome_posteriors, swept_cells, update_belief
+from nbpe.gain.update import (
+    executed_stop_log_likelihood,
+    first_occupancy,
+    outcome_posteriors,
+    swept_cells,
+    update_belief,
+)
 
 __all__ = [
     "GainConfig", "GainResult", "OutcomeModel", "bytes_per_action", "default_outcome_model",
-    "first_occupancy", "make_scorer", "outcome_posteriors", "radius_classes_for", "swept_cells",
-    "update_belief",
+    "executed_stop_log_likelihood", "first_occupancy", "make_scorer", "outcome_posteriors",
+    "radius_classes_for", "swept_cells", "update_belief",
 ]

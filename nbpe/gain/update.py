@@ -20,8 +20,16 @@ from nbpe.gain.checks import (
     _sweep_sizes,
 )
 from nbpe.gain.config import _DEFAULT_CONFIG, GainConfig
-from nbpe.gain.measurement import _context, _evaluate, _normalize, _outcome_posterior
-from nbpe.gain.raster import _fields, _first_any, _first_free
+from nbpe.gain.measurement import (
+    _context,
+    _evaluate,
+    _grown,
+    _normalize,
+    _outcome_posterior,
+    _stop_loglik,
+)
+from nbpe.gain.raster import _cell_rows, _fields, _first_any, _first_free, _stencil
+from nbpe.gain.stop import _stop_times_chunk
 from nbpe.occupancy import GridSpec, integrate_swept
 from nbpe.types import Sweep, replace
 
@@ -171,3 +179,70 @@ def update_belief(belief: Belief, log_odds: Array, sweep_one: Sweep, stop_time: 
         raise ValueError(f"q_weights must be [NJ] = [{nj}], got {qw.shape}")
     return _update_jit(belief, log_odds, sweep_one, jnp.asarray(stop_time, jnp.int32),
                        predicted_stop, qw, _primitive(primitive, config), spec, config)
+
+
+@functools.partial(jax.jit, static_argnames=("spec", "config"))
+def _executed_stop_loglik_jit(cells: Array, normals: Array, sweeps: Sweep, stop_time: Array,
+                              primitive: Array, valid: Array, q_weights: Array,
+                              spec: GridSpec, config: GainConfig) -> Array:
+    g = spec.num_cells
+    ok = (cells >= 0) & (cells < g)
+    lay = _stencil(spec, config.max_radius)
+    origin = jnp.zeros(3, jnp.int32)
+    rows = _cell_rows(spec, lay, jnp.where(ok, cells, -1), origin)
+    contact_sweeps = sweeps if config.contact_margin == 0 else _grown(sweeps,
+                                                                      config.contact_margin)
+    fields = jax.vmap(lambda sw: _fields(sw, spec, config, origin=origin))(contact_sweeps)
+    times = jnp.swapaxes(fields, 0, 1)[rows]  # [H, P, K, NF]
+    stop, _ = _stop_times_chunk(times, jnp.asarray(normals, jnp.float32), sweeps,
+                                jnp.asarray(q_weights, jnp.float32), config)  # [K, H]
+    t_n = int(sweeps.centers.shape[1])
+    ll = _stop_loglik(stop, primitive, t_n, config)  # [K, H, T + 1]
+    at = jnp.take_along_axis(ll, jnp.clip(stop_time, 0, t_n)[:, None, None], axis=2)[..., 0]
+    return jnp.sum(jnp.where(valid[:, None], at, 0.0), axis=0)
+
+
+def executed_stop_log_likelihood(cells: Array, normals: Array, sweeps: Sweep,
+                                 stop_time: Array, spec: GridSpec,
+                                 config: GainConfig = _DEFAULT_CONFIG, *, q_weights: Any,
+                                 primitive: Array, valid: Array | None = None) -> Array:
+    """``sum_k log p(tau_k | s_k(x))``: the stop evidence of ``K`` executed actions at poses
+    that need not be the belief's (the contact term of a resample-move target).
+
+    For each hypothesis (``cells [H, P]`` = J(x) and world ``normals [H, P, 3]``, as
+    ``nbpe.belief.make_belief`` builds them) the fast stop model (eqs. 10-13, on the spheres
+    grown by ``contact_margin``) predicts each action's stop ``s_k(x)``; the measurement model's
+    stop likelihood (``config.measurement``: ``calibrated`` or ``free_space_and_contact``;
+    ``free_space`` gives 0) scores the observed stop ``tau_k``. The swept free space is not
+    included: the grid holds it already.
+
+    Args:
+      cells, normals: the hypotheses' footprints (``H`` of ``P`` points).
+      sweeps: the ``K`` executed actions' planned sweeps (``Sweep`` with a leading ``K``).
+      stop_time: ``[K]`` observed stop waypoints in ``[0, T]`` (``T``: completed).
+      spec: the grid.
+      config: the stop and measurement model (the planner's).
+      q_weights: ``[NJ]`` diagonal of eq. 10's ``M``.
+      primitive: ``[K]`` the actions' primitive indices (``calibrated``).
+      valid: ``[K]`` bool, actions that count (default all): fixed-size histories pad with
+        invalid rows, so the compiled program does not change as actions accumulate.
+    Returns:
+      ``[H]`` float32 log-likelihoods (``-inf`` where a stop is impossible under the model).
+    """
+    cells = jnp.asarray(cells, jnp.int32)
+    h, p = cells.shape
+    if jnp.shape(normals) != (h, p, 3):
+        raise ValueError(f"normals must be [H, P, 3] = [{h}, {p}, 3], got {jnp.shape(normals)}")
+    k = int(jnp.shape(stop_time)[0]) if jnp.ndim(stop_time) == 1 else -1
+    if k < 1 or jnp.shape(sweeps.centers)[0] != k:
+        raise ValueError(f"stop_time must be [K] with K >= 1 matching the sweeps' leading "
+                         f"axis, got {jnp.shape(stop_time)} and {jnp.shape(sweeps.centers)}")
+    if jnp.shape(primitive) != (k,):
+        raise ValueError(f"primitive must be [K] = [{k}], got {jnp.shape(primitive)}")
+    valid = jnp.ones((k,), bool) if valid is None else jnp.asarray(valid, bool)
+    if valid.shape != (k,):
+        raise ValueError(f"valid must be [K] = [{k}], got {valid.shape}")
+    _check_time_dtype(int(sweeps.centers.shape[1]), config)
+    return _executed_stop_loglik_jit(cells, normals, sweeps, jnp.asarray(stop_time, jnp.int32),
+                                     jnp.asarray(primitive, jnp.int32), valid,
+                                     jnp.asarray(q_weights, jnp.float32), spec, config)
