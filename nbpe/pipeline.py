@@ -110,6 +110,10 @@ class LoopState:
         after, acceptance); ``None`` if none ran.
       checked: what the last update's physics check did
         (``nbpe.physics_check.PhysicsCheckResult``); ``None`` if none ran.
+      executed: the actions executed on this belief's evidence, with their stops
+        (``nbpe.refine.ExecutedActions``, ``max_actions`` slots), which the resample-move's
+        target reads (``RefineConfig.stop_evidence``); ``None`` when it is off or after a
+        motion rebuilt the belief (old stops no longer hold).
     """
 
     belief: Belief
@@ -117,6 +121,7 @@ class LoopState:
     view: Any = None
     moved: Any = None
     checked: Any = None
+    executed: Any = None
 
 
 class PriorStages(NamedTuple):
@@ -249,6 +254,11 @@ class Pipeline:
         self.update_config = dataclasses.replace(
             self.gain_config, free_space_from="all",
             **({} if cfg.physics_check is None else {"measurement": "free_space"}))
+        # The resample-move's stop evidence: the planner's fast model under the calibrated
+        # outcome model (physics-estimated p(observed stop | predicted stop) per primitive).
+        self.stop_config = dataclasses.replace(
+            self.gain_config, measurement="calibrated",
+            outcome_model=self.gain_config.outcome_model or gain.default_outcome_model())
         self.scorer = gain.make_scorer(world.spec, cfg.planner_config(world.geom),
                                        sweep_fn=cfg.planner_sweep_fn(),
                                        sweep_args=(world.geom, world.params),
@@ -333,9 +343,15 @@ class Pipeline:
         w = self.world
         ev = refine_mod.evidence(state.view, state.log_odds, w.collisions[0], w.spec,
                                  cfg.sensor)
+        target = refine_mod.accumulated_log_likelihood
+        if cfg.refine.stop_evidence and state.executed is not None \
+                and state.executed.count > 0:
+            ev = refine_mod.stop_evidence(ev, w.collisions[0], state.executed,
+                                          self.stop_config, w.q_weights)
+            target = refine_mod.accumulated_with_stops
         b, stats = refine_mod.resample_move(state.belief, key=key, evidence=ev,
                                             collision=w.collisions[0], spec=w.spec,
-                                            config=cfg.refine)
+                                            config=cfg.refine, log_likelihood=target)
         return dataclasses.replace(state, belief=b, moved=stats)
 
     def look_again(self, before: sensing.DepthView, after: sensing.DepthView,
@@ -446,8 +462,16 @@ class Pipeline:
                 b, w.model, w.geom, w.params, plan.action, int(outcome.stop_time),
                 config=self.config.physics_check, exec_config=self.config.execute)
         b = belief_mod.prune(b, threshold=self.config.prune_threshold)
+        executed = state.executed
+        if self.config.refine is not None and self.config.refine.stop_evidence:
+            w = self.world
+            planned = self.config.planner_sweep_fn()(w.geom, w.params, plan.action)
+            if executed is None:
+                executed = refine_mod.ExecutedActions.empty(planned, self.config.max_actions)
+            executed = executed.append(planned, int(outcome.stop_time),
+                                       int(plan.action.primitive))
         return dataclasses.replace(state, belief=b, log_odds=log_odds, moved=None,
-                                   checked=checked)
+                                   checked=checked, executed=executed)
 
     def update(self, state: LoopState, plan: Plan, outcome: Outcome, *,
                key: Array | None = None) -> LoopState:

@@ -13,8 +13,11 @@ final bandwidth, table penalty included) times the occupancy evidence of eqs. 2-
 footprint ``J(x)``, evaluated on the *current* grid, which already holds every executed
 action's swept free space (the update writes it into the log-odds), with the per-cell ratio of
 ``nbpe.belief.occupancy_log_ratio``. That is the accumulated likelihood of the
-``free_space`` measurement model. Other targets (e.g. with a stop/contact term per executed
-action) plug in as a ``log_likelihood`` function.
+``free_space`` measurement model. :func:`accumulated_with_stops` adds each executed action's
+stop, ``prod_k p(tau_k | s_k(x))`` (the fast stop model's prediction ``s_k(x)`` at the moved
+pose under the calibrated outcome model, ``nbpe.gain.executed_stop_log_likelihood``), from an
+:class:`ExecutedActions` history; without it a moved particle keeps what the free space says
+but forgets where the hand stopped. Other targets plug in as a ``log_likelihood`` function.
 
 Weights after the move: resampling leaves equal weights. Each MH step leaves pi invariant,
 so a population distributed as pi stays so, and the weights stay equal (the moves bring a
@@ -46,10 +49,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from nbpe import belief as belief_mod
-from nbpe import prior, se3
+from nbpe import gain, prior, se3
 from nbpe.belief import Belief, OccupancyEvidence
 from nbpe.occupancy import GridSpec, SensorModel
-from nbpe.types import DepthView, SurfaceModel, pytree_dataclass, static_field
+from nbpe.types import DepthView, SurfaceModel, Sweep, pytree_dataclass, static_field
 
 Array = jax.Array
 
@@ -71,6 +74,9 @@ class RefineConfig:
         better than one; each step leaves ``pi`` invariant, so their sequence does).
       min_step_position, max_step_position: clip of the position step (m).
       min_step_rotation, max_step_rotation: clip of the rotation step (rad, per axis).
+      stop_evidence: whether the pipeline's target includes the executed actions' stops
+        (:func:`accumulated_with_stops`; ``nbpe.Pipeline.move``); :func:`resample_move` itself
+        moves under whatever ``log_likelihood`` it is given.
     """
 
     n_moves: int = 4
@@ -81,6 +87,7 @@ class RefineConfig:
     max_step_position: float = 5e-3
     min_step_rotation: float = 0.004
     max_step_rotation: float = 0.08
+    stop_evidence: bool = True
 
     def __post_init__(self) -> None:
         if isinstance(self.n_moves, bool) or not isinstance(self.n_moves, int | np.integer) \
@@ -261,6 +268,110 @@ def accumulated_log_likelihood(poses: Array, ev: Evidence) -> Array:
     poses = se3.make_pose(se3.position(poses), se3.quat_normalize(se3.quaternion(poses)))
     return (view_log_score(poses, ev.view)
             + footprint_log_ratio(poses, ev.collision_points, ev.cell_log_ratio, ev.spec))
+
+
+@pytree_dataclass
+class ExecutedActions:
+    """A fixed-size history of executed actions (``K`` slots, the oldest first), so that a
+    target that reads it keeps one compiled program as actions accumulate.
+
+    Attributes:
+      sweeps: the planner's sweeps of the executed actions, ``Sweep`` with a leading ``K``.
+      stop_time: ``[K]`` int32 observed stop waypoints (``T``: completed).
+      primitive: ``[K]`` int32 primitive indices.
+      valid: ``[K]`` bool, filled slots.
+    """
+
+    sweeps: Sweep
+    stop_time: Array
+    primitive: Array
+    valid: Array
+
+    @classmethod
+    def empty(cls, sweep_one: Sweep, capacity: int) -> ExecutedActions:
+        """No action yet; ``sweep_one`` (one action's sweep) fixes the shapes."""
+        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
+            raise ValueError(f"ExecutedActions.empty: capacity must be an integer >= 1, got "
+                             f"{capacity!r}")
+        sweeps = jax.tree.map(lambda x: jnp.repeat(jnp.asarray(x)[None], capacity, axis=0),
+                              sweep_one)
+        return cls(sweeps=sweeps, stop_time=jnp.zeros((capacity,), jnp.int32),
+                   primitive=jnp.zeros((capacity,), jnp.int32),
+                   valid=jnp.zeros((capacity,), bool))
+
+    @property
+    def count(self) -> int:
+        """Filled slots."""
+        return int(np.sum(np.asarray(self.valid)))
+
+    def append(self, sweep_one: Sweep, stop_time: int, primitive: int) -> ExecutedActions:
+        """This history with one more action; when full, the oldest is dropped."""
+        k = int(self.valid.shape[0])
+        n = self.count
+        if n == k:  # full: shift the oldest out
+            rolled = jax.tree.map(lambda x: jnp.roll(x, -1, axis=0), self)
+            return rolled._set(k - 1, sweep_one, stop_time, primitive)
+        return self._set(n, sweep_one, stop_time, primitive)
+
+    def _set(self, i: int, sweep_one: Sweep, stop_time: int, primitive: int
+             ) -> ExecutedActions:
+        sweeps = jax.tree.map(lambda xs, x: xs.at[i].set(jnp.asarray(x, xs.dtype)),
+                              self.sweeps, sweep_one)
+        return ExecutedActions(sweeps=sweeps, stop_time=self.stop_time.at[i].set(stop_time),
+                               primitive=self.primitive.at[i].set(primitive),
+                               valid=self.valid.at[i].set(True))
+
+
+@pytree_dataclass
+class StopEvidence:
+    """:class:`Evidence` plus the executed actions' stops, as :func:`accumulated_with_stops`
+    reads them.
+
+    Attributes:
+      base: the view and the grid (:class:`Evidence`).
+      collision_normals: ``[P, 3]`` the collision model's normals (object frame), for the stop
+        model's contact normals.
+      executed: the history (:class:`ExecutedActions`).
+      fields: ``[K, R, NF]`` its contact fields (``nbpe.gain.executed_stop_fields``).
+      q_weights: ``[NJ]`` diagonal of eq. 10's ``M``.
+      config: the stop and measurement model (``nbpe.gain.GainConfig``, static).
+    """
+
+    base: Evidence
+    collision_normals: Array
+    executed: ExecutedActions
+    fields: Array
+    q_weights: Array
+    config: gain.GainConfig = static_field()
+
+
+def stop_evidence(base: Evidence, collision: SurfaceModel, executed: ExecutedActions,
+                  config: gain.GainConfig, q_weights: Any) -> StopEvidence:
+    """The :class:`StopEvidence` of ``executed`` (its fields computed once, here).
+    ``config``: the planner's stop model with a stop likelihood (``measurement`` =
+    ``"calibrated"`` or ``"free_space_and_contact"``; ``"free_space"`` would add nothing)."""
+    if config.measurement == "free_space":
+        raise ValueError("stop_evidence: config.measurement is 'free_space', whose stop "
+                         "likelihood is 0; use 'calibrated' or 'free_space_and_contact'")
+    fields = gain.executed_stop_fields(executed.sweeps, base.spec, config)
+    return StopEvidence(base=base,
+                        collision_normals=jnp.asarray(collision.normals, jnp.float32),
+                        executed=executed, fields=fields,
+                        q_weights=jnp.asarray(q_weights, jnp.float32), config=config)
+
+
+def accumulated_with_stops(poses: Array, ev: StopEvidence) -> Array:
+    """``log pi(x)``: :func:`accumulated_log_likelihood` plus each executed action's stop
+    likelihood at ``x`` (``nbpe.gain.executed_stop_log_likelihood``). ``[H]``."""
+    poses = se3.make_pose(se3.position(poses), se3.quat_normalize(se3.quaternion(poses)))
+    ex = ev.executed
+    b = belief_mod.make_belief(poses, jnp.zeros(poses.shape[:1], jnp.float32),
+                               SurfaceModel(points=ev.base.collision_points,
+                                            normals=ev.collision_normals), ev.base.spec)
+    stops = gain.executed_stop_log_likelihood(
+        b.cells, b.normals, ex.sweeps, ex.stop_time, ev.base.spec, ev.config,
+        q_weights=ev.q_weights, primitive=ex.primitive, valid=ex.valid, fields=ev.fields)
+    return accumulated_log_likelihood(poses, ev.base) + stops
 
 
 def systematic_resample(log_w: Array, *, key: Array) -> Array:

@@ -18,7 +18,8 @@ Modules, in the order of the computation:
   (eq. 19), and :func:`bytes_per_action`;
 - :mod:`~nbpe.gain.update`: one executed action: :func:`update_belief`,
   :func:`outcome_posteriors`, :func:`swept_cells`, :func:`first_occupancy`; and the stop
-  evidence of several at any poses, :func:`executed_stop_log_likelihood`;
+  evidence of several at any poses, :func:`executed_stop_log_likelihood` (from
+  :func:`executed_stop_fields`);
 - :mod:`~nbpe.gain.checks`: input validation.
 """
 
@@ -26,6 +27,7 @@ from nbpe.gain.config import GainConfig, GainResult, radius_classes_for
 from nbpe.gain.outcome import OutcomeModel, default_outcome_model
 from nbpe.gain.scorer import bytes_per_action, make_scorer
 from nbpe.gain.update import (
+    executed_stop_fields,
     executed_stop_log_likelihood,
     first_occupancy,
     outcome_posteriors,
@@ -35,6 +37,7 @@ from nbpe.gain.update import (
 
 __all__ = [
     "GainConfig", "GainResult", "OutcomeModel", "bytes_per_action", "default_outcome_model",
-    "executed_stop_log_likelihood", "first_occupancy", "make_scorer", "outcome_posteriors",
+    "executed_stop_fields", "executed_stop_log_likelihood",
+    "first_occupancy", "make_scorer", "outcome_posteriors",
     "radius_classes_for", "swept_cells", "update_belief",
 ]

@@ -181,31 +181,51 @@ def update_belief(belief: Belief, log_odds: Array, sweep_one: Sweep, stop_time: 
                        predicted_stop, qw, _primitive(primitive, config), spec, config)
 
 
+def _contact_fields(sweeps: Sweep, spec: GridSpec, config: GainConfig) -> Array:
+    contact = sweeps if config.contact_margin == 0 else _grown(sweeps, config.contact_margin)
+    origin = jnp.zeros(3, jnp.int32)
+    return jax.vmap(lambda sw: _fields(sw, spec, config, origin=origin))(contact)
+
+
+_contact_fields_jit = jax.jit(_contact_fields, static_argnames=("spec", "config"))
+
+
 @functools.partial(jax.jit, static_argnames=("spec", "config"))
-def _executed_stop_loglik_jit(cells: Array, normals: Array, sweeps: Sweep, stop_time: Array,
-                              primitive: Array, valid: Array, q_weights: Array,
-                              spec: GridSpec, config: GainConfig) -> Array:
+def _executed_stop_loglik_jit(cells: Array, normals: Array, sweeps: Sweep, fields: Array,
+                              stop_time: Array, primitive: Array, valid: Array,
+                              q_weights: Array, spec: GridSpec, config: GainConfig) -> Array:
     g = spec.num_cells
     ok = (cells >= 0) & (cells < g)
-    lay = _stencil(spec, config.max_radius)
-    origin = jnp.zeros(3, jnp.int32)
-    rows = _cell_rows(spec, lay, jnp.where(ok, cells, -1), origin)
-    contact_sweeps = sweeps if config.contact_margin == 0 else _grown(sweeps,
-                                                                      config.contact_margin)
-    fields = jax.vmap(lambda sw: _fields(sw, spec, config, origin=origin))(contact_sweeps)
+    rows = _cell_rows(spec, _stencil(spec, config.max_radius), jnp.where(ok, cells, -1),
+                      jnp.zeros(3, jnp.int32))
     times = jnp.swapaxes(fields, 0, 1)[rows]  # [H, P, K, NF]
-    stop, _ = _stop_times_chunk(times, jnp.asarray(normals, jnp.float32), sweeps,
-                                jnp.asarray(q_weights, jnp.float32), config)  # [K, H]
+    stop, _ = _stop_times_chunk(times, jnp.asarray(normals, jnp.float32), sweeps, q_weights,
+                                config)  # [K, H]
     t_n = int(sweeps.centers.shape[1])
     ll = _stop_loglik(stop, primitive, t_n, config)  # [K, H, T + 1]
     at = jnp.take_along_axis(ll, jnp.clip(stop_time, 0, t_n)[:, None, None], axis=2)[..., 0]
     return jnp.sum(jnp.where(valid[:, None], at, 0.0), axis=0)
 
 
+def executed_stop_fields(sweeps: Sweep, spec: GridSpec,
+                         config: GainConfig = _DEFAULT_CONFIG) -> Array:
+    """The first-occupancy fields of ``K`` actions' contact spheres (grown by
+    ``contact_margin``) over the whole grid, ``[K, R, NF]``: what
+    :func:`executed_stop_log_likelihood` gathers from. They do not depend on the poses, so a
+    caller that scores many pose sets against the same actions (a resample-move's steps)
+    computes them once."""
+    if jnp.ndim(sweeps.centers) != 4:
+        raise ValueError(f"sweeps must have a leading K axis ([K, T, S, 3] centres), got "
+                         f"{jnp.shape(sweeps.centers)}")
+    _check_time_dtype(int(sweeps.centers.shape[1]), config)
+    return _contact_fields_jit(sweeps, spec, config)
+
+
 def executed_stop_log_likelihood(cells: Array, normals: Array, sweeps: Sweep,
                                  stop_time: Array, spec: GridSpec,
                                  config: GainConfig = _DEFAULT_CONFIG, *, q_weights: Any,
-                                 primitive: Array, valid: Array | None = None) -> Array:
+                                 primitive: Array, valid: Array | None = None,
+                                 fields: Array | None = None) -> Array:
     """``sum_k log p(tau_k | s_k(x))``: the stop evidence of ``K`` executed actions at poses
     that need not be the belief's (the contact term of a resample-move target).
 
@@ -226,6 +246,7 @@ def executed_stop_log_likelihood(cells: Array, normals: Array, sweeps: Sweep,
       primitive: ``[K]`` the actions' primitive indices (``calibrated``).
       valid: ``[K]`` bool, actions that count (default all): fixed-size histories pad with
         invalid rows, so the compiled program does not change as actions accumulate.
+      fields: :func:`executed_stop_fields` of ``sweeps`` (computed here if not given).
     Returns:
       ``[H]`` float32 log-likelihoods (``-inf`` where a stop is impossible under the model).
     """
@@ -234,7 +255,7 @@ def executed_stop_log_likelihood(cells: Array, normals: Array, sweeps: Sweep,
     if jnp.shape(normals) != (h, p, 3):
         raise ValueError(f"normals must be [H, P, 3] = [{h}, {p}, 3], got {jnp.shape(normals)}")
     k = int(jnp.shape(stop_time)[0]) if jnp.ndim(stop_time) == 1 else -1
-    if k < 1 or jnp.shape(sweeps.centers)[0] != k:
+    if k < 1 or jnp.ndim(sweeps.centers) != 4 or jnp.shape(sweeps.centers)[0] != k:
         raise ValueError(f"stop_time must be [K] with K >= 1 matching the sweeps' leading "
                          f"axis, got {jnp.shape(stop_time)} and {jnp.shape(sweeps.centers)}")
     if jnp.shape(primitive) != (k,):
@@ -242,7 +263,12 @@ def executed_stop_log_likelihood(cells: Array, normals: Array, sweeps: Sweep,
     valid = jnp.ones((k,), bool) if valid is None else jnp.asarray(valid, bool)
     if valid.shape != (k,):
         raise ValueError(f"valid must be [K] = [{k}], got {valid.shape}")
-    _check_time_dtype(int(sweeps.centers.shape[1]), config)
-    return _executed_stop_loglik_jit(cells, normals, sweeps, jnp.asarray(stop_time, jnp.int32),
+    if fields is None:
+        fields = executed_stop_fields(sweeps, spec, config)
+    elif jnp.shape(fields)[0] != k:
+        raise ValueError(f"fields must be executed_stop_fields of the K = {k} sweeps, got "
+                         f"shape {jnp.shape(fields)}")
+    return _executed_stop_loglik_jit(cells, normals, sweeps, fields,
+                                     jnp.asarray(stop_time, jnp.int32),
                                      jnp.asarray(primitive, jnp.int32), valid,
                                      jnp.asarray(q_weights, jnp.float32), spec, config)
