@@ -149,6 +149,25 @@ def test_refine_moves_particles_and_reports_ess(config):
     assert new.moved is not None
     assert np.isfinite(np.asarray(new.belief.log_w)).any()
     assert not np.any(np.isnan(np.asarray(new.belief.poses)))
+    # The move's target kept the executed stop: its log pi is the view and grid's plus the
+    # stop likelihood of the calibrated fast model at the moved poses, computed apart here.
+    assert new.executed is not None and new.executed.count == 1
+    assert int(new.executed.stop_time[0]) == outcome.stop_time
+    w = pipe.world
+    base = refine.evidence(new.view, new.log_odds, w.collisions[0], w.spec, cfg.sensor)
+    b = new.belief
+    stops = gain.executed_stop_log_likelihood(
+        b.cells, b.normals, new.executed.sweeps, new.executed.stop_time, w.spec,
+        pipe.stop_config, q_weights=w.q_weights, primitive=new.executed.primitive,
+        valid=new.executed.valid)
+    want = np.asarray(refine.accumulated_log_likelihood(b.poses, base) + stops)
+    live = np.isfinite(np.asarray(new.moved.log_target))
+    np.testing.assert_allclose(np.asarray(new.moved.log_target)[live], want[live], rtol=1e-4,
+                               atol=1e-3)
+    assert np.all(np.asarray(stops) < 0)  # a probability of the observed stop, below 1
+    off = dataclasses.replace(cfg, refine=refine.RefineConfig(n_moves=2, stop_evidence=False))
+    plain = pipeline.Pipeline.from_scene(default_scene(), off, seed=0)
+    assert plain.update(state, plan, outcome, key=jax.random.key(3)).executed is None
 
 
 def test_spread_stop_ends_the_loop_when_the_pose_is_known(config):

@@ -437,3 +437,29 @@ def test_mass_within_matches_loop(sym):
                                rotation_deg=6.0))
     np.testing.assert_allclose(got, mass, atol=1e-5)
     assert 0.0 < got < 1.0
+
+
+# ------------------------------------------------------------------ the executed-action history
+
+
+def _toy_sweep(v: float):
+    from nbpe.types import Sweep
+    return Sweep(centers=jnp.full((4, 2, 3), v, jnp.float32), radii=jnp.full((2,), v),
+                 rigid=jnp.ones((2,), bool), link=jnp.full((2,), -1, jnp.int32),
+                 contact_jac=jnp.zeros((4, 0, 3, 1)), compliance=jnp.zeros((1, 1)))
+
+
+def test_executed_actions_fill_in_order_and_drop_the_oldest_when_full():
+    h = refine.ExecutedActions.empty(_toy_sweep(0.0), 2)
+    assert h.count == 0 and h.stop_time.shape == (2,) and h.sweeps.centers.shape == (2, 4, 2, 3)
+    h = h.append(_toy_sweep(1.0), 3, 1).append(_toy_sweep(2.0), 4, 2)
+    assert h.count == 2
+    np.testing.assert_array_equal(np.asarray(h.stop_time), [3, 4])
+    np.testing.assert_array_equal(np.asarray(h.sweeps.radii[:, 0]), [1.0, 2.0])
+    h = h.append(_toy_sweep(5.0), 1, 0)  # full: the oldest goes
+    np.testing.assert_array_equal(np.asarray(h.stop_time), [4, 1])
+    np.testing.assert_array_equal(np.asarray(h.primitive), [2, 0])
+    np.testing.assert_array_equal(np.asarray(h.sweeps.radii[:, 0]), [2.0, 5.0])
+    assert h.count == 2
+    with pytest.raises(ValueError, match="capacity"):
+        refine.ExecutedActions.empty(_toy_sweep(0.0), 0)
