@@ -124,7 +124,7 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                          "(EpisodeConfig.physics_check; default: nbpe run's)")
     ap.add_argument("--estimator", choices=("best", "densest", "mode_mean"), default=None,
                     help="the reported pose (EpisodeConfig.estimator; default: nbpe run's)")
-    ap.add_argument("--relocalise", choices=("reset", "transport"), default=None,
+    ap.add_argument("--relocalise", choices=("reset", "transport", "mixture"), default=None,
                     help="after a detected motion: build the belief again or move it "
                          "(MotionConfig.relocalise; default: nbpe run's)")
     ap.add_argument("--spread-stop", action=argparse.BooleanOptionalAction, default=None,

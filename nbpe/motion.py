@@ -48,7 +48,7 @@ from nbpe.types import DepthView, SurfaceModel, pytree_dataclass
 
 Array = jax.Array
 
-RELOCALISE_MODES = ("reset", "transport")
+RELOCALISE_MODES = ("reset", "transport", "mixture")
 
 _DEFAULT_PRIOR = prior.PriorConfig()
 _DEFAULT_SENSOR = SensorModel()
@@ -77,7 +77,11 @@ class MotionConfig:
         ``"reset"`` builds the belief again from the new view alone; ``"transport"`` moves
         the hypotheses by the registered motion and keeps their weights (what the actions
         told about the object still holds), falling back to ``"reset"`` when the motion was
-        not registered or the new view contradicts every moved hypothesis.
+        not registered or the new view contradicts every moved hypothesis; ``"mixture"``
+        (default) keeps half the slots for the moved hypotheses and half for a fresh prior
+        from the new view, weighed against each other by how well they explain it
+        (:func:`relocalise`): a registration can be wrong along directions the view does not
+        constrain (a plate sliding in its plane), and then the fresh half holds the pose.
     """
 
     n_points: int = 1024
@@ -92,7 +96,7 @@ class MotionConfig:
     min_points: int = 30
     table_z: float = 0.0
     table_crop: float = 0.005
-    relocalise: Literal["reset", "transport"] = "transport"
+    relocalise: Literal["reset", "transport", "mixture"] = "mixture"
 
     def __post_init__(self) -> None:
         if self.relocalise not in RELOCALISE_MODES:
@@ -334,7 +338,8 @@ class Relocalised:
 
 
 def relocalise(view: DepthView, surface: SurfaceModel, collision: SurfaceModel,
-               spec: GridSpec, *, key: Array, mode: Literal["reset", "transport"] = "reset",
+               spec: GridSpec, *, key: Array,
+               mode: Literal["reset", "transport", "mixture"] = "reset",
                belief: belief_mod.Belief | None = None, motion: MotionEstimate | None = None,
                prior_config: prior.PriorConfig = _DEFAULT_PRIOR,
                sensor: SensorModel = _DEFAULT_SENSOR, prune_threshold: float = 1e-4
@@ -355,6 +360,18 @@ def relocalise(view: DepthView, surface: SurfaceModel, collision: SurfaceModel,
     hypothesis, or the motion was not registered, it falls back to ``"reset"`` (and says so
     in :attr:`Relocalised.mode`).
 
+    ``mode="mixture"``: two explanations of the new view, each with prior probability 1/2:
+    the registered motion is right (T: the moved hypotheses, normalised weights ``w_i``) or it
+    is not (R: the prior from ``view`` alone, as ``"reset"`` samples it with ``key``). With
+    ``s(x)`` the prior's final log-score on the new view (``nbpe.prior.score_poses``, the same
+    scene subsample and model points for both sets), the posterior weights are
+    ``w_i exp(s(x_i)) / 2`` for the moved ones and ``exp(s(x_j)) / (2 n)`` for the ``n`` fresh
+    ones, so each set's mass is its evidence for the new view. The ``H`` slots go half to the
+    heaviest moved hypotheses and half to the best fresh chains; then eqs. 2-3 on the new
+    grid and ``prune``. A wrong registration thus leaves the fresh half to carry the pose
+    (and the belief wide between the two), a right one keeps what the actions told. Not
+    registered: ``"reset"``.
+
     Args:
       view: the new depth view (``N`` points, world frame).
       surface: model surface (``[P, 3]`` points and normals) the prior scores.
@@ -373,17 +390,44 @@ def relocalise(view: DepthView, surface: SurfaceModel, collision: SurfaceModel,
         raise ValueError(f"relocalise: mode must be one of {RELOCALISE_MODES}, got {mode!r}")
     log_odds, _ = occupancy.integrate_view(occupancy.prior_log_odds(spec, sensor), spec, view,
                                            sensor)
-    if mode == "transport":
+    sample = None
+    if mode in ("transport", "mixture"):
         if belief is None or motion is None:
-            raise ValueError("relocalise: mode='transport' needs the belief and the motion")
+            raise ValueError(f"relocalise: mode={mode!r} needs the belief and the motion")
         if bool(motion.registered):
             b = transport_belief(belief, motion.transform, collision, spec)
+            if mode == "mixture":
+                sample = prior.sample_prior(surface, view, key=key, config=prior_config)
+                moved = prior.score_poses(surface, view, b.poses, key=key,
+                                          config=prior_config)
+                b = _mixture(b, moved, sample, collision, spec)
             b = belief_mod.reweight_by_occupancy(b, log_odds, sensor)
             b = belief_mod.prune(b, threshold=prune_threshold)
             if np.any(np.isfinite(np.asarray(b.log_w))):
-                return Relocalised(belief=b, log_odds=log_odds, mode="transport")
-    sample = prior.sample_prior(surface, view, key=key, config=prior_config)
+                return Relocalised(belief=b, log_odds=log_odds, mode=mode)
+    if sample is None:
+        sample = prior.sample_prior(surface, view, key=key, config=prior_config)
     b = belief_mod.make_belief(sample.poses, prior.prior_log_weights(sample), collision, spec)
     b = belief_mod.reweight_by_occupancy(b, log_odds, sensor)
     b = belief_mod.prune(b, threshold=prune_threshold)
     return Relocalised(belief=b, log_odds=log_odds, mode="reset")
+
+
+def _mixture(moved: belief_mod.Belief, moved_score: Array, sample: prior.PriorSample,
+             collision: SurfaceModel, spec: GridSpec) -> belief_mod.Belief:
+    """The ``"mixture"`` belief of :func:`relocalise`: ``H - H // 2`` slots for the heaviest
+    moved hypotheses, ``H // 2`` for the best accepted fresh chains, weighted
+    ``log w_i + s(x_i) - log 2`` and ``s(x_j) - log(2 n)``."""
+    h = int(moved.poses.shape[0])
+    n_fresh = h // 2
+    log_w = np.asarray(belief_mod.log_normalize(moved.log_w), np.float64)
+    keep = np.argsort(-log_w, kind="stable")[: h - n_fresh]
+    w_moved = log_w[keep] + np.asarray(moved_score, np.float64)[keep] - np.log(2.0)
+    fresh_score = np.asarray(prior.prior_log_weights(sample), np.float64)
+    best = np.argsort(-fresh_score, kind="stable")[:n_fresh]
+    n_acc = max(int(np.sum(np.isfinite(fresh_score[best]))), 1)
+    w_fresh = fresh_score[best] - np.log(2.0 * n_acc)
+    poses = np.concatenate([np.asarray(moved.poses)[keep], np.asarray(sample.poses)[best]])
+    log_w = np.concatenate([w_moved, w_fresh]).astype(np.float32)
+    return belief_mod.make_belief(jnp.asarray(poses, jnp.float32), jnp.asarray(log_w),
+                                  collision, spec)

@@ -372,14 +372,16 @@ class Pipeline:
                    motion: motion_mod.MotionEstimate, *, key: Array) -> LoopState:
         """The state after a detected motion, from the new ``view``
         (``nbpe.motion.relocalise`` with ``EpisodeConfig.look_again.relocalise``): the grid
-        from the new view alone, and the belief built again (``"reset"``, ``key``) or moved
-        by ``motion`` with its weights kept (``"transport"``)."""
+        from the new view alone, and the belief built again (``"reset"``, ``key``), moved
+        by ``motion`` with its weights kept (``"transport"``), or half moved and half built
+        again, weighed by the new view (``"mixture"``)."""
         cfg = self.config
         w = self.world
         if cfg.look_again is None or cfg.look_again.relocalise == "reset":
             return self.observe(view, key=key)
         rel = motion_mod.relocalise(view, w.surfaces[0], w.collisions[0], w.spec, key=key,
-                                    mode="transport", belief=state.belief, motion=motion,
+                                    mode=cfg.look_again.relocalise, belief=state.belief,
+                                    motion=motion,
                                     prior_config=cfg.prior_config(), sensor=cfg.sensor,
                                     prune_threshold=cfg.prune_threshold)
         if rel.mode == "reset":  # not registered, or the new view contradicts every hypothesis

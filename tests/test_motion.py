@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from nbpe import belief as belief_mod
-from nbpe import motion, objects, prior, se3, sensing
+from nbpe import motion, objects, occupancy, prior, se3, sensing
 from nbpe import scene as scene_mod
 
 _CENTRE = np.array([0.0, 0.0, 0.05])  # the mug's body centre at the default pose
@@ -166,3 +166,43 @@ def test_relocalise_after_a_push_finds_the_new_pose(mug_scene):
     assert np.sum(w * d_new) < 0.02
     with pytest.raises(ValueError):
         motion.relocalise(after, surf, coll, spec, key=jax.random.key(0), mode="transport")
+
+    # Mixture: half moved, half fresh, weighed by the new view. A registration that missed
+    # the motion (the identity, as ICP leaves a slide the view does not constrain) leaves the
+    # mass with the fresh half, at the new pose; the right one keeps the moved half alive.
+    def near_new(b):
+        alive = np.isfinite(np.asarray(b.log_w))
+        c = np.asarray(jax.vmap(lambda p: se3.pose_apply(p, centre)[0])(b.poses))
+        d = np.linalg.norm(c - (_CENTRE + q[:3] - q0[:3]), axis=1)
+        w = np.exp(np.asarray(belief_mod.log_normalize(b.log_w)))
+        return float(np.sum(np.where(alive & (d < 0.006), w, 0.0)))
+
+    missed = dataclasses.replace(est, transform=jnp.asarray([0, 0, 0, 1.0, 0, 0, 0],
+                                                            jnp.float32))
+    wrong_t = motion.relocalise(after, surf, coll, spec, key=jax.random.key(4),
+                                mode="transport", belief=b, motion=missed, prior_config=cfg)
+    wrong_m = motion.relocalise(after, surf, coll, spec, key=jax.random.key(4), mode="mixture",
+                                belief=b, motion=missed, prior_config=cfg)
+    right_m = motion.relocalise(after, surf, coll, spec, key=jax.random.key(4), mode="mixture",
+                                belief=b, motion=est, prior_config=cfg)
+    assert wrong_m.mode == right_m.mode == "mixture"
+    assert near_new(wrong_t.belief) < 0.05  # transport alone stays where the object was
+    assert near_new(wrong_m.belief) > 0.9
+    assert near_new(right_m.belief) > 0.9
+    # Slots: 16 moved (all at the registered motion), 16 fresh; weights as the docstring says.
+    mix = right_m.belief
+    moved_poses = np.asarray(motion.transport_belief(b, est.transform, coll, spec).poses)
+    np.testing.assert_allclose(np.asarray(mix.poses)[:16], moved_poses[:16], atol=1e-6)
+    sample = prior.sample_prior(surf, after, key=jax.random.key(4), config=cfg)
+    s_moved = np.asarray(prior.score_poses(surf, after, mix.poses[:16], key=jax.random.key(4),
+                                           config=cfg))
+    fresh_w = np.sort(np.asarray(prior.prior_log_weights(sample)))[::-1][:16]
+    n_acc = int(np.sum(np.isfinite(fresh_w)))
+    raw = np.concatenate([np.log(1 / 32) + s_moved - np.log(2), fresh_w - np.log(2 * n_acc)])
+    occ = belief_mod.reweight_by_occupancy(
+        belief_mod.make_belief(mix.poses, jnp.asarray(raw, jnp.float32), coll, spec),
+        right_m.log_odds, occupancy.SensorModel())
+    alive = np.isfinite(np.asarray(mix.log_w))
+    np.testing.assert_allclose(np.asarray(mix.log_w)[alive],
+                               np.asarray(belief_mod.log_normalize(occ.log_w))[alive],
+                               atol=1e-4)

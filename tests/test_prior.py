@@ -313,6 +313,28 @@ def test_refinement_climbs_the_score():
     assert np.mean(err1) < np.mean(err0)
 
 
+def test_score_poses_gives_other_poses_the_samplers_final_score():
+    """``score_poses`` with the sampler's key: its own chains get their final scores back, the
+    exact eq. 1 score (``overlap_score``, no scene->model term here) of the same model-point
+    subset, and poses off the object score lower."""
+    mesh = _l_block()
+    true = _pose(Rotation.from_euler("zyx", [0.4, 0.0, 0.0]), [0.0, 0.01, 0.05])
+    surf, view = _surface(mesh, 200), _synthetic_view(mesh, true, n=40)
+    cfg = prior.PriorConfig(table_constraint=False, n_chains=16, n_steps=40, grid_size=32,
+                            explain_weight=0.0, n_score_points=64)
+    key = jax.random.key(5)
+    sample = prior.sample_prior(surf, view, key=key, config=cfg)
+    again = prior.score_poses(surf, view, sample.poses, key=key, config=cfg)
+    np.testing.assert_allclose(np.asarray(again), np.asarray(sample.log_score), atol=1e-4)
+    best = int(np.argmax(np.asarray(sample.log_score)))
+    off = np.asarray(sample.poses)[best:best + 1].copy()
+    off[:, :3] += [0.03, 0.0, 0.0]
+    assert float(prior.score_poses(surf, view, off, key=key, config=cfg)[0]) \
+        < float(sample.log_score[best]) - 0.1
+    with pytest.raises(ValueError, match="poses"):
+        prior.score_poses(surf, view, np.zeros((3, 6)), key=key, config=cfg)
+
+
 def test_bad_config_and_inputs_raise():
     for field, value in (("n_chains", 0), ("p_jump", 1.5), ("sigma_pos_end", -0.1),
                          ("grid_size", 2), ("refine_steps", -1), ("kappa_end", float("nan")),

@@ -74,11 +74,11 @@ from nbpe.prior.explain import (
 )
 from nbpe.prior.overlap import object_extent_of, overlap_score, prepare_scene
 from nbpe.prior.proposals import principal_directions, smooth_normals
-from nbpe.prior.sampler import prior_log_weights, sample_prior
+from nbpe.prior.sampler import prior_log_weights, sample_prior, score_poses
 
 __all__ = [
     "ModelField", "PriorConfig", "PriorSample", "SceneDensity", "build_model_field",
     "build_scene_density", "explained_fraction", "object_extent_of", "overlap_score",
     "prepare_scene", "principal_directions", "prior_log_weights", "sample_prior",
-    "smooth_normals", "surfel_distance", "surfel_radius",
+    "score_poses", "smooth_normals", "surfel_distance", "surfel_radius",
 ]

@@ -170,62 +170,98 @@ def _refine(poses: Array, pts: Array, nrm: Array, density: SceneDensity, extent:
     return jax.lax.map(one_chain, poses, batch_size=min(config.chunk, poses.shape[0]))
 
 
-@functools.partial(jax.jit, static_argnames=("config",))
-def _sample_prior(surface: SurfaceModel, view: DepthView, key: Array,
-                  config: PriorConfig) -> PriorSample:
+def _scoring_setup(surface: SurfaceModel, view: DepthView, key: Array,
+                   config: PriorConfig) -> dict:
+    """What the chains and the final score share, from ``key`` split as the sampler splits it:
+    the scene subsample (``k_scene``), the chains' key (``k_chain``) and the final score's
+    model-point subset (``k_score``)."""
     model_pts = jnp.asarray(surface.points, jnp.float32)
     model_nrm = jnp.asarray(surface.normals, jnp.float32)
     extent = object_extent_of(model_pts)
     k_scene, k_chain, k_score = jax.random.split(key, 3)
-
     scene_pts, scene_nrm, scene_valid = prepare_scene(view, key=k_scene, config=config)
     if config.normal_radius > 0:
         scene_nrm = smooth_normals(scene_pts, scene_nrm, scene_valid,
                                    config.normal_radius * extent)
+    field = None
+    if config.explain_weight > 0:
+        pad = config.explain_margin + 3.0 * config.sigma_pos_start * extent
+        field = build_model_field(model_pts, model_nrm, surfel_radius(model_pts, config), pad,
+                                  config.explain_grid)
+    # One model-point set shared by all chains makes the final scores comparable.
+    p = model_pts.shape[0]
+    sel = jax.random.permutation(k_score, p)[:min(config.n_score_points, p)]
+    return dict(model_pts=model_pts, model_nrm=model_nrm, extent=extent, k_chain=k_chain,
+                scene_pts=scene_pts, scene_nrm=scene_nrm, scene_valid=scene_valid,
+                field=field, pts=model_pts[sel], nrm=model_nrm[sel])
+
+
+def _final_scores(poses: Array, st: dict, config: PriorConfig) -> Array:
+    """The exact final log-score of each pose ``[H, 7]`` (eq. 1 at the end bandwidth plus the
+    scene->model term), ``-inf`` where not finite. ``[H]``."""
+    sigma = config.sigma_pos_end * st["extent"]
+
+    def final_score(pose):
+        return (_score(pose, st["pts"], st["nrm"], st["scene_pts"], st["scene_nrm"],
+                       st["scene_valid"], sigma, jnp.float32(config.kappa_end), config,
+                       st["model_pts"])
+                + _explain_term(pose, st["scene_pts"], st["scene_valid"], st["field"], sigma,
+                                config))
+
+    log_score = jax.lax.map(final_score, poses, batch_size=min(config.chunk, poses.shape[0]))
+    return jnp.where(jnp.isfinite(log_score), log_score, -jnp.inf)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _sample_prior(surface: SurfaceModel, view: DepthView, key: Array,
+                  config: PriorConfig) -> PriorSample:
+    st = _scoring_setup(surface, view, key, config)
+    model_pts, model_nrm, extent = st["model_pts"], st["model_nrm"], st["extent"]
+    scene_pts, scene_nrm, scene_valid = st["scene_pts"], st["scene_nrm"], st["scene_valid"]
     radius = config.frame_radius * extent
     m_dir, m_aniso = principal_directions(model_pts, model_nrm,
                                           jnp.ones(model_pts.shape[:1], bool), radius)
     s_dir, s_aniso = principal_directions(scene_pts, scene_nrm, scene_valid, radius)
     model = (model_pts, model_nrm, m_dir, m_aniso)
     scene = (scene_pts, scene_nrm, s_dir, s_aniso, scene_valid)
-    exact_scene = (scene_pts, scene_nrm, scene_valid)
     sigmas = jnp.asarray(_geometric(config.sigma_pos_start, config.sigma_pos_end,
                                     config.n_levels)) * extent
     density = build_scene_density(scene_pts, scene_nrm, scene_valid, sigmas, config.grid_size)
-
-    field = None
-    if config.explain_weight > 0:
-        pad = config.explain_margin + 3.0 * config.sigma_pos_start * extent
-        field = build_model_field(model_pts, model_nrm, surfel_radius(model_pts, config), pad,
-                                  config.explain_grid)
+    field = st["field"]
 
     h = config.n_chains
-    poses = _run_chains(jax.random.split(k_chain, h), model, scene, density, extent, config,
-                        field)
+    poses = _run_chains(jax.random.split(st["k_chain"], h), model, scene, density, extent,
+                        config, field)
 
-    # One model-point set shared by all chains makes the final scores comparable.
-    p = model_pts.shape[0]
-    sel = jax.random.permutation(k_score, p)[:min(config.n_score_points, p)]
-    pts, nrm = model_pts[sel], model_nrm[sel]
     # The refinement's scene->model term: a fixed subset (the scene's slots are in random
     # order, usable points first), the same for every chain.
     n_ref = min(_REFINE_SCENE_POINTS, scene_pts.shape[0])
     if config.refine_steps > 0:
-        poses = _refine(poses, pts, nrm, density, extent, config, model_pts, field,
+        poses = _refine(poses, st["pts"], st["nrm"], density, extent, config, model_pts, field,
                         scene_pts[:n_ref], scene_valid[:n_ref])
 
-    sigma = config.sigma_pos_end * extent
-
-    def final_score(pose):
-        return (_score(pose, pts, nrm, *exact_scene, sigma, jnp.float32(config.kappa_end),
-                       config, model_pts)
-                + _explain_term(pose, scene_pts, scene_valid, field, sigma, config))
-
-    log_score = jax.lax.map(final_score, poses, batch_size=min(config.chunk, h))
-    log_score = jnp.where(jnp.isfinite(log_score), log_score, -jnp.inf)
+    log_score = _final_scores(poses, st, config)
     threshold = jnp.max(log_score) + jnp.log(jnp.float32(config.reject_ratio))
     accepted = jnp.isfinite(log_score) & (log_score >= threshold)
     return PriorSample(poses=poses, log_score=log_score, accepted=accepted)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _score_poses(surface: SurfaceModel, view: DepthView, poses: Array, key: Array,
+                 config: PriorConfig) -> Array:
+    return _final_scores(poses, _scoring_setup(surface, view, key, config), config)
+
+
+def score_poses(surface: SurfaceModel, view: DepthView, poses: Array, *, key: Array,
+                config: PriorConfig = PriorConfig()) -> Array:
+    """The final log-score :func:`sample_prior` with the same ``key`` and ``config`` gives its
+    chains, for any poses ``[H', 7]``: the same scene subsample, model points and bandwidth,
+    so the scores of other poses (e.g. a belief moved by a registered motion) compare with
+    the prior's own. ``[H']`` float32, ``-inf`` where not finite."""
+    if np.ndim(poses) != 2 or np.shape(poses)[1] != 7 or np.shape(poses)[0] < 1:
+        raise ValueError(f"score_poses: poses must be [H, 7] with H >= 1, got "
+                         f"{np.shape(poses)}")
+    return _score_poses(surface, view, jnp.asarray(poses, jnp.float32), key, config)
 
 
 def sample_prior(surface: SurfaceModel, view: DepthView, *, key: Array,
