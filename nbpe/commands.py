@@ -112,16 +112,26 @@ def _npy_bytes(arr: np.ndarray) -> bytes:
 
 
 def _belief_summary(pipe: Any, state: Any, world_from_table: np.ndarray) -> dict[str, Any]:
-    """Best pose (table and world frame), entropy, ESS, spread of a loop state."""
+    """The estimate (``EpisodeConfig.estimator``) and the best pose (table and world frame),
+    entropy, ESS, spread of a loop state."""
     from nbpe import belief as belief_mod
     from nbpe import se3
+    from nbpe.episode import estimate as estimate_pose
 
     b = state.belief
+    symmetry = pipe.world.symmetries[0]
+    world = np.asarray(world_from_table, np.float32)
+
+    def in_world(pose: np.ndarray) -> list[float]:
+        return np.asarray(se3.pose_compose(world, np.asarray(pose, np.float32)),
+                          np.float64).tolist()
+
     best = np.asarray(belief_mod.best_pose(b), np.float64)
-    best_world = np.asarray(se3.pose_compose(np.asarray(world_from_table, np.float32),
-                                             np.asarray(best, np.float32)), np.float64)
-    spread = belief_mod.pose_spread(b, pipe.world.symmetries[0])
-    return {"best_pose_table": best.tolist(), "best_pose_world": best_world.tolist(),
+    est = np.asarray(estimate_pose(b, symmetry, pipe.config.estimator), np.float64)
+    spread = belief_mod.pose_spread(b, symmetry)
+    return {"estimator": pipe.config.estimator, "estimate_pose_table": est.tolist(),
+            "estimate_pose_world": in_world(est),
+            "best_pose_table": best.tolist(), "best_pose_world": in_world(best),
             "entropy_nats": float(belief_mod.entropy(b)),
             "effective_sample_size": float(belief_mod.effective_sample_size(b)),
             "alive_hypotheses": int(np.sum(np.isfinite(np.asarray(b.log_w)))),
@@ -495,8 +505,9 @@ def cli_estimate(args: Any) -> int:
     saved = estimate(args.out, scene=sc, config=config, seed=seed, view=view,
                      table_plane=plane, inputs=inputs, figures=not args.no_figures)
     est = saved.meta["estimate"]
-    best = ", ".join(f"{v:.4f}" for v in est["best_pose_world"])
-    print(f"nbpe: best pose (world) {best}; entropy {est['entropy_nats']:.2f} nats, "
+    pose = ", ".join(f"{v:.4f}" for v in est["estimate_pose_world"])
+    print(f"nbpe: pose estimate ({est['estimator']}, world) {pose}; entropy "
+          f"{est['entropy_nats']:.2f} nats, "
           f"{est['alive_hypotheses']} hypotheses alive")
     print(f"nbpe: state folder {saved.folder} (step 0); next: nbpe plan {saved.folder}")
     return 0

@@ -124,8 +124,9 @@ class EpisodeConfig:
       estimator: the pose the episode reports (:func:`estimate`): the heaviest hypothesis
         (``"best"``) or the centre of the heaviest 5 mm / 5 deg ball of hypotheses
         (``"densest"``), which a flat belief does not hand to one outlying particle, or the
-        weighted mean of the heaviest 1 cm / 15 deg mode (``"mode_mean"``), finer than the
-        particles once the evidence has gathered the weight there.
+        weighted mean of the heaviest 1 cm / 15 deg mode (``"mode_mean"``, the default), finer
+        than the particles once the evidence has gathered the weight there (why it is the
+        default: ``experiments/results/evaluate/README.md``, session 6).
       physics_check: after each action, replay it in the executor's physics at the belief's
         heaviest hypotheses and weigh each by whether physics' stop there agrees with the
         observed one (``nbpe.physics_check.PhysicsCheck``); the update's fast-model evidence is
@@ -171,7 +172,7 @@ class EpisodeConfig:
     look_again: motion_mod.MotionConfig | None = motion_mod.MotionConfig()
     spread_stop: belief_mod.SpreadCriterion | None = belief_mod.SpreadCriterion()
     physics_check: physics_check_mod.PhysicsCheck | None = physics_check_mod.PhysicsCheck()
-    estimator: Literal["best", "densest", "mode_mean"] = "best"
+    estimator: Literal["best", "densest", "mode_mean"] = "mode_mean"
 
     def __post_init__(self) -> None:
         for name in ("n_hypotheses", "n_points", "n_candidates", "n_waypoints", "prior_steps",

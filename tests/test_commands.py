@@ -64,6 +64,8 @@ def test_estimate_from_ply_gives_the_run_prior(sim):
     np.testing.assert_array_equal(s.log_odds, sim["result"].occupancy_initial)
     est = s.meta["estimate"]
     np.testing.assert_allclose(est["best_pose_table"], est["best_pose_world"], atol=1e-6)
+    np.testing.assert_allclose(est["estimate_pose_table"], est["estimate_pose_world"], atol=1e-6)
+    assert est["estimator"] == "mode_mean"
     assert (s.folder / "belief.png").stat().st_size > 1000
     assert s.meta["estimate"]["table"]["source"] == "given"
 

@@ -209,3 +209,13 @@ def test_relocalise_transport_moves_the_belief_and_keeps_its_weights(config):
         state, new_view, est, key=jax.random.fold_in(k_prior, 1))
     again = pipe.observe(new_view, key=jax.random.fold_in(k_prior, 1))
     np.testing.assert_array_equal(np.asarray(reset.belief.log_w), np.asarray(again.belief.log_w))
+    # The default mixture: the heaviest half moved by the motion, the rest a fresh prior.
+    mix_cfg = dataclasses.replace(config, look_again=motion.MotionConfig())
+    assert mix_cfg.look_again.relocalise == "mixture"
+    mixed = pipeline.Pipeline.from_scene(default_scene(), mix_cfg, seed=0).relocalise(
+        state, new_view, est, key=jax.random.fold_in(k_prior, 1))
+    heaviest = int(np.argmax(np.asarray(state.belief.log_w)))
+    np.testing.assert_allclose(np.asarray(mixed.belief.poses[0]), np.asarray(
+        se3.pose_compose(est.transform, state.belief.poses[heaviest])), atol=1e-5)
+    assert np.isfinite(np.asarray(mixed.belief.log_w)).any()
+    assert not np.any(np.isnan(np.asarray(mixed.belief.poses)))
