@@ -20,8 +20,9 @@ from typing import Any
 
 import numpy as np
 
-PUSH_DETECT = 0.005  # m: a push above this must be detected (issue's bound)
+from nbpe.episode import ESTIMATORS
 
+PUSH_DETECT = 0.005  # m: a push above this must be detected (issue's bound)
 
 def load(folder: str | pathlib.Path) -> list[dict[str, Any]]:
     """The trial records of ``folder/trials.jsonl`` (or of the file itself), by seed."""
@@ -72,6 +73,13 @@ def column(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "final_pos_err_mm_median": 1e3 * float(np.median([r["position_error_final"]
                                                           for r in records])),
         "wall_s": float(np.mean(walls)) if walls else math.nan,
+        # Each estimator's end result, whichever the episode reported (older records lack
+        # some: "-").
+        "tight_by_estimator": {
+            name: (int(sum(r["success_tight_by_estimator"][name] for r in records))
+                   if all(name in (r.get("success_tight_by_estimator") or {})
+                          for r in records) else None)
+            for name in ESTIMATORS},
     }
 
 
@@ -93,6 +101,9 @@ ROWS = (
     ("final error, median (mm / deg)", lambda c: f"{c['final_pos_err_mm_median']:.1f} / "
      f"{c['final_rot_err_deg_median']:.1f}"),
     ("wall per episode after the first (s)", lambda c: f"{c['wall_s']:.0f}"),
+    ("within 5 mm / 5 deg at the end by estimator (" + " / ".join(ESTIMATORS) + ")",
+     lambda c: " / ".join("-" if v is None else str(v)
+                          for v in c["tight_by_estimator"].values())),
 )
 
 

@@ -121,3 +121,33 @@ def test_full_sizes_are_the_cpu_defaults_of_nbpe_run() -> None:
     full = ev.SIZES["full"]
     for name, value in full.items():
         assert getattr(cfg, name) == value, name
+
+
+def _record(seed: int, tight: dict | None) -> dict:
+    rec = dict(params={"seed": seed}, displacement=[0.001, 0.006], motion_detected=[False, True],
+               expected_gain=[0.5, 0.5], realised_gain=[0.25, 0.0], stop_outside=[False, True],
+               wall_s=10.0 + seed, first_in_process=seed == 0, success_tight_prior=0.0,
+               success_tight=1.0, success_prior=1.0, success=1.0, confident_wrong=0.0,
+               confident=0.0, n_actions=2, entropy=[3.0, 2.5, 2.0],
+               rotation_error_deg_final=2.0 + seed, position_error_final=0.002)
+    if tight is not None:
+        rec["success_tight_by_estimator"] = tight
+    return rec
+
+
+def test_eval_table_pools_actions_and_counts_each_estimator() -> None:
+    sys.path.insert(0, str(EXP))
+    try:
+        import eval_table
+    finally:
+        sys.path.remove(str(EXP))
+    recs = [_record(0, {"best": 1.0, "densest": 0.0, "mode_mean": 1.0}),
+            _record(1, {"best": 0.0, "densest": 0.0, "mode_mean": 1.0})]
+    c = eval_table.column(recs)
+    assert c["tight_by_estimator"] == {"best": 1, "densest": 0, "mode_mean": 2}
+    assert c["gain_ratio"] == pytest.approx(0.25)  # pooled: 0.5 of 2.0 expected nats
+    assert c["stops_outside"] == "2/4" and c["pushes_over_5mm_detected"] == "2/2"
+    assert c["wall_s"] == pytest.approx(11.0)  # the first episode of a process is left out
+    text = eval_table.table({"a": c, "b": eval_table.column([_record(0, None)])})
+    row = next(line for line in text.splitlines() if "by estimator" in line)
+    assert row.endswith("| 1 / 0 / 2 | - / - / - |")
