@@ -258,7 +258,10 @@ def evaluation_record(result: Any) -> dict[str, Any]:
     rec = _sweep.episode_record(result)
     cfg = result.config
     true = np.asarray(result.true_pose, np.float64)
-    mass = [_true_mass(s.poses, s.log_w, true, max_pos=cfg.success_position,
+    # Against the object's pose at each snapshot, modulo its symmetries (the episode's
+    # true_mass); records of episodes without it fall back to the initial pose, no symmetry.
+    mass = [s.true_mass if np.isfinite(s.true_mass) else
+            _true_mass(s.poses, s.log_w, true, max_pos=cfg.success_position,
                        max_rot_deg=cfg.success_rotation_deg) for s in result.snapshots]
     k = actions_to_success(rec["position_error"], rec["rotation_error_deg"],
                            max_pos=cfg.success_position, max_rot_deg=cfg.success_rotation_deg)

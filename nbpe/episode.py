@@ -358,8 +358,10 @@ class StepRecord:
 class BeliefSnapshot:
     """The belief at one moment (numpy): poses ``[H, 7]``, normalised log-weights ``[H]``; the
     estimate's error against the true pose modulo the object's symmetries (position at the
-    object's centroid, m; rotation in degrees), and the errors of both estimators (``best``,
-    ``densest``: see :func:`estimate`) whichever the episode reports."""
+    object's centroid, m; rotation in degrees), the errors of every estimator (see
+    :func:`estimate`) whichever the episode reports, and ``true_mass``: the belief's weight
+    within the episode's success bounds of the object's pose at that moment, modulo its
+    symmetries (``nbpe.belief.mass_within``; NaN when not computed)."""
 
     poses: np.ndarray
     log_w: np.ndarray
@@ -371,6 +373,7 @@ class BeliefSnapshot:
     position_spread: float = float("nan")
     rotation_spread_deg: float = float("nan")
     errors: dict = dataclasses.field(default_factory=dict)
+    true_mass: float = float("nan")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -435,10 +438,12 @@ def estimate(b: belief_mod.Belief, symmetry: se3.Symmetry,
 
 
 def snapshot(b: belief_mod.Belief, true_pose: np.ndarray, symmetry: se3.Symmetry, *,
-             estimator: Literal["best", "densest", "mode_mean"] = "best") -> BeliefSnapshot:
+             estimator: Literal["best", "densest", "mode_mean"] = "best",
+             near: tuple[float, float] | None = None) -> BeliefSnapshot:
     """The belief now; the pose error of its :func:`estimate` is taken modulo the object's
     symmetries (a box turned over, a bottle turned about its axis are the same pose), the
-    position at the centroid."""
+    position at the centroid. ``near = (position m, rotation deg)``: also the weight within
+    those bounds of ``true_pose`` (:attr:`BeliefSnapshot.true_mass`)."""
     if estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
     true = jnp.asarray(true_pose, jnp.float32)
@@ -455,6 +460,8 @@ def snapshot(b: belief_mod.Belief, true_pose: np.ndarray, symmetry: se3.Symmetry
         rotation_error_deg=errors[estimator][1],
         position_spread=float(spread.position), rotation_spread_deg=float(spread.rotation_deg),
         errors=errors,
+        true_mass=float("nan") if near is None else float(belief_mod.mass_within(
+            b, true, symmetry, position=near[0], rotation_deg=near[1])),
     )
 
 
@@ -503,7 +510,9 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
     occupancy_initial = np.asarray(log_odds)
 
     symmetry = world.symmetries[0]
-    snapshots = [snapshot(state.belief, true_pose, symmetry, estimator=config.estimator)]
+    near = (config.success_position, config.success_rotation_deg)
+    snapshots = [snapshot(state.belief, true_pose, symmetry, estimator=config.estimator,
+                          near=near)]
     steps: list[StepRecord] = []
     termination = f"max_actions ({config.max_actions}) reached"
     for k in range(config.max_actions):
@@ -556,7 +565,7 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
         # Errors against where the object is now: a belief must follow a pushed object.
         now = _object_pose(world.model, data)
         snap = snapshots[-1] if collapsed else snapshot(state.belief, now, symmetry,
-                                                        estimator=config.estimator)
+                                                        estimator=config.estimator, near=near)
         steps.append(StepRecord(
             index=k, primitive=plan.primitive, expected_gain=plan.expected_gain,
             n_valid_candidates=plan.n_valid,

@@ -151,3 +151,33 @@ def test_eval_table_pools_actions_and_counts_each_estimator() -> None:
     text = eval_table.table({"a": c, "b": eval_table.column([_record(0, None)])})
     row = next(line for line in text.splitlines() if "by estimator" in line)
     assert row.endswith("| 1 / 0 / 2 | - / - / - |")
+
+
+def test_snapshot_true_mass_is_the_weight_near_the_pose_now() -> None:
+    """The episode's snapshot counts the weight within the success bounds of the pose it is
+    given (where the object is now), as the brute-force count does without symmetries."""
+    from nbpe import belief as belief_mod
+    from nbpe import episode, se3
+    from nbpe.occupancy import GridSpec
+    from nbpe.types import SurfaceModel
+
+    ev = _load()
+    rng = np.random.default_rng(0)
+    poses = np.concatenate([rng.normal(scale=0.01, size=(40, 3)),
+                            np.tile([1.0, 0, 0, 0], (40, 1))], 1)
+    poses[:, 3:] += rng.normal(scale=0.1, size=(40, 4))
+    poses[:, 3:] /= np.linalg.norm(poses[:, 3:], axis=1, keepdims=True)
+    log_w = np.asarray(belief_mod.log_normalize(rng.normal(size=40)), np.float64)
+    surf = SurfaceModel(points=np.zeros((1, 3), np.float32),
+                        normals=np.array([[0, 0, 1.0]], np.float32))
+    spec = GridSpec(lower=(-0.2, -0.2, -0.2), cell=0.05, shape=(8, 8, 8))
+    b = belief_mod.make_belief(poses.astype(np.float32), log_w.astype(np.float32), surf, spec)
+    sym = se3.Symmetry(quats=np.array([[1.0, 0, 0, 0]]), axis=None, center=(0.0, 0.0, 0.0))
+    for shift in (0.0, 0.012):  # the object where it was, and pushed 12 mm
+        now = np.array([shift, 0, 0, 1.0, 0, 0, 0])
+        snap = episode.snapshot(b, now, sym, near=(0.01, 15.0))
+        want = ev._true_mass(poses, np.asarray(b.log_w, np.float64), now, max_pos=0.01,
+                             max_rot_deg=15.0)
+        assert snap.true_mass == pytest.approx(want, abs=1e-5)
+        assert 0.0 < want < 1.0  # some weight in, some out (the test can fail)
+    assert np.isnan(episode.snapshot(b, now, sym).true_mass)
