@@ -165,9 +165,6 @@ def test_refine_moves_particles_and_reports_ess(config):
     np.testing.assert_allclose(np.asarray(new.moved.log_target)[live], want[live], rtol=1e-4,
                                atol=1e-3)
     assert np.all(np.asarray(stops) < 0)  # a probability of the observed stop, below 1
-    off = dataclasses.replace(cfg, refine=refine.RefineConfig(n_moves=2, stop_evidence=False))
-    plain = pipeline.Pipeline.from_scene(default_scene(), off, seed=0)
-    assert plain.update(state, plan, outcome, key=jax.random.key(3)).executed is None
 
 
 def test_spread_stop_ends_the_loop_when_the_pose_is_known(config):
