@@ -165,6 +165,13 @@ def test_refine_moves_particles_and_reports_ess(config):
     np.testing.assert_allclose(np.asarray(new.moved.log_target)[live], want[live], rtol=1e-4,
                                atol=1e-3)
     assert np.all(np.asarray(stops) < 0)  # a probability of the observed stop, below 1
+    # A second action: the history grows in place (fixed K slots), nothing recompiles.
+    plan2 = pipe.plan(new, key=jax.random.fold_in(k_plan, 1))
+    outcome2 = pipeline.Outcome.from_execution(pipe.execute(plan2, data))
+    with compile_messages() as compiled:
+        again = pipe.update(new, plan2, outcome2, key=jax.random.key(4))
+    assert again.executed.count == 2
+    assert not compiled, compiled
 
 
 def test_spread_stop_ends_the_loop_when_the_pose_is_known(config):
