@@ -67,12 +67,15 @@ def test_schema_validator_rejects_broken_metrics(result):
         report.validate_metrics(broken)
 
 
-def test_same_seed_same_result():
-    cfg = episode.auto_config(backend="cpu", **dict(TINY, max_actions=1))
-    a = episode.run_episode(default_scene(), cfg, seed=3, progress=False)
-    b = episode.run_episode(default_scene(), cfg, seed=3, progress=False)
-    np.testing.assert_array_equal(a.snapshots[-1].log_w, b.snapshots[-1].log_w)
-    assert [s.stop_time for s in a.steps] == [s.stop_time for s in b.steps]
+def test_same_seed_same_result(result):
+    # A second run of the fixture's seed and config, in the same process (its compiled
+    # programs reused): every snapshot and every stop equal.
+    b = episode.run_episode(default_scene(), episode.auto_config(backend="cpu", **TINY),
+                            seed=0, progress=False)
+    assert len(b.snapshots) == len(result.snapshots)
+    for x, y in zip(result.snapshots, b.snapshots, strict=True):
+        np.testing.assert_array_equal(x.log_w, y.log_w)
+    assert [s.stop_time for s in result.steps] == [s.stop_time for s in b.steps]
 
 
 def test_cli_bad_input_is_one_line(tmp_path, capsys):

@@ -1,15 +1,23 @@
 """Hostile input, end to end: every malformed or implausible argument, mesh and scene file is
-refused by ``python -m nbpe.cli`` with exit status 2, exactly one line on stderr that names the
+refused by ``nbpe.cli.main`` with exit status 2, exactly one line on stderr that names the
 input, no traceback, and nothing left behind; before any heavy computation (each case fails in
-the validation pass, seconds)."""
+the validation pass, seconds).
+
+The refusals run ``cli.main`` in this process (stdout, stderr and the working folder redirected
+for the call; an exception escaping it fails the test), so the interpreter and JAX start once
+for the file; the one real run and the umask check start ``python -c`` as a user would."""
 
 from __future__ import annotations
 
+import contextlib
+import io
+import logging
 import os
 import pathlib
 import struct
 import subprocess
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -20,12 +28,33 @@ LIMIT_S = 300  # a validation failure takes seconds; this bounds a loaded 2-core
 
 
 def _nbpe(args: list[str], cwd: pathlib.Path) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONPATH=str(REPO))
+    """``nbpe args`` run in ``cwd`` by ``cli.main`` in this process: its exit status (argparse's
+    ``SystemExit`` included) and what it wrote to stdout and stderr. The CLI's warning handler
+    is made afresh for the call, so its lines land in the captured stderr."""
+    from nbpe import cli
+
+    log = logging.getLogger("nbpe")
+    out, err = io.StringIO(), io.StringIO()
+    here = os.getcwd()
+    saved = [h for h in log.handlers if getattr(h, "_nbpe_cli", False)]
+    for h in saved:
+        log.removeHandler(h)
     try:
-        return subprocess.run([sys.executable, "-m", "nbpe.cli", *args], cwd=cwd, env=env,
-                              capture_output=True, text=True, timeout=LIMIT_S)
-    except subprocess.TimeoutExpired:
-        pytest.fail(f"nbpe {args} did not answer within the {LIMIT_S} s limit")
+        os.chdir(cwd)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), \
+                warnings.catch_warnings():
+            warnings.simplefilter("default")
+            try:
+                code = cli.main(args)
+            except SystemExit as e:
+                code = e.code if isinstance(e.code, int) else 2
+    finally:
+        os.chdir(here)
+        for h in [h for h in log.handlers if getattr(h, "_nbpe_cli", False)]:
+            log.removeHandler(h)
+        for h in saved:
+            log.addHandler(h)
+    return subprocess.CompletedProcess(["nbpe", *args], code, out.getvalue(), err.getvalue())
 
 
 def _tree(folder: pathlib.Path) -> set[str]:
