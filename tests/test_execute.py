@@ -271,6 +271,39 @@ def test_lead_in_approaches_a_start_inside_the_object_under_the_stopping_rule(wo
     assert led.displacement_pos < 1e-3 < placed.displacement_pos
 
 
+def test_a_start_inside_the_object_is_refused_when_asked_and_data_kept(world):
+    """A poke whose pre-action pose is deep inside the box, with a path too short to back out
+    of it: with ``refuse_blocked`` the executor raises ``StartBlocked`` and leaves ``data`` as
+    it was; without, it runs (the old behaviour: the box is thrown aside). A start the
+    lead-in can back out of is not refused."""
+    geom, params = world["geom"], world["params"]
+
+    def poke(target, through):
+        return _one(actions.build_actions(
+            geom, params, jnp.asarray([robot.POKE]), jnp.asarray([target], jnp.float32),
+            jnp.asarray([[0.0, 0.0, -1.0]], jnp.float32), jnp.asarray([-np.pi], jnp.float32),
+            config=actions.ActionConfig(n_waypoints=T, standoff=0.0, through=through)), 0)
+
+    deep = poke([0.0, 0.0, 0.0], 0.002)  # a 2 mm path, 4 lead-in segments: still inside
+    config = dataclasses.replace(CFG, lead_in=4)
+    data = mujoco.MjData(world["model"])
+    mujoco.mj_copyData(data, world["model"], world["rest"])
+    qpos, time_ = data.qpos.copy(), data.time
+    with pytest.raises(execute.StartBlocked, match="penetrates"):
+        execute.execute_action(world["model"], data, geom, params, deep, config=config,
+                               refuse_blocked=True)
+    np.testing.assert_array_equal(data.qpos, qpos)
+    assert data.time == time_
+    ran = execute.execute_action(world["model"], data, geom, params, deep, config=config)
+    assert ran.contact[0]
+    shallow = poke([0.0, 0.0, 0.05], 0.02)  # the lead-in test's poke: backs out of it
+    data = mujoco.MjData(world["model"])
+    mujoco.mj_copyData(data, world["model"], world["rest"])
+    led = execute.execute_action(world["model"], data, geom, params, shallow, config=config,
+                                 refuse_blocked=True)
+    assert (led.stop_time, led.reason) == (0, "wrench")
+
+
 def test_synergy_reference_sees_the_closing_lag(world):
     """The static references of ``reference="synergy"``: far from everything, the closing
     grasp's viscous lag behind eq. 12's posture already reads as a joint offset (why "twin" is

@@ -66,6 +66,7 @@ model and its addresses), :mod:`~nbpe.execute.plan`, :mod:`~nbpe.execute.c_engin
 
 from nbpe.execute.c_engine import (
     ExecutionResult,
+    StartBlocked,
     execute_action,
     executed_sweep,
     paced_substeps,
@@ -79,6 +80,7 @@ __all__ = [
     "ExecutionResult",
     "MjxRolloutResult",
     "REASONS",
+    "StartBlocked",
     "build_execution_model",
     "execute_action",
     "executed_sweep",

@@ -24,8 +24,8 @@ from nbpe.robot import RobotGeometry, SynergyParams
 from nbpe.stop_rule import REASONS
 from nbpe.types import Actions, Sweep
 
-__all__ = ["ExecutionResult", "execute_action", "executed_sweep", "paced_substeps",
-           "robot_object_contact"]
+__all__ = ["ExecutionResult", "StartBlocked", "execute_action", "executed_sweep",
+           "paced_substeps", "robot_object_contact"]
 
 Array = jax.Array
 
@@ -197,10 +197,19 @@ def _twin_reference(model: mujoco.MjModel, data: mujoco.MjData, lay: ModelAddres
     return dict(f0=f0, tau0=tau0, q0=q0, f=f, tau=tau, q=q)
 
 
+class StartBlocked(RuntimeError):
+    """The robot cannot start the action: at its pre-action configuration (and at every
+    lead-in start tried) a robot geom, the arm's included, penetrates an object. A real robot
+    would have run into the object on its way there; the simulation places the robot in one
+    step, and running from inside the object would throw it away (the contact solver pushes
+    the penetration out within a few steps, with no robot-object contact the stop rule could
+    read). Nothing was simulated: ``data`` is as it was."""
+
+
 def execute_action(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeometry,
                    params: SynergyParams, action_one: Actions, *,
-                   config: ExecConfig = ExecConfig(), key: Array | None = None
-                   ) -> ExecutionResult:
+                   config: ExecConfig = ExecConfig(), key: Array | None = None,
+                   refuse_blocked: bool = False) -> ExecutionResult:
     """Execute one action in MuJoCo's C engine with the stopping rule of eqs. 10-11.
 
     Args:
@@ -218,6 +227,9 @@ def execute_action(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeomet
         ``q_arm [T, n_arm]``).
       config: controller, thresholds and references.
       key: PRNG key for the measurement noise (required iff ``config.noisy``).
+      refuse_blocked: raise :class:`StartBlocked` instead of running when the robot's start
+        penetrates an object (the closed loop's executor does; a replay at a hypothesis keeps
+        running, and its stop at the start is that hypothesis' answer).
     Returns: :class:`ExecutionResult`.
 
     The robot is placed at the pre-action configuration in one step (the free-space motion
@@ -230,6 +242,9 @@ def execute_action(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeomet
     """
     check_action(action_one, len(model_addresses(model, config).idx.arm_qpos))
     lead = _lead_in(model, data, params, action_one, config) if config.lead_in > 0 else 0
+    if refuse_blocked and _start_penetrates(model, data, params, action_one, lead, config):
+        raise StartBlocked("the robot's start of this action penetrates an object (every "
+                           f"lead-in start up to {config.lead_in} segments tried)")
     if lead == 0:
         return _execute(model, data, geom, params, action_one, config, key)
     return _without_lead_in(_execute(model, data, geom, params, _extended(action_one, lead),
@@ -254,6 +269,32 @@ def _extended(action_one: Actions, lead: int) -> Actions:
                           jnp.asarray(action_one.sigma).dtype))
 
 
+def _start_penetrates(model: mujoco.MjModel, data: mujoco.MjData, params: SynergyParams,
+                      action_one: Actions, lead: int, config: ExecConfig) -> bool:
+    """Whether placing the robot at the start of ``action_one`` extended by ``lead`` segments
+    penetrates an object (checked on a scratch copy of ``data``)."""
+    lay = model_addresses(model, config)
+    scratch = mujoco.MjData(model)
+    mujoco.mj_copyData(scratch, model, data)
+    _place(model, scratch, lay, _start_plan(params, action_one, lead, lay, config))
+    return robot_object_contact(scratch, lay)
+
+
+def _start_plan(params: SynergyParams, action_one: Actions, lead: int, lay: ModelAddresses,
+                config: ExecConfig) -> dict:
+    """The control plan of ``action_one`` extended by ``lead`` segments, as :func:`_place`
+    reads it."""
+    act = action_one if lead == 0 else _extended(action_one, lead)
+    planned = plan_action(params, act, lay.lead, lay.ctrl_lo, lay.ctrl_hi,
+                          substeps=config.substeps, dt=lay.timestep)
+    plan = {f.name: np.asarray(getattr(planned, f.name), np.float64)
+            for f in dataclasses.fields(planned)}
+    plan["poke"] = bool(planned.poke)
+    if lay.idx.motor < 0:
+        plan["motor0"] = plan["hand0"]
+    return plan
+
+
 def _lead_in(model: mujoco.MjModel, data: mujoco.MjData, params: SynergyParams,
              action_one: Actions, config: ExecConfig) -> int:
     """Segments to start before waypoint 0: 0 if placing the robot there is contact-free,
@@ -261,16 +302,8 @@ def _lead_in(model: mujoco.MjModel, data: mujoco.MjData, params: SynergyParams,
     lay = model_addresses(model, config)
     scratch = mujoco.MjData(model)
     for lead in range(config.lead_in + 1):
-        act = action_one if lead == 0 else _extended(action_one, lead)
-        planned = plan_action(params, act, lay.lead, lay.ctrl_lo, lay.ctrl_hi,
-                              substeps=config.substeps, dt=lay.timestep)
-        plan = {f.name: np.asarray(getattr(planned, f.name), np.float64)
-                for f in dataclasses.fields(planned)}
-        plan["poke"] = bool(planned.poke)
-        if lay.idx.motor < 0:
-            plan["motor0"] = plan["hand0"]
         mujoco.mj_copyData(scratch, model, data)
-        _place(model, scratch, lay, plan)
+        _place(model, scratch, lay, _start_plan(params, action_one, lead, lay, config))
         if not robot_object_contact(scratch, lay):
             return lead
     return config.lead_in
