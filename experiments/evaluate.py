@@ -122,6 +122,11 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--physics-check", action=argparse.BooleanOptionalAction, default=None,
                     help="replay each action in physics at the top hypotheses "
                          "(EpisodeConfig.physics_check; default: nbpe run's)")
+    ap.add_argument("--physics-planning", type=_physics_planning, default=None,
+                    metavar="N,K",
+                    help="re-rank the fast model's N best candidates by physics replays at the "
+                         "K heaviest hypotheses (EpisodeConfig.physics_planning; 0: off; "
+                         "default: nbpe run's)")
     ap.add_argument("--estimator", choices=("best", "densest", "mode_mean"), default=None,
                     help="the reported pose (EpisodeConfig.estimator; default: nbpe run's)")
     ap.add_argument("--relocalise", choices=("reset", "transport", "mixture"), default=None,
@@ -159,6 +164,14 @@ def mode_of(args: argparse.Namespace) -> str:
     return "quick" if args.quick else "full"
 
 
+def _physics_planning(text: str) -> str:
+    """``N,K`` (two positive integers) or ``0``; kept as text, the log's parameter."""
+    parts = text.split(",")
+    if text != "0" and (len(parts) != 2 or not all(p.isdigit() and int(p) > 0 for p in parts)):
+        raise argparse.ArgumentTypeError(f"expected N,K (positive integers) or 0, got {text!r}")
+    return text
+
+
 def sizes_of(args: argparse.Namespace) -> dict[str, int]:
     sizes = dict(SIZES[mode_of(args)])
     for name in _SIZE_FLAGS:
@@ -168,7 +181,7 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
     # of the same configuration, and a log made with other ones is refused like other sizes.
     for name in ("measurement", "contact_window", "finger_stop", "collision_scale",
                  "sphere_margin", "planner", "refine", "spread_stop", "physics_check",
-                 "relocalise", "estimator", "gentle"):
+                 "physics_planning", "relocalise", "estimator", "gentle"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)
     return sizes
@@ -207,6 +220,12 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
 
         switches["physics_check"] = physics_check.PhysicsCheck() if opts.pop("physics_check") \
             else None
+    if "physics_planning" in opts:
+        from nbpe import physics_check
+
+        n_k = opts.pop("physics_planning")
+        switches["physics_planning"] = None if n_k == "0" else physics_check.PhysicsPlanning(
+            *(int(x) for x in n_k.split(",")))
     if "relocalise" in opts:
         from nbpe import motion
 
@@ -305,6 +324,11 @@ def evaluation_record(result: Any) -> dict[str, Any]:
                               else s.physics_agreeing_mass / s.physics_checked_mass
                               for s in result.steps],
         "ess": [s.ess for s in result.snapshots],
+        # The physics re-ranking's expected information of each chosen action (None: off).
+        # Candidates refused per action because the robot's start penetrated the object.
+        "blocked_starts": [s.blocked_starts for s in result.steps],
+        "physics_expected_gain": [None if math.isnan(s.physics_expected_gain)
+                                  else s.physics_expected_gain for s in result.steps],
         "true_mass": mass,
         "true_mass_initial": mass[0],
         "true_mass_final": mass[-1],

@@ -76,7 +76,8 @@ _EXPORTS: dict[str, str] = {
             "realised_gain",
         ),
         "nbpe.physics_check": (
-            "PhysicsCheck", "PhysicsCheckResult", "check_outcome", "stop_log_likelihood",
+            "PhysicsCheck", "PhysicsCheckResult", "PhysicsPlanning", "check_outcome",
+            "check_outcome_table", "expected_check_gain", "physics_gains", "stop_log_likelihood",
         ),
         "nbpe.prior": (
             "PriorConfig", "PriorSample", "overlap_score", "prior_log_weights", "sample_prior",

@@ -131,6 +131,13 @@ class EpisodeConfig:
         heaviest hypotheses and weigh each by whether physics' stop there agrees with the
         observed one (``nbpe.physics_check.PhysicsCheck``); the update's fast-model evidence is
         then the swept free space alone. ``None``: the configured ``measurement`` alone.
+      physics_planning: replay the planner's best candidates in the executor's physics at the
+        heaviest hypotheses and execute the one whose stops the check will find most
+        informative (``nbpe.physics_check.PhysicsPlanning``; with the information-gain
+        planner). ``None``: eq. 19's argmax of the fast model.
+      max_blocked_starts: candidates tried per action when the robot's start of the chosen
+        one penetrates the object (``nbpe.execute.StartBlocked``: the arm would run into it on
+        its way there); the episode ends when as many were refused.
       execute: the executor's controller and stopping-rule settings
         (``nbpe.execute.ExecConfig``): the one source of the thresholds of eqs. 10-11, which
         the planner's fast model uses too.
@@ -172,11 +179,13 @@ class EpisodeConfig:
     look_again: motion_mod.MotionConfig | None = motion_mod.MotionConfig()
     spread_stop: belief_mod.SpreadCriterion | None = belief_mod.SpreadCriterion()
     physics_check: physics_check_mod.PhysicsCheck | None = physics_check_mod.PhysicsCheck()
+    physics_planning: physics_check_mod.PhysicsPlanning | None = None
+    max_blocked_starts: int = 16
     estimator: Literal["best", "densest", "mode_mean"] = "mode_mean"
 
     def __post_init__(self) -> None:
         for name in ("n_hypotheses", "n_points", "n_candidates", "n_waypoints", "prior_steps",
-                     "max_actions"):
+                     "max_actions", "max_blocked_starts"):
             v = getattr(self, name)
             if not isinstance(v, int | np.integer) or v < 1:
                 raise ValueError(f"EpisodeConfig.{name} must be a positive integer, got {v!r}")
@@ -352,6 +361,11 @@ class StepRecord:
     # those whose replayed stop agreed with the observed one, before the check (NaN: none).
     physics_checked_mass: float = float("nan")
     physics_agreeing_mass: float = float("nan")
+    # The physics re-ranking (EpisodeConfig.physics_planning): the check's expected information
+    # of the chosen action (nats; NaN: no re-ranking).
+    physics_expected_gain: float = float("nan")
+    # Candidates refused before this one because the robot's start penetrated the object.
+    blocked_starts: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -528,10 +542,25 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
         if plan.n_valid == 0:
             termination = "no valid candidate action"
             break
+        blocked = 0
         with stages(f"action {k + 1}: execute {plan.primitive}"):
             t0 = time.perf_counter()
-            ex = pipe.execute(plan, data)
+            while True:
+                try:
+                    ex = pipe.execute(plan, data)
+                    break
+                except execute.StartBlocked:
+                    # The robot's start would be inside the object: the next choice instead.
+                    blocked += 1
+                    plan = pipe.without(plan, plan.index)
+                    if plan.n_valid == 0 or blocked >= config.max_blocked_starts:
+                        ex = None
+                        break
             timings["execute_s"] = time.perf_counter() - t0
+        if ex is None:
+            termination = (f"no candidate action could start ({blocked} started inside the "
+                           "object)")
+            break
         t0 = time.perf_counter()
         old_log_w = state.belief.log_w
         outcome = Outcome.from_execution(ex)
@@ -587,6 +616,7 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
             predicted_stop=np.asarray(plan.predicted_stop),
             physics_checked_mass=float("nan") if checked is None else checked.checked_mass,
             physics_agreeing_mass=float("nan") if checked is None else checked.agreeing_mass,
+            physics_expected_gain=plan.physics_gain, blocked_starts=blocked,
         ))
         if collapsed:
             termination = "belief collapsed (every hypothesis contradicted by the measurement)"

@@ -340,7 +340,9 @@ def run_multi_episode(scene: scene_mod.Scene, config: MultiConfig | EpisodeConfi
         prim = plan.primitive
         with stages(f"action {step + 1}: execute {prim}"):
             t0 = time.perf_counter()
-            ex = pipe.execute(plan, data)
+            # Not yet here: the single-object loop's next choice when the robot's start is
+            # inside an object (nbpe.execute.StartBlocked); the multi-object loop runs it.
+            ex = pipe.execute(plan, data, refuse_blocked=False)
             timings["execute_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         outcome = Outcome.from_execution(ex)

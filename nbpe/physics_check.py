@@ -46,7 +46,9 @@ from nbpe.robot import RobotGeometry, SynergyParams
 from nbpe.types import Actions, replace
 from nbpe.validation import make_c_rollout
 
-__all__ = ["PhysicsCheck", "PhysicsCheckResult", "check_outcome", "stop_log_likelihood"]
+__all__ = ["PhysicsCheck", "PhysicsCheckResult", "PhysicsPlanning", "check_outcome",
+           "check_outcome_table", "expected_check_gain", "physics_gains",
+           "stop_log_likelihood"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,6 +83,34 @@ class PhysicsCheck:
             raise ValueError(f"PhysicsCheck.sigma must be finite and >= 0, got {self.sigma}")
         if not 0.0 < self.eps < 0.5:
             raise ValueError(f"PhysicsCheck.eps must lie in (0, 0.5), got {self.eps}")
+
+
+@dataclasses.dataclass(frozen=True)
+class PhysicsPlanning:
+    """Settings of the physics re-ranking of the planner's best candidates (hashable).
+
+    The update weighs the stop by physics' replay at the heaviest hypotheses (the check), so
+    the information an action will bring is the information of *those* stops; the fast model's
+    gain (eq. 18) can promise information that physics does not give: its stops are late and
+    scattered where physics' agree (the model points are sparse on the surface the hand
+    meets, and the table is not in it). The planner therefore replays its ``candidates`` best
+    actions (by eq. 19's score) at the ``top_k`` heaviest hypotheses and executes the one whose
+    replayed stops carry the most information under the check's own likelihood
+    (:func:`expected_check_gain`).
+
+    Attributes:
+      candidates: the fast model's best valid candidates replayed (``N``).
+      top_k: heaviest hypotheses each is replayed at (``K``; the check's ``mass`` applies).
+    """
+
+    candidates: int = 8
+    top_k: int = 16
+
+    def __post_init__(self) -> None:
+        for name in ("candidates", "top_k"):
+            v = getattr(self, name)
+            if not isinstance(v, int | np.integer) or v < 1:
+                raise ValueError(f"PhysicsPlanning.{name} must be a positive integer, got {v!r}")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -179,3 +209,59 @@ def check_outcome(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
         checked_mass=float(w[chosen].sum()), agreeing_mass=float(w[chosen][agree].sum()),
         wall_s=wall)
     return replace(belief, log_w=jnp.asarray(new, jnp.float32)), result
+
+
+def check_outcome_table(n_waypoints: int, config: PhysicsCheck = PhysicsCheck()) -> np.ndarray:
+    """``[T + 1, T + 1]`` the check's likelihood as a distribution of the observed stop:
+    entry ``[s, p]`` is :func:`stop_log_likelihood` of observing ``s`` where physics stops at
+    ``p``, exponentiated and normalised over ``s`` (each column sums to 1)."""
+    t_n = int(n_waypoints)
+    table = np.stack([np.exp(stop_log_likelihood(s, np.arange(t_n + 1), t_n, eps=config.eps,
+                                                 sigma=config.sigma, window=config.window))
+                      for s in range(t_n + 1)])
+    return table / table.sum(axis=0, keepdims=True)
+
+
+def expected_check_gain(physics_stop: Any, weights: Any, table: np.ndarray) -> np.ndarray:
+    """``[N]`` the expected information (nats) of ``N`` actions' observed stops about the
+    replayed hypotheses: the mutual information ``H(sum_k w_k q(. | p_nk)) - sum_k w_k
+    H(q(. | p_nk))`` with ``q = table`` (:func:`check_outcome_table`), ``p_nk =
+    physics_stop [N, K]`` and ``w = weights [K]`` normalised. Zero when physics stops alike
+    at every hypothesis; never negative."""
+    stops = np.asarray(physics_stop, np.int64)
+    w = np.asarray(weights, np.float64)
+    w = w / w.sum()
+    q = table[:, stops]  # [T + 1, N, K]
+    mix = np.einsum("snk,k->sn", q, w)
+
+    def entropy(x: np.ndarray) -> np.ndarray:
+        return -np.sum(np.where(x > 0, x * np.log(np.where(x > 0, x, 1.0)), 0.0), axis=0)
+
+    return np.maximum(entropy(mix) - np.einsum("nk,k->n", entropy(q), w), 0.0)
+
+
+def physics_gains(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
+                  params: SynergyParams, actions: Actions, *,
+                  planning: PhysicsPlanning = PhysicsPlanning(),
+                  config: PhysicsCheck = PhysicsCheck(),
+                  exec_config: ExecConfig = ExecConfig()) -> tuple[np.ndarray, np.ndarray,
+                                                                   np.ndarray]:
+    """Replay ``actions [N, ...]`` at the heaviest hypotheses of ``belief`` and return
+    ``(gain [N], physics_stop [N, K], checked [K])``: the check's expected information per
+    action (:func:`expected_check_gain`, times the replayed hypotheses' weight, since the
+    unchecked ones learn nothing from the stop), physics' stops, and the replayed indices."""
+    t_n = int(np.shape(actions.q_arm)[1])
+    n = int(np.shape(actions.q_arm)[0])
+    w = np.exp(np.asarray(log_normalize(belief.log_w), np.float64))
+    chosen = _choose(w, planning.top_k, config.mass)
+    quiet = dataclasses.replace(exec_config, ft_noise_force=0.0, ft_noise_torque=0.0,
+                                joint_noise=0.0)
+    rollout = make_c_rollout(model, geom, params, quiet)
+    poses = np.asarray(belief.poses, np.float64)[chosen]
+    acts = jax.tree.map(np.asarray, actions)
+    stops = np.asarray(rollout(acts, np.repeat(np.arange(n), chosen.size),
+                               np.tile(poses, (n, 1))).stop_time, np.int64)
+    stops = stops.reshape(n, chosen.size)
+    table = check_outcome_table(t_n, config)
+    gains = expected_check_gain(stops, w[chosen], table) * float(w[chosen].sum())
+    return gains, stops, chosen

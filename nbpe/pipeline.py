@@ -37,7 +37,7 @@ from nbpe import motion as motion_mod
 from nbpe import refine as refine_mod
 from nbpe import scene as scene_mod
 from nbpe.belief import Belief
-from nbpe.types import Actions, Sweep, pytree_dataclass
+from nbpe.types import Actions, Sweep, pytree_dataclass, replace
 
 Array = jax.Array
 
@@ -152,7 +152,12 @@ class Plan:
         ``q_arm [T, 7]``, ``sigma [T]``, ``primitive []`` (``nbpe.types.Actions``).
       n_valid: candidates that passed the IK and collision checks and the scorer's
         (``GainResult.valid``).
-      timings: wall seconds of ``candidates_s`` (sampling and IK) and ``scoring_s``.
+      timings: wall seconds of ``candidates_s`` (sampling and IK) and ``scoring_s`` (and
+        ``physics_planning_s``).
+      physics: with ``EpisodeConfig.physics_planning``, the re-ranking: ``"candidates"``
+        (``[N]`` indices replayed, best fast score first), ``"gain"`` (``[N]`` the check's
+        expected information, nats), ``"stops"`` (``[N, K]`` physics' stops) and
+        ``"checked"`` (``[K]`` the hypotheses replayed); ``None`` otherwise.
     """
 
     candidates: Actions
@@ -161,6 +166,16 @@ class Plan:
     action: Actions
     n_valid: int
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
+    physics: dict[str, np.ndarray] | None = None
+
+    @property
+    def physics_gain(self) -> float:
+        """The physics re-ranking's expected information of the chosen action (nats); NaN
+        without the re-ranking."""
+        if self.physics is None:
+            return float("nan")
+        hit = np.flatnonzero(self.physics["candidates"] == self.index)
+        return float(self.physics["gain"][hit[0]]) if hit.size else float("nan")
 
     @property
     def primitive(self) -> str:
@@ -421,19 +436,79 @@ class Pipeline:
                        key=choice_key if choice_key is not None else key)
         jax.block_until_ready(res)
         timings = {"candidates_s": t1 - t0, "scoring_s": time.perf_counter() - t1}
+        physics = None
+        planning = self.config.physics_planning
+        if planning is not None and self.config.planner == "information_gain":
+            t2 = time.perf_counter()
+            index, physics = self._physics_rerank(state.belief, cands, res, index, planning)
+            timings["physics_planning_s"] = time.perf_counter() - t2
         return Plan(candidates=cands, scores=res, index=index,
                     action=jax.tree.map(lambda x: x[index], cands),
-                    n_valid=int(np.sum(np.asarray(res.valid))), timings=timings)
+                    n_valid=int(np.sum(np.asarray(res.valid))), timings=timings,
+                    physics=physics)
+
+    def _physics_rerank(self, belief: Belief, cands: Actions, res: gain.GainResult,
+                        index: int, planning: physics_check.PhysicsPlanning
+                        ) -> tuple[int, dict[str, np.ndarray] | None]:
+        """The best of the fast model's ``planning.candidates`` best valid candidates by the
+        physics check's expected information (``nbpe.physics_check.PhysicsPlanning``);
+        ``index`` (eq. 19's choice) where no replayed candidate promises any."""
+        score = np.where(np.asarray(res.valid), np.asarray(res.score), -np.inf)
+        order = np.argsort(-score, kind="stable")[:planning.candidates]
+        order = order[np.isfinite(score[order])]
+        if order.size == 0 or not np.any(np.isfinite(np.asarray(belief.log_w))):
+            return index, None
+        w = self.world
+        check = self.config.physics_check or physics_check.PhysicsCheck()
+        gains, stops, checked = physics_check.physics_gains(
+            belief, w.model, w.geom, w.params, jax.tree.map(lambda x: np.asarray(x)[order],
+                                                            cands),
+            planning=planning, config=check, exec_config=self.config.execute)
+        physics = {"candidates": order, "gain": gains, "stops": stops, "checked": checked}
+        if float(gains.max()) <= 1e-6:
+            return index, physics
+        return int(order[int(np.argmax(gains))]), physics
 
     # ---------------------------------------------------------------- execute
 
-    def execute(self, plan: Plan, data: mujoco.MjData, *, key: Array | None = None
-                ) -> execute.ExecutionResult:
+    def execute(self, plan: Plan, data: mujoco.MjData, *, key: Array | None = None,
+                refuse_blocked: bool = True) -> execute.ExecutionResult:
         """Run the chosen action in MuJoCo (the stand-in robot) from the state ``data``, which
-        is advanced in place; ``Outcome.from_execution`` gives what ``update`` reads."""
+        is advanced in place; ``Outcome.from_execution`` gives what ``update`` reads.
+
+        Raises ``nbpe.execute.StartBlocked`` (``data`` untouched) when the robot's start of
+        the action penetrates the object (the candidate checks see only the measured
+        occupancy, and the arm's links are not in the hand's sphere model); :meth:`without`
+        gives the plan's next choice. ``refuse_blocked=False`` runs it anyway."""
         w = self.world
         return execute.execute_action(w.model, data, w.geom, w.params, plan.action,
-                                      config=self.config.execute, key=key)
+                                      config=self.config.execute, key=key,
+                                      refuse_blocked=refuse_blocked)
+
+    def without(self, plan: Plan, index: int) -> Plan:
+        """``plan`` with candidate ``index`` made invalid and the planner's next choice (the
+        physics re-ranking's next best where it replayed one with a positive gain, else eq.
+        19's argmax of the rest; for the random planner the first valid one left, itself a
+        random draw); ``plan.n_valid`` is then 0 if none is left."""
+        valid = np.asarray(plan.scores.valid).copy()
+        valid[index] = False
+        score = np.where(valid, np.asarray(plan.scores.score), -np.inf)
+        res = replace(plan.scores, valid=jnp.asarray(valid),
+                      score=jnp.asarray(score, jnp.float32),
+                      best=jnp.asarray(int(np.argmax(score)), jnp.int32))
+        physics = plan.physics
+        new = int(np.argmax(score))
+        if self.config.planner == "random":
+            pool = np.flatnonzero(valid)
+            new = int(pool[0]) if pool.size else 0
+        elif physics is not None:
+            keep = valid[physics["candidates"]]
+            physics = {k: (v[keep] if k != "checked" else v) for k, v in physics.items()}
+            if physics["gain"].size and float(physics["gain"].max()) > 1e-6:
+                new = int(physics["candidates"][int(np.argmax(physics["gain"]))])
+        return Plan(candidates=plan.candidates, scores=res, index=new,
+                    action=jax.tree.map(lambda x: x[new], plan.candidates),
+                    n_valid=int(valid.sum()), timings=plan.timings, physics=physics)
 
     # ---------------------------------------------------------------- update
 

@@ -8,7 +8,16 @@ import numpy as np
 import pytest
 
 from nbpe import belief, episode, pipeline
-from nbpe.physics_check import PhysicsCheck, _choose, check_outcome, stop_log_likelihood
+from nbpe.physics_check import (
+    PhysicsCheck,
+    PhysicsPlanning,
+    _choose,
+    check_outcome,
+    check_outcome_table,
+    expected_check_gain,
+    physics_gains,
+    stop_log_likelihood,
+)
 from nbpe.scene import default_scene
 
 TINY = dict(n_hypotheses=16, n_points=80, n_candidates=8, n_waypoints=8, prior_steps=30,
@@ -103,3 +112,116 @@ def test_episode_with_physics_check_runs_and_is_deterministic():
     b = episode.run_episode(default_scene(), config, seed=3, progress=False)
     np.testing.assert_array_equal(a.snapshots[-1].log_w, b.snapshots[-1].log_w)
     assert np.isfinite(a.snapshots[-1].entropy)
+
+
+# --- the physics re-ranking of the planner's candidates ---------------------------------------
+
+
+@pytest.mark.parametrize("sigma", [0.0, 1.5])
+def test_check_outcome_table_is_the_normalised_likelihood(sigma):
+    t_n, cfg = 8, PhysicsCheck(sigma=sigma, eps=0.1)
+    table = check_outcome_table(t_n, cfg)
+    np.testing.assert_allclose(table.sum(axis=0), 1.0, atol=1e-12)
+    for p in range(t_n + 1):
+        lik = np.array([np.exp(stop_log_likelihood(s, [p], t_n, eps=cfg.eps, sigma=sigma,
+                                                   window=cfg.window)[0])
+                        for s in range(t_n + 1)])
+        np.testing.assert_allclose(table[:, p], lik / lik.sum(), rtol=1e-12)
+
+
+def test_expected_check_gain_is_the_brute_force_mutual_information():
+    rng = np.random.default_rng(0)
+    t_n = 6
+    table = check_outcome_table(t_n, PhysicsCheck(sigma=1.0, eps=0.05))
+    stops = rng.integers(0, t_n + 1, size=(5, 4))
+    stops[0] = 3  # every hypothesis stops alike: nothing to learn
+    w = rng.random(4)
+    got = expected_check_gain(stops, w, table)
+    wn = w / w.sum()
+    for n in range(stops.shape[0]):
+        want = 0.0  # sum over outcomes s and hypotheses k of w_k q(s|k) log(q(s|k) / q(s))
+        for s in range(t_n + 1):
+            q_s = sum(wn[k] * table[s, stops[n, k]] for k in range(4))
+            for k in range(4):
+                q = table[s, stops[n, k]]
+                want += wn[k] * q * np.log(q / q_s)
+        assert got[n] == pytest.approx(want, abs=1e-10)
+    assert got[0] == pytest.approx(0.0, abs=1e-12) and np.all(got >= 0.0)
+    # Two equally weighted hypotheses whose stops are far apart, with a rare disagreement
+    # (eps): close to log 2; the check's eps (a likelihood floor at every outcome) lowers it.
+    sharp = check_outcome_table(t_n, PhysicsCheck(sigma=1.0, eps=1e-3))
+    far = expected_check_gain(np.array([[0, t_n]]), np.ones(2), sharp)[0]
+    assert 0.9 * np.log(2) < far <= np.log(2) + 1e-12
+    assert expected_check_gain(np.array([[0, t_n]]), np.ones(2), table)[0] < far
+
+
+def test_physics_planning_refuses_bad_values():
+    for bad in (dict(candidates=0), dict(top_k=0), dict(candidates=1.5)):
+        with pytest.raises(ValueError, match="PhysicsPlanning"):
+            PhysicsPlanning(**bad)
+
+
+def test_physics_gains_replay_each_candidate_like_the_check(tiny_step):
+    pipe, state, plan, ex = tiny_step
+    w = pipe.world
+    n = 2
+    acts = jax.tree.map(lambda x: np.asarray(x)[:n], plan.candidates)
+    planning = PhysicsPlanning(candidates=n, top_k=3)
+    gains, stops, checked = physics_gains(state.belief, w.model, w.geom, w.params, acts,
+                                          planning=planning, exec_config=pipe.config.execute)
+    assert gains.shape == (n,) and stops.shape == (n, checked.size) and checked.size <= 3
+    assert np.all(gains >= 0.0) and np.all((stops >= 0) & (stops <= TINY["n_waypoints"]))
+    # The replay of candidate j at a hypothesis is the check's replay of that action there.
+    one = jax.tree.map(lambda x: x[1], acts)
+    _, res = check_outcome(state.belief, w.model, w.geom, w.params, one, 0,
+                           config=PhysicsCheck(top_k=3), exec_config=pipe.config.execute)
+    np.testing.assert_array_equal(res.checked, checked)
+    np.testing.assert_array_equal(res.physics_stop, stops[1])
+
+
+def test_plan_with_physics_planning_executes_the_most_informative_replayed(tiny_step):
+    pipe, state, _, _ = tiny_step
+    config = dataclasses.replace(pipe.config,
+                                 physics_planning=PhysicsPlanning(candidates=3, top_k=3))
+    rerank = pipeline.Pipeline(dataclasses.replace(pipe.world, config=config))
+    k_plan, k_choose = episode.episode_keys(0)[2:]
+    plan = rerank.plan(state, key=jax.random.fold_in(k_plan, 0),
+                       choice_key=jax.random.fold_in(k_choose, 0))
+    phys = plan.physics
+    assert phys is not None and phys["candidates"].size <= 3
+    score = np.where(np.asarray(plan.scores.valid), np.asarray(plan.scores.score), -np.inf)
+    np.testing.assert_array_equal(phys["candidates"],
+                                  np.argsort(-score, kind="stable")[:phys["candidates"].size])
+    if phys["gain"].max() > 1e-6:
+        assert plan.index == phys["candidates"][int(np.argmax(phys["gain"]))]
+    else:
+        assert plan.index == int(plan.scores.best)
+    hit = np.flatnonzero(phys["candidates"] == plan.index)
+    if hit.size:
+        assert plan.physics_gain == pytest.approx(float(phys["gain"][hit[0]]))
+    assert "physics_planning_s" in plan.timings
+
+
+def test_without_gives_the_next_choice(tiny_step):
+    """``Pipeline.without``: the refused candidate is invalid and the next best is chosen,
+    by eq. 19's score, or by the physics re-ranking's gain among those it replayed."""
+    pipe, state, plan, _ = tiny_step
+    nxt = pipe.without(plan, plan.index)
+    valid = np.asarray(plan.scores.valid)
+    assert nxt.n_valid == int(valid.sum()) - 1
+    assert not bool(np.asarray(nxt.scores.valid)[plan.index])
+    score = np.where(valid, np.asarray(plan.scores.score), -np.inf)
+    score[plan.index] = -np.inf
+    assert nxt.index == int(np.argmax(score)) == int(nxt.scores.best)
+    np.testing.assert_array_equal(np.asarray(nxt.action.wrist),
+                                  np.asarray(plan.candidates.wrist)[nxt.index])
+    config = dataclasses.replace(pipe.config,
+                                 physics_planning=PhysicsPlanning(candidates=3, top_k=3))
+    rerank = pipeline.Pipeline(dataclasses.replace(pipe.world, config=config))
+    k_plan, k_choose = episode.episode_keys(0)[2:]
+    p = rerank.plan(state, key=jax.random.fold_in(k_plan, 0),
+                    choice_key=jax.random.fold_in(k_choose, 0))
+    q = rerank.without(p, p.index)
+    assert p.index not in q.physics["candidates"]
+    if q.physics["gain"].size and q.physics["gain"].max() > 1e-6:
+        assert q.index == q.physics["candidates"][int(np.argmax(q.physics["gain"]))]
