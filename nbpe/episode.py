@@ -235,7 +235,7 @@ class EpisodeConfig:
         """``gain.outcome_model``, else the shipped one for ``measurement="calibrated"``."""
         if self.gain.outcome_model is not None or self.measurement != "calibrated":
             return self.gain.outcome_model
-        return gain.default_outcome_model()
+        return gain.default_outcome_model(self.sphere_margin)
 
     def gain_config(self, geom: robot.RobotGeometry | None = None) -> gain.GainConfig:
         """The planner's model; its joint-offset threshold is the executor's. Given the

@@ -273,7 +273,8 @@ class Pipeline:
         # outcome model (physics-estimated p(observed stop | predicted stop) per primitive).
         self.stop_config = dataclasses.replace(
             self.gain_config, measurement="calibrated",
-            outcome_model=self.gain_config.outcome_model or gain.default_outcome_model())
+            outcome_model=self.gain_config.outcome_model
+            or gain.default_outcome_model(self.gain_config.contact_margin))
         self.scorer = gain.make_scorer(world.spec, cfg.planner_config(world.geom),
                                        sweep_fn=cfg.planner_sweep_fn(),
                                        sweep_args=(world.geom, world.params),

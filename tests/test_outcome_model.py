@@ -20,8 +20,8 @@ from test_gain import (
     make_problem,
 )
 
+from nbpe import episode, robot
 from nbpe import gain as gm
-from nbpe import robot
 from nbpe.gain.outcome import _outcome_loglik
 from nbpe.types import Sweep
 
@@ -103,6 +103,23 @@ def test_default_outcome_model_loads():
     model = gm.default_outcome_model()
     assert model.primitives == ("spring", "grasp", "poke")
     assert min(model.pairs) > 100
+
+
+def test_the_shipped_table_follows_the_contact_margin(caplog):
+    """The 5 mm table is the one fitted to the grown spheres: there physics stops when the
+    fast model does (offset 0 the likeliest for every primitive), where the inscribed spheres'
+    table has physics stopping before the prediction (negative offsets likelier)."""
+    exact, grown = gm.default_outcome_model(0.0), gm.default_outcome_model(0.005)
+    assert exact == gm.default_outcome_model() and grown != exact
+    k = grown.window
+    for i in range(len(grown.primitives)):
+        assert int(np.argmax(grown.offset[i])) == k
+        assert sum(exact.offset[i][:k]) > sum(exact.offset[i][k + 1:])
+    with caplog.at_level("WARNING", logger="nbpe"):
+        assert gm.default_outcome_model(0.004) == grown
+    assert "4.0 mm contact margin" in caplog.text
+    assert episode.EpisodeConfig(measurement="calibrated", sphere_margin=0.005
+                                 ).gain_config().outcome_model == grown
 
 
 class CalibratedReference(Reference):

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import math
 import pathlib
 from collections.abc import Sequence
@@ -168,14 +169,26 @@ class OutcomeModel:
         return cls.from_json(data.get("model", data))
 
 
-DEFAULT_OUTCOME_MODEL_PATH = (pathlib.Path(__file__).resolve().parents[2] / "assets" /
-                              "outcome_model.json")
+_ASSETS = pathlib.Path(__file__).resolve().parents[2] / "assets"
+DEFAULT_OUTCOME_MODEL_PATH = _ASSETS / "outcome_model.json"
+# The shipped tables by the contact margin (m) of the fast model they were fitted to.
+OUTCOME_MODEL_PATHS = {0.0: DEFAULT_OUTCOME_MODEL_PATH,
+                       0.005: _ASSETS / "outcome_model_margin_5mm.json"}
 
 
-def default_outcome_model() -> OutcomeModel:
-    """The outcome model shipped in ``assets/outcome_model.json`` (the planner's default fast
-    model on the default scene; the file records how it was made)."""
-    return OutcomeModel.load(DEFAULT_OUTCOME_MODEL_PATH)
+def default_outcome_model(contact_margin: float = 0.0) -> OutcomeModel:
+    """The outcome model shipped for the fast model whose contact spheres are grown by
+    ``contact_margin`` (m; ``GainConfig.contact_margin``): ``assets/outcome_model.json`` for
+    the inscribed spheres, ``assets/outcome_model_margin_5mm.json`` for 5 mm (each file records
+    how it was made: ``experiments/calibrate_outcome_model.py`` on physics rollouts of the
+    default scene). A margin without its own table gets the nearest one's, with a warning
+    (a table for it: ``calibrate_outcome_model.py --variant``)."""
+    margin = min(OUTCOME_MODEL_PATHS, key=lambda m: abs(m - float(contact_margin)))
+    if abs(margin - float(contact_margin)) > 1e-9:
+        logging.getLogger("nbpe").warning(
+            "no outcome model was calibrated for a %.1f mm contact margin; using the %.1f mm "
+            "one", 1e3 * contact_margin, 1e3 * margin)
+    return OutcomeModel.load(OUTCOME_MODEL_PATHS[margin])
 
 
 def _outcome_loglik(stop: Array, primitive: Array, t_n: int, model: OutcomeModel) -> Array:

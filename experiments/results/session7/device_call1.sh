@@ -1,13 +1,13 @@
 #!/usr/bin/env bash
-# Session 7, device call 1 (one H100/H200 + 16 CPUs), from the project root with the wheels of
+# Session 7, device call (one H100/H200 + 16 CPUs), from the project root with the wheels of
 # ../shared/device/wheels.sh in .whl/. Everything lands in $OUT/r.
-#   CPU (JAX on the CPU, the CPU default sizes, 20 seeds of the default scene each):
-#     pool A, 7 workers: the loop with the physics planning (--physics-planning 8,16)
-#     pool B, 6 workers: the loop as it is by default (the same commit, the same machine)
-#   GPU, meanwhile (JAX on the GPU, 2 CPUs left to it):
-#     bench_gain at A=4096, H=1024, T=64; the MJX stop-model validation on 4096 pairs (seed 4,
-#     the pairs of ../validate_stop_model/cpu_c_seed4_4096pairs.json); nbpe run at the
-#     accelerator defaults.
+#   CPU: experiments/eval_pool.py over 14 pinned workers (JAX on the CPU, the CPU default
+#     sizes): settings $S (default: every issue-14/15 setting), seeds 0-19, extra evaluate.py
+#     arguments $EXTRA; RESUME=<folder of an earlier call's r/main> resumes it.
+#   GPU, meanwhile (JAX on the GPU, CPUs 0-1): bench_gain at A=4096, H=1024, T=64; the MJX
+#     stop-model validation on 4096 pairs (seed 4, the pairs of
+#     ../validate_stop_model/cpu_c_seed4_4096pairs.json); nbpe run at the accelerator defaults.
+#     GPU=0 skips them.
 set -u -o pipefail
 export PYTHONUNBUFFERED=1 XLA_FLAGS=
 T0=$(date +%s)
@@ -21,24 +21,27 @@ log() { echo "[s7 $(( $(date +%s) - T0 )) s] $*" | tee -a "$R/parts.log"; }
 nvidia-smi > "$R/nvidia_smi.txt" 2>&1; nproc > "$R/nproc.txt"; lscpu > "$R/lscpu.txt" 2>&1
 git log --oneline -1 > "$R/commit.txt" 2>&1
 log "start"
-DL=${DEADLINE:-400}
-( JAX_PLATFORMS=cpu python3 experiments/eval_pool.py --settings default --seeds 20 \
-    --deadline "$DL" --workers 7 --cpu-offset 2 --out "$R/pp" -- --physics-planning 8,16 \
-    > "$R/pp.log" 2>&1; log "pool A rc=$?" ) &
-( JAX_PLATFORMS=cpu python3 experiments/eval_pool.py --settings default --seeds 20 \
-    --deadline "$DL" --workers 6 --cpu-offset 9 --out "$R/base" > "$R/base.log" 2>&1
-  log "pool B rc=$?" ) &
-G="taskset -c 0,1"
-timeout "$(budget 70)" $G python3 experiments/bench_gain.py --actions 4096 --hypotheses 1024 \
-  --timesteps 64 --grid 96 --naive-actions 2 --out "$R/bench_gain_a4096.json" \
-  > "$R/bench_a4096.log" 2>&1; log "bench a4096 rc=$?"
-NBPE_JAX_CACHE=/tmp/jc_val timeout "$(budget 200)" $G python3 experiments/validate_stop_model.py \
-  --engine mjx --pairs 4096 --hypotheses 64 --candidates 256 --seed 4 --batch 4096 \
-  --out "$R/validate_stop_model_mjx_4096.json" > "$R/validate.log" 2>&1
-log "validate rc=$?"
-NBPE_JAX_CACHE=/tmp/jc_run timeout "$(budget 200)" $G python3 -m nbpe.cli run --out "$R/run" \
-  > "$R/run_stdout.log" 2> "$R/run_stderr.log"; log "nbpe run rc=$?"
+S=${S:-default,drill_hidden,bottle_hidden,bowl_hidden,box_hidden,random_default,knob_hidden,tall_bottle,thin_plate,mug_visible}
+if [ -n "${RESUME:-}" ]; then cp -r "$RESUME" "$R/main"; fi
+( JAX_PLATFORMS=cpu python3 experiments/eval_pool.py --settings "$S" --seeds 20 \
+    --deadline "${DEADLINE:-400}" --workers 14 --cpu-offset 2 --out "$R/main" \
+    ${EXTRA:+-- $EXTRA} > "$R/main.log" 2>&1; log "pool rc=$?" ) &
+if [ "${GPU:-1}" = 1 ]; then
+  G="taskset -c 0,1"
+  timeout "$(budget 70)" $G python3 experiments/bench_gain.py --actions 4096 --hypotheses 1024 \
+    --timesteps 64 --grid 96 --naive-actions 2 --out "$R/bench_gain_a4096.json" \
+    > "$R/bench_a4096.log" 2>&1; log "bench a4096 rc=$?"
+  NBPE_JAX_CACHE=/tmp/jc_val timeout "$(budget 200)" $G python3 \
+    experiments/validate_stop_model.py --engine mjx --pairs 4096 --hypotheses 64 \
+    --candidates 256 --seed 4 --batch 4096 --out "$R/validate_stop_model_mjx_4096.json" \
+    > "$R/validate.log" 2>&1; log "validate rc=$?"
+  NBPE_JAX_CACHE=/tmp/jc_run timeout "$(budget 200)" $G python3 -m nbpe.cli run --out "$R/run" \
+    > "$R/run_stdout.log" 2> "$R/run_stderr.log"; log "nbpe run rc=$?"
+fi
 wait
-tail -4 "$R/pp.log" "$R/base.log"; tail -20 "$R/validate.log"; tail -8 "$R/bench_a4096.log"
-grep -h "nbpe\]" "$R/run_stderr.log" | tail -12
+tail -4 "$R/main.log"
+if [ "${GPU:-1}" = 1 ]; then
+  tail -20 "$R/validate.log"; tail -8 "$R/bench_a4096.log"
+  grep -h "nbpe\]" "$R/run_stderr.log" | tail -12
+fi
 log "end"
