@@ -92,8 +92,11 @@ class EpisodeConfig:
         (inscribed) spheres, so the surface the hand stopped at is never declared free. The
         spheres are inscribed in the hand's collision geoms, so without a margin they touch
         later than the hand does (``experiments/validate_stop_model.py`` measures the lateness
-        and the agreement per margin). The gain's stencil grows to
-        ``GainConfig.max_radius + sphere_margin``.
+        and the agreement per margin). Default 5 mm: the stops then agree with physics
+        within half a waypoint on average, and in the closed loop the observed stop falls
+        outside every hypothesis' predicted window far less often
+        (``experiments/results/evaluate/README.md``, session 7); ``0``: the inscribed
+        spheres. The gain's stencil grows to ``GainConfig.max_radius + sphere_margin``.
       contact_window: ``GainConfig.contact_window`` of ``free_space_and_contact``: how many
         waypoints the observed stop may lie from a hypothesis' predicted one and still count
         as its contact.
@@ -166,7 +169,7 @@ class EpisodeConfig:
     robot: str | None = None
     finger_stop: Literal["touch", "joint_offset"] = "touch"
     contact_window: int = 0
-    sphere_margin: float = 0.0
+    sphere_margin: float = 0.005
     success_position: float = 0.01
     success_rotation_deg: float = 15.0
     sensor: occupancy.SensorModel = occupancy.SensorModel()

@@ -115,7 +115,8 @@ def test_config_rejects_bad_planner_and_primitives():
     # sweep keep the exact ones.
     assert grown.planner_sweep_fn().margin == 0.0
     assert grown.gain_config().contact_margin == 0.004
-    assert episode.EpisodeConfig().gain_config().contact_margin == 0.0
+    assert episode.EpisodeConfig().gain_config().contact_margin == 0.005
+    assert episode.EpisodeConfig(sphere_margin=0.0).gain_config().contact_margin == 0.0
     calibrated = episode.EpisodeConfig(measurement="calibrated").gain_config()
     assert calibrated.outcome_model == gain.default_outcome_model()
     assert grown.gain_config().max_radius == pytest.approx(gain.GainConfig.max_radius + 0.004)

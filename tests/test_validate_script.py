@@ -8,6 +8,8 @@ import pathlib
 import subprocess
 import sys
 
+from nbpe.episode import EpisodeConfig
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "experiments" / "validate_stop_model.py"
 
@@ -24,7 +26,7 @@ def test_c_engine_validation_writes_agreement_and_variants(tmp_path: pathlib.Pat
                  "--gain-q-thres", "8", "--out", str(out)])
     assert done.returncode == 0, done.stderr[-2000:]
     res = json.loads(out.read_text())
-    assert res["engine"] == "c" and res["sphere_margin"] == 0.0
+    assert res["engine"] == "c" and res["sphere_margin"] == EpisodeConfig.sphere_margin
     n = res["sizes"]["pairs"]
     row = res["agreement"]["all"]
     assert row["pairs"] == n == len(res["pairs_detail"]["physics_stop"])
