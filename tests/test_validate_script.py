@@ -34,7 +34,10 @@ def test_c_engine_validation_writes_agreement_and_variants(tmp_path: pathlib.Pat
     assert 0.0 <= row["agreement"] <= 1.0
     assert res["rollout"]["platform"] == "mujoco-c" and res["rollout"]["steps_per_s"] > 0
     # The paper's model and the other margins are scored on the same physics.
-    assert {"joint_offset_no_margin", "finger_touch_margin_5mm"} <= set(res["agreement_variants"])
+    # The other margins than the run's own (the default's, 5 mm) are variants.
+    assert {"joint_offset_no_margin", "finger_touch_margin_0mm", "finger_touch_margin_2.5mm"} \
+        <= set(res["agreement_variants"])
+    assert "finger_touch_margin_5mm" not in res["agreement_variants"]
     assert all(0.0 <= v["all"]["agreement"] <= 1.0 for v in res["agreement_variants"].values())
 
 
