@@ -127,6 +127,10 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                     help="re-rank the fast model's N best candidates by physics replays at the "
                          "K heaviest hypotheses (EpisodeConfig.physics_planning; 0: off; "
                          "default: nbpe run's)")
+    ap.add_argument("--push-check", action=argparse.BooleanOptionalAction, default=None,
+                    help="replay the chosen action at the heaviest hypotheses and refuse it "
+                         "while it would push the object (EpisodeConfig.push_check; default: "
+                         "nbpe run's)")
     ap.add_argument("--estimator", choices=("best", "densest", "mode_mean"), default=None,
                     help="the reported pose (EpisodeConfig.estimator; default: nbpe run's)")
     ap.add_argument("--relocalise", choices=("reset", "transport", "mixture"), default=None,
@@ -181,7 +185,7 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
     # of the same configuration, and a log made with other ones is refused like other sizes.
     for name in ("measurement", "contact_window", "finger_stop", "collision_scale",
                  "sphere_margin", "planner", "refine", "spread_stop", "physics_check",
-                 "physics_planning", "relocalise", "estimator", "gentle"):
+                 "physics_planning", "push_check", "relocalise", "estimator", "gentle"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)
     return sizes
@@ -220,6 +224,10 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
 
         switches["physics_check"] = physics_check.PhysicsCheck() if opts.pop("physics_check") \
             else None
+    if "push_check" in opts:
+        from nbpe import physics_check
+
+        switches["push_check"] = physics_check.PushCheck() if opts.pop("push_check") else None
     if "physics_planning" in opts:
         from nbpe import physics_check
 
@@ -327,6 +335,7 @@ def evaluation_record(result: Any) -> dict[str, Any]:
         # The physics re-ranking's expected information of each chosen action (None: off).
         # Candidates refused per action because the robot's start penetrated the object.
         "blocked_starts": [s.blocked_starts for s in result.steps],
+        "push_refused": [s.push_refused for s in result.steps],
         "physics_expected_gain": [None if math.isnan(s.physics_expected_gain)
                                   else s.physics_expected_gain for s in result.steps],
         "true_mass": mass,

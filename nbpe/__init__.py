@@ -76,8 +76,9 @@ _EXPORTS: dict[str, str] = {
             "realised_gain",
         ),
         "nbpe.physics_check": (
-            "PhysicsCheck", "PhysicsCheckResult", "PhysicsPlanning", "check_outcome",
-            "check_outcome_table", "expected_check_gain", "physics_gains", "stop_log_likelihood",
+            "PhysicsCheck", "PhysicsCheckResult", "PhysicsPlanning", "PushCheck", "check_outcome",
+            "check_outcome_table", "expected_check_gain", "physics_gains", "predicted_push",
+            "stop_log_likelihood",
         ),
         "nbpe.prior": (
             "PriorConfig", "PriorSample", "overlap_score", "prior_log_weights", "sample_prior",

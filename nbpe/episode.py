@@ -138,6 +138,11 @@ class EpisodeConfig:
         heaviest hypotheses and execute the one whose stops the check will find most
         informative (``nbpe.physics_check.PhysicsPlanning``; with the information-gain
         planner). ``None``: eq. 19's argmax of the fast model.
+      push_check: replay the chosen action at the heaviest hypotheses before running it and
+        take the next choice while it would move the object more than a few mm there
+        (``nbpe.physics_check.PushCheck``; on by default: with the 5 mm contact margin a
+        grasp closing round the hidden handle dragged the mug 26 mm in one of 20 default
+        seeds); ``None``: no check.
       max_blocked_starts: candidates tried per action when the robot's start of the chosen
         one penetrates the object (``nbpe.execute.StartBlocked``: the arm would run into it on
         its way there); the episode ends when as many were refused.
@@ -184,6 +189,7 @@ class EpisodeConfig:
     physics_check: physics_check_mod.PhysicsCheck | None = physics_check_mod.PhysicsCheck()
     physics_planning: physics_check_mod.PhysicsPlanning | None = None
     max_blocked_starts: int = 16
+    push_check: physics_check_mod.PushCheck | None = physics_check_mod.PushCheck()
     estimator: Literal["best", "densest", "mode_mean"] = "mode_mean"
 
     def __post_init__(self) -> None:
@@ -369,6 +375,8 @@ class StepRecord:
     physics_expected_gain: float = float("nan")
     # Candidates refused before this one because the robot's start penetrated the object.
     blocked_starts: int = 0
+    # Candidates the push check refused before this one (EpisodeConfig.push_check).
+    push_refused: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -620,6 +628,7 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
             physics_checked_mass=float("nan") if checked is None else checked.checked_mass,
             physics_agreeing_mass=float("nan") if checked is None else checked.agreeing_mass,
             physics_expected_gain=plan.physics_gain, blocked_starts=blocked,
+            push_refused=plan.push_refused,
         ))
         if collapsed:
             termination = "belief collapsed (every hypothesis contradicted by the measurement)"

@@ -41,14 +41,14 @@ import mujoco
 import numpy as np
 
 from nbpe.belief import Belief, log_normalize
-from nbpe.execute import ExecConfig
+from nbpe.execute import ExecConfig, execute_action
 from nbpe.robot import RobotGeometry, SynergyParams
 from nbpe.types import Actions, replace
 from nbpe.validation import make_c_rollout
 
-__all__ = ["PhysicsCheck", "PhysicsCheckResult", "PhysicsPlanning", "check_outcome",
-           "check_outcome_table", "expected_check_gain", "physics_gains",
-           "stop_log_likelihood"]
+__all__ = ["PhysicsCheck", "PhysicsCheckResult", "PhysicsPlanning", "PushCheck",
+           "check_outcome", "check_outcome_table", "expected_check_gain", "physics_gains",
+           "predicted_push", "stop_log_likelihood"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,6 +111,40 @@ class PhysicsPlanning:
             v = getattr(self, name)
             if not isinstance(v, int | np.integer) or v < 1:
                 raise ValueError(f"PhysicsPlanning.{name} must be a positive integer, got {v!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class PushCheck:
+    """Settings of the push check of a chosen action (hashable).
+
+    Before an action runs, it is replayed in the executor's physics at the belief's ``top_k``
+    heaviest hypotheses; if the replays that move the object more than ``limit`` hold more
+    than ``mass`` of their weight, the action is refused and the planner's next choice is
+    checked, up to ``tries`` candidates. A grasp that closes round a part of the object the
+    fast model does not see can drag it by centimetres without tripping the stopping rule.
+
+    Attributes:
+      limit: largest object displacement (m) an action may cause at a hypothesis.
+      mass: refuse when the replays over ``limit`` hold more than this share of the replayed
+        weight.
+      top_k: heaviest hypotheses replayed (the check's ``mass`` bound applies too).
+      tries: candidates checked per action before the last one is run as it is.
+    """
+
+    limit: float = 0.005
+    mass: float = 0.1
+    top_k: int = 4
+    tries: int = 6
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.limit) and self.limit > 0):
+            raise ValueError(f"PushCheck.limit must be a positive length (m), got {self.limit}")
+        if not 0.0 <= self.mass < 1.0:
+            raise ValueError(f"PushCheck.mass must lie in [0, 1), got {self.mass}")
+        for name in ("top_k", "tries"):
+            v = getattr(self, name)
+            if not isinstance(v, int | np.integer) or v < 1:
+                raise ValueError(f"PushCheck.{name} must be a positive integer, got {v!r}")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -265,3 +299,32 @@ def physics_gains(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
     table = check_outcome_table(t_n, config)
     gains = expected_check_gain(stops, w[chosen], table) * float(w[chosen].sum())
     return gains, stops, chosen
+
+
+def predicted_push(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
+                   params: SynergyParams, action_one: Actions, *,
+                   config: PushCheck = PushCheck(),
+                   exec_config: ExecConfig = ExecConfig()) -> tuple[float, np.ndarray,
+                                                                    np.ndarray]:
+    """Replay ``action_one`` at the heaviest hypotheses of ``belief`` (:class:`PushCheck`) and
+    return ``(share, displacement [K], checked [K])``: the share of the replayed weight whose
+    object moved more than ``config.limit``, each replay's largest object displacement (m;
+    at the stop or after backing out, whichever is larger) and the replayed indices."""
+    w = np.exp(np.asarray(log_normalize(belief.log_w), np.float64))
+    chosen = _choose(w, config.top_k, 1.0)
+    quiet = dataclasses.replace(exec_config, ft_noise_force=0.0, ft_noise_torque=0.0,
+                                joint_noise=0.0)
+    jnt = model.body("object").jntadr[0]
+    qadr, vadr = int(model.jnt_qposadr[jnt]), int(model.jnt_dofadr[jnt])
+    one = jax.tree.map(np.asarray, action_one)
+    disp = np.zeros(chosen.size)
+    for k, i in enumerate(chosen):
+        data = mujoco.MjData(model)
+        data.qpos[qadr:qadr + 7] = np.asarray(belief.poses, np.float64)[i]
+        data.qvel[vadr:vadr + 6] = 0.0
+        mujoco.mj_forward(model, data)
+        res = execute_action(model, data, geom, params, one, config=quiet)
+        disp[k] = max(float(res.displacement_pos), float(res.displacement_pos_at_stop))
+    over = disp > config.limit
+    share = float(w[chosen][over].sum() / w[chosen].sum()) if chosen.size else 0.0
+    return share, disp, chosen

@@ -158,6 +158,8 @@ class Plan:
         (``[N]`` indices replayed, best fast score first), ``"gain"`` (``[N]`` the check's
         expected information, nats), ``"stops"`` (``[N, K]`` physics' stops) and
         ``"checked"`` (``[K]`` the hypotheses replayed); ``None`` otherwise.
+      push_refused: candidates the push check refused before this one
+        (``EpisodeConfig.push_check``).
     """
 
     candidates: Actions
@@ -167,6 +169,7 @@ class Plan:
     n_valid: int
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
     physics: dict[str, np.ndarray] | None = None
+    push_refused: int = 0
 
     @property
     def physics_gain(self) -> float:
@@ -443,10 +446,33 @@ class Pipeline:
             t2 = time.perf_counter()
             index, physics = self._physics_rerank(state.belief, cands, res, index, planning)
             timings["physics_planning_s"] = time.perf_counter() - t2
-        return Plan(candidates=cands, scores=res, index=index,
+        plan = Plan(candidates=cands, scores=res, index=index,
                     action=jax.tree.map(lambda x: x[index], cands),
                     n_valid=int(np.sum(np.asarray(res.valid))), timings=timings,
                     physics=physics)
+        if self.config.push_check is not None and plan.n_valid > 0:
+            t3 = time.perf_counter()
+            plan = self._push_checked(state.belief, plan, self.config.push_check)
+            plan.timings["push_check_s"] = time.perf_counter() - t3
+        return plan
+
+    def _push_checked(self, belief: Belief, plan: Plan,
+                      check: physics_check.PushCheck) -> Plan:
+        """The first of the planner's choices (``plan``, then :meth:`without`) that the push
+        check lets through (``nbpe.physics_check.PushCheck``); the last one tried if none."""
+        w = self.world
+        refused = 0
+        while refused < check.tries - 1:
+            share, _, _ = physics_check.predicted_push(
+                belief, w.model, w.geom, w.params, plan.action, config=check,
+                exec_config=self.config.execute)
+            if share <= check.mass:
+                break
+            nxt = self.without(plan, plan.index)
+            if nxt.n_valid == 0:
+                break
+            plan, refused = nxt, refused + 1
+        return dataclasses.replace(plan, push_refused=refused)
 
     def _physics_rerank(self, belief: Belief, cands: Actions, res: gain.GainResult,
                         index: int, planning: physics_check.PhysicsPlanning

@@ -11,11 +11,13 @@ from nbpe import belief, episode, pipeline
 from nbpe.physics_check import (
     PhysicsCheck,
     PhysicsPlanning,
+    PushCheck,
     _choose,
     check_outcome,
     check_outcome_table,
     expected_check_gain,
     physics_gains,
+    predicted_push,
     stop_log_likelihood,
 )
 from nbpe.scene import default_scene
@@ -225,3 +227,51 @@ def test_without_gives_the_next_choice(tiny_step):
     assert p.index not in q.physics["candidates"]
     if q.physics["gain"].size and q.physics["gain"].max() > 1e-6:
         assert q.index == q.physics["candidates"][int(np.argmax(q.physics["gain"]))]
+
+
+# --- the push check of a chosen action ---------------------------------------------------------
+
+
+def test_push_check_refuses_bad_values():
+    for bad in (dict(limit=0.0), dict(limit=float("nan")), dict(mass=1.0), dict(top_k=0),
+                dict(tries=0)):
+        with pytest.raises(ValueError, match="PushCheck"):
+            PushCheck(**bad)
+
+
+def test_predicted_push_is_the_replayed_displacement_share(tiny_step):
+    pipe, state, plan, ex = tiny_step
+    w = pipe.world
+    cfg = PushCheck(top_k=3)
+    share, disp, checked = predicted_push(state.belief, w.model, w.geom, w.params, plan.action,
+                                          config=cfg, exec_config=pipe.config.execute)
+    assert disp.shape == checked.shape and checked.size <= 3 and np.all(disp >= 0.0)
+    wt = np.exp(np.asarray(state.belief.log_w, np.float64))[checked]
+    assert share == pytest.approx(wt[disp > cfg.limit].sum() / wt.sum())
+    # At the true pose (hypothesis 0 alone), the replay moves the object as the run did.
+    log_w = np.full(np.shape(state.belief.log_w), -np.inf, np.float32)
+    log_w[0] = 0.0
+    only = dataclasses.replace(state.belief, log_w=log_w)
+    _, d0, c0 = predicted_push(only, w.model, w.geom, w.params, plan.action, config=cfg,
+                               exec_config=pipe.config.execute)
+    np.testing.assert_array_equal(c0, [0])
+    assert d0[0] == pytest.approx(max(ex.displacement_pos, ex.displacement_pos_at_stop),
+                                  abs=1e-4)
+
+
+def test_plan_with_a_push_check_takes_the_next_choice_while_refused(tiny_step):
+    pipe, state, _, _ = tiny_step
+    k_plan, k_choose = episode.episode_keys(0)[2:]
+
+    def plan_with(check):
+        config = dataclasses.replace(pipe.config, push_check=check)
+        p = pipeline.Pipeline(dataclasses.replace(pipe.world, config=config))
+        return p.plan(state, key=jax.random.fold_in(k_plan, 0),
+                      choice_key=jax.random.fold_in(k_choose, 0))
+
+    free = plan_with(PushCheck(limit=10.0, top_k=2, tries=3))  # nothing moves 10 m
+    strict = plan_with(PushCheck(limit=1e-12, mass=0.0, top_k=2, tries=3))  # any motion
+    assert free.push_refused == 0 and "push_check_s" in free.timings
+    assert strict.push_refused == min(2, free.n_valid - 1)
+    assert strict.index != free.index or strict.push_refused == 0
+    assert not bool(np.asarray(strict.scores.valid)[free.index]) or strict.push_refused == 0
