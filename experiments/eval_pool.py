@@ -91,6 +91,8 @@ def _worker(args: argparse.Namespace, extra: list[str]) -> int:
     out = pathlib.Path(args.out)
     for item in filter(None, args.items.split(",")):
         setting, seed = item.split(":")
+        if int(seed) in finished_seeds(out, setting):
+            continue  # logged by an earlier run's worker (the dealing may differ)
         if args.deadline is not None and time.time() - args.t0 > args.deadline:
             print(f"[worker {args.worker}] deadline: {item} and later not started", flush=True)
             break
@@ -100,6 +102,18 @@ def _worker(args: argparse.Namespace, extra: list[str]) -> int:
         print(f"[worker {args.worker}] {setting} seed {seed}: rc={rc} at "
               f"{time.time() - args.t0:.0f} s", flush=True)
     return 0
+
+
+def finished_seeds(out: pathlib.Path, setting: str) -> set[int]:
+    """Seeds of ``setting`` already in any worker's log or the merged log under ``out``."""
+    folder = out / setting
+    done: set[int] = set()
+    for path in [folder / "trials.jsonl", *sorted(folder.glob("w*/trials.jsonl"))]:
+        if path.is_file():
+            for line in path.read_text().splitlines():
+                if line.strip():
+                    done.add(int(json.loads(line)["params"]["seed"]))
+    return done
 
 
 def merge(out: pathlib.Path, setting: str) -> int:

@@ -181,3 +181,21 @@ def test_snapshot_true_mass_is_the_weight_near_the_pose_now() -> None:
         assert snap.true_mass == pytest.approx(want, abs=1e-5)
         assert 0.0 < want < 1.0  # some weight in, some out (the test can fail)
     assert np.isnan(episode.snapshot(b, now, sym).true_mass)
+
+
+def test_eval_pool_skips_seeds_any_earlier_worker_logged(tmp_path: pathlib.Path) -> None:
+    """A rerun deals the trials again, maybe to other workers: a seed logged by any worker
+    (or merged) is not run again."""
+    sys.path.insert(0, str(EXP))
+    try:
+        import eval_pool
+    finally:
+        sys.path.remove(str(EXP))
+    for folder, seeds in (("w0", [0, 3]), ("w1", [5]), ("", [7])):
+        log = tmp_path / "default" / folder / "trials.jsonl"
+        log.parent.mkdir(parents=True, exist_ok=True)
+        log.write_text("".join(json.dumps({"trial_id": f"scene=default,seed={k}",
+                                           "params": {"scene": "default", "seed": k}}) + "\n"
+                               for k in seeds))
+    assert eval_pool.finished_seeds(tmp_path, "default") == {0, 3, 5, 7}
+    assert eval_pool.finished_seeds(tmp_path, "other") == set()
