@@ -48,7 +48,7 @@ from nbpe.validation import make_c_rollout
 
 __all__ = ["PhysicsCheck", "PhysicsCheckResult", "PhysicsPlanning", "PushCheck",
            "check_outcome", "check_outcome_table", "expected_check_gain", "physics_gains",
-           "predicted_push", "stop_log_likelihood"]
+           "predicted_push", "push_refused", "stop_log_likelihood"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -310,6 +310,27 @@ def predicted_push(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
     return ``(share, displacement [K], checked [K])``: the share of the replayed weight whose
     object moved more than ``config.limit``, each replay's largest object displacement (m;
     at the stop or after backing out, whichever is larger) and the replayed indices."""
+    share, disp, chosen = _replay_pushes(belief, model, geom, params, action_one, config,
+                                         exec_config, early=False)
+    return share, disp, chosen
+
+
+def push_refused(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
+                 params: SynergyParams, action_one: Actions, *,
+                 config: PushCheck = PushCheck(),
+                 exec_config: ExecConfig = ExecConfig()) -> bool:
+    """Whether the push check refuses ``action_one``: :func:`predicted_push`'s ``share`` above
+    ``config.mass``, decided with as few replays as the weights allow (heaviest first, until
+    the pushing weight is over the bound or the weight left cannot bring it there)."""
+    share, _, _ = _replay_pushes(belief, model, geom, params, action_one, config, exec_config,
+                                 early=True)
+    return share > config.mass
+
+
+def _replay_pushes(belief, model, geom, params, action_one, config, exec_config, *,
+                   early: bool) -> tuple[float, np.ndarray, np.ndarray]:
+    """The replays of :func:`predicted_push`; with ``early``, stopped once the decision is
+    known (the displacements not replayed are NaN, and ``share`` is then only decisive)."""
     w = np.exp(np.asarray(log_normalize(belief.log_w), np.float64))
     chosen = _choose(w, config.top_k, 1.0)
     quiet = dataclasses.replace(exec_config, ft_noise_force=0.0, ft_noise_torque=0.0,
@@ -317,7 +338,9 @@ def predicted_push(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
     jnt = model.body("object").jntadr[0]
     qadr, vadr = int(model.jnt_qposadr[jnt]), int(model.jnt_dofadr[jnt])
     one = jax.tree.map(np.asarray, action_one)
-    disp = np.zeros(chosen.size)
+    disp = np.full(chosen.size, np.nan)
+    total = float(w[chosen].sum()) if chosen.size else 1.0
+    over, left = 0.0, total
     for k, i in enumerate(chosen):
         data = mujoco.MjData(model)
         data.qpos[qadr:qadr + 7] = np.asarray(belief.poses, np.float64)[i]
@@ -325,6 +348,9 @@ def predicted_push(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
         mujoco.mj_forward(model, data)
         res = execute_action(model, data, geom, params, one, config=quiet)
         disp[k] = max(float(res.displacement_pos), float(res.displacement_pos_at_stop))
-    over = disp > config.limit
-    share = float(w[chosen][over].sum() / w[chosen].sum()) if chosen.size else 0.0
-    return share, disp, chosen
+        left -= float(w[i])
+        if disp[k] > config.limit:
+            over += float(w[i])
+        if early and (over / total > config.mass or (over + left) / total <= config.mass):
+            break
+    return over / total, disp, chosen

@@ -463,10 +463,8 @@ class Pipeline:
         w = self.world
         refused = 0
         while refused < check.tries - 1:
-            share, _, _ = physics_check.predicted_push(
-                belief, w.model, w.geom, w.params, plan.action, config=check,
-                exec_config=self.config.execute)
-            if share <= check.mass:
+            if not physics_check.push_refused(belief, w.model, w.geom, w.params, plan.action,
+                                              config=check, exec_config=self.config.execute):
                 break
             nxt = self.without(plan, plan.index)
             if nxt.n_valid == 0:

@@ -118,7 +118,8 @@ def test_config_rejects_bad_planner_and_primitives():
     assert episode.EpisodeConfig().gain_config().contact_margin == 0.005
     assert episode.EpisodeConfig(sphere_margin=0.0).gain_config().contact_margin == 0.0
     calibrated = episode.EpisodeConfig(measurement="calibrated").gain_config()
-    assert calibrated.outcome_model == gain.default_outcome_model()
+    assert calibrated.outcome_model == gain.default_outcome_model(
+        episode.EpisodeConfig.sphere_margin)
     assert grown.gain_config().max_radius == pytest.approx(gain.GainConfig.max_radius + 0.004)
     touch = episode.EpisodeConfig(planner="touch_only").planner_config()
     assert touch.measurement == "free_space_and_contact" and touch.sensor.beta == 0.5

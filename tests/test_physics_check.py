@@ -18,6 +18,7 @@ from nbpe.physics_check import (
     expected_check_gain,
     physics_gains,
     predicted_push,
+    push_refused,
     stop_log_likelihood,
 )
 from nbpe.scene import default_scene
@@ -183,7 +184,7 @@ def test_physics_gains_replay_each_candidate_like_the_check(tiny_step):
 
 def test_plan_with_physics_planning_executes_the_most_informative_replayed(tiny_step):
     pipe, state, _, _ = tiny_step
-    config = dataclasses.replace(pipe.config,
+    config = dataclasses.replace(pipe.config, push_check=None,
                                  physics_planning=PhysicsPlanning(candidates=3, top_k=3))
     rerank = pipeline.Pipeline(dataclasses.replace(pipe.world, config=config))
     k_plan, k_choose = episode.episode_keys(0)[2:]
@@ -217,7 +218,7 @@ def test_without_gives_the_next_choice(tiny_step):
     assert nxt.index == int(np.argmax(score)) == int(nxt.scores.best)
     np.testing.assert_array_equal(np.asarray(nxt.action.wrist),
                                   np.asarray(plan.candidates.wrist)[nxt.index])
-    config = dataclasses.replace(pipe.config,
+    config = dataclasses.replace(pipe.config, push_check=None,
                                  physics_planning=PhysicsPlanning(candidates=3, top_k=3))
     rerank = pipeline.Pipeline(dataclasses.replace(pipe.world, config=config))
     k_plan, k_choose = episode.episode_keys(0)[2:]
@@ -248,6 +249,11 @@ def test_predicted_push_is_the_replayed_displacement_share(tiny_step):
     assert disp.shape == checked.shape and checked.size <= 3 and np.all(disp >= 0.0)
     wt = np.exp(np.asarray(state.belief.log_w, np.float64))[checked]
     assert share == pytest.approx(wt[disp > cfg.limit].sum() / wt.sum())
+    # The loop's decision, with early exit, is the same as from every replay.
+    for mass in (0.0, share, 0.99):
+        c = dataclasses.replace(cfg, mass=mass)
+        assert push_refused(state.belief, w.model, w.geom, w.params, plan.action, config=c,
+                            exec_config=pipe.config.execute) == (share > mass)
     # At the true pose (hypothesis 0 alone), the replay moves the object as the run did.
     log_w = np.full(np.shape(state.belief.log_w), -np.inf, np.float32)
     log_w[0] = 0.0

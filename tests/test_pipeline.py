@@ -34,6 +34,8 @@ def _drive(pipe, seed):
     for k in range(pipe.config.max_actions):
         plan = pipe.plan(state, key=jax.random.fold_in(k_plan, k),
                          choice_key=jax.random.fold_in(k_choose, k))
+        if plan.n_valid == 0:  # as run_episode: no valid candidate ends the episode
+            break
         outcome = pipeline.Outcome.from_execution(pipe.execute(plan, data))
         state = pipe.update(state, plan, outcome)
         states.append(state)
