@@ -563,7 +563,7 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
                 except execute.StartBlocked:
                     # The robot's start would be inside the object: the next choice instead.
                     blocked += 1
-                    plan = pipe.without(plan, plan.index)
+                    plan = pipe.next_choice(state, plan)
                     if plan.n_valid == 0 or blocked >= config.max_blocked_starts:
                         ex = None
                         break

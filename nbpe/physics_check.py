@@ -127,7 +127,7 @@ class PushCheck:
       limit: largest object displacement (m) an action may cause at a hypothesis.
       mass: refuse when the replays over ``limit`` hold more than this share of the replayed
         weight.
-      top_k: heaviest hypotheses replayed (the check's ``mass`` bound applies too).
+      top_k: heaviest hypotheses replayed (with positive weight).
       tries: candidates checked per action before the last one is run as it is.
     """
 
@@ -186,6 +186,13 @@ def stop_log_likelihood(observed_stop: int, physics_stop: Any, n_waypoints: int,
     return np.where(stopped, np.log(eps + (1.0 - eps) * close), np.log(eps))
 
 
+def _quiet(exec_config: ExecConfig) -> ExecConfig:
+    """The executor's settings without measurement noise: a replay is physics' answer at a
+    hypothesis, not a second noisy measurement."""
+    return dataclasses.replace(exec_config, ft_noise_force=0.0, ft_noise_torque=0.0,
+                               joint_noise=0.0)
+
+
 def _choose(w: np.ndarray, top_k: int, mass: float) -> np.ndarray:
     """The heaviest hypotheses of normalised weights ``w [H]`` with positive weight, at most
     ``top_k``, until they hold ``mass``."""
@@ -223,8 +230,7 @@ def check_outcome(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
         raise ValueError("check_outcome: every hypothesis has zero weight")
     w = np.exp(np.asarray(log_normalize(belief.log_w), np.float64))
     chosen = _choose(w, config.top_k, config.mass)
-    quiet = dataclasses.replace(exec_config, ft_noise_force=0.0, ft_noise_torque=0.0,
-                                joint_noise=0.0)
+    quiet = _quiet(exec_config)
     # The validation's C rollout: the executor itself, one fresh MjData per hypothesis.
     rollout = make_c_rollout(model, geom, params, quiet)
     one = jax.tree.map(lambda x: np.asarray(x)[None], action_one)
@@ -288,8 +294,7 @@ def physics_gains(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
     n = int(np.shape(actions.q_arm)[0])
     w = np.exp(np.asarray(log_normalize(belief.log_w), np.float64))
     chosen = _choose(w, planning.top_k, config.mass)
-    quiet = dataclasses.replace(exec_config, ft_noise_force=0.0, ft_noise_torque=0.0,
-                                joint_noise=0.0)
+    quiet = _quiet(exec_config)
     rollout = make_c_rollout(model, geom, params, quiet)
     poses = np.asarray(belief.poses, np.float64)[chosen]
     acts = jax.tree.map(np.asarray, actions)
@@ -333,8 +338,7 @@ def _replay_pushes(belief, model, geom, params, action_one, config, exec_config,
     known (the displacements not replayed are NaN, and ``share`` is then only decisive)."""
     w = np.exp(np.asarray(log_normalize(belief.log_w), np.float64))
     chosen = _choose(w, config.top_k, 1.0)
-    quiet = dataclasses.replace(exec_config, ft_noise_force=0.0, ft_noise_torque=0.0,
-                                joint_noise=0.0)
+    quiet = _quiet(exec_config)
     jnt = model.body("object").jntadr[0]
     qadr, vadr = int(model.jnt_qposadr[jnt]), int(model.jnt_dofadr[jnt])
     one = jax.tree.map(np.asarray, action_one)

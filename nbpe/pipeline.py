@@ -470,7 +470,7 @@ class Pipeline:
             if nxt.n_valid == 0:
                 break
             plan, refused = nxt, refused + 1
-        return dataclasses.replace(plan, push_refused=refused)
+        return dataclasses.replace(plan, push_refused=plan.push_refused + refused)
 
     def _physics_rerank(self, belief: Belief, cands: Actions, res: gain.GainResult,
                         index: int, planning: physics_check.PhysicsPlanning
@@ -511,10 +511,11 @@ class Pipeline:
                                       refuse_blocked=refuse_blocked)
 
     def without(self, plan: Plan, index: int) -> Plan:
-        """``plan`` with candidate ``index`` made invalid and the planner's next choice (the
-        physics re-ranking's next best where it replayed one with a positive gain, else eq.
-        19's argmax of the rest; for the random planner the first valid one left, itself a
-        random draw); ``plan.n_valid`` is then 0 if none is left."""
+        """``plan`` with candidate ``index`` made invalid and the planner's next choice
+        (:func:`choose` on the rest; the physics re-ranking's next best where it replayed one
+        with a positive gain; for the random planner the first valid one left, itself a
+        random draw); ``plan.n_valid`` is then 0 if none is left. No push check: see
+        :meth:`next_choice`."""
         valid = np.asarray(plan.scores.valid).copy()
         valid[index] = False
         score = np.where(valid, np.asarray(plan.scores.score), -np.inf)
@@ -522,18 +523,29 @@ class Pipeline:
                       score=jnp.asarray(score, jnp.float32),
                       best=jnp.asarray(int(np.argmax(score)), jnp.int32))
         physics = plan.physics
-        new = int(np.argmax(score))
         if self.config.planner == "random":
             pool = np.flatnonzero(valid)
             new = int(pool[0]) if pool.size else 0
-        elif physics is not None:
+        else:
+            # (the key is read by the random planner only)
+            new = choose(res, plan.candidates, self.config.planner, key=jax.random.key(0))
+        if physics is not None:
             keep = valid[physics["candidates"]]
             physics = {k: (v[keep] if k != "checked" else v) for k, v in physics.items()}
             if physics["gain"].size and float(physics["gain"].max()) > 1e-6:
                 new = int(physics["candidates"][int(np.argmax(physics["gain"]))])
-        return Plan(candidates=plan.candidates, scores=res, index=new,
-                    action=jax.tree.map(lambda x: x[new], plan.candidates),
-                    n_valid=int(valid.sum()), timings=plan.timings, physics=physics)
+        return dataclasses.replace(plan, scores=res, index=new,
+                                   action=jax.tree.map(lambda x: x[new], plan.candidates),
+                                   n_valid=int(valid.sum()), physics=physics)
+
+    def next_choice(self, state: LoopState, plan: Plan) -> Plan:
+        """The choice after ``plan``'s (its candidate refused, e.g. a blocked start): the
+        planner's next one (:meth:`without`), through the push check as :meth:`plan`'s own
+        choice is (``EpisodeConfig.push_check``)."""
+        nxt = self.without(plan, plan.index)
+        if self.config.push_check is None or nxt.n_valid == 0:
+            return nxt
+        return self._push_checked(state.belief, nxt, self.config.push_check)
 
     # ---------------------------------------------------------------- update
 

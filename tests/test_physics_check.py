@@ -120,6 +120,19 @@ def test_episode_with_physics_check_runs_and_is_deterministic():
 # --- the physics re-ranking of the planner's candidates ---------------------------------------
 
 
+def _with(pipe, **changes):
+    """A pipeline on ``pipe``'s world with its episode configuration changed."""
+    config = dataclasses.replace(pipe.config, **changes)
+    return pipeline.Pipeline(dataclasses.replace(pipe.world, config=config))
+
+
+def _first_plan(pipe, state):
+    """The plan of the tiny episode's first step."""
+    k_plan, k_choose = episode.episode_keys(0)[2:]
+    return pipe.plan(state, key=jax.random.fold_in(k_plan, 0),
+                     choice_key=jax.random.fold_in(k_choose, 0))
+
+
 @pytest.mark.parametrize("sigma", [0.0, 1.5])
 def test_check_outcome_table_is_the_normalised_likelihood(sigma):
     t_n, cfg = 8, PhysicsCheck(sigma=sigma, eps=0.1)
@@ -184,12 +197,8 @@ def test_physics_gains_replay_each_candidate_like_the_check(tiny_step):
 
 def test_plan_with_physics_planning_executes_the_most_informative_replayed(tiny_step):
     pipe, state, _, _ = tiny_step
-    config = dataclasses.replace(pipe.config, push_check=None,
-                                 physics_planning=PhysicsPlanning(candidates=3, top_k=3))
-    rerank = pipeline.Pipeline(dataclasses.replace(pipe.world, config=config))
-    k_plan, k_choose = episode.episode_keys(0)[2:]
-    plan = rerank.plan(state, key=jax.random.fold_in(k_plan, 0),
-                       choice_key=jax.random.fold_in(k_choose, 0))
+    plan = _first_plan(_with(pipe, push_check=None,
+                             physics_planning=PhysicsPlanning(candidates=3, top_k=3)), state)
     phys = plan.physics
     assert phys is not None and phys["candidates"].size <= 3
     score = np.where(np.asarray(plan.scores.valid), np.asarray(plan.scores.score), -np.inf)
@@ -218,12 +227,9 @@ def test_without_gives_the_next_choice(tiny_step):
     assert nxt.index == int(np.argmax(score)) == int(nxt.scores.best)
     np.testing.assert_array_equal(np.asarray(nxt.action.wrist),
                                   np.asarray(plan.candidates.wrist)[nxt.index])
-    config = dataclasses.replace(pipe.config, push_check=None,
-                                 physics_planning=PhysicsPlanning(candidates=3, top_k=3))
-    rerank = pipeline.Pipeline(dataclasses.replace(pipe.world, config=config))
-    k_plan, k_choose = episode.episode_keys(0)[2:]
-    p = rerank.plan(state, key=jax.random.fold_in(k_plan, 0),
-                    choice_key=jax.random.fold_in(k_choose, 0))
+    rerank = _with(pipe, push_check=None,
+                   physics_planning=PhysicsPlanning(candidates=3, top_k=3))
+    p = _first_plan(rerank, state)
     q = rerank.without(p, p.index)
     assert p.index not in q.physics["candidates"]
     if q.physics["gain"].size and q.physics["gain"].max() > 1e-6:
@@ -267,17 +273,21 @@ def test_predicted_push_is_the_replayed_displacement_share(tiny_step):
 
 def test_plan_with_a_push_check_takes_the_next_choice_while_refused(tiny_step):
     pipe, state, _, _ = tiny_step
-    k_plan, k_choose = episode.episode_keys(0)[2:]
-
-    def plan_with(check):
-        config = dataclasses.replace(pipe.config, push_check=check)
-        p = pipeline.Pipeline(dataclasses.replace(pipe.world, config=config))
-        return p.plan(state, key=jax.random.fold_in(k_plan, 0),
-                      choice_key=jax.random.fold_in(k_choose, 0))
-
-    free = plan_with(PushCheck(limit=10.0, top_k=2, tries=3))  # nothing moves 10 m
-    strict = plan_with(PushCheck(limit=1e-12, mass=0.0, top_k=2, tries=3))  # any motion
+    free = _first_plan(_with(pipe, push_check=PushCheck(limit=10.0, top_k=2, tries=3)),
+                       state)  # nothing moves 10 m
+    strict_pipe = _with(pipe, push_check=PushCheck(limit=1e-12, mass=0.0, top_k=2, tries=3))
+    strict = _first_plan(strict_pipe, state)  # any motion refuses
     assert free.push_refused == 0 and "push_check_s" in free.timings
     assert strict.push_refused == min(2, free.n_valid - 1)
     assert strict.index != free.index or strict.push_refused == 0
     assert not bool(np.asarray(strict.scores.valid)[free.index]) or strict.push_refused == 0
+    # The choice after a refused one (a blocked start) goes through the check too, and the
+    # refusals add up.
+    if strict.n_valid > 1:
+        after = strict_pipe.next_choice(state, strict)
+        assert not bool(np.asarray(after.scores.valid)[strict.index])
+        # each refusal invalidates one more candidate; the strict check refuses while a next
+        # one is left, at most tries - 1 = 2 times
+        extra = after.push_refused - strict.push_refused
+        assert extra == (strict.n_valid - 1) - after.n_valid
+        assert extra == min(2, strict.n_valid - 2)
