@@ -27,6 +27,7 @@ posterior, :func:`nbpe.actions.sample_candidates`).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -36,8 +37,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from nbpe import actions as actions_mod
 from nbpe import belief as belief_mod
-from nbpe import gain, se3, sensing
+from nbpe import execute, gain, se3, sensing
 from nbpe import scene as scene_mod
 from nbpe.episode import EpisodeConfig, auto_config
 from nbpe.joint import (
@@ -49,7 +51,7 @@ from nbpe.joint import (
 )
 from nbpe.pipeline import Outcome, Pipeline, Plan, realised_gain
 from nbpe.progress import Stages
-from nbpe.types import replace
+from nbpe.types import Actions, replace
 
 Array = jax.Array
 
@@ -131,6 +133,7 @@ class MultiStepRecord:
     displacements: list[float]  # m, every object's motion during this action
     rotations_deg: list[float]
     timings: dict[str, float]
+    blocked_starts: int = 0  # choices refused before this one: the robot's start was blocked
 
 
 @dataclasses.dataclass(frozen=True)
@@ -235,6 +238,30 @@ def choose(planner: str, joint: JointGain, results: Sequence[gain.GainResult], v
     return int(np.argmax(np.where(valid, score, -np.inf)))
 
 
+def _execute_startable(pipe: Pipeline, data: mujoco.MjData, cands: Actions,
+                       results: Sequence[gain.GainResult], best: int, *, max_tries: int,
+                       rechoose: Any) -> tuple[execute.ExecutionResult | None, int, int]:
+    """Execute candidate ``best``, or while the robot's start of it penetrates an object
+    (``nbpe.execute.StartBlocked``, ``data`` untouched) the planner's next choice
+    ``rechoose(valid [A] bool) -> index`` among the candidates not yet refused, at most
+    ``max_tries`` refusals. Returns ``(result or None when every try was refused or no valid
+    candidate is left, the executed index, refusals)``."""
+    valid = np.asarray(cands.valid, bool).copy()
+    blocked = 0
+    while True:
+        plan = Plan(candidates=cands, scores=results[0], index=best,
+                    action=jax.tree.map(lambda x, i=best: x[i], cands),
+                    n_valid=int(valid.sum()))
+        try:
+            return pipe.execute(plan, data), best, blocked
+        except execute.StartBlocked:
+            blocked += 1
+            valid[best] = False
+            if blocked >= max_tries or not valid.any():
+                return None, best, blocked
+            best = int(rechoose(valid))
+
+
 def _next_target(step: int, entropies: Sequence[float], threshold: float) -> int:
     """Objects in turn from ``step mod K``, skipping those already below ``threshold``."""
     k_n = len(entropies)
@@ -335,15 +362,22 @@ def run_multi_episode(scene: scene_mod.Scene, config: MultiConfig | EpisodeConfi
         if n_valid == 0:
             termination = "no valid candidate action"
             break
+        first = actions_mod.PRIMITIVES[int(cands.primitive[best])]
+        with stages(f"action {step + 1}: execute {first}"):
+            t0 = time.perf_counter()
+            ex, best, blocked = _execute_startable(
+                pipe, data, cands, results, best, max_tries=ep.max_blocked_starts,
+                rechoose=functools.partial(choose, config.planner, joint, results,
+                                           target=target,
+                                           key=jax.random.fold_in(k_choose, step)))
+            timings["execute_s"] = time.perf_counter() - t0
+        if ex is None:
+            termination = (f"no candidate action could start ({blocked} started inside an "
+                           "object)")
+            break
         plan = Plan(candidates=cands, scores=results[0], index=best,
                     action=jax.tree.map(lambda x, i=best: x[i], cands), n_valid=n_valid)
         prim = plan.primitive
-        with stages(f"action {step + 1}: execute {prim}"):
-            t0 = time.perf_counter()
-            # Not yet here: the single-object loop's next choice when the robot's start is
-            # inside an object (nbpe.execute.StartBlocked); the multi-object loop runs it.
-            ex = pipe.execute(plan, data, refuse_blocked=False)
-            timings["execute_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         outcome = Outcome.from_execution(ex)
         outcome.check(plan.action, int(np.shape(world.params.E)[0]))
@@ -396,7 +430,8 @@ def run_multi_episode(scene: scene_mod.Scene, config: MultiConfig | EpisodeConfi
             position_errors_after=[s.position_error for s in snap],
             rotation_errors_deg_after=[s.rotation_error_deg for s in snap],
             displacements=[float(d) for d in disp],
-            rotations_deg=[float(np.degrees(r)) for r in rot], timings=timings))
+            rotations_deg=[float(np.degrees(r)) for r in rot], timings=timings,
+            blocked_starts=blocked))
         if any(collapsed):
             bad = [names[k] for k in range(k_n) if collapsed[k]]
             termination = f"belief of {bad} collapsed (every hypothesis contradicted)"

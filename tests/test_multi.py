@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import types
+from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
@@ -366,3 +367,45 @@ def test_multi_object_sweep_resumes_after_kill(tmp_path):
     assert sum(row["n"] for row in summary["rows"]) == 2
     for name in ("curves.png", "displacement.png", "per_object.png"):
         assert (out / name).stat().st_size > 0
+
+
+class _Cands(NamedTuple):
+    valid: np.ndarray
+    primitive: np.ndarray
+
+
+def test_a_blocked_start_executes_the_next_choice_among_the_candidates_left():
+    """The multi-object loop's answer to ``StartBlocked``: the planner's choice among the
+    candidates not yet refused (never an invalid one), until one starts or the tries run out;
+    the state is left to the executor (a refused start touches nothing)."""
+    from nbpe import execute
+
+    gains = np.asarray([5.0, 4.0, 9.0, 3.0, 1.0])
+    cands = _Cands(valid=np.asarray([True, True, False, True, True]),
+                   primitive=np.zeros(5, np.int32))
+    tried = []
+
+    class _Pipe:
+        def __init__(self, blocked):
+            self.blocked = blocked
+
+        def execute(self, plan, data):
+            tried.append(plan.index)
+            if plan.index in self.blocked:
+                raise execute.StartBlocked("penetrates")
+            return f"ran {plan.index}"
+
+    def rechoose(valid):
+        return int(np.argmax(np.where(valid, gains, -np.inf)))
+
+    ex, best, blocked = multi._execute_startable(_Pipe({0, 1}), None, cands, [None], 0,
+                                                 max_tries=16, rechoose=rechoose)
+    assert (ex, best, blocked, tried) == ("ran 3", 3, 2, [0, 1, 3])
+    tried.clear()
+    ex, best, blocked = multi._execute_startable(_Pipe({0, 1}), None, cands, [None], 0,
+                                                 max_tries=2, rechoose=rechoose)
+    assert (ex, blocked, tried) == (None, 2, [0, 1])
+    tried.clear()
+    ex, _, blocked = multi._execute_startable(_Pipe({0, 1, 3, 4}), None, cands, [None], 0,
+                                              max_tries=16, rechoose=rechoose)
+    assert (ex, blocked, tried) == (None, 4, [0, 1, 3, 4])
