@@ -26,6 +26,7 @@ process includes compilation (``first_in_process``) and the others do not; both 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import pathlib
 import subprocess
@@ -122,6 +123,11 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--physics-check", action=argparse.BooleanOptionalAction, default=None,
                     help="replay each action in physics at the top hypotheses "
                          "(EpisodeConfig.physics_check; default: nbpe run's)")
+    ap.add_argument("--check-stops", choices=("waypoint", "step"), default=None,
+                    help="the physics check compares the stops at the waypoint or at the "
+                         "physics step (PhysicsCheck.sub_waypoint; default: nbpe run's)")
+    ap.add_argument("--check-sigma", type=float, default=None,
+                    help="PhysicsCheck.sigma, waypoints (default: nbpe run's)")
     ap.add_argument("--physics-planning", type=_physics_planning, default=None,
                     metavar="N,K",
                     help="re-rank the fast model's N best candidates by physics replays at the "
@@ -185,7 +191,8 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
     # of the same configuration, and a log made with other ones is refused like other sizes.
     for name in ("measurement", "contact_window", "finger_stop", "collision_scale",
                  "sphere_margin", "planner", "refine", "spread_stop", "physics_check",
-                 "physics_planning", "push_check", "relocalise", "estimator", "gentle"):
+                 "check_stops", "check_sigma", "physics_planning", "push_check", "relocalise",
+                 "estimator", "gentle"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)
     return sizes
@@ -219,11 +226,15 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
     switches = {}
     if "refine" in opts:
         switches["refine"] = refine.RefineConfig() if opts.pop("refine") else None
-    if "physics_check" in opts:
+    if {"physics_check", "check_stops", "check_sigma"} & set(opts):
         from nbpe import physics_check
 
-        switches["physics_check"] = physics_check.PhysicsCheck() if opts.pop("physics_check") \
-            else None
+        check = episode.EpisodeConfig().physics_check or physics_check.PhysicsCheck()
+        if "check_stops" in opts:
+            check = dataclasses.replace(check, sub_waypoint=opts.pop("check_stops") == "step")
+        if "check_sigma" in opts:
+            check = dataclasses.replace(check, sigma=float(opts.pop("check_sigma")))
+        switches["physics_check"] = check if opts.pop("physics_check", True) else None
     if "push_check" in opts:
         from nbpe import physics_check
 

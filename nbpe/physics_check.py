@@ -64,6 +64,10 @@ class PhysicsCheck:
         hypothesis and still agree with it.
       eps: likelihood floor, the probability that the right hypothesis' replay disagrees
         altogether (in (0, 0.5)).
+      sub_waypoint: compare the stops at the physics step the rule tripped at
+        (``ExecutionResult.stop_progress``, fractional waypoints; the observed one from
+        ``Outcome.stop_progress``) instead of at the waypoint: a waypoint is ~5 mm of path,
+        which at the mug's handle is ~5 deg, the success bound itself.
     """
 
     top_k: int = 32
@@ -71,6 +75,7 @@ class PhysicsCheck:
     sigma: float = 1.5
     window: int = 1
     eps: float = 0.05
+    sub_waypoint: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.top_k, int | np.integer) or self.top_k < 1:
@@ -170,12 +175,13 @@ class PhysicsCheckResult:
     wall_s: float
 
 
-def stop_log_likelihood(observed_stop: int, physics_stop: Any, n_waypoints: int, *,
+def stop_log_likelihood(observed_stop: float, physics_stop: Any, n_waypoints: int, *,
                         eps: float, sigma: float = 0.0, window: int = 1) -> np.ndarray:
     """``[K]`` log p(observed stop | physics stopped at ``physics_stop [K]``) (module
-    docstring)."""
-    p = np.asarray(physics_stop, np.int64)
-    s = int(observed_stop)
+    docstring). Stops are waypoints, or fractional waypoints (``stop_progress``: ``T``
+    exactly when completed)."""
+    p = np.asarray(physics_stop, np.float64)
+    s = float(observed_stop)
     if s == n_waypoints:
         return np.where(p == n_waypoints, 0.0, np.log(eps))
     stopped = p < n_waypoints
@@ -206,7 +212,8 @@ def _choose(w: np.ndarray, top_k: int, mass: float) -> np.ndarray:
 def check_outcome(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
                   params: SynergyParams, action_one: Actions, observed_stop: int, *,
                   config: PhysicsCheck = PhysicsCheck(),
-                  exec_config: ExecConfig = ExecConfig()) -> tuple[Belief, PhysicsCheckResult]:
+                  exec_config: ExecConfig = ExecConfig(),
+                  observed_progress: float | None = None) -> tuple[Belief, PhysicsCheckResult]:
     """Replay ``action_one`` at the top hypotheses of ``belief`` and reweight by the observed
     stop (module docstring).
 
@@ -219,6 +226,8 @@ def check_outcome(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
       observed_stop: the stop waypoint the robot measured, in ``[0, T]``.
       exec_config: the executor's settings (the same controller and thresholds; measurement
         noise is not replayed).
+      observed_progress: the observed stop in fractional waypoints (``stop_progress``), read
+        with ``config.sub_waypoint``; ``None``: ``observed_stop``.
     Returns:
       ``(belief with reweighted, normalised log_w, PhysicsCheckResult)``. Poses are unchanged.
     """
@@ -234,10 +243,19 @@ def check_outcome(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
     # The validation's C rollout: the executor itself, one fresh MjData per hypothesis.
     rollout = make_c_rollout(model, geom, params, quiet)
     one = jax.tree.map(lambda x: np.asarray(x)[None], action_one)
-    stops = np.asarray(rollout(one, np.zeros(chosen.size, np.int64),
-                               np.asarray(belief.poses, np.float64)[chosen]).stop_time, np.int64)
+    replays = rollout(one, np.zeros(chosen.size, np.int64),
+                      np.asarray(belief.poses, np.float64)[chosen])
+    stops = np.asarray(replays.stop_time, np.int64)
     wall = float(rollout.stats["wall_s"])
-    ll_checked = stop_log_likelihood(observed_stop, stops, t_n, eps=config.eps,
+    observed, replayed = int(observed_stop), stops
+    if config.sub_waypoint:
+        if observed_progress is not None and not (
+                int(observed_stop) - 1 < observed_progress <= int(observed_stop)):
+            raise ValueError(f"observed_progress {observed_progress} does not lie in "
+                             f"(stop - 1, stop] for observed_stop {observed_stop}")
+        observed = int(observed_stop) if observed_progress is None else float(observed_progress)
+        replayed = np.asarray(replays.stop_progress, np.float64)
+    ll_checked = stop_log_likelihood(observed, replayed, t_n, eps=config.eps,
                                      sigma=config.sigma, window=config.window)
     log_lik = np.zeros(log_w.shape)  # unchecked: as an exact agreement
     log_lik[chosen] = ll_checked

@@ -211,18 +211,23 @@ class Outcome:
       q_arm: ``[T, 7]`` measured arm joints (rad) per waypoint up to the stop (rows after the
         stop are ignored; NaN allowed there).
       q_hand: ``[T, NJ]`` measured hand joints (rad), same sampling.
+      stop_progress: the stop in fractional waypoints, at the control step the rule tripped
+        (``nbpe.execute.ExecutionResult.stop_progress``, in ``(stop_time - 1, stop_time]``;
+        ``T`` when completed); ``None``: not measured (read as ``stop_time``).
     """
 
     stop_time: int
     reason: str
     q_arm: np.ndarray
     q_hand: np.ndarray
+    stop_progress: float | None = None
 
     @classmethod
     def from_execution(cls, result: execute.ExecutionResult) -> Outcome:
         """The outcome the executor measured (the C engine as a stand-in robot)."""
         return cls(stop_time=int(result.stop_time), reason=str(result.reason),
-                   q_arm=np.asarray(result.q_arm), q_hand=np.asarray(result.q_hand))
+                   q_arm=np.asarray(result.q_arm), q_hand=np.asarray(result.q_hand),
+                   stop_progress=float(result.stop_progress))
 
     def check(self, action: Actions, n_hand: int) -> None:
         """Raise ``ValueError`` if this outcome cannot belong to ``action``."""
@@ -236,6 +241,11 @@ class Outcome:
         if (self.reason == "completed") != (int(self.stop_time) == t_n):
             raise ValueError(f"outcome reason {self.reason!r} contradicts stop_time "
                              f"{self.stop_time} (T = {t_n}: completed iff stop_time == T)")
+        if self.stop_progress is not None and not (
+                int(self.stop_time) - 1 < self.stop_progress <= int(self.stop_time)):
+            raise ValueError(f"outcome stop_progress {self.stop_progress} must lie in "
+                             f"(stop_time - 1, stop_time] = ({int(self.stop_time) - 1}, "
+                             f"{int(self.stop_time)}]")
         for name, arr, width in (("q_arm", self.q_arm, int(np.shape(action.q_arm)[1])),
                                  ("q_hand", self.q_hand, n_hand)):
             if np.shape(arr) != (t_n, width):
@@ -574,7 +584,8 @@ class Pipeline:
             w = self.world
             b, checked = physics_check.check_outcome(
                 b, w.model, w.geom, w.params, plan.action, int(outcome.stop_time),
-                config=self.config.physics_check, exec_config=self.config.execute)
+                config=self.config.physics_check, exec_config=self.config.execute,
+                observed_progress=outcome.stop_progress)
         b = belief_mod.prune(b, threshold=self.config.prune_threshold)
         executed = state.executed
         if self.config.refine is not None and self.config.refine.stop_evidence:

@@ -203,6 +203,25 @@ def test_rigid_contact_stops_on_wrench(results):
     assert r.displacement_pos_at_stop < 2e-3
 
 
+def test_stop_progress_is_the_physics_step_the_rule_tripped_at(world, results):
+    """``stop_progress`` counts the physics steps of the path up to the stop: without the
+    retract the executor simulates settle + ``stop_progress * substeps`` + hold steps; it lies
+    in ``(stop_time - 1, stop_time]`` and is ``T`` for a completed action. MJX (float32 and
+    its own collision) reports it within one waypoint of the C engine."""
+    norec = dataclasses.replace(CFG, retract=False)
+    for i in range(3):
+        r = _run(world, i, norec)
+        assert r.stop_time == results[i].stop_time
+        assert r.stop_progress == results[i].stop_progress
+        if r.stopped:
+            assert r.stop_time - 1 < r.stop_progress <= r.stop_time
+            n_path = r.steps - CFG.settle_steps - CFG.hold_steps
+            assert r.stop_progress * r.substeps == pytest.approx(n_path, abs=1e-9)
+        else:
+            assert r.stop_progress == T
+    assert results[0].stopped and not results[2].stopped  # both branches ran
+
+
 def test_finger_contact_stops_on_joint_offset(world):
     """Fingers closing on the box top with the F/T rule out of the way (1 kN): the hand's
     joint offset against the contact-free twin stops the action."""
@@ -265,7 +284,7 @@ def test_lead_in_approaches_a_start_inside_the_object_under_the_stopping_rule(wo
     placed = run(CFG)
     led = run(dataclasses.replace(CFG, lead_in=4))
     assert placed.contact[0] and led.contact[0]
-    assert (led.stop_time, led.reason) == (0, "wrench")
+    assert (led.stop_time, led.stop_progress, led.reason) == (0, 0.0, "wrench")
     assert led.wrench_offset.shape == (T,) and led.q_arm.shape == (T, robot.N_ARM)
     assert np.all(np.isfinite(led.q_arm[0])) and np.all(np.isnan(led.q_arm[1:]))
     assert led.displacement_pos < 1e-3 < placed.displacement_pos
@@ -429,6 +448,8 @@ def test_mjx_matches_c_engine(results, mjx_run):
         assert execute.REASONS[int(res.reason[i])] == r.reason
         assert abs(int(res.stop_time[i]) - r.stop_time) <= 1
         assert (int(res.stop_time[i]) < T) == r.stopped
+        assert abs(float(res.stop_progress[i]) - r.stop_progress) <= 1.0
+        assert int(res.stop_time[i]) - 1 < float(res.stop_progress[i]) <= int(res.stop_time[i])
     assert float(res.disp_pos_at_stop[2]) < 1e-3  # far action: the box rests
     # ... and its offsets against the twin (the same robot motion) are finite and ~0.
     far_w, far_q = np.asarray(res.wrench_offset[2]), np.asarray(res.joint_offset[2])
@@ -462,6 +483,7 @@ def test_c_rollout_is_the_executor_pair_by_pair(world, results, mjx_run):
         assert execute.REASONS[int(res.reason[i])] == r.reason
         assert abs(int(res.stop_time[i]) - r.stop_time) <= 1
         assert abs(int(res.stop_time[i]) - int(mjx.stop_time[i])) <= 1
+        assert abs(float(res.stop_progress[i]) - r.stop_progress) <= 1.0
     assert res.contact.shape == (3, T) and bool(np.all(res.finite))
     assert np.all(np.isnan(res.disp_pos))  # not recorded by the C executor, and says so
     assert c_roll.stats["platform"] == "mujoco-c" and c_roll.stats["steps_per_s"] > 0

@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from nbpe import belief, episode, pipeline
+from nbpe import belief, episode, pipeline, validation
 from nbpe.physics_check import (
     PhysicsCheck,
     PhysicsPlanning,
@@ -91,6 +91,42 @@ def test_replay_at_the_true_pose_reproduces_the_stop(tiny_step):
     np.testing.assert_array_equal(res.checked, [0])
     assert int(res.physics_stop[0]) == int(ex.stop_time)
     assert bool(res.agree[0])
+
+
+def test_sub_waypoint_check_compares_the_physics_steps(tiny_step):
+    """With ``sub_waypoint`` the replay at the true pose reproduces the observed stop to the
+    physics step, and each checked hypothesis gets the likelihood of its replayed
+    ``stop_progress`` against the observed one (not of the waypoints)."""
+    pipe, state, plan, ex = tiny_step
+    w = pipe.world
+    cfg = PhysicsCheck(top_k=4, mass=1.0, sub_waypoint=True, sigma=0.5)
+    log_w = np.asarray(state.belief.log_w).copy()
+    log_w[0] = np.max(log_w) + 1.0  # the true pose is among the replayed
+    b = dataclasses.replace(state.belief, log_w=log_w)
+    _, res = check_outcome(b, w.model, w.geom, w.params, plan.action, int(ex.stop_time),
+                           config=cfg, exec_config=pipe.config.execute,
+                           observed_progress=ex.stop_progress)
+    assert res.checked[0] == 0
+    replay = validation.make_c_rollout(w.model, w.geom, w.params, pipe.config.execute)
+    one = jax.tree.map(lambda x: np.asarray(x)[None], plan.action)
+    got = replay(one, np.zeros(res.checked.size, np.int64),
+                 np.asarray(b.poses, np.float64)[res.checked])
+    assert float(got.stop_progress[0]) == pytest.approx(ex.stop_progress, abs=1e-6)
+    t_n = int(np.shape(plan.action.q_arm)[0])
+    want = stop_log_likelihood(ex.stop_progress, np.asarray(got.stop_progress, np.float64),
+                               t_n, eps=cfg.eps, sigma=cfg.sigma)
+    np.testing.assert_allclose(res.log_lik[res.checked], want, rtol=1e-6)
+    with pytest.raises(ValueError, match="observed_progress"):
+        check_outcome(b, w.model, w.geom, w.params, plan.action, int(ex.stop_time),
+                      config=cfg, observed_progress=ex.stop_time + 0.5)
+
+
+def test_fractional_stops_likelihood_is_the_gaussian_of_their_distance():
+    t_n, eps, sigma = 8, 0.05, 0.5
+    got = stop_log_likelihood(3.25, np.asarray([3.25, 3.75, 2.5, 8.0]), t_n, eps=eps,
+                              sigma=sigma)
+    close = np.exp(-0.5 * (np.asarray([0.0, 0.5, 0.75]) / sigma) ** 2)
+    np.testing.assert_allclose(got, np.log(np.r_[eps + (1 - eps) * close, eps]))
 
 
 def test_check_outcome_normalises_and_spares_unchecked(tiny_step):

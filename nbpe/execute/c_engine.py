@@ -53,6 +53,11 @@ class ExecutionResult:
       steps: physics steps simulated (without the twin run).
       substeps: physics steps per waypoint segment this action ran with
         (:func:`paced_substeps`: ``config.substeps`` unless ``config.max_speed`` slowed it).
+      stop_progress: the stop in fractional waypoints, the physics step the stopping rule
+        tripped at: ``t - 1 + (k + 1) / substeps`` for a stop at step ``k`` of segment ``t``
+        (so ``stop_time - 1 < stop_progress <= stop_time``), ``0`` for a stop at waypoint 0,
+        ``T`` when completed. Finer than the waypoint: a waypoint is ~5 mm of path, a physics
+        step ``1 / substeps`` of it.
       objects_before, objects_after: ``[K, 7]`` every object's pose (scenes with several
         objects: ``nbpe.scene.object_body`` order), before and at the end; row 0 is "the
         object" of the fields above.
@@ -83,6 +88,7 @@ class ExecutionResult:
     displacements_pos_at_stop: np.ndarray
     displacements_angle_at_stop: np.ndarray
     substeps: int
+    stop_progress: float
 
     @property
     def stopped(self) -> bool:
@@ -315,6 +321,7 @@ def _without_lead_in(r: ExecutionResult, lead: int) -> ExecutionResult:
     t_ext = len(r.wrench_offset)
     t_n = t_ext - lead
     stop = max(0, r.stop_time - lead)
+    progress = float(t_n) if r.stop_time == t_ext else max(0.0, r.stop_progress - lead)
 
     def cut(a: np.ndarray) -> np.ndarray:
         out = np.array(a[lead:], copy=True)
@@ -325,7 +332,8 @@ def _without_lead_in(r: ExecutionResult, lead: int) -> ExecutionResult:
     contact = np.array(r.contact[lead:], copy=True)
     contact[0] |= bool(np.any(r.contact[:lead + 1]))
     return dataclasses.replace(
-        r, stop_time=t_n if r.stop_time == t_ext else stop, wrench_offset=cut(r.wrench_offset),
+        r, stop_time=t_n if r.stop_time == t_ext else stop, stop_progress=progress,
+        wrench_offset=cut(r.wrench_offset),
         joint_offset=cut(r.joint_offset), contact=contact, q_arm=cut(r.q_arm),
         q_hand=cut(r.q_hand))
 
@@ -398,6 +406,7 @@ def _execute(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeometry,
     contact[0] = robot_object_contact(data, lay)
     q_arm_m[0], q_hand_m[0] = data.qpos[arm_q], data.qpos[hand]
     stop, reason = rule(t_n, stop_rule.COMPLETED, 0, w_off[0], q_off[0])
+    progress = float(t_n) if stop == t_n else 0.0
 
     t = 1
     while stop == t_n and t < t_n:
@@ -417,6 +426,7 @@ def _execute(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeometry,
             w_max, q_max = max(w_max, w), max(q_max, dq)
             stop, reason = rule(stop, reason, t, w, dq)
             if stop < t_n:
+                progress = t - 1 + (k + 1) / n_sub
                 break
         w_off[t], q_off[t] = w_max, q_max
         q_arm_m[t], q_hand_m[t] = data.qpos[arm_q], data.qpos[hand]
@@ -461,7 +471,7 @@ def _execute(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeometry,
         objects_before=all_before, objects_after=all_after,
         displacements_pos=d_all[:, 0], displacements_angle=d_all[:, 1],
         displacements_pos_at_stop=s_all[:, 0], displacements_angle_at_stop=s_all[:, 1],
-        substeps=n_sub)
+        substeps=n_sub, stop_progress=progress)
 
 
 def executed_sweep(geom: RobotGeometry, params: SynergyParams, action_one: Actions,

@@ -75,6 +75,8 @@ class MjxRolloutResult:
       disp_pos_at_stop, disp_angle_at_stop: ``[N]`` the same ``hold_steps`` after the stop (or
         the end of the path).
       finite: ``[N]`` bool, the state (and the pair's twin reference) stayed finite throughout.
+      stop_progress: ``[N]`` float32, the stop in fractional waypoints (the physics step the
+        rule tripped at; ``nbpe.execute.ExecutionResult.stop_progress``).
     """
 
     stop_time: Array
@@ -87,6 +89,7 @@ class MjxRolloutResult:
     disp_pos_at_stop: Array
     disp_angle_at_stop: Array
     finite: Array
+    stop_progress: Array
 
 
 @pytree_dataclass
@@ -189,7 +192,8 @@ def _lane(mx: Any, d0: Any, geoms: tuple[Array, Array], plan: ControlPlan, pose:
     zero3 = jnp.zeros(3, jnp.float32)
     init = dict(d=d, stopped=jnp.zeros((), bool), stop=jnp.int32(t_n),
                 reason=jnp.int32(stop_rule.COMPLETED), hold_arm=plan.arm0, hold_motor=plan.motor0,
-                since=jnp.int32(0), captured=jnp.zeros((), bool), at_stop=pose,
+                since=jnp.int32(0), stop_step=jnp.int32(0), captured=jnp.zeros((), bool),
+                at_stop=pose,
                 start=pose, f0=zero3, tau0=zero3, finite=jnp.ones((), bool))
 
     def step(s: dict, x: dict) -> tuple[dict, tuple]:
@@ -228,7 +232,8 @@ def _lane(mx: Any, d0: Any, geoms: tuple[Array, Array], plan: ControlPlan, pose:
             d=d, stopped=stopped, stop=stop, reason=reason,
             hold_arm=jnp.where(new, d.qpos[arm_q], s["hold_arm"]),
             hold_motor=jnp.where(new, motor, s["hold_motor"]), since=since,
-            captured=s["captured"] | take, at_stop=jnp.where(take, obj, s["at_stop"]),
+            stop_step=jnp.where(new, x["i"], s["stop_step"]), captured=s["captured"] | take,
+            at_stop=jnp.where(take, obj, s["at_stop"]),
             start=start, f0=f0, tau0=tau0, finite=s["finite"] & jnp.all(jnp.isfinite(d.qpos)))
         nan = jnp.float32(jnp.nan)
         dp, da = _pose_change_jnp(start, obj)
@@ -261,7 +266,10 @@ def _lane(mx: Any, d0: Any, geoms: tuple[Array, Array], plan: ControlPlan, pose:
         contact=first(touch, jnp.any),
         disp_pos=jnp.concatenate([jnp.zeros(1), last(dp)]),
         disp_angle=jnp.concatenate([jnp.zeros(1), last(da)]),
-        disp_pos_at_stop=sp, disp_angle_at_stop=sa, finite=s["finite"])
+        disp_pos_at_stop=sp, disp_angle_at_stop=sa, finite=s["finite"],
+        # Segment t's step k is global step ns + (t - 1) n + k: (t - 1) + (k + 1) / n.
+        stop_progress=jnp.where(s["stop"] == t_n, jnp.float32(t_n), jnp.where(
+            s["stop"] == 0, 0.0, (s["stop_step"] - ns + 1).astype(jnp.float32) / n)))
     i0 = ns - 1
     shape = (t_n - 1, n)
     own = _Reference(f0=f[i0], tau0=tau[i0], q0=qh[i0], f=f[seg].reshape(*shape, 3),
