@@ -245,6 +245,9 @@ def plan_document(pipe: Any, plan: Any, *, world_from_table: Any, step: int, pid
         "outcome": {"format": OUTCOME_FORMAT, "plan_id": pid,
                     "stop_time": "waypoint of the stop in [0, T]; T if the action completed",
                     "reason": "completed | wrench | joint_offset",
+                    "stop_progress": "optional: the stop in fractional waypoints, the control "
+                                     "step the rule tripped at, in (stop_time - 1, "
+                                     "stop_time] (default: stop_time)",
                     "q_arm": f"[T][{len(desc.arm_joints)}] measured arm joints per waypoint "
                              "up to the stop (null after it)",
                     "q_hand": "optional [T][NJ] measured hand joints (default: the nominal "
@@ -299,9 +302,12 @@ def outcome_document(plan_doc: dict[str, Any], outcome: Any) -> dict[str, Any]:
         return [a[i].tolist() if i <= t and np.all(np.isfinite(a[i])) else None
                 for i in range(len(a))]
 
-    return {"format": OUTCOME_FORMAT, "plan_id": plan_doc["plan_id"], "stop_time": t,
-            "reason": str(outcome.reason), "q_arm": rows(outcome.q_arm),
-            "q_hand": rows(outcome.q_hand)}
+    doc = {"format": OUTCOME_FORMAT, "plan_id": plan_doc["plan_id"], "stop_time": t,
+           "reason": str(outcome.reason), "q_arm": rows(outcome.q_arm),
+           "q_hand": rows(outcome.q_hand)}
+    if outcome.stop_progress is not None:
+        doc["stop_progress"] = float(outcome.stop_progress)
+    return doc
 
 
 def _outcome_from_document(doc: dict[str, Any], arrays: dict[str, np.ndarray], pipe: Any,
@@ -346,7 +352,18 @@ def _outcome_from_document(doc: dict[str, Any], arrays: dict[str, np.ndarray], p
                                                jnp.asarray(arrays["sigma"])), np.float64)
     else:
         q_hand = matrix("q_hand", n_hand)
-    return Outcome(stop_time=stop, reason=str(doc["reason"]), q_arm=q_arm, q_hand=q_hand)
+    progress = doc.get("stop_progress")
+    if progress is not None:
+        try:
+            progress = float(progress)
+        except (TypeError, ValueError):
+            raise StateError(f"{where}: stop_progress must be a number, got "
+                             f"{doc['stop_progress']!r}") from None
+        if not stop - 1 < progress <= stop:
+            raise StateError(f"{where}: stop_progress {progress} must lie in (stop_time - 1, "
+                             f"stop_time] = ({stop - 1}, {stop}]")
+    return Outcome(stop_time=stop, reason=str(doc["reason"]), q_arm=q_arm, q_hand=q_hand,
+                   stop_progress=progress)
 
 
 def _actions(arrays: dict[str, np.ndarray]) -> Any:

@@ -129,6 +129,14 @@ def test_plan_document_and_a_stale_outcome(sim, tmp_path, capsys):
     (tmp_path / "o.json").write_text(json.dumps(bad))
     assert cli.main(["update", str(folder), str(tmp_path / "o.json")]) == 2
     assert (folder / state.STATE_FILE).read_bytes() == before
+    # ... and a stop_progress outside (stop_time - 1, stop_time], or not a number.
+    for progress in (t - 1.0, t + 0.5, "late"):
+        bad.update(stop_time=t, stop_progress=progress)
+        (tmp_path / "o.json").write_text(json.dumps(bad))
+        capsys.readouterr()
+        assert cli.main(["update", str(folder), str(tmp_path / "o.json")]) == 2
+        assert "stop_progress" in capsys.readouterr().err
+        assert (folder / state.STATE_FILE).read_bytes() == before
 
 
 def test_interrupted_update_leaves_the_state(sim, tmp_path):
