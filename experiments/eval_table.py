@@ -5,7 +5,8 @@ results READMEs report them.
     python experiments/eval_table.py before=experiments/results/evaluate/session4/default \\
         after=/tmp/pool/default [--seeds 0-19] [--json out.json]
 
-``--seeds a-b`` keeps only those seeds (the same trials in every column).
+``--seeds a-b`` (or ``a,b,c``, or a mix like ``0-3,7``) keeps only those seeds (the same
+trials in every column).
 """
 
 from __future__ import annotations
@@ -116,16 +117,20 @@ def table(columns: Mapping[str, Mapping[str, Any]]) -> str:
 
 
 def _seeds(spec: str | None) -> set[int] | None:
+    """``"a-b"``, ``"a,b,c"`` or a mix (``"0-3,7"``) -> the set of seeds; ``None``: all."""
     if spec is None:
         return None
-    lo, _, hi = spec.partition("-")
-    return set(range(int(lo), int(hi or lo) + 1))
+    out: set[int] = set()
+    for part in spec.split(","):
+        lo, _, hi = part.strip().partition("-")
+        out.update(range(int(lo), int(hi or lo) + 1))
+    return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("columns", nargs="+", help="LABEL=FOLDER")
-    ap.add_argument("--seeds", default=None, help="keep seeds a-b only")
+    ap.add_argument("--seeds", default=None, help="keep these seeds only: a-b, a,b,c or a mix")
     ap.add_argument("--json", default=None, help="also write the numbers here")
     args = ap.parse_args(argv)
     keep = _seeds(args.seeds)

@@ -151,6 +151,9 @@ def test_eval_table_pools_actions_and_counts_each_estimator() -> None:
     text = eval_table.table({"a": c, "b": eval_table.column([_record(0, None)])})
     row = next(line for line in text.splitlines() if "by estimator" in line)
     assert row.endswith("| 1 / 0 / 2 | - / - / - |")
+    assert eval_table._seeds("2-4") == {2, 3, 4}
+    assert eval_table._seeds("0-2,7, 9") == {0, 1, 2, 7, 9}
+    assert eval_table._seeds(None) is None
 
 
 def test_snapshot_true_mass_is_the_weight_near_the_pose_now() -> None:
