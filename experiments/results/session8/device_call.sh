@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
-# Session 7, device call (one H100/H200 + 16 CPUs), from the project root with the wheels of
+# Session 8, device call (one H100/H200 + 16 CPUs), from the project root with the wheels of
 # ../shared/device/wheels.sh in .whl/. Everything lands in $OUT/r.
-#   CPU: experiments/eval_pool.py over 14 pinned workers (JAX on the CPU, the CPU default
-#     sizes): settings $S (default: every issue-14/15 setting), seeds 0-19, extra evaluate.py
-#     arguments $EXTRA; RESUME=<folder of an earlier call's r/main> resumes it.
-#   GPU, meanwhile (JAX on the GPU, CPUs 0-1): bench_gain at A=4096, H=1024, T=64; the MJX
-#     stop-model validation on 4096 pairs (seed 4, the pairs of
-#     ../validate_stop_model/cpu_c_seed4_4096pairs.json); nbpe run at the accelerator defaults.
-#     GPU=0 skips them.
+#   CPU: two experiments/eval_pool.py runs side by side, $W workers each (pinned from CPU 2),
+#     JAX on the CPU at the CPU default sizes, seeds 0-19 of settings $S:
+#     pool "a" with evaluate.py arguments $A, pool "b" with $B (empty: nbpe run's defaults).
+#   GPU, meanwhile (CPUs 0-1): bench_gain at A=4096, H=1024, T=64; the MJX stop-model
+#     validation on 4096 pairs (seed 4, the pairs of
+#     ../validate_stop_model/cpu_c_seed4_4096pairs.json); nbpe run at the accelerator
+#     defaults. GPU=0 skips them.
+# (It replaces session 7's device_call1.sh, which no device ever ran: one pool there.)
 set -u -o pipefail
 export PYTHONUNBUFFERED=1 XLA_FLAGS=
 T0=$(date +%s)
@@ -17,21 +18,24 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
   --target /tmp/site .whl/*.whl || exit 1
 export PYTHONPATH=/tmp/site:$PWD
 R=$OUT/r; mkdir -p "$R"
-log() { echo "[s7 $(( $(date +%s) - T0 )) s] $*" | tee -a "$R/parts.log"; }
+log() { echo "[s8 $(( $(date +%s) - T0 )) s] $*" | tee -a "$R/parts.log"; }
 nvidia-smi > "$R/nvidia_smi.txt" 2>&1; nproc > "$R/nproc.txt"; lscpu > "$R/lscpu.txt" 2>&1
 git log --oneline -1 > "$R/commit.txt" 2>&1
 log "start"
-S=${S:-default,drill_hidden,bottle_hidden,bowl_hidden,box_hidden,random_default,knob_hidden,tall_bottle,thin_plate,mug_visible}
-if [ -n "${RESUME:-}" ]; then cp -r "$RESUME" "$R/main"; fi
-( JAX_PLATFORMS=cpu python3 experiments/eval_pool.py --settings "$S" --seeds 20 \
-    --deadline "${DEADLINE:-400}" --workers 14 --cpu-offset 2 --out "$R/main" \
-    ${EXTRA:+-- $EXTRA} > "$R/main.log" 2>&1; log "pool rc=$?" ) &
+W=${W:-7}
+pool() {  # name, cpu offset, evaluate.py arguments
+  JAX_PLATFORMS=cpu python3 experiments/eval_pool.py --settings "${S:-default}" --seeds 20 \
+    --deadline "${DEADLINE:-400}" --workers "$W" --cpu-offset "$2" --out "$R/$1" \
+    ${3:+-- $3} > "$R/$1.log" 2>&1; log "pool $1 rc=$?"
+}
+pool a 2 "${A:-}" &
+pool b $(( 2 + W )) "${B:-}" &
 if [ "${GPU:-1}" = 1 ]; then
   G="taskset -c 0,1"
   timeout "$(budget 70)" $G python3 experiments/bench_gain.py --actions 4096 --hypotheses 1024 \
     --timesteps 64 --grid 96 --naive-actions 2 --out "$R/bench_gain_a4096.json" \
     > "$R/bench_a4096.log" 2>&1; log "bench a4096 rc=$?"
-  NBPE_JAX_CACHE=/tmp/jc_val timeout "$(budget 200)" $G python3 \
+  NBPE_JAX_CACHE=/tmp/jc_val timeout "$(budget 260)" $G python3 \
     experiments/validate_stop_model.py --engine mjx --pairs 4096 --hypotheses 64 \
     --candidates 256 --seed 4 --batch 4096 --out "$R/validate_stop_model_mjx_4096.json" \
     > "$R/validate.log" 2>&1; log "validate rc=$?"
@@ -39,9 +43,8 @@ if [ "${GPU:-1}" = 1 ]; then
     > "$R/run_stdout.log" 2> "$R/run_stderr.log"; log "nbpe run rc=$?"
 fi
 wait
-tail -4 "$R/main.log"
+tail -n 4 "$R/a.log" "$R/b.log"
 if [ "${GPU:-1}" = 1 ]; then
-  tail -20 "$R/validate.log"; tail -8 "$R/bench_a4096.log"
-  grep -h "nbpe\]" "$R/run_stderr.log" | tail -12
+  tail -n 20 "$R/validate.log"; tail -n 8 "$R/bench_a4096.log"; grep -h "nbpe\]" "$R/run_stderr.log" | tail -n 12
 fi
 log "end"
