@@ -118,8 +118,11 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--planner", choices=("information_gain", "random", "touch_only",
                                           "ignore_stop"), default=None,
                     help="EpisodeConfig.planner (default: nbpe run's, information_gain)")
-    ap.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
-                    help="resample-move after the prior and every update (default: nbpe run's)")
+    ap.add_argument("--refine", nargs="?", const="all", default=None,
+                    choices=("all", "prior", "no"),
+                    help="resample-move after the prior and every update ('all', the bare "
+                         "flag), after the prior only ('prior': RefineConfig.after_updates "
+                         "False), or never ('no'; default: nbpe run's)")
     ap.add_argument("--physics-check", action=argparse.BooleanOptionalAction, default=None,
                     help="replay each action in physics at the top hypotheses "
                          "(EpisodeConfig.physics_check; default: nbpe run's)")
@@ -225,7 +228,10 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
     opts = dict(sizes)
     switches = {}
     if "refine" in opts:
-        switches["refine"] = refine.RefineConfig() if opts.pop("refine") else None
+        when = opts.pop("refine")
+        when = {True: "all", False: "no"}.get(when, when)  # logs made with the boolean flag
+        switches["refine"] = None if when == "no" else refine.RefineConfig(
+            after_updates=when == "all")
     if {"physics_check", "check_stops", "check_sigma"} & set(opts):
         from nbpe import physics_check
 

@@ -113,7 +113,8 @@ class EpisodeConfig:
       gain: the scorer's settings (``nbpe.gain.GainConfig``); ``measurement``,
         ``contact_window``, ``sensor`` come from here, ``q_thres`` from ``execute`` and the
         stencil from the robot's geometry. :meth:`gain_config`.
-      refine: resample-move after the prior and after every update
+      refine: resample-move after the prior and (``RefineConfig.after_updates``) after
+        every update
         (``nbpe.refine.RefineConfig``: MH moves under the view's eq. 1 score and the current
         grid's occupancy evidence), so the estimate can get finer than the prior's particles;
         ``None``: the paper's loop (the particles never move).
@@ -585,7 +586,7 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
         except belief_mod.BeliefCollapsed:
             collapsed = True
         gained = 0.0 if collapsed else realised_gain(state.belief.log_w, old_log_w)
-        if config.refine is not None and not collapsed:
+        if config.refine is not None and config.refine.after_updates and not collapsed:
             t0 = time.perf_counter()
             state = pipe.move(state, key=jax.random.fold_in(jax.random.fold_in(k_plan, k), 1))
             timings["move_s"] = time.perf_counter() - t0

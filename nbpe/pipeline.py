@@ -600,11 +600,11 @@ class Pipeline:
 
     def update(self, state: LoopState, plan: Plan, outcome: Outcome, *,
                key: Array | None = None) -> LoopState:
-        """:meth:`bayes_update`, then (``EpisodeConfig.refine``) :meth:`move` with ``key``.
-        Check the result with ``nbpe.belief.check_belief``: every hypothesis may be
-        contradicted (a collapsed belief is not moved)."""
+        """:meth:`bayes_update`, then (``EpisodeConfig.refine`` with ``after_updates``)
+        :meth:`move` with ``key``. Check the result with ``nbpe.belief.check_belief``: every
+        hypothesis may be contradicted (a collapsed belief is not moved)."""
         new = self.bayes_update(state, plan, outcome)
-        if self.config.refine is None:
+        if self.config.refine is None or not self.config.refine.after_updates:
             return new
         if key is None:
             raise ValueError("Pipeline.update needs key= when EpisodeConfig.refine is set "

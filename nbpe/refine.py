@@ -77,6 +77,10 @@ class RefineConfig:
       stop_evidence: whether the pipeline's target includes the executed actions' stops
         (:func:`accumulated_with_stops`; ``nbpe.Pipeline.move``); :func:`resample_move` itself
         moves under whatever ``log_likelihood`` it is given.
+      after_updates: the pipeline moves the particles after every update, not only after
+        the prior (and a relocalisation). ``False``: only where the target is the whole
+        evidence (the view and the grid); after a physics check it is not, since the check's
+        replays weigh the particles where they are, and a moved particle forgets them.
     """
 
     n_moves: int = 4
@@ -88,6 +92,7 @@ class RefineConfig:
     min_step_rotation: float = 0.004
     max_step_rotation: float = 0.08
     stop_evidence: bool = True
+    after_updates: bool = True
 
     def __post_init__(self) -> None:
         if isinstance(self.n_moves, bool) or not isinstance(self.n_moves, int | np.integer) \

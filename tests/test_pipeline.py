@@ -174,6 +174,18 @@ def test_refine_moves_particles_and_reports_ess(config):
         again = pipe.update(new, plan2, outcome2, key=jax.random.key(4))
     assert again.executed.count == 2
     assert not compiled, compiled
+    # after_updates=False: the same prior move, then the updates leave the particles where
+    # they are (the bare Bayes update).
+    at_prior = pipeline.Pipeline.from_scene(
+        default_scene(), dataclasses.replace(cfg, refine=dataclasses.replace(
+            cfg.refine, after_updates=False)), seed=0)
+    first = at_prior.initial_state(view, log_odds, key=k_prior)
+    np.testing.assert_array_equal(np.asarray(first.belief.poses), np.asarray(state.belief.poses))
+    kept = at_prior.update(first, plan, outcome, key=jax.random.key(3))
+    bare = at_prior.bayes_update(first, plan, outcome)
+    assert kept.moved is None
+    np.testing.assert_array_equal(np.asarray(kept.belief.poses), np.asarray(first.belief.poses))
+    np.testing.assert_array_equal(np.asarray(kept.belief.log_w), np.asarray(bare.belief.log_w))
 
 
 def test_spread_stop_ends_the_loop_when_the_pose_is_known(config):
