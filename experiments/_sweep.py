@@ -24,7 +24,7 @@ import numpy as np
 # Sizes per mode. "full" is the CPU default of ``nbpe run``; "quick" keeps an episode at ~20-60 s
 # on a 2-core CPU; "tiny" exists for the resume test only (numbers are meaningless).
 SIZES: dict[str, dict[str, int]] = {
-    "full": dict(n_hypotheses=256, n_points=300, n_candidates=128, n_waypoints=32,
+    "full": dict(n_hypotheses=256, n_points=300, n_candidates=512, n_waypoints=32,
                  prior_steps=200, max_actions=5),
     "quick": dict(n_hypotheses=32, n_points=120, n_candidates=16, n_waypoints=12,
                   prior_steps=60, max_actions=2),

@@ -160,7 +160,7 @@ class EpisodeConfig:
 
     n_hypotheses: int = 256
     n_points: int = 300
-    n_candidates: int = 128
+    n_candidates: int = 512
     n_waypoints: int = 32
     prior_steps: int = 200
     max_actions: int = 5
@@ -324,7 +324,10 @@ def _check_defaults(sub: Any, name: str, owned: tuple[str, ...]) -> None:
 
 # Sizes chosen by device: the CPU defaults finish ``nbpe run`` in minutes on 2 cores; on an
 # accelerator the planner sweeps the sizes the paper's method is meant for.
-_CPU_SIZES = dict(n_hypotheses=256, n_points=300, n_candidates=128, prior_steps=200)
+# A = 512 on the CPU (128 before session 8): more candidates find the touches that tell the
+# hidden feature's angle, for a fraction more time per episode (the physics check's replays
+# dominate it); the measurement: experiments/results/evaluate/README.md, session 8.
+_CPU_SIZES = dict(n_hypotheses=256, n_points=300, n_candidates=512, prior_steps=200)
 _ACCEL_SIZES = dict(n_hypotheses=1024, n_points=500, n_candidates=4096, prior_steps=300)
 
 
