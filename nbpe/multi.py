@@ -240,12 +240,12 @@ def choose(planner: str, joint: JointGain, results: Sequence[gain.GainResult], v
 
 def _execute_startable(pipe: Pipeline, data: mujoco.MjData, cands: Actions,
                        results: Sequence[gain.GainResult], best: int, *, max_tries: int,
-                       rechoose: Any) -> tuple[execute.ExecutionResult | None, int, int]:
+                       rechoose: Any) -> tuple[execute.ExecutionResult | None, Plan, int]:
     """Execute candidate ``best``, or while the robot's start of it penetrates an object
     (``nbpe.execute.StartBlocked``, ``data`` untouched) the planner's next choice
     ``rechoose(valid [A] bool) -> index`` among the candidates not yet refused, at most
     ``max_tries`` refusals. Returns ``(result or None when every try was refused or no valid
-    candidate is left, the executed index, refusals)``."""
+    candidate is left, the plan of the last candidate tried, refusals)``."""
     valid = np.asarray(cands.valid, bool).copy()
     blocked = 0
     while True:
@@ -253,12 +253,12 @@ def _execute_startable(pipe: Pipeline, data: mujoco.MjData, cands: Actions,
                     action=jax.tree.map(lambda x, i=best: x[i], cands),
                     n_valid=int(valid.sum()))
         try:
-            return pipe.execute(plan, data), best, blocked
+            return pipe.execute(plan, data), plan, blocked
         except execute.StartBlocked:
             blocked += 1
             valid[best] = False
             if blocked >= max_tries or not valid.any():
-                return None, best, blocked
+                return None, plan, blocked
             best = int(rechoose(valid))
 
 
@@ -365,7 +365,7 @@ def run_multi_episode(scene: scene_mod.Scene, config: MultiConfig | EpisodeConfi
         first = actions_mod.PRIMITIVES[int(cands.primitive[best])]
         with stages(f"action {step + 1}: execute {first}"):
             t0 = time.perf_counter()
-            ex, best, blocked = _execute_startable(
+            ex, plan, blocked = _execute_startable(
                 pipe, data, cands, results, best, max_tries=ep.max_blocked_starts,
                 rechoose=functools.partial(choose, config.planner, joint, results,
                                            target=target,
@@ -375,9 +375,7 @@ def run_multi_episode(scene: scene_mod.Scene, config: MultiConfig | EpisodeConfi
             termination = (f"no candidate action could start ({blocked} started inside an "
                            "object)")
             break
-        plan = Plan(candidates=cands, scores=results[0], index=best,
-                    action=jax.tree.map(lambda x, i=best: x[i], cands), n_valid=n_valid)
-        prim = plan.primitive
+        best, prim = plan.index, plan.primitive
         t0 = time.perf_counter()
         outcome = Outcome.from_execution(ex)
         outcome.check(plan.action, int(np.shape(world.params.E)[0]))

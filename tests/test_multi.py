@@ -398,12 +398,12 @@ def test_a_blocked_start_executes_the_next_choice_among_the_candidates_left():
     def rechoose(valid):
         return int(np.argmax(np.where(valid, gains, -np.inf)))
 
-    ex, best, blocked = multi._execute_startable(_Pipe({0, 1}), None, cands, [None], 0,
+    ex, plan, blocked = multi._execute_startable(_Pipe({0, 1}), None, cands, [None], 0,
                                                  max_tries=16, rechoose=rechoose)
-    assert (ex, best, blocked, tried) == ("ran 3", 3, 2, [0, 1, 3])
+    assert (ex, plan.index, blocked, tried) == ("ran 3", 3, 2, [0, 1, 3])
     tried.clear()
-    ex, best, blocked = multi._execute_startable(_Pipe({0, 1}), None, cands, [None], 0,
-                                                 max_tries=2, rechoose=rechoose)
+    ex, _, blocked = multi._execute_startable(_Pipe({0, 1}), None, cands, [None], 0,
+                                              max_tries=2, rechoose=rechoose)
     assert (ex, blocked, tried) == (None, 2, [0, 1])
     tried.clear()
     ex, _, blocked = multi._execute_startable(_Pipe({0, 1, 3, 4}), None, cands, [None], 0,
