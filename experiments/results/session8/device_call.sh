@@ -1,13 +1,15 @@
 #!/usr/bin/env bash
 # Session 8, device call (one H100/H200 + 16 CPUs), from the project root with the wheels of
 # ../shared/device/wheels.sh in .whl/. Everything lands in $OUT/r.
-#   CPU: two experiments/eval_pool.py runs side by side, $W workers each (pinned from CPU 2),
-#     JAX on the CPU at the CPU default sizes, seeds 0-19 of settings $S:
-#     pool "a" with evaluate.py arguments $A, pool "b" with $B (empty: nbpe run's defaults).
+#   CPU: two experiments/eval_pool.py runs side by side (pinned from CPU 2), JAX on the CPU at
+#     the CPU default sizes, seeds 0-19: pool "a" of settings $SA (default $S) with $WA workers
+#     (default $W) and evaluate.py arguments $A, pool "b" likewise ($SB, $WB, $B); empty
+#     arguments: nbpe run's defaults. (Session 9 added the per-pool settings and workers.)
 #   GPU, meanwhile (CPUs 0-1): bench_gain at A=4096, H=1024, T=64; the MJX stop-model
 #     validation on 4096 pairs (seed 4, the pairs of
 #     ../validate_stop_model/cpu_c_seed4_4096pairs.json); nbpe run at the accelerator
-#     defaults. GPU=0 skips them.
+#     defaults. GPU=0 skips them. RESUME_A / RESUME_B: an earlier call's r/a, r/b to resume
+#     (eval_pool.py keeps their finished trials).
 # (It replaces session 7's device_call1.sh, which no device ever ran: one pool there.)
 set -u -o pipefail
 export PYTHONUNBUFFERED=1 XLA_FLAGS=
@@ -22,14 +24,17 @@ log() { echo "[s8 $(( $(date +%s) - T0 )) s] $*" | tee -a "$R/parts.log"; }
 nvidia-smi > "$R/nvidia_smi.txt" 2>&1; nproc > "$R/nproc.txt"; lscpu > "$R/lscpu.txt" 2>&1
 git log --oneline -1 > "$R/commit.txt" 2>&1
 log "start"
-W=${W:-7}
-pool() {  # name, cpu offset, evaluate.py arguments
-  JAX_PLATFORMS=cpu python3 experiments/eval_pool.py --settings "${S:-default}" --seeds 20 \
-    --deadline "${DEADLINE:-400}" --workers "$W" --cpu-offset "$2" --out "$R/$1" \
-    ${3:+-- $3} > "$R/$1.log" 2>&1; log "pool $1 rc=$?"
+for p in a b; do
+  v=RESUME_${p^^}; [ -n "${!v:-}" ] && [ -d "${!v}" ] && cp -r "${!v}" "$R/$p"
+done
+W=${W:-7}; WA=${WA:-$W}; WB=${WB:-$W}
+pool() {  # name, settings, workers, cpu offset, evaluate.py arguments
+  JAX_PLATFORMS=cpu python3 experiments/eval_pool.py --settings "$2" --seeds 20 \
+    --deadline "${DEADLINE:-400}" --workers "$3" --cpu-offset "$4" --out "$R/$1" \
+    ${5:+-- $5} > "$R/$1.log" 2>&1; log "pool $1 rc=$?"
 }
-pool a 2 "${A:-}" &
-pool b $(( 2 + W )) "${B:-}" &
+pool a "${SA:-${S:-default}}" "$WA" 2 "${A:-}" &
+pool b "${SB:-${S:-default}}" "$WB" $(( 2 + WA )) "${B:-}" &
 if [ "${GPU:-1}" = 1 ]; then
   G="taskset -c 0,1"
   timeout "$(budget 70)" $G python3 experiments/bench_gain.py --actions 4096 --hypotheses 1024 \
