@@ -131,6 +131,11 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                          "physics step (PhysicsCheck.sub_waypoint; default: nbpe run's)")
     ap.add_argument("--check-sigma", type=float, default=None,
                     help="PhysicsCheck.sigma, waypoints (default: nbpe run's)")
+    ap.add_argument("--check-neighbours", type=_neighbours, default=None, metavar="MM,DEG",
+                    help="replay a hypothesis whose replay disagrees with the robot in kind "
+                         "at its neighbours shifted by MM and turned by DEG "
+                         "(PhysicsCheck.neighbour_position / neighbour_rotation_deg; 0,0: "
+                         "none; default: nbpe run's)")
     ap.add_argument("--physics-planning", type=_physics_planning, default=None,
                     metavar="N,K",
                     help="re-rank the fast model's N best candidates by physics replays at the "
@@ -185,6 +190,18 @@ def _physics_planning(text: str) -> str:
     return text
 
 
+def _neighbours(text: str) -> str:
+    """``MM,DEG`` (two finite numbers >= 0); kept as text, the log's parameter."""
+    try:
+        mm, deg = (float(p) for p in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected MM,DEG (two numbers), got {text!r}") \
+            from None
+    if not (math.isfinite(mm) and math.isfinite(deg) and mm >= 0 and deg >= 0):
+        raise argparse.ArgumentTypeError(f"expected MM,DEG >= 0, got {text!r}")
+    return text
+
+
 def sizes_of(args: argparse.Namespace) -> dict[str, int]:
     sizes = dict(SIZES[mode_of(args)])
     for name in _SIZE_FLAGS:
@@ -194,8 +211,8 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
     # of the same configuration, and a log made with other ones is refused like other sizes.
     for name in ("measurement", "contact_window", "finger_stop", "collision_scale",
                  "sphere_margin", "planner", "refine", "spread_stop", "physics_check",
-                 "check_stops", "check_sigma", "physics_planning", "push_check", "relocalise",
-                 "estimator", "gentle"):
+                 "check_stops", "check_sigma", "check_neighbours", "physics_planning",
+                 "push_check", "relocalise", "estimator", "gentle"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)
     return sizes
@@ -232,7 +249,7 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
         when = {True: "all", False: "no"}.get(when, when)  # logs made with the boolean flag
         switches["refine"] = None if when == "no" else refine.RefineConfig(
             after_updates=when == "all")
-    if {"physics_check", "check_stops", "check_sigma"} & set(opts):
+    if {"physics_check", "check_stops", "check_sigma", "check_neighbours"} & set(opts):
         from nbpe import physics_check
 
         check = episode.EpisodeConfig().physics_check or physics_check.PhysicsCheck()
@@ -240,6 +257,10 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
             check = dataclasses.replace(check, sub_waypoint=opts.pop("check_stops") == "step")
         if "check_sigma" in opts:
             check = dataclasses.replace(check, sigma=float(opts.pop("check_sigma")))
+        if "check_neighbours" in opts:
+            mm, deg = (float(p) for p in opts.pop("check_neighbours").split(","))
+            check = dataclasses.replace(check, neighbour_position=float(mm) / 1000.0,
+                                        neighbour_rotation_deg=float(deg))
         switches["physics_check"] = check if opts.pop("physics_check", True) else None
     if "push_check" in opts:
         from nbpe import physics_check

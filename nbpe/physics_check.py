@@ -21,7 +21,21 @@ or, with ``sigma = 0``, ``1`` within ``window`` waypoints and ``eps`` outside. A
 not the object's pose but stands for the poses around it (a few mm and degrees wide after the
 prior), whose stops differ by a waypoint or two: the Gaussian's ``sigma`` is that spread, and
 ``eps`` the chance that the right hypothesis' replay disagrees altogether (sensor noise, model
-error). Hypotheses that are not checked (beyond ``top_k`` or past ``mass`` of the weight) get
+error).
+
+Where the replay disagrees in kind (it stopped and the robot did not, or the reverse), one
+replay is a knife edge: a path that passes a few mm from the handle completes, and the same
+path a few mm over it stops, so a particle 3 deg from the truth can get ``eps`` for an action
+that missed the true handle narrowly, and the weight goes to hypotheses far from the path that
+agree by being elsewhere. With ``neighbour_position`` or ``neighbour_rotation_deg`` set, such a
+hypothesis is also replayed at its neighbours in the table's plane (the resting pose's own
+freedoms: turned by +-``neighbour_rotation_deg`` about the vertical through its origin, shifted
+by +-``neighbour_position`` along the two horizontal axes), and its likelihood is the mean of
+the likelihoods of its own and its neighbours' replays: the share of the poses it stands for
+that agree. Where the kind agrees, the Gaussian stands for that spread already, and nothing
+more is replayed (so the extra cost is paid only where the single replay is the knife edge).
+
+Hypotheses that are not checked (beyond ``top_k`` or past ``mass`` of the weight) get
 the likelihood of an exact agreement: they are neither confirmed nor refuted, and they stay
 behind the checked ones that agree. The free-space
 evidence of the swept cells (eqs. 8-9) is applied before, by :func:`nbpe.gain.update_belief`.
@@ -39,6 +53,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from nbpe.belief import Belief, log_normalize
 from nbpe.execute import ExecConfig, execute_action
@@ -68,6 +83,10 @@ class PhysicsCheck:
         (``ExecutionResult.stop_progress``, fractional waypoints; the observed one from
         ``Outcome.stop_progress``) instead of at the waypoint: a waypoint is ~5 mm of path,
         which at the mug's handle is ~5 deg, the success bound itself.
+      neighbour_position: shift (m) of the neighbours replayed where a replay disagrees with
+        the observed stop in kind (module docstring); ``0`` with ``neighbour_rotation_deg``
+        ``0``: none.
+      neighbour_rotation_deg: turn (deg) of those neighbours about the vertical.
     """
 
     top_k: int = 32
@@ -76,6 +95,8 @@ class PhysicsCheck:
     window: int = 1
     eps: float = 0.05
     sub_waypoint: bool = False
+    neighbour_position: float = 0.0
+    neighbour_rotation_deg: float = 0.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.top_k, int | np.integer) or self.top_k < 1:
@@ -88,6 +109,18 @@ class PhysicsCheck:
             raise ValueError(f"PhysicsCheck.sigma must be finite and >= 0, got {self.sigma}")
         if not 0.0 < self.eps < 0.5:
             raise ValueError(f"PhysicsCheck.eps must lie in (0, 0.5), got {self.eps}")
+        if not (np.isfinite(self.neighbour_position) and 0.0 <= self.neighbour_position <= 0.05):
+            raise ValueError("PhysicsCheck.neighbour_position must lie in [0, 0.05] m, got "
+                             f"{self.neighbour_position}")
+        if not (np.isfinite(self.neighbour_rotation_deg)
+                and 0.0 <= self.neighbour_rotation_deg <= 90.0):
+            raise ValueError("PhysicsCheck.neighbour_rotation_deg must lie in [0, 90], got "
+                             f"{self.neighbour_rotation_deg}")
+
+    @property
+    def neighbours(self) -> int:
+        """Neighbours replayed per hypothesis that disagrees in kind (0, 2, 4 or 6)."""
+        return 2 * (self.neighbour_rotation_deg > 0) + 4 * (self.neighbour_position > 0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -164,6 +197,7 @@ class PhysicsCheckResult:
       checked_mass: weight the checked hypotheses held before the check.
       agreeing_mass: weight of the agreeing ones before the check.
       wall_s: seconds spent replaying.
+      neighbour_replays: replays at neighbours of hypotheses that disagreed in kind.
     """
 
     checked: np.ndarray
@@ -173,6 +207,7 @@ class PhysicsCheckResult:
     checked_mass: float
     agreeing_mass: float
     wall_s: float
+    neighbour_replays: int = 0
 
 
 def stop_log_likelihood(observed_stop: float, physics_stop: Any, n_waypoints: int, *,
@@ -207,6 +242,30 @@ def _choose(w: np.ndarray, top_k: int, mass: float) -> np.ndarray:
     cum = np.cumsum(w[order])
     n = int(np.searchsorted(cum, mass - 1e-12) + 1)
     return order[:min(n, order.size)]
+
+
+def _neighbour_poses(poses: Any, vertical: Any, *, position: float,
+                    rotation_deg: float) -> np.ndarray:
+    """``[K, J, 7]`` the neighbours in the table's plane of ``poses [K, 7]`` (module
+    docstring): turned by ``+-rotation_deg`` about ``vertical [3]`` through each pose's origin
+    (when positive), then shifted by ``+-position`` (m) along two horizontal axes (when
+    positive). ``J = 2 [rotation > 0] + 4 [position > 0]``."""
+    poses = np.asarray(poses, np.float64)
+    up = np.asarray(vertical, np.float64)
+    up = up / np.linalg.norm(up)
+    side = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    side = side / np.linalg.norm(side)
+    moves = []  # (turn rad, shift [3])
+    if rotation_deg > 0:
+        moves += [(s * np.radians(rotation_deg), np.zeros(3)) for s in (1.0, -1.0)]
+    if position > 0:
+        moves += [(0.0, s * position * a) for a in (side, np.cross(up, side)) for s in (1, -1)]
+    out = np.repeat(poses[:, None], len(moves), axis=1)
+    rot = Rotation.from_quat(poses[:, [4, 5, 6, 3]])  # scipy's (x, y, z, w)
+    for j, (turn, shift) in enumerate(moves):
+        out[:, j, 3:] = (Rotation.from_rotvec(turn * up) * rot).as_quat()[:, [3, 0, 1, 2]]
+        out[:, j, :3] = poses[:, :3] + shift
+    return out
 
 
 def check_outcome(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
@@ -257,6 +316,25 @@ def check_outcome(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
         replayed = np.asarray(replays.stop_progress, np.float64)
     ll_checked = stop_log_likelihood(observed, replayed, t_n, eps=config.eps,
                                      sigma=config.sigma, window=config.window)
+    n_nb = 0
+    if config.neighbours:
+        # The knife edges: replays that stopped where the robot completed, or the reverse.
+        edge = np.flatnonzero((stops == t_n) != (int(observed_stop) == t_n))
+        if edge.size:
+            near = _neighbour_poses(np.asarray(belief.poses, np.float64)[chosen[edge]],
+                                   -np.asarray(model.opt.gravity, np.float64),
+                                   position=config.neighbour_position,
+                                   rotation_deg=config.neighbour_rotation_deg)
+            j = near.shape[1]
+            again = rollout(one, np.zeros(edge.size * j, np.int64), near.reshape(-1, 7))
+            wall += float(rollout.stats["wall_s"])
+            n_nb = edge.size * j
+            at = (again.stop_progress if config.sub_waypoint else again.stop_time)
+            ll_near = stop_log_likelihood(observed, np.asarray(at, np.float64), t_n,
+                                          eps=config.eps, sigma=config.sigma,
+                                          window=config.window).reshape(edge.size, j)
+            both = np.concatenate([ll_checked[edge, None], ll_near], axis=1)
+            ll_checked[edge] = np.logaddexp.reduce(both, axis=1) - np.log(j + 1)
     log_lik = np.zeros(log_w.shape)  # unchecked: as an exact agreement
     log_lik[chosen] = ll_checked
     new = log_w + log_lik
@@ -265,7 +343,7 @@ def check_outcome(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
     result = PhysicsCheckResult(
         checked=chosen, physics_stop=stops, agree=agree, log_lik=log_lik,
         checked_mass=float(w[chosen].sum()), agreeing_mass=float(w[chosen][agree].sum()),
-        wall_s=wall)
+        wall_s=wall, neighbour_replays=n_nb)
     return replace(belief, log_w=jnp.asarray(new, jnp.float32)), result
 
 

@@ -13,6 +13,7 @@ from nbpe.physics_check import (
     PhysicsPlanning,
     PushCheck,
     _choose,
+    _neighbour_poses,
     check_outcome,
     check_outcome_table,
     expected_check_gain,
@@ -54,7 +55,10 @@ def test_choose_takes_the_heaviest_until_the_mass():
 
 
 @pytest.mark.parametrize("bad", [dict(top_k=0), dict(mass=0.0), dict(window=-1), dict(sigma=-1.0),
-                                 dict(eps=0.0), dict(eps=0.5)])
+                                 dict(eps=0.0), dict(eps=0.5), dict(neighbour_position=-0.001),
+                                 dict(neighbour_position=0.1),
+                                 dict(neighbour_rotation_deg=-1.0),
+                                 dict(neighbour_rotation_deg=120.0)])
 def test_config_refuses_bad_values(bad):
     with pytest.raises(ValueError):
         PhysicsCheck(**bad)
@@ -143,6 +147,81 @@ def test_check_outcome_normalises_and_spares_unchecked(tiny_step):
     np.testing.assert_allclose(res.log_lik[unchecked], 0.0)
     np.testing.assert_array_equal(np.asarray(new.poses), np.asarray(state.belief.poses))
     assert 0.0 <= res.agreeing_mass <= res.checked_mass <= 1.0 + 1e-9
+
+
+@pytest.mark.parametrize("position, rotation_deg, j", [(0.002, 3.0, 6), (0.0, 4.0, 2),
+                                                     (0.003, 0.0, 4)])
+def test_neighbours_turn_about_the_vertical_and_shift_across_it(position, rotation_deg, j):
+    """Against scipy: each neighbour is its pose turned by +-rotation about the vertical
+    through its origin, or shifted by +-position at right angles to the vertical."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(0)
+    quats = Rotation.random(3, random_state=1).as_quat()  # x, y, z, w
+    poses = np.concatenate([rng.normal(size=(3, 3)), quats[:, [3, 0, 1, 2]]], axis=1)
+    up = np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])
+    got = _neighbour_poses(poses, up, position=position, rotation_deg=rotation_deg)
+    assert got.shape == (3, j, 7)
+    turns, shifts = [], []
+    for k in range(3):
+        r0 = Rotation.from_quat(quats[k])
+        for n in got[k]:
+            rel = Rotation.from_quat(n[[4, 5, 6, 3]]) * r0.inv()  # world-frame turn
+            d = n[:3] - poses[k, :3]
+            if rel.magnitude() > 1e-9:
+                turns.append(rel.as_rotvec() @ up)
+                np.testing.assert_allclose(np.cross(rel.as_rotvec(), up), 0.0, atol=1e-9)
+                np.testing.assert_allclose(d, 0.0, atol=1e-12)
+            else:
+                shifts.append(d)
+                assert abs(d @ up) < 1e-12
+                assert np.linalg.norm(d) == pytest.approx(position)
+    want = [-np.radians(rotation_deg)] * 3 + [np.radians(rotation_deg)] * 3
+    np.testing.assert_allclose(sorted(turns), want if rotation_deg > 0 else [], atol=1e-9)
+    assert len(shifts) == 3 * (4 if position > 0 else 0)
+    if shifts:  # +-a, +-b with a at right angles to b
+        a, b = shifts[0], shifts[2]
+        assert abs(a @ b) < 1e-12 and np.allclose(shifts[1], -a) and np.allclose(shifts[3], -b)
+    assert PhysicsCheck(neighbour_position=position, neighbour_rotation_deg=rotation_deg
+                        ).neighbours == j
+
+
+def test_knife_edge_hypotheses_get_their_neighbourhoods_mean_likelihood(tiny_step):
+    """Where a replay disagrees with the observed stop in kind, the hypothesis' likelihood is
+    the mean of its own and its neighbours' replayed likelihoods (replayed here one by one);
+    every other hypothesis gets what it gets without neighbours."""
+    pipe, state, plan, ex = tiny_step
+    w = pipe.world
+    t_n = int(np.shape(plan.action.q_arm)[0])
+    observed = t_n if int(ex.stop_time) < t_n else t_n // 2  # the other kind than the robot's
+    plain = PhysicsCheck(top_k=6, mass=1.0)
+    cfg = dataclasses.replace(plain, neighbour_position=0.004, neighbour_rotation_deg=6.0)
+    log_w = np.asarray(state.belief.log_w).copy()
+    log_w[0] = np.max(log_w) + 1.0  # the true pose is among the replayed
+    b = dataclasses.replace(state.belief, log_w=log_w)
+    args = (b, w.model, w.geom, w.params, plan.action, observed)
+    _, base = check_outcome(*args, config=plain, exec_config=pipe.config.execute)
+    new, res = check_outcome(*args, config=cfg, exec_config=pipe.config.execute)
+    np.testing.assert_array_equal(res.checked, base.checked)
+    edge = (base.physics_stop == t_n) != (observed == t_n)
+    assert edge.any()  # the replay at the true pose (hypothesis 0) disagrees at least
+    assert res.neighbour_replays == 6 * int(edge.sum()) and base.neighbour_replays == 0
+    keep = res.checked[~edge]
+    np.testing.assert_allclose(res.log_lik[keep], base.log_lik[keep])
+    replay = validation.make_c_rollout(w.model, w.geom, w.params,
+                                       dataclasses.replace(pipe.config.execute,
+                                                           ft_noise_force=0.0,
+                                                           ft_noise_torque=0.0, joint_noise=0.0))
+    one = jax.tree.map(lambda x: np.asarray(x)[None], plan.action)
+    for i in res.checked[edge]:
+        near = _neighbour_poses(np.asarray(b.poses, np.float64)[i][None],
+                                -w.model.opt.gravity, position=0.004, rotation_deg=6.0)[0]
+        stops = np.asarray(replay(one, np.zeros(len(near), np.int64), near).stop_time)
+        lik = np.exp(stop_log_likelihood(observed, stops, t_n, eps=cfg.eps, sigma=cfg.sigma))
+        want = np.log((np.exp(base.log_lik[i]) + lik.sum()) / (len(near) + 1))
+        assert res.log_lik[i] == pytest.approx(want, rel=1e-9)
+        assert res.log_lik[i] >= base.log_lik[i] - 1e-12  # the floor is the least it can be
+    assert np.exp(np.asarray(new.log_w, np.float64)).sum() == pytest.approx(1.0, abs=1e-5)
 
 
 def test_episode_with_physics_check_runs_and_is_deterministic():
