@@ -111,6 +111,9 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                     help="EpisodeConfig.collision_scale (default: nbpe run's, 0.95)")
     ap.add_argument("--sphere-margin", type=float, default=None,
                     help="EpisodeConfig.sphere_margin in m (default: nbpe run's, 0.005)")
+    ap.add_argument("--free-space-margin", type=float, default=None,
+                    help="EpisodeConfig.free_space_margin in m: the measured sweep's spheres "
+                         "shrunk for the free space (default: nbpe run's)")
     ap.add_argument("--entropy-threshold", type=float, default=0.3,
                     help="stop an episode below this belief entropy (nats; nbpe run's default)")
     ap.add_argument("--setting", choices=tuple(SETTINGS), default="default",
@@ -173,6 +176,8 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
         ap.error(f"--collision-scale: must lie in (0, 1], got {args.collision_scale}")
     if args.sphere_margin is not None and not 0.0 <= args.sphere_margin <= 0.02:
         ap.error(f"--sphere-margin: must lie in [0, 0.02] m, got {args.sphere_margin}")
+    if args.free_space_margin is not None and not 0.0 <= args.free_space_margin <= 0.01:
+        ap.error(f"--free-space-margin: must lie in [0, 0.01] m, got {args.free_space_margin}")
     if not (math.isfinite(args.entropy_threshold) and args.entropy_threshold >= 0):
         ap.error(f"--entropy-threshold: must be finite and >= 0, got {args.entropy_threshold}")
     return args
@@ -210,9 +215,9 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
     # Model options other than nbpe run's defaults travel with the sizes: they are overrides
     # of the same configuration, and a log made with other ones is refused like other sizes.
     for name in ("measurement", "contact_window", "finger_stop", "collision_scale",
-                 "sphere_margin", "planner", "refine", "spread_stop", "physics_check",
-                 "check_stops", "check_sigma", "check_neighbours", "physics_planning",
-                 "push_check", "relocalise", "estimator", "gentle"):
+                 "sphere_margin", "free_space_margin", "planner", "refine", "spread_stop",
+                 "physics_check", "check_stops", "check_sigma", "check_neighbours",
+                 "physics_planning", "push_check", "relocalise", "estimator", "gentle"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)
     return sizes

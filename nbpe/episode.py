@@ -97,6 +97,13 @@ class EpisodeConfig:
         outside every hypothesis' predicted window far less often
         (``experiments/results/evaluate/README.md``, session 7); ``0``: the inscribed
         spheres. The gain's stencil grows to ``GainConfig.max_radius + sphere_margin``.
+      free_space_margin: shrinks every sphere of the measured sweep by this much (m) for the
+        free space the update writes (eqs. 8-9): a cell is measured free when its centre lies
+        within a sphere, but the object's surface may lie anywhere in the cell (up to half a
+        diagonal, 4.3 mm of a 5 mm cell, from its centre), so a path that passes a few mm from
+        the true surface can declare free the cells the surface is in, and one completed
+        action then takes the weight from the hypotheses nearest the truth. ``0``: the exact
+        (inscribed) spheres.
       contact_window: ``GainConfig.contact_window`` of ``free_space_and_contact``: how many
         waypoints the observed stop may lie from a hypothesis' predicted one and still count
         as its contact.
@@ -176,6 +183,7 @@ class EpisodeConfig:
     finger_stop: Literal["touch", "joint_offset"] = "touch"
     contact_window: int = 0
     sphere_margin: float = 0.005
+    free_space_margin: float = 0.0
     success_position: float = 0.01
     success_rotation_deg: float = 15.0
     sensor: occupancy.SensorModel = occupancy.SensorModel()
@@ -205,6 +213,9 @@ class EpisodeConfig:
         if not 0.0 <= self.sphere_margin <= 0.02:
             raise ValueError(f"EpisodeConfig.sphere_margin must lie in [0, 0.02] m, got "
                              f"{self.sphere_margin}")
+        if not 0.0 <= self.free_space_margin <= 0.01:
+            raise ValueError(f"EpisodeConfig.free_space_margin must lie in [0, 0.01] m, got "
+                             f"{self.free_space_margin}")
         if not self.entropy_threshold >= 0:
             raise ValueError(f"EpisodeConfig.entropy_threshold must be >= 0, got "
                              f"{self.entropy_threshold}")
@@ -284,8 +295,12 @@ class EpisodeConfig:
                        action_one: Any, result: execute.ExecutionResult) -> Any:
         """The sweep of the executed (measured) configurations, labelled like the hand that
         ran them (the executor labels it like the soft hand's nominal one), in the exact
-        spheres (``sphere_margin`` grows only the planner's contact spheres)."""
+        spheres (``sphere_margin`` grows only the planner's contact spheres), shrunk by
+        ``free_space_margin``."""
         measured = execute.executed_sweep(geom, params, action_one, result)
+        if self.free_space_margin > 0:
+            radii = jnp.maximum(jnp.asarray(measured.radii) - self.free_space_margin, 0.0)
+            measured = dataclasses.replace(measured, radii=radii.astype(measured.radii.dtype))
         return robot.rigid_hand_sweep(measured) if self.hand == "rigid" else measured
 
     def action_config(self) -> actions_mod.ActionConfig:
