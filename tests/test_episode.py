@@ -110,6 +110,9 @@ def test_config_rejects_bad_planner_and_primitives():
         episode.EpisodeConfig(finger_stop="never")
     with pytest.raises(ValueError, match="sphere_margin"):
         episode.EpisodeConfig(sphere_margin=-0.001)
+    for bad in (-0.001, 0.02):
+        with pytest.raises(ValueError, match="free_space_margin"):
+            episode.EpisodeConfig(free_space_margin=bad)
     grown = episode.EpisodeConfig(sphere_margin=0.004)
     # The margin grows the planner's contact spheres only: its free space and the measured
     # sweep keep the exact ones.

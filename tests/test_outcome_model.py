@@ -368,3 +368,13 @@ def test_measured_sweep_keeps_the_exact_spheres_when_the_planner_grows_them():
     planned = cfg.planner_sweep_fn()(geom, params, one)
     np.testing.assert_array_equal(np.asarray(planned.radii), np.asarray(geom.sphere_radius))
     assert cfg.gain_config(geom).contact_margin == 0.005  # the stop sees the grown spheres
+    # free_space_margin shrinks the measured spheres only (never below 0), centres kept.
+    for margin in (0.002, 0.01):
+        shrunk = dataclasses.replace(cfg, free_space_margin=margin).measured_sweep(
+            geom, params, one, result)
+        np.testing.assert_allclose(np.asarray(shrunk.radii),
+                                   np.maximum(np.asarray(geom.sphere_radius) - margin, 0.0),
+                                   atol=1e-7)
+        np.testing.assert_array_equal(np.asarray(shrunk.centers), np.asarray(measured.centers))
+        np.testing.assert_array_equal(np.asarray(shrunk.rigid), np.asarray(measured.rigid))
+    assert np.min(np.asarray(geom.sphere_radius)) < 0.01  # the clip at 0 was exercised
