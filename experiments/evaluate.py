@@ -122,10 +122,12 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                                           "ignore_stop"), default=None,
                     help="EpisodeConfig.planner (default: nbpe run's, information_gain)")
     ap.add_argument("--refine", nargs="?", const="all", default=None,
-                    choices=("all", "prior", "no"),
+                    choices=("all", "prior", "no", "checks"),
                     help="resample-move after the prior and every update ('all', the bare "
                          "flag), after the prior only ('prior': RefineConfig.after_updates "
-                         "False), or never ('no'; default: nbpe run's)")
+                         "False), after every update under the physics check's replays "
+                         "('checks': RefineConfig.check_evidence), or never ('no'; default: "
+                         "nbpe run's)")
     ap.add_argument("--physics-check", action=argparse.BooleanOptionalAction, default=None,
                     help="replay each action in physics at the top hypotheses "
                          "(EpisodeConfig.physics_check; default: nbpe run's)")
@@ -253,7 +255,7 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
         when = opts.pop("refine")
         when = {True: "all", False: "no"}.get(when, when)  # logs made with the boolean flag
         switches["refine"] = None if when == "no" else refine.RefineConfig(
-            after_updates=when == "all")
+            after_updates=when != "prior", check_evidence=when == "checks")
     if {"physics_check", "check_stops", "check_sigma", "check_neighbours"} & set(opts):
         from nbpe import physics_check
 

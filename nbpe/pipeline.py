@@ -31,7 +31,18 @@ import numpy as np
 
 from nbpe import actions as actions_mod
 from nbpe import belief as belief_mod
-from nbpe import execute, gain, objects, occupancy, physics_check, prior, robot, se3, sensing
+from nbpe import (
+    checked_evidence,
+    execute,
+    gain,
+    objects,
+    occupancy,
+    physics_check,
+    prior,
+    robot,
+    se3,
+    sensing,
+)
 from nbpe import gentle as gentle_mod
 from nbpe import motion as motion_mod
 from nbpe import refine as refine_mod
@@ -114,6 +125,9 @@ class LoopState:
         (``nbpe.refine.ExecutedActions``, ``max_actions`` slots), which the resample-move's
         target reads (``RefineConfig.stop_evidence``); ``None`` when it is off or after a
         motion rebuilt the belief (old stops no longer hold).
+      checks: the physics check's replays of those actions (``nbpe.checked_evidence.
+        CheckedHistory``), which the target reads with ``RefineConfig.check_evidence``;
+        ``None`` otherwise, likewise.
     """
 
     belief: Belief
@@ -122,6 +136,7 @@ class LoopState:
     moved: Any = None
     checked: Any = None
     executed: Any = None
+    checks: Any = None
 
 
 class PriorStages(NamedTuple):
@@ -373,7 +388,11 @@ class Pipeline:
         ev = refine_mod.evidence(state.view, state.log_odds, w.collisions[0], w.spec,
                                  cfg.sensor)
         target = refine_mod.accumulated_log_likelihood
-        if cfg.refine.stop_evidence and state.executed is not None \
+        if cfg.refine.check_evidence:
+            if state.checks is not None and state.checks.count > 0:
+                ev = checked_evidence.CheckEvidence(base=ev, history=state.checks)
+                target = checked_evidence.accumulated_with_checks
+        elif cfg.refine.stop_evidence and state.executed is not None \
                 and state.executed.count > 0:
             ev = refine_mod.stop_evidence(ev, w.collisions[0], state.executed,
                                           self.stop_config, w.q_weights)
@@ -586,6 +605,14 @@ class Pipeline:
                 b, w.model, w.geom, w.params, plan.action, int(outcome.stop_time),
                 config=self.config.physics_check, exec_config=self.config.execute,
                 observed_progress=outcome.stop_progress)
+        checks = state.checks
+        if checked is not None and self.config.refine is not None \
+                and self.config.refine.check_evidence:
+            if checks is None:
+                checks = checked_evidence.CheckedHistory.empty(
+                    self.config.max_actions, self.config.physics_check.top_k)
+            checks = checks.append(np.asarray(b.poses)[checked.checked],
+                                   checked.log_lik[checked.checked])
         b = belief_mod.prune(b, threshold=self.config.prune_threshold)
         executed = state.executed
         if self.config.refine is not None and self.config.refine.stop_evidence:
@@ -596,7 +623,7 @@ class Pipeline:
             executed = executed.append(planned, int(outcome.stop_time),
                                        int(plan.action.primitive))
         return dataclasses.replace(state, belief=b, log_odds=log_odds, moved=None,
-                                   checked=checked, executed=executed)
+                                   checked=checked, executed=executed, checks=checks)
 
     def update(self, state: LoopState, plan: Plan, outcome: Outcome, *,
                key: Array | None = None) -> LoopState:

@@ -81,6 +81,10 @@ class RefineConfig:
         the prior (and a relocalisation). ``False``: only where the target is the whole
         evidence (the view and the grid); after a physics check it is not, since the check's
         replays weigh the particles where they are, and a moved particle forgets them.
+      check_evidence: the pipeline's target includes the physics check's replays instead of
+        the fast model's stops (``nbpe.checked_evidence``: each executed action's
+        log-likelihood at the replayed pose nearest to the moved one), so a moved particle
+        keeps what the check found.
     """
 
     n_moves: int = 4
@@ -93,6 +97,7 @@ class RefineConfig:
     max_step_rotation: float = 0.08
     stop_evidence: bool = True
     after_updates: bool = True
+    check_evidence: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.n_moves, bool) or not isinstance(self.n_moves, int | np.integer) \
