@@ -19,7 +19,8 @@ The public API, by stage (each module's docstring has the details):
 - planning: :class:`GainConfig`, :func:`make_scorer`, :func:`update_belief`
 - the loop as one object (the step API): :class:`Pipeline` (``observe``, ``plan``,
   ``execute``, ``update``), :class:`World`, :class:`LoopState`, :class:`Plan`,
-  :class:`Outcome`; resample-move: :class:`RefineConfig`, :func:`resample_move`; when the
+  :class:`Outcome`; resample-move: :class:`RefineConfig`, :func:`resample_move` (under the
+  physics check's replays: :class:`CheckedHistory`, :func:`accumulated_with_checks`); when the
   pose is known: :func:`pose_spread`, :class:`SpreadCriterion`
 - the loop: :class:`EpisodeConfig`, :func:`run_episode`, :func:`write_run`
 - several objects: :class:`ObjectSpec`, :func:`capture_objects`, :func:`run_multi_episode`,
@@ -48,6 +49,9 @@ _EXPORTS: dict[str, str] = {
             "entropy", "make_belief", "mass_within", "mean_pose", "mode_mean_pose",
             "occupancy_log_ratio", "occupancy_posterior", "pose_spread", "prune",
             "reweight_by_occupancy",
+        ),
+        "nbpe.checked_evidence": (
+            "CheckEvidence", "CheckedHistory", "accumulated_with_checks", "check_log_likelihood",
         ),
         "nbpe.episode": ("EpisodeConfig", "EpisodeResult", "auto_config", "run_episode"),
         "nbpe.execute": (

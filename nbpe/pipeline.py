@@ -615,7 +615,8 @@ class Pipeline:
                                    checked.log_lik[checked.checked])
         b = belief_mod.prune(b, threshold=self.config.prune_threshold)
         executed = state.executed
-        if self.config.refine is not None and self.config.refine.stop_evidence:
+        if self.config.refine is not None and self.config.refine.stop_evidence \
+                and not self.config.refine.check_evidence:
             w = self.world
             planned = self.config.planner_sweep_fn()(w.geom, w.params, plan.action)
             if executed is None:
