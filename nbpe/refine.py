@@ -84,7 +84,8 @@ class RefineConfig:
       check_evidence: the pipeline's target includes the physics check's replays instead of
         the fast model's stops (``nbpe.checked_evidence``: each executed action's
         log-likelihood at the replayed pose nearest to the moved one), so a moved particle
-        keeps what the check found.
+        keeps what the check found; without ``EpisodeConfig.physics_check`` the target has
+        no stop term then.
     """
 
     n_moves: int = 4
