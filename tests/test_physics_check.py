@@ -194,7 +194,7 @@ def test_knife_edge_hypotheses_get_their_neighbourhoods_mean_likelihood(tiny_ste
     w = pipe.world
     t_n = int(np.shape(plan.action.q_arm)[0])
     observed = t_n if int(ex.stop_time) < t_n else t_n // 2  # the other kind than the robot's
-    plain = PhysicsCheck(top_k=6, mass=1.0)
+    plain = PhysicsCheck(top_k=4, mass=1.0)
     cfg = dataclasses.replace(plain, neighbour_position=0.004, neighbour_rotation_deg=6.0)
     log_w = np.asarray(state.belief.log_w).copy()
     log_w[0] = np.max(log_w) + 1.0  # the true pose is among the replayed
