@@ -247,12 +247,14 @@ def _choose(w: np.ndarray, top_k: int, mass: float) -> np.ndarray:
 def _neighbour_poses(poses: Any, vertical: Any, *, position: float,
                     rotation_deg: float) -> np.ndarray:
     """``[K, J, 7]`` the neighbours in the table's plane of ``poses [K, 7]`` (module
-    docstring): turned by ``+-rotation_deg`` about ``vertical [3]`` through each pose's origin
+    docstring): turned by ``+-rotation_deg`` about ``vertical [3]`` (the world's z if it is
+    zero, as in a model without gravity) through each pose's origin
     (when positive), then shifted by ``+-position`` (m) along two horizontal axes (when
     positive). ``J = 2 [rotation > 0] + 4 [position > 0]``."""
     poses = np.asarray(poses, np.float64)
     up = np.asarray(vertical, np.float64)
-    up = up / np.linalg.norm(up)
+    norm = float(np.linalg.norm(up))
+    up = up / norm if norm > 0 else np.array([0.0, 0.0, 1.0])  # no gravity: the world's z
     side = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
     side = side / np.linalg.norm(side)
     moves = []  # (turn rad, shift [3])

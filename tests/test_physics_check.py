@@ -184,6 +184,10 @@ def test_neighbours_turn_about_the_vertical_and_shift_across_it(position, rotati
         assert abs(a @ b) < 1e-12 and np.allclose(shifts[1], -a) and np.allclose(shifts[3], -b)
     assert PhysicsCheck(neighbour_position=position, neighbour_rotation_deg=rotation_deg
                         ).neighbours == j
+    # Without gravity the vertical is the world's z.
+    np.testing.assert_allclose(
+        _neighbour_poses(poses, np.zeros(3), position=position, rotation_deg=rotation_deg),
+        _neighbour_poses(poses, [0.0, 0.0, 2.0], position=position, rotation_deg=rotation_deg))
 
 
 def test_knife_edge_hypotheses_get_their_neighbourhoods_mean_likelihood(tiny_step):
