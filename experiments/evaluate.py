@@ -114,6 +114,9 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--free-space-margin", type=float, default=None,
                     help="EpisodeConfig.free_space_margin in m: the measured sweep's spheres "
                          "shrunk for the free space (default: nbpe run's)")
+    ap.add_argument("--free-space-test", choices=("cells", "surface"), default=None,
+                    help="EpisodeConfig.free_space_test: a hypothesis' cell is measured free "
+                         "where its centre (cells) or its own surface (surface) was swept")
     ap.add_argument("--entropy-threshold", type=float, default=0.3,
                     help="stop an episode below this belief entropy (nats; nbpe run's default)")
     ap.add_argument("--setting", choices=tuple(SETTINGS), default="default",
@@ -217,8 +220,8 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
     # Model options other than nbpe run's defaults travel with the sizes: they are overrides
     # of the same configuration, and a log made with other ones is refused like other sizes.
     for name in ("measurement", "contact_window", "finger_stop", "collision_scale",
-                 "sphere_margin", "free_space_margin", "planner", "refine", "spread_stop",
-                 "physics_check", "check_stops", "check_sigma", "check_neighbours",
+                 "sphere_margin", "free_space_margin", "free_space_test", "planner", "refine",
+                 "spread_stop", "physics_check", "check_stops", "check_sigma", "check_neighbours",
                  "physics_planning", "push_check", "relocalise", "estimator", "gentle"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)

@@ -104,6 +104,13 @@ class EpisodeConfig:
         the true surface can declare free the cells the surface is in, and one completed
         action then takes the weight from the hypotheses nearest the truth. ``0``: the exact
         (inscribed) spheres.
+      free_space_test: where the update tests a hypothesis against the measured free space.
+        ``"cells"``: a hypothesis' cell counts as swept when the cell's centre lies within a
+        sphere of the measured sweep (the grid's own test, the scorer's). ``"surface"``: only
+        when one of the hypothesis' own model points in that cell does
+        (``nbpe.gain.update_belief(points=...)``), so a path that passes a few mm from a
+        hypothesis' surface does not count against it; the grid and the planner keep the
+        cell test.
       contact_window: ``GainConfig.contact_window`` of ``free_space_and_contact``: how many
         waypoints the observed stop may lie from a hypothesis' predicted one and still count
         as its contact.
@@ -184,6 +191,7 @@ class EpisodeConfig:
     contact_window: int = 0
     sphere_margin: float = 0.005
     free_space_margin: float = 0.0
+    free_space_test: Literal["cells", "surface"] = "cells"
     success_position: float = 0.01
     success_rotation_deg: float = 15.0
     sensor: occupancy.SensorModel = occupancy.SensorModel()
@@ -216,6 +224,9 @@ class EpisodeConfig:
         if not 0.0 <= self.free_space_margin <= 0.01:
             raise ValueError(f"EpisodeConfig.free_space_margin must lie in [0, 0.01] m, got "
                              f"{self.free_space_margin}")
+        if self.free_space_test not in ("cells", "surface"):
+            raise ValueError(f"EpisodeConfig.free_space_test must be 'cells' or 'surface', "
+                             f"got {self.free_space_test!r}")
         if not self.entropy_threshold >= 0:
             raise ValueError(f"EpisodeConfig.entropy_threshold must be >= 0, got "
                              f"{self.entropy_threshold}")

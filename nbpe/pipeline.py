@@ -597,7 +597,10 @@ class Pipeline:
         b, log_odds = gain.update_belief(state.belief, state.log_odds, sweep, outcome.stop_time,
                                          self.world.spec, self.update_config,
                                          predicted_stop=plan.predicted_stop,
-                                         primitive=plan.action.primitive)
+                                         primitive=plan.action.primitive,
+                                         points=self.world.collisions[0].points
+                                         if self.config.free_space_test == "surface"
+                                         else None)
         checked = None
         if self.config.physics_check is not None and np.any(np.isfinite(np.asarray(b.log_w))):
             w = self.world

@@ -377,6 +377,41 @@ def _direct_point_times(cells: Array, sweep: Sweep, spec: GridSpec,
     return lax.scan(per_sphere, init, xs)[0]
 
 
+def _surface_free_times(cells: Array, world: Array, sweep: Sweep, spec: GridSpec,
+                        config: GainConfig) -> Array:
+    """``[H, K]`` first timestep at which the sweep's free-space spheres reach the *surface* a
+    hypothesis has in each of its cells ``cells [H, K]`` (``T`` = never; ``-1`` cells get ``T``).
+
+    The fields test cell centres: a sphere frees cell ``j`` when ``j``'s centre lies within it,
+    although the surface in ``j`` may lie up to half a cell diagonal from that centre, outside
+    every sphere. Here a cell of hypothesis ``i`` counts as swept at the first timestep at
+    which one of ``i``'s own model points in that cell, ``world [H, P, 3]`` (the points of
+    :func:`nbpe.belief.make_belief` before deduplication), lies within a sphere (``|x - c| <=
+    r``, the same radii, fields and ``GainConfig.free_space_from`` as the fields). A path
+    that passes a few mm from a hypothesis' surface then never frees that hypothesis' cells,
+    whatever the cell centres. Cost ``O(H P (K + T S))``: for the one executed action of an
+    update, not for the scorer's candidates."""
+    t_n, _, n_links, _ = _sweep_sizes(sweep)
+    sph = _spheres(sweep, n_links, config)
+    finite = jnp.all(jnp.isfinite(sph.centers), axis=-1)  # [T, S]
+    counts = sph.active if config.free_space_from == "all" else sph.active & (sph.slot == 0)
+    x = jnp.asarray(world, jnp.float32)
+
+    def per_sphere(first: Array, xs: tuple[Array, ...]) -> tuple[Array, None]:
+        c, ok, r, use = xs  # [T, 3], [T], [], []
+        d2 = jnp.sum((x[:, :, None, :] - c) ** 2, axis=-1)  # [H, P, T]
+        inside = (d2 <= r * r) & ok & use
+        t = jnp.where(jnp.any(inside, axis=-1), jnp.argmax(inside, axis=-1), t_n)
+        return jnp.minimum(first, t.astype(jnp.int32)), None
+
+    init = jnp.full(x.shape[:2], t_n, jnp.int32)
+    xs = (jnp.swapaxes(sph.centers, 0, 1), finite.T, sph.radius, counts)
+    first = lax.scan(per_sphere, init, xs)[0]  # [H, P] per point
+    own = spec.flat_index(x)  # [H, P] each point's cell
+    same = (cells[:, :, None] == own[:, None, :]) & (cells >= 0)[:, :, None]  # [H, K, P]
+    return jnp.min(jnp.where(same, first[:, None, :], t_n), axis=2)
+
+
 def _first_any(fields: Array, spec: GridSpec, config: GainConfig) -> Array:
     """``[G]`` first timestep any sphere occupies each cell (``T`` = never), from the fields."""
     nx, ny, nz = spec.shape

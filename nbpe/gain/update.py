@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nbpe import se3
 from nbpe.belief import Belief
 from nbpe.gain.checks import (
     _check_belief,
@@ -27,8 +28,16 @@ from nbpe.gain.measurement import (
     _normalize,
     _outcome_posterior,
     _stop_loglik,
+    _swept_loglik,
 )
-from nbpe.gain.raster import _cell_rows, _fields, _first_any, _first_free, _stencil
+from nbpe.gain.raster import (
+    _cell_rows,
+    _fields,
+    _first_any,
+    _first_free,
+    _stencil,
+    _surface_free_times,
+)
 from nbpe.gain.stop import _stop_times_chunk
 from nbpe.occupancy import GridSpec, integrate_swept
 from nbpe.types import Sweep, replace
@@ -119,13 +128,19 @@ def _primitive(primitive: int | Array | None, config: GainConfig) -> Array | Non
 @functools.partial(jax.jit, static_argnames=("spec", "config"))
 def _update_jit(belief: Belief, log_odds: Array, sweep: Sweep, stop_time: Array,
                 predicted_stop: Array | None, q_weights: Array, primitive: Array | None,
-                spec: GridSpec, config: GainConfig) -> tuple[Belief, Array]:
+                points: Array | None, spec: GridSpec, config: GainConfig
+                ) -> tuple[Belief, Array]:
     ctx = _context(belief, log_odds, q_weights, spec, config)
     stop = predicted_stop
     if config.measurement == "free_space":
         stop = jnp.zeros(ctx.log_w.shape, jnp.int32)  # unused by the free-space likelihood
     ev = _evaluate(ctx, sweep, spec, config, stop=stop, primitive=primitive)
-    d, _ = _outcome_posterior(ctx.log_w, ev.loglik)
+    loglik = ev.loglik
+    if points is not None:  # the free space at each hypothesis' surface, not its cell centres
+        world = se3.pose_apply(belief.poses, points)
+        free = _surface_free_times(ctx.cells, world, sweep, spec, config)
+        loglik = _swept_loglik(free, ctx.llr, int(sweep.centers.shape[0])) + ev.contact
+    d, _ = _outcome_posterior(ctx.log_w, loglik)
     log_w = _normalize(ctx.log_w + jnp.take(d, stop_time, axis=1))
     f_all = _first_free(_fields(sweep, spec, config), spec, config)
     cells = jnp.where(f_all < stop_time, jnp.arange(spec.num_cells, dtype=jnp.int32), -1)
@@ -136,7 +151,8 @@ def _update_jit(belief: Belief, log_odds: Array, sweep: Sweep, stop_time: Array,
 def update_belief(belief: Belief, log_odds: Array, sweep_one: Sweep, stop_time: int | Array,
                   spec: GridSpec, config: GainConfig = _DEFAULT_CONFIG, *,
                   predicted_stop: Array | None = None, q_weights: Any = None,
-                  primitive: int | Array | None = None) -> tuple[Belief, Array]:
+                  primitive: int | Array | None = None, points: Any = None
+                  ) -> tuple[Belief, Array]:
     """Bayes update (eqs. 8-9) after executing one action that stopped at ``stop_time``.
 
     The same likelihood as the scorer's for that outcome: the cells occupied by any sphere at
@@ -155,6 +171,11 @@ def update_belief(belief: Belief, log_odds: Array, sweep_one: Sweep, stop_time: 
         only used by ``free_space_and_contact`` and ``calibrated``, which otherwise recompute
         them (from the spheres grown by ``contact_margin``) and then need ``q_weights [NJ]``.
       primitive: the action's primitive index (``Actions.primitive``); ``calibrated`` only.
+      points: ``[P, 3]`` the collision model's points in the object frame (those the belief's
+        cells were made from, ``nbpe.belief.make_belief``): a hypothesis' cell then counts as
+        measured free only where one of its own points in that cell lies within a sphere
+        before ``stop_time`` (``nbpe.gain.raster._surface_free_times``), not wherever the
+        cell's centre does. The grid still gets the cells whose centres were swept.
     Returns:
       ``(belief with updated log_w, log_odds [G])``; poses, cells and normals are unchanged.
     """
@@ -177,8 +198,14 @@ def update_belief(belief: Belief, log_odds: Array, sweep_one: Sweep, stop_time: 
     qw = jnp.asarray(q_weights, jnp.float32)
     if qw.shape != (nj,):
         raise ValueError(f"q_weights must be [NJ] = [{nj}], got {qw.shape}")
+    if points is not None:
+        points = jnp.asarray(points, jnp.float32)
+        if points.shape != (int(np.shape(belief.cells)[1]), 3):
+            raise ValueError(f"points must be the belief's [P, 3] = "
+                             f"[{np.shape(belief.cells)[1]}, 3] model points, got "
+                             f"{points.shape}")
     return _update_jit(belief, log_odds, sweep_one, jnp.asarray(stop_time, jnp.int32),
-                       predicted_stop, qw, _primitive(primitive, config), spec, config)
+                       predicted_stop, qw, _primitive(primitive, config), points, spec, config)
 
 
 def _contact_fields(sweeps: Sweep, spec: GridSpec, config: GainConfig) -> Array:
