@@ -96,6 +96,20 @@ class ExecutionResult:
         return self.reason != "completed"
 
 
+# Compiled once per shape: called eagerly, the sweep's vmap retraces (about 0.5 s) on every
+# executed action, and the first call in a process compiles each of its operations one by one.
+_nominal_sweep = jax.jit(robot.sweep)
+
+
+@jax.jit
+def _nominal_centers(geom: RobotGeometry, params: SynergyParams, action_one: Actions) -> Array:
+    """``robot.sweep(geom, params, action_one).centers`` (``[T, S, 3]``)."""
+    return robot.sweep(geom, params, action_one).centers
+
+
+_executed_centers = jax.jit(jax.vmap(robot.sphere_centers, in_axes=(None, 0, 0)))
+
+
 def paced_substeps(geom: RobotGeometry, params: SynergyParams, action_one: Actions,
                    config: ExecConfig, dt: float) -> int:
     """Physics steps per segment for ``action_one`` under ``config.max_speed`` (m/s): the
@@ -104,7 +118,7 @@ def paced_substeps(geom: RobotGeometry, params: SynergyParams, action_one: Actio
     for the whole action: the segments keep equal durations). ``dt``: the physics step (s)."""
     if config.max_speed is None:
         return int(config.substeps)
-    centers = np.asarray(robot.sweep(geom, params, action_one).centers, np.float64)  # [T,S,3]
+    centers = np.asarray(_nominal_centers(geom, params, action_one), np.float64)  # [T,S,3]
     step = float(np.linalg.norm(np.diff(centers, axis=0), axis=-1).max(initial=0.0))  # m
     return max(int(config.substeps), math.ceil(step / (config.max_speed * dt) - 1e-9))
 
@@ -480,12 +494,12 @@ def executed_sweep(geom: RobotGeometry, params: SynergyParams, action_one: Actio
     at waypoints ``t <= stop_time`` come from the executed arm and hand joints, later ones are the
     nominal path's (never swept; ``gain.swept_cells(sweep, spec, until=stop_time)`` reads only
     ``t < stop_time``). Labels, contact Jacobians and compliance are the nominal sweep's."""
-    nominal = robot.sweep(geom, params, action_one)
+    nominal = _nominal_sweep(geom, params, action_one)
     t_n = int(np.shape(action_one.q_arm)[0])
     done = np.arange(t_n) <= min(result.stop_time, t_n - 1)
     q_arm = np.where(done[:, None], np.nan_to_num(result.q_arm), np.asarray(action_one.q_arm))
     q0 = np.asarray(robot.hand_posture(params, action_one.primitive, action_one.sigma))
     q_hand = np.where(done[:, None], np.nan_to_num(result.q_hand), q0)
-    centers = jax.vmap(lambda qa, qh: robot.sphere_centers(geom, qa, qh))(
-        jnp.asarray(q_arm, jnp.float32), jnp.asarray(q_hand, jnp.float32))
+    centers = _executed_centers(geom, jnp.asarray(q_arm, jnp.float32),
+                                jnp.asarray(q_hand, jnp.float32))
     return dataclasses.replace(nominal, centers=centers)
