@@ -32,10 +32,11 @@ def _env() -> dict[str, str]:
     return env
 
 
-def test_quick_run_writes_log_summary_and_figure_and_resumes(tmp_path: pathlib.Path) -> None:
+def test_quick_run_writes_log_summary_and_figure_and_resumes(tmp_path: pathlib.Path,
+                                                            capsys) -> None:
     out = tmp_path / "eval"
-    cmd = [sys.executable, str(EXP / "evaluate.py"), "--quick", "--out", str(out),
-           "--no-progress"]
+    argv = ["--quick", "--out", str(out), "--no-progress"]
+    cmd = [sys.executable, str(EXP / "evaluate.py"), *argv]
     done = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True,
                           timeout=400)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
@@ -67,16 +68,19 @@ def test_quick_run_writes_log_summary_and_figure_and_resumes(tmp_path: pathlib.P
     assert text.count("\n| 0 |") == 1 and text.count("\n| 1 |") == 1
     assert (out / "curves.png").stat().st_size > 0
 
-    # Rerun: both seeds are in the log, nothing is run again.
-    again = subprocess.run(cmd + ["--no-figures"], cwd=ROOT, env=_env(), capture_output=True,
-                           text=True, timeout=200)
-    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    # Rerun: both seeds are in the log, nothing is run again. The reruns read only the files
+    # the run above left, so they run in this process (a fresh interpreter would only add its
+    # start-up).
+    ev = _load()
+    capsys.readouterr()
+    assert ev.main(argv + ["--no-figures"]) == 0, capsys.readouterr()
     assert (out / "trials.jsonl").read_text().splitlines() == log
+    assert "within 1 cm and 15 deg" in capsys.readouterr().out  # the summary was written again
 
     # Other sizes into the same folder are refused (one line, exit 2).
-    other = subprocess.run(cmd + ["--hypotheses", "12"], cwd=ROOT, env=_env(),
-                           capture_output=True, text=True, timeout=200)
-    assert other.returncode == 2 and "other settings" in other.stderr
+    assert ev.main(argv + ["--hypotheses", "12"]) == 2
+    assert "other settings" in capsys.readouterr().err
+    assert (out / "trials.jsonl").read_text().splitlines() == log
 
 
 def test_actions_to_success_is_the_first_step_that_stays_solved() -> None:
