@@ -11,7 +11,6 @@ import importlib
 import json
 import os
 import pathlib
-import subprocess
 import sys
 import types
 
@@ -101,9 +100,9 @@ def test_quick_sweep_resumes_after_kill(tmp_path: pathlib.Path) -> None:
     if len(first) == 2:
         pytest.skip("both trials finished before the kill; the resume was not exercised")
 
-    done = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True,
-                          timeout=300)
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    # The rerun reads only what the killed process left on disk (the log), so it runs in this
+    # process: the same resume path without a second interpreter's start-up.
+    assert _load().main(cmd[2:]) == 0
     final = log_lines(log)
     assert len(final) == 2 and final[0] == first[0]  # kept byte for byte, not rerun
     records = [json.loads(x) for x in final]
@@ -122,6 +121,5 @@ def test_quick_sweep_resumes_after_kill(tmp_path: pathlib.Path) -> None:
         for name in ("curves", "displacement"):
             assert (out / f"{name}{suffix}.png").stat().st_size > 1000
     # A rerun with every trial done runs nothing and keeps the log as it is.
-    again = subprocess.run(cmd + ["--no-figures"], cwd=ROOT, env=_env(), capture_output=True,
-                           text=True, timeout=300)
-    assert again.returncode == 0 and log_lines(log) == final
+    assert _load().main(cmd[2:] + ["--no-figures"]) == 0
+    assert log_lines(log) == final

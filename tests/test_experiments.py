@@ -44,8 +44,9 @@ def test_planner_sweep_resumes_after_kill(tmp_path: pathlib.Path) -> None:
         pytest.skip("both trials finished before the kill; the resume was not exercised")
     assert len(first) == 1
 
-    done = run_to_end(cmd, cwd=ROOT, env=_env(tmp_path))
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    # The rerun reads only what the killed process left on disk (the log), so it runs in this
+    # process: the same resume path without a second interpreter's start-up.
+    assert _load("ablate_planners").main(cmd[2:]) == 0
     final = log_lines(log)
     assert len(final) == 2
     # The finished trial was kept byte for byte (not rerun, not rewritten), the other appended.

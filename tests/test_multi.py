@@ -329,7 +329,6 @@ def test_multi_object_sweep_resumes_after_kill(tmp_path):
     import json
     import os
     import pathlib
-    import subprocess
     import sys
 
     root = pathlib.Path(__file__).resolve().parents[1]
@@ -352,8 +351,14 @@ def test_multi_object_sweep_resumes_after_kill(tmp_path):
     assert len(first) >= 1, f"no trial finished; output:\n{stdout[-3000:]}"
     if len(first) == 2:
         pytest.skip("both trials finished before the kill; the resume was not exercised")
-    done = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True, timeout=400)
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    # The rerun reads only what the killed process left on disk (the log), so it runs in this
+    # process: the same resume path without a second interpreter's start-up.
+    sys.path.insert(0, str(root / "experiments"))
+    try:
+        import multi_object
+    finally:
+        sys.path.remove(str(root / "experiments"))
+    assert multi_object.main(cmd[2:]) == 0
     final = lines()
     assert len(final) == 2 and final[0] == first[0]
     records = [json.loads(x) for x in final]
