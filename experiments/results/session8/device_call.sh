@@ -13,8 +13,8 @@
 # (It replaces session 7's device_call1.sh, which no device ever ran: one pool there.)
 # WHEELS: the wheel folder (default .whl; .whl_min, without mujoco-studio, glfw and pyopengl,
 # keeps the tree under the tool's 64 MiB). Session 10: the device tool brings back at most 8
-# files, two folders down, so everything is written to /tmp/r and packed into $OUT/r.tgz at the end, or by a watchdog at CALL_LIMIT
-# seconds if the call runs long (unpack with tar xzf r.tgz: r/...).
+# files, two folders down, so everything is written to /tmp/r and packed into $OUT/r.tgz at
+# the end, or by a watchdog at CALL_LIMIT seconds if the call runs long (tar xzf r.tgz: r/...).
 set -u -o pipefail
 export PYTHONUNBUFFERED=1 XLA_FLAGS=
 T0=$(date +%s)
