@@ -99,14 +99,6 @@ class ExecutionResult:
 # Compiled once per shape: called eagerly, the sweep's vmap retraces (about 0.5 s) on every
 # executed action, and the first call in a process compiles each of its operations one by one.
 _nominal_sweep = jax.jit(robot.sweep)
-
-
-@jax.jit
-def _nominal_centers(geom: RobotGeometry, params: SynergyParams, action_one: Actions) -> Array:
-    """``robot.sweep(geom, params, action_one).centers`` (``[T, S, 3]``)."""
-    return robot.sweep(geom, params, action_one).centers
-
-
 _executed_centers = jax.jit(jax.vmap(robot.sphere_centers, in_axes=(None, 0, 0)))
 
 
@@ -118,7 +110,7 @@ def paced_substeps(geom: RobotGeometry, params: SynergyParams, action_one: Actio
     for the whole action: the segments keep equal durations). ``dt``: the physics step (s)."""
     if config.max_speed is None:
         return int(config.substeps)
-    centers = np.asarray(_nominal_centers(geom, params, action_one), np.float64)  # [T,S,3]
+    centers = np.asarray(_nominal_sweep(geom, params, action_one).centers, np.float64)  # [T,S,3]
     step = float(np.linalg.norm(np.diff(centers, axis=0), axis=-1).max(initial=0.0))  # m
     return max(int(config.substeps), math.ceil(step / (config.max_speed * dt) - 1e-9))
 
