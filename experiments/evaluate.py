@@ -155,6 +155,10 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                          "nbpe run's)")
     ap.add_argument("--estimator", choices=("best", "densest", "mode_mean"), default=None,
                     help="the reported pose (EpisodeConfig.estimator; default: nbpe run's)")
+    ap.add_argument("--turn-search", action=argparse.BooleanOptionalAction, default=None,
+                    help="refine the reported pose by the turn about the vertical that physics' "
+                         "replays of the executed actions agree with best "
+                         "(EpisodeConfig.turn_search; default: nbpe run's)")
     ap.add_argument("--relocalise", choices=("reset", "transport", "mixture"), default=None,
                     help="after a detected motion: build the belief again or move it "
                          "(MotionConfig.relocalise; default: nbpe run's)")
@@ -222,7 +226,8 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
     for name in ("measurement", "contact_window", "finger_stop", "collision_scale",
                  "sphere_margin", "free_space_margin", "free_space_test", "planner", "refine",
                  "spread_stop", "physics_check", "check_stops", "check_sigma", "check_neighbours",
-                 "physics_planning", "push_check", "relocalise", "estimator", "gentle"):
+                 "physics_planning", "push_check", "relocalise", "estimator", "gentle",
+                 "turn_search"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)
     return sizes
@@ -286,6 +291,10 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
         from nbpe import motion
 
         switches["look_again"] = motion.MotionConfig(relocalise=opts.pop("relocalise"))
+    if "turn_search" in opts:
+        from nbpe import turn_search
+
+        switches["turn_search"] = turn_search.TurnSearch() if opts.pop("turn_search") else None
     if "spread_stop" in opts:
         switches["spread_stop"] = belief.SpreadCriterion() if opts.pop("spread_stop") else None
     if "gentle" in opts and not opts.pop("gentle"):
@@ -408,9 +417,17 @@ def evaluation_record(result: Any) -> dict[str, Any]:
             float(np.sum(s.predicted_stop_distribution[:s.stop_time + 1]))
             for s in result.steps],
         "stage_timings": dict(result.timings),
+        # EpisodeConfig.turn_search: the turn it moved the estimate by, and its cost.
+        "turn_search": None if result.turn_search is None else {
+            "offset_deg": result.turn_search.offset_deg,
+            "kept_deg": [float(result.turn_search.offsets_deg[i])
+                         for i in result.turn_search.kept],
+            "replays": result.turn_search.replays, "wall_s": result.turn_search.wall_s,
+            "skipped": result.turn_search.skipped},
         # Both estimators' errors per snapshot (whichever the episode reports): the tight
         # success of each, from one run.
-        "errors_by_estimator": {name: [list(s.errors[name]) for s in result.snapshots]
+        "errors_by_estimator": {name: [list(s.errors[name]) if name in s.errors else None
+                                       for s in result.snapshots]
                                 for name in result.snapshots[-1].errors},
         "success_tight_by_estimator": {
             name: float(result.snapshots[-1].errors[name][0] < TIGHT_POSITION

@@ -33,6 +33,7 @@ from nbpe import motion as motion_mod
 from nbpe import physics_check as physics_check_mod
 from nbpe import refine as refine_mod
 from nbpe import scene as scene_mod
+from nbpe import turn_search as turn_search_mod
 from nbpe.pipeline import PLANNERS, Outcome, Pipeline, realised_gain
 from nbpe.progress import Stages
 
@@ -145,6 +146,11 @@ class EpisodeConfig:
         weighted mean of the heaviest 1 cm / 15 deg mode (``"mode_mean"``, the default), finer
         than the particles once the evidence has gathered the weight there (why it is the
         default: ``experiments/results/evaluate/README.md``, session 6).
+      turn_search: once the loop has ended, the reported estimate turned about the vertical
+        through its centroid, each turn scored by the view, the grid and physics' replays of
+        every executed action at the physics step, and the estimate moved to the posterior
+        mean turn of its mode (``nbpe.turn_search.TurnSearch``): finer than the particles,
+        which after a few actions lie a few degrees apart. ``None``: the estimator's pose.
       physics_check: after each action, replay it in the executor's physics at the belief's
         heaviest hypotheses and weigh each by whether physics' stop there agrees with the
         observed one (``nbpe.physics_check.PhysicsCheck``); the update's fast-model evidence is
@@ -208,6 +214,7 @@ class EpisodeConfig:
     max_blocked_starts: int = 16
     push_check: physics_check_mod.PushCheck | None = physics_check_mod.PushCheck()
     estimator: Literal["best", "densest", "mode_mean"] = "mode_mean"
+    turn_search: turn_search_mod.TurnSearch | None = None
 
     def __post_init__(self) -> None:
         for name in ("n_hypotheses", "n_points", "n_candidates", "n_waypoints", "prior_steps",
@@ -453,6 +460,8 @@ class EpisodeResult:
     termination: str
     timings: dict[str, float]
     integration_stats: dict[str, int]
+    # EpisodeConfig.turn_search's refinement of the final estimate (None: off or not run).
+    turn_search: turn_search_mod.TurnSearchResult | None = None
 
     @property
     def final(self) -> BeliefSnapshot:
@@ -494,15 +503,21 @@ def estimate(b: belief_mod.Belief, symmetry: se3.Symmetry,
 
 def snapshot(b: belief_mod.Belief, true_pose: np.ndarray, symmetry: se3.Symmetry, *,
              estimator: Literal["best", "densest", "mode_mean"] = "best",
-             near: tuple[float, float] | None = None) -> BeliefSnapshot:
+             near: tuple[float, float] | None = None,
+             refined: np.ndarray | None = None) -> BeliefSnapshot:
     """The belief now; the pose error of its :func:`estimate` is taken modulo the object's
     symmetries (a box turned over, a bottle turned about its axis are the same pose), the
     position at the centroid. ``near = (position m, rotation deg)``: also the weight within
-    those bounds of ``true_pose`` (:attr:`BeliefSnapshot.true_mass`)."""
+    those bounds of ``true_pose`` (:attr:`BeliefSnapshot.true_mass`). ``refined [7]``: the
+    estimator's pose refined by the turn search (``nbpe.turn_search``), then the reported
+    estimate (``errors["turn_search"]``; the estimators' own errors are kept beside it)."""
     if estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
     true = jnp.asarray(true_pose, jnp.float32)
     estimates = {name: estimate(b, symmetry, name) for name in ESTIMATORS}
+    if refined is not None:
+        estimates["turn_search"] = np.asarray(refined, np.float32)
+        estimator = "turn_search"
     errors = {}
     for name, est in estimates.items():
         pos_err, rot_err = se3.pose_error_sym(true, jnp.asarray(est), symmetry)
@@ -569,6 +584,8 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
     snapshots = [snapshot(state.belief, true_pose, symmetry, estimator=config.estimator,
                           near=near)]
     steps: list[StepRecord] = []
+    # The actions and outcomes since the belief was last built (the turn search's evidence).
+    executed: list[tuple[Any, Outcome]] = []
     termination = f"max_actions ({config.max_actions}) reached"
     for k in range(config.max_actions):
         why = known(config, snapshots[-1])
@@ -605,6 +622,7 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
         t0 = time.perf_counter()
         old_log_w = state.belief.log_w
         outcome = Outcome.from_execution(ex)
+        executed.append((plan.action, outcome))
         measured = pipe.measured_sweep(plan.action, outcome)
         state = pipe.bayes_update(state, plan, outcome, sweep=measured)
         checked = state.checked
@@ -628,6 +646,7 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
             est = pipe.look_again(view, new_view, state, key=jax.random.fold_in(k_look, 1))
             detected, estimate = bool(est.moved), float(est.displacement)
             if detected:
+                executed = []  # the object moved: the old stops no longer hold
                 view = new_view
                 state = pipe.relocalise(state, view, est,
                                         key=jax.random.fold_in(k_prior, k + 1))
@@ -667,6 +686,19 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
     else:
         termination = known(config, snapshots[-1]) or termination
 
+    searched = None
+    if config.turn_search is not None and executed and np.any(
+            np.isfinite(np.asarray(state.belief.log_w))):
+        with stages(f"turn search ({config.turn_search.offsets_deg.size} turns x "
+                    f"{len(executed)} actions)"):
+            searched = pipe.search_turn(state, view, snapshots[-1].estimate,
+                                        [a for a, _ in executed], [o for _, o in executed],
+                                        key=jax.random.fold_in(k_view, 1 << 16))
+        if searched.skipped is None:
+            snapshots[-1] = snapshot(state.belief, _object_pose(world.model, data), symmetry,
+                                     estimator=config.estimator, near=near,
+                                     refined=searched.pose)
+
     return EpisodeResult(
         scene=scene, config=config, seed=seed, true_pose=true_pose,
         final_object_pose=_object_pose(world.model, data), cloud=cloud,
@@ -678,6 +710,7 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
                                                                   state.log_odds)),
         snapshots=snapshots, steps=steps, termination=termination,
         timings=dict(stages.timings), integration_stats=stats.as_dict(),
+        turn_search=searched,
     )
 
 

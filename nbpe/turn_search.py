@@ -1,0 +1,234 @@
+"""The reported pose refined past the particles: a search over the turn about the vertical,
+scored by physics' replays of every executed action.
+
+After a few actions the belief's weight sits on a handful of the prior's particles, a few
+degrees apart, and the estimate can be no finer than they are: on the default scene the
+seeds that end 5-8 deg off have most of their weight within 15 deg of the truth but no
+particle within 4 deg of it (``experiments/results/session11``). The evidence itself is
+finer. The stop of an action, measured at the control step the rule tripped at
+(``Outcome.stop_progress``, 1/25 of a waypoint), moves with the object's turn about the
+vertical by about a waypoint per 5 deg where the hand meets the mug's handle, and physics
+reproduces it: replayed at poses turned 1 deg apart around the truth, the replays' stops
+agree with the observed ones best within a degree or two of it.
+
+So, once the loop has ended, the reported estimate ``x`` (``EpisodeConfig.estimator``) is
+turned about the vertical through its centroid (the resting pose's free rotation; the
+position of the centroid is kept) by the offsets ``d_i`` of a grid of ``step_deg`` over
+``+-range_deg``, and each turned pose ``x_i`` is scored by everything measured:
+
+    log pi(x_i) = log p(view, grid | x_i) + sum_k log p(s_k | physics' stop at x_i, action k)
+
+the first term is resample-move's accumulated view + occupancy likelihood on the final grid
+(``nbpe.refine.accumulated_log_likelihood``: eq. 1 and eqs. 2-3 with every action's swept
+free space), the second the physics check's likelihood of each observed stop against the
+action replayed at ``x_i`` in the executor's physics (``nbpe.physics_check.
+stop_log_likelihood``, at the physics step, width ``sigma`` waypoints, floor ``eps``). The
+refined estimate is the turn by the posterior mean of the offsets over the contiguous run of
+the grid around the best score within ``keep_nats`` of it (a 1-D quadrature of the mode; the
+run keeps a second, separate mode out of the mean).
+
+A body of revolution about the vertical is unchanged by the turn: the search is skipped
+(:func:`search_turn` returns the estimate with ``skipped`` set). Cost: ``N x K`` replays in
+MuJoCo's C engine (``N = 2 range / step + 1`` turns, ``K`` executed actions), about a second
+each on a CPU; the episode reports them under ``"turn search"``.
+
+Shapes: ``N`` turns, ``K`` executed actions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from nbpe import physics_check, refine, se3
+from nbpe.execute import ExecConfig
+from nbpe.robot import RobotGeometry, SynergyParams
+from nbpe.types import Actions
+from nbpe.validation import make_c_rollout
+
+__all__ = ["TurnSearch", "TurnSearchResult", "search_turn", "turned_poses"]
+
+
+@dataclasses.dataclass(frozen=True)
+class TurnSearch:
+    """Settings of the turn search of the reported pose (hashable; module docstring).
+
+    Attributes:
+      range_deg: the largest turn searched, either way (deg).
+      step_deg: spacing of the turns (deg).
+      sigma: width of the agreement of the observed and the replayed stop, in waypoints at
+        the physics step (``PhysicsCheck.sigma`` with ``sub_waypoint``).
+      eps: the likelihood floor of a replay that disagrees altogether (``PhysicsCheck.eps``).
+      keep_nats: the turns averaged are the contiguous run around the best one scoring within
+        this of it.
+      view_grid: include the view + grid term (``False``: physics' stops alone).
+    """
+
+    range_deg: float = 12.0
+    step_deg: float = 1.0
+    sigma: float = 0.5
+    eps: float = 0.05
+    keep_nats: float = 3.0
+    view_grid: bool = True
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.range_deg) and 0.0 < self.range_deg <= 90.0):
+            raise ValueError(f"TurnSearch.range_deg must lie in (0, 90], got {self.range_deg}")
+        if not (np.isfinite(self.step_deg) and 0.0 < self.step_deg <= self.range_deg):
+            raise ValueError(f"TurnSearch.step_deg must lie in (0, range_deg], got "
+                             f"{self.step_deg}")
+        if not (np.isfinite(self.sigma) and self.sigma > 0):
+            raise ValueError(f"TurnSearch.sigma must be positive (waypoints), got {self.sigma}")
+        if not 0.0 < self.eps < 0.5:
+            raise ValueError(f"TurnSearch.eps must lie in (0, 0.5), got {self.eps}")
+        if not (np.isfinite(self.keep_nats) and self.keep_nats >= 0):
+            raise ValueError(f"TurnSearch.keep_nats must be >= 0, got {self.keep_nats}")
+
+    @property
+    def offsets_deg(self) -> np.ndarray:
+        """``[N]`` the turns searched (deg), symmetric about 0 and including it."""
+        n = int(np.floor(self.range_deg / self.step_deg + 1e-9))
+        return self.step_deg * np.arange(-n, n + 1, dtype=np.float64)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TurnSearchResult:
+    """What the search found.
+
+    Attributes:
+      pose: ``[7]`` the refined estimate (position + wxyz).
+      offset_deg: its turn from the estimate searched from (deg).
+      offsets_deg: ``[N]`` the turns searched.
+      log_lik: ``[N]`` the total score of each turn (NaN where skipped).
+      view_grid: ``[N]`` the view + grid term of it (zeros without it).
+      stops: ``[K, N]`` the replayed stop (fractional waypoints, ``T``: completed) of each
+        action at each turn.
+      kept: ``(first, last)`` indices of the run averaged.
+      replays: replays run.
+      wall_s: seconds spent.
+      skipped: why the search did not run (``None``: it ran).
+    """
+
+    pose: np.ndarray
+    offset_deg: float
+    offsets_deg: np.ndarray
+    log_lik: np.ndarray
+    view_grid: np.ndarray
+    stops: np.ndarray
+    kept: tuple[int, int]
+    replays: int
+    wall_s: float
+    skipped: str | None = None
+
+
+def turned_poses(pose: np.ndarray, center: np.ndarray, up: np.ndarray,
+                 offsets_deg: np.ndarray) -> np.ndarray:
+    """``[N, 7]`` ``pose [7]`` turned about the axis ``up [3]`` (world) through its point
+    ``center [3]`` (object frame) by each of ``offsets_deg [N]``; that point stays put."""
+    pose = np.asarray(pose, np.float64)
+    up = np.asarray(up, np.float64) / np.linalg.norm(up)
+    rot = Rotation.from_quat(pose[[4, 5, 6, 3]])  # scipy's (x, y, z, w)
+    c = pose[:3] + rot.apply(np.asarray(center, np.float64))
+    turns = Rotation.from_rotvec(np.radians(np.asarray(offsets_deg, np.float64))[:, None]
+                                 * up[None])
+    out = np.empty((turns.as_quat().shape[0], 7))
+    out[:, :3] = c + turns.apply(pose[:3] - c)
+    out[:, 3:] = (turns * rot).as_quat()[:, [3, 0, 1, 2]]
+    return out
+
+
+def _kept_run(score: np.ndarray, keep_nats: float) -> tuple[int, int]:
+    """``(first, last)``: the contiguous run around the argmax of ``score`` within
+    ``keep_nats`` of its maximum."""
+    i = int(np.argmax(score))
+    lo = hi = i
+    floor = score[i] - keep_nats
+    while lo > 0 and score[lo - 1] >= floor:
+        lo -= 1
+    while hi < score.size - 1 and score[hi + 1] >= floor:
+        hi += 1
+    return lo, hi
+
+
+def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeometry,
+                params: SynergyParams, actions: Sequence[Actions],
+                stops: Sequence[tuple[int, float]], symmetry: se3.Symmetry,
+                evidence: refine.Evidence | None = None,
+                config: TurnSearch = TurnSearch(),
+                exec_config: ExecConfig = ExecConfig()) -> TurnSearchResult:
+    """Refine ``estimate [7]`` by the turn search (module docstring).
+
+    Args:
+      estimate: the pose to search from (the belief's reported estimate).
+      model, geom, params: the executor's MuJoCo model (scene + robot, the object the free
+        body ``"object"``) and the robot read from it.
+      actions: the ``K`` executed actions (each with no batch axis), in order.
+      stops: each one's observed stop, ``(stop_time, stop_progress)`` (waypoints; ``T``:
+        completed).
+      symmetry: the object's symmetries; its ``center`` is the point the turn keeps in place.
+      evidence: the view + grid evidence on the final grid (``nbpe.refine.evidence``);
+        ``None`` or ``config.view_grid = False``: physics' stops alone.
+      exec_config: the executor's settings (replayed without measurement noise).
+    Returns:
+      :class:`TurnSearchResult`; with no action, or a body of revolution about the vertical,
+      the estimate itself (``skipped`` says why).
+    """
+    t0 = time.perf_counter()
+    est = np.asarray(estimate, np.float64)
+    if est.shape != (7,) or not np.all(np.isfinite(est)):
+        raise ValueError(f"search_turn: estimate must be a finite [7] pose, got {est.shape}")
+    if len(actions) != len(stops):
+        raise ValueError(f"search_turn: {len(actions)} actions but {len(stops)} stops")
+    offsets = config.offsets_deg
+    n = offsets.size
+    up = -np.asarray(model.opt.gravity, np.float64)
+    up = up / np.linalg.norm(up) if np.linalg.norm(up) > 0 else np.array([0.0, 0.0, 1.0])
+
+    def unchanged(why: str) -> TurnSearchResult:
+        return TurnSearchResult(pose=est, offset_deg=0.0, offsets_deg=offsets,
+                                log_lik=np.full(n, np.nan), view_grid=np.zeros(n),
+                                stops=np.zeros((len(actions), n)), kept=(n // 2, n // 2),
+                                replays=0, wall_s=time.perf_counter() - t0, skipped=why)
+
+    if not actions:
+        return unchanged("no action was executed")
+    if symmetry.axis is not None:
+        axis = Rotation.from_quat(est[[4, 5, 6, 3]]).apply(np.asarray(symmetry.axis))
+        if abs(float(axis @ up)) > np.cos(np.radians(1.0)):
+            return unchanged("the object is a body of revolution about the vertical")
+    poses = turned_poses(est, symmetry.center, up, offsets)
+    quiet = dataclasses.replace(exec_config, ft_noise_force=0.0, ft_noise_torque=0.0,
+                                joint_noise=0.0)
+    rollout = make_c_rollout(model, geom, params, quiet)
+    score = np.zeros(n)
+    replayed = np.zeros((len(actions), n))
+    for k, (action, (stop_time, progress)) in enumerate(zip(actions, stops, strict=True)):
+        t_n = int(np.shape(action.q_arm)[0])
+        if not 0 <= int(stop_time) <= t_n:
+            raise ValueError(f"search_turn: stop {stop_time} of action {k} outside [0, {t_n}]")
+        one = jax.tree.map(lambda x: np.asarray(x)[None], action)
+        rep = rollout(one, np.zeros(n, np.int64), poses)
+        replayed[k] = np.asarray(rep.stop_progress, np.float64)
+        observed = float(stop_time) if progress is None else float(progress)
+        score += physics_check.stop_log_likelihood(observed, replayed[k], t_n, eps=config.eps,
+                                                   sigma=config.sigma)
+    view_grid = np.zeros(n)
+    if evidence is not None and config.view_grid:
+        view_grid = np.asarray(refine.accumulated_log_likelihood(
+            jnp.asarray(poses, jnp.float32), evidence), np.float64)
+        view_grid = view_grid - np.max(view_grid)
+        score = score + view_grid
+    lo, hi = _kept_run(score, config.keep_nats)
+    w = np.exp(score[lo:hi + 1] - score[lo:hi + 1].max())
+    offset = float(np.sum(w * offsets[lo:hi + 1]) / np.sum(w))
+    pose = turned_poses(est, symmetry.center, up, np.array([offset]))[0]
+    return TurnSearchResult(pose=pose, offset_deg=offset, offsets_deg=offsets, log_lik=score,
+                            view_grid=view_grid, stops=replayed, kept=(lo, hi),
+                            replays=n * len(actions), wall_s=time.perf_counter() - t0)
