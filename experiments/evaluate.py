@@ -423,6 +423,10 @@ def evaluation_record(result: Any) -> dict[str, Any]:
             "kept_deg": [float(result.turn_search.offsets_deg[i])
                          for i in result.turn_search.kept],
             "replays": result.turn_search.replays, "wall_s": result.turn_search.wall_s,
+            # Each turn's terms, so that other rules can be judged from the same run.
+            "offsets_deg": result.turn_search.offsets_deg.tolist(),
+            "check": result.turn_search.check.tolist(),
+            "view": result.turn_search.view.tolist(), "grid": result.turn_search.grid.tolist(),
             "skipped": result.turn_search.skipped},
         # Both estimators' errors per snapshot (whichever the episode reports): the tight
         # success of each, from one run.

@@ -433,7 +433,7 @@ class Pipeline:
                              f"{len(outcomes)} outcomes")
         w = self.world
         ev = None
-        if cfg.turn_search.view_grid:
+        if cfg.turn_search.view or cfg.turn_search.grid:
             view_ev = refine_mod.view_evidence(w.surfaces[0], view, key=key,
                                                config=cfg.prior_config())
             ev = refine_mod.evidence(view_ev, state.log_odds, w.collisions[0], w.spec,

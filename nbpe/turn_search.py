@@ -68,7 +68,8 @@ class TurnSearch:
       eps: the likelihood floor of a replay that disagrees altogether (``PhysicsCheck.eps``).
       keep_nats: the turns averaged are the contiguous run around the best one scoring within
         this of it.
-      view_grid: include the view + grid term (``False``: physics' stops alone).
+      view: include the view's eq. 1 term.
+      grid: include the grid's occupancy term (eqs. 2-3 with the swept free space).
     """
 
     range_deg: float = 12.0
@@ -76,7 +77,8 @@ class TurnSearch:
     sigma: float = 0.5
     eps: float = 0.05
     keep_nats: float = 3.0
-    view_grid: bool = True
+    view: bool = True
+    grid: bool = True
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.range_deg) and 0.0 < self.range_deg <= 90.0):
@@ -107,7 +109,9 @@ class TurnSearchResult:
       offset_deg: its turn from the estimate searched from (deg).
       offsets_deg: ``[N]`` the turns searched.
       log_lik: ``[N]`` the total score of each turn (NaN where skipped).
-      view_grid: ``[N]`` the view + grid term of it (zeros without it).
+      check: ``[N]`` its physics term, ``sum_k log p(s_k | replay)``.
+      view, grid: ``[N]`` its view and grid terms, each less its largest value (zeros where
+        not included).
       stops: ``[K, N]`` the replayed stop (fractional waypoints, ``T``: completed) of each
         action at each turn.
       kept: ``(first, last)`` indices of the run averaged.
@@ -120,7 +124,9 @@ class TurnSearchResult:
     offset_deg: float
     offsets_deg: np.ndarray
     log_lik: np.ndarray
-    view_grid: np.ndarray
+    check: np.ndarray
+    view: np.ndarray
+    grid: np.ndarray
     stops: np.ndarray
     kept: tuple[int, int]
     replays: int
@@ -174,7 +180,7 @@ def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeome
         completed).
       symmetry: the object's symmetries; its ``center`` is the point the turn keeps in place.
       evidence: the view + grid evidence on the final grid (``nbpe.refine.evidence``);
-        ``None`` or ``config.view_grid = False``: physics' stops alone.
+        ``None``: physics' stops alone (``config.view`` / ``grid`` pick the terms).
       exec_config: the executor's settings (replayed without measurement noise).
     Returns:
       :class:`TurnSearchResult`; with no action, or a body of revolution about the vertical,
@@ -193,7 +199,8 @@ def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeome
 
     def unchanged(why: str) -> TurnSearchResult:
         return TurnSearchResult(pose=est, offset_deg=0.0, offsets_deg=offsets,
-                                log_lik=np.full(n, np.nan), view_grid=np.zeros(n),
+                                log_lik=np.full(n, np.nan), check=np.zeros(n),
+                                view=np.zeros(n), grid=np.zeros(n),
                                 stops=np.zeros((len(actions), n)), kept=(n // 2, n // 2),
                                 replays=0, wall_s=time.perf_counter() - t0, skipped=why)
 
@@ -219,16 +226,24 @@ def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeome
         observed = float(stop_time) if progress is None else float(progress)
         score += physics_check.stop_log_likelihood(observed, replayed[k], t_n, eps=config.eps,
                                                    sigma=config.sigma)
-    view_grid = np.zeros(n)
-    if evidence is not None and config.view_grid:
-        view_grid = np.asarray(refine.accumulated_log_likelihood(
-            jnp.asarray(poses, jnp.float32), evidence), np.float64)
-        view_grid = view_grid - np.max(view_grid)
-        score = score + view_grid
+    check = score.copy()
+    view, grid = np.zeros(n), np.zeros(n)
+    if evidence is not None:
+        x = jnp.asarray(poses, jnp.float32)
+        x = se3.make_pose(se3.position(x), se3.quat_normalize(se3.quaternion(x)))
+        if config.view:
+            view = np.asarray(refine.view_log_score(x, evidence.view), np.float64)
+            view = view - np.max(view)
+        if config.grid:
+            grid = np.asarray(refine.footprint_log_ratio(
+                x, evidence.collision_points, evidence.cell_log_ratio, evidence.spec),
+                np.float64)
+            grid = grid - np.max(grid)
+    score = check + view + grid
     lo, hi = _kept_run(score, config.keep_nats)
     w = np.exp(score[lo:hi + 1] - score[lo:hi + 1].max())
     offset = float(np.sum(w * offsets[lo:hi + 1]) / np.sum(w))
     pose = turned_poses(est, symmetry.center, up, np.array([offset]))[0]
     return TurnSearchResult(pose=pose, offset_deg=offset, offsets_deg=offsets, log_lik=score,
-                            view_grid=view_grid, stops=replayed, kept=(lo, hi),
+                            check=check, view=view, grid=grid, stops=replayed, kept=(lo, hi),
                             replays=n * len(actions), wall_s=time.perf_counter() - t0)

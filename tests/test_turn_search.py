@@ -1,0 +1,186 @@
+"""The turn search of the reported pose: the turned poses against scipy's rotations, the kept
+run against a loop, the score against the physics check's likelihood of independent replays
+and resample-move's view + grid term, and its wiring into the episode."""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from nbpe import episode, physics_check, pipeline, refine, se3, validation
+from nbpe.scene import default_scene
+from nbpe.turn_search import TurnSearch, _kept_run, search_turn, turned_poses
+
+TINY = dict(n_hypotheses=16, n_points=80, n_candidates=8, n_waypoints=8, prior_steps=30,
+            max_actions=1, entropy_threshold=0.0, spread_stop=None, look_again=None)
+SMALL_SEARCH = TurnSearch(range_deg=6.0, step_deg=2.0)
+
+
+def _random_pose(rng):
+    q = Rotation.random(random_state=rng).as_quat()[[3, 0, 1, 2]]
+    return np.concatenate([rng.normal(size=3) * 0.1, q])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_turned_poses_turn_about_the_axis_through_the_centre(seed):
+    rng = np.random.default_rng(seed)
+    pose, center = _random_pose(rng), rng.normal(size=3) * 0.05
+    up = rng.normal(size=3)
+    offsets = np.array([-7.0, 0.0, 3.5, 20.0])
+    got = turned_poses(pose, center, up, offsets)
+    rot = Rotation.from_quat(pose[[4, 5, 6, 3]])
+    c_world = pose[:3] + rot.apply(center)
+    axis = up / np.linalg.norm(up)
+    for d, g in zip(offsets, got, strict=True):
+        r_new = Rotation.from_quat(g[[4, 5, 6, 3]])
+        # The centre stays where it was, and the rotation is the old one turned about ``up``.
+        np.testing.assert_allclose(g[:3] + r_new.apply(center), c_world, atol=1e-12)
+        np.testing.assert_allclose((r_new * rot.inv()).as_rotvec(), np.radians(d) * axis,
+                                   atol=1e-12)
+        # Any point of the body turns about the axis through the centre.
+        p = rng.normal(size=3) * 0.05
+        want = c_world + Rotation.from_rotvec(np.radians(d) * axis).apply(
+            pose[:3] + rot.apply(p) - c_world)
+        np.testing.assert_allclose(g[:3] + r_new.apply(p), want, atol=1e-12)
+    np.testing.assert_allclose(got[1], pose, atol=1e-12)
+    twice = turned_poses(turned_poses(pose, center, up, [5.0])[0], center, up, [-2.0])[0]
+    np.testing.assert_allclose(twice, turned_poses(pose, center, up, [3.0])[0], atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_kept_run_is_the_contiguous_run_around_the_best(seed):
+    rng = np.random.default_rng(seed)
+    score = rng.normal(size=15) * 2.0
+    keep = 1.5
+    lo, hi = _kept_run(score, keep)
+    best = int(np.argmax(score))
+    inside = score >= score[best] - keep
+    assert lo <= best <= hi and inside[lo:hi + 1].all()
+    assert lo == 0 or not inside[lo - 1]
+    assert hi == score.size - 1 or not inside[hi + 1]
+
+
+def test_offsets_are_symmetric_and_include_zero():
+    np.testing.assert_allclose(TurnSearch(range_deg=5.0, step_deg=2.0).offsets_deg,
+                               [-4.0, -2.0, 0.0, 2.0, 4.0])
+    assert TurnSearch().offsets_deg.size == 25
+
+
+@pytest.mark.parametrize("bad", [dict(range_deg=0.0), dict(range_deg=120.0), dict(step_deg=0.0),
+                                 dict(range_deg=2.0, step_deg=3.0), dict(sigma=0.0),
+                                 dict(eps=0.0), dict(eps=0.5), dict(keep_nats=-1.0)])
+def test_config_refuses_bad_values(bad):
+    with pytest.raises(ValueError):
+        TurnSearch(**bad)
+
+
+@pytest.fixture(scope="module")
+def tiny_step():
+    """One planned and executed action of a tiny episode at the default scene's true pose."""
+    config = episode.auto_config(backend="cpu", turn_search=SMALL_SEARCH, **TINY)
+    pipe = pipeline.Pipeline.from_scene(default_scene(), config, seed=0)
+    k_view, k_prior, k_plan, k_choose = episode.episode_keys(0)
+    data = pipe.world.new_data()
+    view = pipe.capture(data, key=k_view)
+    state = pipe.observe(view, key=k_prior)
+    plan = pipe.plan(state, key=jax.random.fold_in(k_plan, 0),
+                     choice_key=jax.random.fold_in(k_choose, 0))
+    ex = pipe.execute(plan, data)
+    outcome = pipeline.Outcome.from_execution(ex)
+    state = pipe.bayes_update(state, plan, outcome)
+    return pipe, state, view, plan, outcome
+
+
+def test_score_is_the_check_likelihood_of_replays_plus_view_and_grid(tiny_step):
+    pipe, state, view, plan, outcome = tiny_step
+    w = pipe.world
+    true = np.asarray(default_scene().object_pose, np.float64)
+    start = turned_poses(true, w.symmetries[0].center, [0, 0, 1], [4.0])[0]
+    key = jax.random.PRNGKey(3)
+    res = pipe.search_turn(state, view, start, [plan.action], [outcome], key=key)
+    assert res.skipped is None and res.replays == SMALL_SEARCH.offsets_deg.size
+    poses = turned_poses(start, w.symmetries[0].center, [0, 0, 1], res.offsets_deg)
+    quiet = physics_check._quiet(pipe.config.execute)
+    rollout = validation.make_c_rollout(w.model, w.geom, w.params, quiet)
+    one = jax.tree.map(lambda x: np.asarray(x)[None], plan.action)
+    rep = rollout(one, np.zeros(len(poses), np.int64), poses)
+    np.testing.assert_allclose(res.stops[0], rep.stop_progress)
+    check = physics_check.stop_log_likelihood(outcome.stop_progress, rep.stop_progress, 8,
+                                              eps=SMALL_SEARCH.eps, sigma=SMALL_SEARCH.sigma)
+    ev = refine.evidence(refine.view_evidence(w.surfaces[0], view, key=key,
+                                              config=pipe.config.prior_config()),
+                         state.log_odds, w.collisions[0], w.spec, pipe.config.sensor)
+    x = np.asarray(poses, np.float32)
+    view = np.asarray(refine.view_log_score(x, ev.view), np.float64)
+    grid = np.asarray(refine.footprint_log_ratio(x, ev.collision_points, ev.cell_log_ratio,
+                                                 ev.spec), np.float64)
+    # Their sum is resample-move's target.
+    np.testing.assert_allclose(view + grid, refine.accumulated_log_likelihood(x, ev), rtol=1e-5)
+    np.testing.assert_allclose(res.view, view - view.max(), atol=1e-4)
+    np.testing.assert_allclose(res.grid, grid - grid.max(), atol=1e-4)
+    np.testing.assert_allclose(res.check, check, atol=1e-9)
+    np.testing.assert_allclose(res.log_lik, check + res.view + res.grid, atol=1e-9)
+    # The truth lies at offset -4: its replay reproduces the robot's stop exactly.
+    back = int(np.flatnonzero(np.isclose(res.offsets_deg, -4.0))[0])
+    assert check[back] == pytest.approx(0.0, abs=1e-9)
+    # The refined pose is the start turned by the weighted mean of the kept run.
+    lo, hi = res.kept
+    assert lo <= int(np.argmax(res.log_lik)) <= hi
+    wts = np.exp(res.log_lik[lo:hi + 1] - res.log_lik[lo:hi + 1].max())
+    mean = float(np.sum(wts * res.offsets_deg[lo:hi + 1]) / wts.sum())
+    assert res.offset_deg == pytest.approx(mean)
+    np.testing.assert_allclose(
+        res.pose, turned_poses(start, w.symmetries[0].center, [0, 0, 1], [mean])[0],
+        atol=1e-12)
+
+
+def test_physics_alone_ignores_the_view(tiny_step):
+    pipe, state, view, plan, outcome = tiny_step
+    w = pipe.world
+    true = np.asarray(default_scene().object_pose, np.float64)
+    cfg = dataclasses.replace(SMALL_SEARCH, view=False, grid=False)
+    res = search_turn(true, model=w.model, geom=w.geom, params=w.params,
+                      actions=[plan.action], stops=[(outcome.stop_time, outcome.stop_progress)],
+                      symmetry=w.symmetries[0], config=cfg, exec_config=pipe.config.execute)
+    assert np.all(res.view == 0.0) and np.all(res.grid == 0.0)
+    np.testing.assert_allclose(res.log_lik, res.check)
+    with pytest.raises(ValueError, match="stops"):
+        search_turn(true, model=w.model, geom=w.geom, params=w.params, actions=[plan.action],
+                    stops=[], symmetry=w.symmetries[0], config=cfg)
+    with pytest.raises(ValueError, match="outside"):
+        search_turn(true, model=w.model, geom=w.geom, params=w.params, actions=[plan.action],
+                    stops=[(99, None)], symmetry=w.symmetries[0], config=cfg)
+    with pytest.raises(ValueError, match="finite"):
+        search_turn(np.full(7, np.nan), model=w.model, geom=w.geom, params=w.params,
+                    actions=[], stops=[], symmetry=w.symmetries[0], config=cfg)
+
+
+def test_nothing_to_search_returns_the_estimate(tiny_step):
+    pipe, _, _, plan, outcome = tiny_step
+    w = pipe.world
+    true = np.asarray(default_scene().object_pose, np.float64)
+    res = search_turn(true, model=w.model, geom=w.geom, params=w.params, actions=[], stops=[],
+                      symmetry=w.symmetries[0], config=SMALL_SEARCH)
+    assert res.skipped == "no action was executed" and res.replays == 0
+    np.testing.assert_array_equal(res.pose, true)
+    # A body of revolution about the vertical: any turn is the same pose.
+    upright = se3.Symmetry(quats=np.array([[1.0, 0, 0, 0]]), axis=np.array([0.0, 0.0, 1.0]),
+                           center=np.zeros(3))
+    res = search_turn(true, model=w.model, geom=w.geom, params=w.params, actions=[plan.action],
+                      stops=[(outcome.stop_time, outcome.stop_progress)], symmetry=upright,
+                      config=SMALL_SEARCH)
+    assert res.skipped is not None and "revolution" in res.skipped and res.replays == 0
+
+
+def test_episode_reports_the_refined_estimate():
+    config = episode.auto_config(backend="cpu", turn_search=SMALL_SEARCH, **TINY)
+    res = episode.run_episode(default_scene(), config, seed=1, progress=False)
+    assert res.turn_search is not None and res.turn_search.skipped is None
+    final = res.final
+    np.testing.assert_allclose(final.estimate, res.turn_search.pose, atol=1e-6)
+    assert final.errors["turn_search"] == (final.position_error, final.rotation_error_deg)
+    assert "mode_mean" in final.errors
+    assert "turn_search" not in res.snapshots[0].errors
+    assert any(k.startswith("turn search") for k in res.timings)
