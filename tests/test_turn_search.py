@@ -3,13 +3,14 @@ run against a loop, the score against the physics check's likelihood of independ
 and resample-move's view + grid term, and its wiring into the episode."""
 
 import dataclasses
+import json
 
 import jax
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from nbpe import episode, physics_check, pipeline, refine, se3, validation
+from nbpe import episode, physics_check, pipeline, refine, report, se3, validation
 from nbpe.scene import default_scene
 from nbpe.turn_search import TurnSearch, _kept_run, search_turn, turned_poses
 
@@ -174,7 +175,7 @@ def test_nothing_to_search_returns_the_estimate(tiny_step):
     assert res.skipped is not None and "revolution" in res.skipped and res.replays == 0
 
 
-def test_episode_reports_the_refined_estimate():
+def test_episode_reports_the_refined_estimate(tmp_path):
     config = episode.auto_config(backend="cpu", turn_search=SMALL_SEARCH, **TINY)
     res = episode.run_episode(default_scene(), config, seed=1, progress=False)
     assert res.turn_search is not None and res.turn_search.skipped is None
@@ -184,3 +185,11 @@ def test_episode_reports_the_refined_estimate():
     assert "mode_mean" in final.errors
     assert "turn_search" not in res.snapshots[0].errors
     assert any(k.startswith("turn search") for k in res.timings)
+    # The run folder: the metrics name the search, the report says what it did, the figure.
+    out = report.write_run(tmp_path / "run", res, figures=True)
+    m = json.loads((out / "metrics.json").read_text())
+    report.validate_metrics(m)
+    assert m["turn_search"]["offset_deg"] == pytest.approx(res.turn_search.offset_deg)
+    np.testing.assert_allclose(m["estimated_pose"], res.turn_search.pose, atol=1e-6)
+    assert (out / "turn_search.png").stat().st_size > 1000
+    assert "turned by" in (out / "report.md").read_text()

@@ -15,6 +15,7 @@ from nbpe.report.figures import (
     plot_belief_cloud,
     plot_episode_curves,
     plot_occupancy,
+    plot_turn_search,
 )
 from nbpe.report.run_folder import (
     METRICS_SCHEMA,
@@ -27,5 +28,6 @@ from nbpe.report.run_folder import (
 
 __all__ = [
     "METRICS_SCHEMA", "STEP_SCHEMA", "metrics_of", "plot_action", "plot_belief_cloud",
-    "plot_episode_curves", "plot_occupancy", "validate_metrics", "write_multi_run", "write_run",
+    "plot_episode_curves", "plot_occupancy", "plot_turn_search", "validate_metrics",
+    "write_multi_run", "write_run",
 ]

@@ -287,6 +287,37 @@ def plot_episode_curves(path: str | os.PathLike, entropy, position_error, rotati
     return _save(fig, path)
 
 
+def plot_turn_search(path: str | os.PathLike, offsets_deg, check, view, grid, *,
+                     kept: tuple[int, int], offset_deg: float, title: str = "") -> pathlib.Path:
+    """The turn search of the reported pose (``nbpe.turn_search``): each term's score and
+    their sum against the turn (deg), the run of turns averaged shaded and the chosen turn
+    marked."""
+    path = _png_path(path)
+    x = np.asarray(offsets_deg, np.float64)
+    terms = {"physics' stops": np.asarray(check, np.float64),
+             "view (eq. 1)": np.asarray(view, np.float64),
+             "grid (eqs. 2-3)": np.asarray(grid, np.float64)}
+    total = sum(terms.values())
+    fig = Figure(figsize=(7, 3.8))
+    ax = fig.subplots()
+    for (name, y), style in zip(terms.items(), ("o-", "s--", "^--"), strict=True):
+        ax.plot(x, y, style, ms=3, lw=1, label=name)
+    ax.plot(x, total, "k-", lw=2, label="sum")
+    lo, hi = kept
+    ax.axvspan(x[lo] - 0.5 * (x[1] - x[0]) if x.size > 1 else x[lo] - 0.5,
+               x[hi] + 0.5 * (x[1] - x[0]) if x.size > 1 else x[hi] + 0.5,
+               color="tab:green", alpha=0.12, label="turns averaged")
+    ax.axvline(offset_deg, color="tab:green", lw=1.5, label=f"chosen turn {offset_deg:+.1f} deg")
+    ax.set_xlabel("turn about the vertical from the estimate (deg)")
+    ax.set_ylabel("log-likelihood (nats)")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower left", fontsize=8)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def _columns(a: np.ndarray, *, dims: tuple[int, ...]) -> list[np.ndarray]:
     return [a[:, d] for d in dims]
 

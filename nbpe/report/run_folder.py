@@ -17,6 +17,7 @@ from nbpe.report.figures import (
     plot_belief_cloud,
     plot_episode_curves,
     plot_occupancy,
+    plot_turn_search,
 )
 
 #: Documented schema of ``metrics.json``: key -> (type, meaning). Nested per-step records are
@@ -26,7 +27,8 @@ METRICS_SCHEMA: dict[str, tuple[type | tuple[type, ...], str]] = {
     "seed": (int, "episode seed"),
     "true_pose": (list, "initial true object pose [x, y, z, qw, qx, qy, qz]"),
     "final_object_pose": (list, "object pose after the last action (it may have been pushed)"),
-    "estimated_pose": (list, "highest-weight hypothesis after the last update"),
+    "estimated_pose": (list, "the reported estimate after the last update "
+                             "(EpisodeConfig.estimator; refined by the turn search when on)"),
     "position_error": (float, "m, estimate vs initial true pose, at the object's centroid"),
     "rotation_error_deg": (float, "degrees, estimate vs initial true pose, modulo the "
                                   "object's symmetries (nbpe.objects.symmetries)"),
@@ -38,6 +40,9 @@ METRICS_SCHEMA: dict[str, tuple[type | tuple[type, ...], str]] = {
     "steps": (list, "one record per executed action, see STEP_SCHEMA"),
     "mean_object_displacement": (float, "m, mean over actions"),
     "termination": (str, "why the loop stopped"),
+    "turn_search": ((dict, type(None)), "EpisodeConfig.turn_search's refinement of the "
+                    "estimate: offset_deg, kept_deg (the turns averaged), replays, wall_s, "
+                    "skipped (why it did not run, or null); null when off"),
     "timings": (dict, "seconds per stage"),
     "integration": (dict, "depth-cloud integration counts (rays, non-finite, outside grid)"),
     "versions": (dict, "library versions, device, machine"),
@@ -63,7 +68,7 @@ STEP_SCHEMA: dict[str, tuple[type | tuple[type, ...], str]] = {
     "object_rotation_deg": (float, "degrees, object turned by this action"),
     "timings": (dict, "seconds: candidates, scoring, execution, update"),
 }
-_SCHEMA_VERSION = 1
+_SCHEMA_VERSION = 2
 
 
 def validate_metrics(metrics: dict) -> None:
@@ -107,6 +112,7 @@ def metrics_of(result) -> dict:
         d = {k: getattr(s, k) for k in STEP_SCHEMA}
         step_dicts.append(d)
     cfg = dataclasses.asdict(result.config)
+    ts = result.turn_search
     return {
         "schema_version": _SCHEMA_VERSION,
         "seed": int(result.seed),
@@ -124,6 +130,10 @@ def metrics_of(result) -> dict:
         "mean_object_displacement": float(np.mean([s.object_displacement for s in steps]))
         if steps else 0.0,
         "termination": result.termination,
+        "turn_search": None if ts is None else {
+            "offset_deg": float(ts.offset_deg),
+            "kept_deg": [float(ts.offsets_deg[i]) for i in ts.kept],
+            "replays": int(ts.replays), "wall_s": float(ts.wall_s), "skipped": ts.skipped},
         "timings": {k: float(v) for k, v in result.timings.items()},
         "integration": {k: int(v) for k, v in result.integration_stats.items()},
         "versions": episode.versions(),
@@ -195,9 +205,29 @@ def write_run(out: str | os.PathLike, result, *, figures: bool = True) -> pathli
                             threshold=result.config.entropy_threshold,
                             title="entropy and pose error per action")
         figs.append(("progress.png", "entropy and pose error against actions"))
+        ts = result.turn_search
+        if ts is not None and ts.skipped is None:
+            plot_turn_search(out / "turn_search.png", ts.offsets_deg, ts.check, ts.view,
+                             ts.grid, kept=ts.kept, offset_deg=ts.offset_deg,
+                             title=f"turn search: {ts.replays} replays, estimate turned "
+                                   f"{ts.offset_deg:+.1f} deg")
+            figs.append(("turn_search.png", "the turn search of the reported pose"))
     atomic_write_json(out / "metrics.json", metrics)
     atomic_write_text(out / "report.md", _report_md(metrics, figs))
     return out
+
+
+def _turn_search_lines(ts: dict | None) -> list[str]:
+    """The report's line on the turn search (none when it was off)."""
+    if ts is None:
+        return []
+    if ts["skipped"] is not None:
+        return [f"- the turn search of the estimate did not run: {ts['skipped']}."]
+    lo, hi = ts["kept_deg"]
+    return [f"- the estimate was turned by {ts['offset_deg']:+.1f} deg about the vertical: "
+            f"the mean of the turns from {lo:+.0f} to {hi:+.0f} deg that physics' replays of "
+            f"every action ({ts['replays']} replays, {ts['wall_s']:.0f} s), the view and the "
+            "grid agree with best."]
 
 
 def _report_md(m: dict, figs: list[tuple[str, str]]) -> str:
@@ -214,7 +244,7 @@ def _report_md(m: dict, figs: list[tuple[str, str]]) -> str:
         f"{cfg['n_candidates']} candidate actions per step, {cfg['n_waypoints']} waypoints per "
         f"action, at most {cfg['max_actions']} actions.", "",
         "## Result", "",
-        f"- **{'solved' if m['solved'] else 'not solved'}**: the best hypothesis is "
+        f"- **{'solved' if m['solved'] else 'not solved'}**: the estimate is "
         f"{m['position_error'] * 100:.2f} cm and {m['rotation_error_deg']:.1f} deg from the "
         f"true pose (solved: within {cfg['success_position'] * 100:.0f} cm and "
         f"{cfg['success_rotation_deg']:.0f} deg; errors modulo the object's symmetries).",
@@ -222,6 +252,7 @@ def _report_md(m: dict, figs: list[tuple[str, str]]) -> str:
         f"{' → '.join(f'{e:.2f}' for e in ent)}"
         + (f" (the loop stops below {cfg['entropy_threshold']})" if ent else ""),
         f"- the loop ended because: {m['termination']}",
+        *_turn_search_lines(m["turn_search"]),
         f"- the hand moved the object by {m['mean_object_displacement'] * 1000:.1f} mm per "
         "action on average (the belief assumes it stays put).",
         "", "## Actions", "",
