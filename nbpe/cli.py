@@ -147,6 +147,10 @@ def _add_run_arguments(r: argparse.ArgumentParser) -> None:
     r.add_argument("--no-physics-check", action="store_true",
                    help="judge the stop by the fast model alone, not by replaying the action "
                         "in physics at the top hypotheses (faster, less informative)")
+    r.add_argument("--no-turn-search", action="store_true",
+                   help="report the belief's estimate as it is, without turning it about the "
+                        "vertical to where physics' replays of the executed actions agree "
+                        "best (nbpe.turn_search; saves the replays' time)")
     r.add_argument("--no-figures", action="store_true", help="write metrics only")
     r.add_argument("--quiet", action="store_true", help="no progress display")
 
@@ -237,6 +241,8 @@ def _check_run(args: argparse.Namespace) -> _RunPlan:
     config = episode.auto_config(**{k: v for k, v in overrides.items() if v is not None})
     if args.no_physics_check:
         config = dataclasses.replace(config, physics_check=None)
+    if args.no_turn_search:
+        config = dataclasses.replace(config, turn_search=None)
     preflight.check_memory(sc, config)
     return _RunPlan(scene=sc, config=config, seed=seed, out=out, figures=not args.no_figures,
                     progress=not args.quiet)
@@ -353,6 +359,9 @@ def _add_estimate_arguments(e: argparse.ArgumentParser) -> None:
                    help="the belief counts as converged below this entropy (nats)")
     e.add_argument("--measurement", choices=("free_space", "free_space_and_contact"),
                    help="measurement model of the planner and the update")
+    e.add_argument("--no-turn-search", action="store_true",
+                   help="nbpe update reports the belief's estimate as it is (no turn search "
+                        "over physics' replays of the executed actions)")
     e.add_argument("--no-figures", action="store_true", help="no belief.png")
 
 

@@ -78,10 +78,12 @@ def estimate(out: str | pathlib.Path, *, scene: Any, config: Any, seed: int, vie
     world_from_table = matrix_to_pose7(np.linalg.inv(t_tw))
     summary = _belief_summary(pipe, LoopState(belief=b, log_odds=log_odds), world_from_table)
     summary.update(table=table, object_points=n_obj, inputs=inputs or {})
+    view_arrays = {name: np.asarray(getattr(view, name))
+                   for name in ("origin", "points", "normals", "valid")}
     saved = state_mod.create(out, scene_dict=scene_mod.scene_to_dict(scene),
                              config_dict=state_mod.config_to_dict(config), seed=seed,
                              world_from_table=world_from_table, poses=b.poses, log_w=b.log_w,
-                             log_odds=log_odds, estimate=summary)
+                             log_odds=log_odds, estimate=summary, view=view_arrays)
     cloud = np.asarray(view.points)[np.asarray(view.valid)]
     from nbpe import io as nbpe_io
 
@@ -111,8 +113,10 @@ def _npy_bytes(arr: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def _belief_summary(pipe: Any, state: Any, world_from_table: np.ndarray) -> dict[str, Any]:
-    """The estimate (``EpisodeConfig.estimator``) and the best pose (table and world frame),
+def _belief_summary(pipe: Any, state: Any, world_from_table: np.ndarray,
+                    searched: Any = None) -> dict[str, Any]:
+    """The estimate (``EpisodeConfig.estimator``; ``searched``: refined by that turn search,
+    ``nbpe.turn_search.TurnSearchResult``) and the best pose (table and world frame),
     entropy, ESS, spread of a loop state."""
     from nbpe import belief as belief_mod
     from nbpe import se3
@@ -128,8 +132,17 @@ def _belief_summary(pipe: Any, state: Any, world_from_table: np.ndarray) -> dict
 
     best = np.asarray(belief_mod.best_pose(b), np.float64)
     est = np.asarray(estimate_pose(b, symmetry, pipe.config.estimator), np.float64)
+    turn = None
+    if searched is not None:
+        turn = {"offset_deg": float(searched.offset_deg),
+                "kept_deg": [float(searched.offsets_deg[i]) for i in searched.kept],
+                "replays": int(searched.replays), "wall_s": float(searched.wall_s),
+                "skipped": searched.skipped,
+                "estimator_pose_table": est.tolist()}
+        est = np.asarray(searched.pose, np.float64)
     spread = belief_mod.pose_spread(b, symmetry)
-    return {"estimator": pipe.config.estimator, "estimate_pose_table": est.tolist(),
+    return {"estimator": pipe.config.estimator, "turn_search": turn,
+            "estimate_pose_table": est.tolist(),
             "estimate_pose_world": in_world(est),
             "best_pose_table": best.tolist(), "best_pose_world": in_world(best),
             "entropy_nats": float(belief_mod.entropy(b)),
@@ -422,15 +435,41 @@ def update_step(folder: str | pathlib.Path, outcome: str | pathlib.Path | dict[s
         raise StateError(f"{where}: contradicts every hypothesis of the belief (stop "
                          f"{out.stop_time}, {out.reason}); the state is unchanged at step "
                          f"{saved.step}: re-estimate from a new cloud") from None
-    summary = _belief_summary(pipe, new, saved.world_from_table)
     record = {"step": saved.step, "plan_id": pending["id"], "primitive": doc["primitive"],
               "expected_gain_nats": doc["expected_gain_nats"], "stop_time": out.stop_time,
-              "reason": out.reason, "n_waypoints": doc["n_waypoints"],
+              "stop_progress": out.stop_progress, "reason": out.reason,
+              "n_waypoints": doc["n_waypoints"],
+              "plan_npz": pending["npz"], "plan_npz_sha256": pending["npz_sha256"],
               "realised_gain_nats": realised_gain(new.belief.log_w, loop.belief.log_w),
-              "new_cloud": cloud_view is not None, **summary}
+              "new_cloud": cloud_view is not None}
+    searched = None
+    if pipe.config.turn_search is not None:
+        searched = _search_turn(pipe, new, saved, [*saved.meta["history"], record])
+    record.update(_belief_summary(pipe, new, saved.world_from_table, searched))
     return state_mod.save_update(saved, poses=new.belief.poses, log_w=new.belief.log_w,
                                  log_odds=new.log_odds, record=record,
                                  _before_commit=_before_commit)
+
+
+def _search_turn(pipe: Any, state: Any, saved: SavedState, records: list[dict[str, Any]]
+                 ) -> Any:
+    """``EpisodeConfig.turn_search`` of the state's estimate over every executed action of
+    ``records`` (the history and the step just updated), with the view the state was
+    estimated from (none for a state written without it), as :func:`nbpe.run_episode` does
+    at the end of its loop (the same key)."""
+    import jax.numpy as jnp
+
+    from nbpe import episode
+    from nbpe.types import DepthView
+
+    actions = [_actions(state_mod.load_executed_plan(saved, r)) for r in records]
+    stops = [(int(r["stop_time"]), r.get("stop_progress")) for r in records]
+    arrays = state_mod.load_view(saved)
+    view = None if arrays is None else DepthView(
+        **{k: jnp.asarray(v) for k, v in arrays.items()})
+    est = episode.estimate(state.belief, pipe.world.symmetries[0], pipe.config.estimator)
+    return pipe.search_turn(state, view, est, actions, stops,
+                            key=episode.turn_search_key(saved.seed))
 
 
 def _fold_view(pipe: Any, state: Any, view: Any, saved: SavedState) -> Any:
@@ -493,6 +532,8 @@ def cli_estimate(args: Any) -> int:
                  "entropy_threshold": args.entropy_threshold,
                  "measurement": args.measurement, **robot_config}
     config = episode.auto_config(**{k: v for k, v in overrides.items() if v is not None})
+    if args.no_turn_search:
+        config = dataclasses.replace(config, turn_search=None)
     from nbpe import preflight
 
     preflight.check_memory(sc, config)

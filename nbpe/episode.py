@@ -147,10 +147,12 @@ class EpisodeConfig:
         than the particles once the evidence has gathered the weight there (why it is the
         default: ``experiments/results/evaluate/README.md``, session 6).
       turn_search: once the loop has ended, the reported estimate turned about the vertical
-        through its centroid, each turn scored by the view, the grid and physics' replays of
-        every executed action at the physics step, and the estimate moved to the posterior
-        mean turn of its mode (``nbpe.turn_search.TurnSearch``): finer than the particles,
-        which after a few actions lie a few degrees apart. ``None``: the estimator's pose.
+        through its centroid, each turn scored by the view and by physics' replays of every
+        executed action at the physics step, and the estimate moved to the posterior mean
+        turn of its mode (``nbpe.turn_search.TurnSearch``, on by default): finer than the
+        particles, which after a few actions lie a few degrees apart (why it is the default:
+        ``experiments/results/evaluate/README.md``, session 11). ``None``: the estimator's
+        pose.
       physics_check: after each action, replay it in the executor's physics at the belief's
         heaviest hypotheses and weigh each by whether physics' stop there agrees with the
         observed one (``nbpe.physics_check.PhysicsCheck``); the update's fast-model evidence is
@@ -214,7 +216,7 @@ class EpisodeConfig:
     max_blocked_starts: int = 16
     push_check: physics_check_mod.PushCheck | None = physics_check_mod.PushCheck()
     estimator: Literal["best", "densest", "mode_mean"] = "mode_mean"
-    turn_search: turn_search_mod.TurnSearch | None = None
+    turn_search: turn_search_mod.TurnSearch | None = turn_search_mod.TurnSearch()
 
     def __post_init__(self) -> None:
         for name in ("n_hypotheses", "n_points", "n_candidates", "n_waypoints", "prior_steps",
@@ -556,6 +558,12 @@ def episode_keys(seed: int) -> tuple[Array, Array, Array, Array]:
     return k_view, k_prior, k_plan, k_choose
 
 
+def turn_search_key(seed: int) -> Array:
+    """The PRNG key of the turn search's view subsample for ``seed`` (``nbpe run`` and
+    ``nbpe update`` use the same one, so both report the same estimate)."""
+    return jax.random.fold_in(episode_keys(seed)[0], 1 << 16)
+
+
 def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, seed: int = 0,
                 progress: bool = True) -> EpisodeResult:
     """Run one episode on ``scene``; deterministic for a seed. See the module docstring."""
@@ -691,9 +699,10 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
             np.isfinite(np.asarray(state.belief.log_w))):
         with stages(f"turn search ({config.turn_search.offsets_deg.size} turns x "
                     f"{len(executed)} actions)"):
-            searched = pipe.search_turn(state, view, snapshots[-1].estimate,
-                                        [a for a, _ in executed], [o for _, o in executed],
-                                        key=jax.random.fold_in(k_view, 1 << 16))
+            searched = pipe.search_turn(
+                state, view, snapshots[-1].estimate, [a for a, _ in executed],
+                [(o.stop_time, o.stop_progress) for _, o in executed],
+                key=turn_search_key(seed))
         if searched.skipped is None:
             snapshots[-1] = snapshot(state.belief, _object_pose(world.model, data), symmetry,
                                      estimator=config.estimator, near=near,

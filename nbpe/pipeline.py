@@ -417,31 +417,25 @@ class Pipeline:
         return motion_mod.detect_motion(before, after, key=key, config=self.config.look_again,
                                         reference=ref, lower=lower, upper=upper)
 
-    def search_turn(self, state: LoopState, view: sensing.DepthView, estimate: Any,
-                    actions: list[Actions], outcomes: list[Outcome], *, key: Array
-                    ) -> turn_search_mod.TurnSearchResult:
+    def search_turn(self, state: LoopState, view: sensing.DepthView | None, estimate: Any,
+                    actions: list[Actions], stops: list[tuple[int, float | None]], *,
+                    key: Array) -> turn_search_mod.TurnSearchResult:
         """The reported ``estimate [7]`` refined by ``nbpe.turn_search.search_turn`` with
         ``EpisodeConfig.turn_search``: turned about the vertical, each turn scored by the
-        view's eq. 1 (``view``, subsample ``key``), the current grid and physics' replays of
-        the executed ``actions`` against their ``outcomes`` (those since the belief was last
-        built)."""
+        view's eq. 1 (``view``, subsample ``key``; ``None``: no view term), the current grid
+        and physics' replays of the executed ``actions`` against their observed ``stops``
+        (``(stop_time, stop_progress)`` each; those since the belief was last built)."""
         cfg = self.config
         if cfg.turn_search is None:
             raise ValueError("Pipeline.search_turn needs EpisodeConfig.turn_search (it is None)")
-        if len(actions) != len(outcomes):
-            raise ValueError(f"Pipeline.search_turn: {len(actions)} actions but "
-                             f"{len(outcomes)} outcomes")
+        search = cfg.turn_search
         w = self.world
-        ev = None
-        if cfg.turn_search.view or cfg.turn_search.grid:
-            view_ev = refine_mod.view_evidence(w.surfaces[0], view, key=key,
-                                               config=cfg.prior_config())
-            ev = refine_mod.evidence(view_ev, state.log_odds, w.collisions[0], w.spec,
-                                     cfg.sensor)
-        stops = [(o.stop_time, o.stop_progress) for o in outcomes]
+        view_ev = None if view is None else refine_mod.view_evidence(
+            w.surfaces[0], view, key=key, config=cfg.prior_config())
+        ev = refine_mod.evidence(view_ev, state.log_odds, w.collisions[0], w.spec, cfg.sensor)
         return turn_search_mod.search_turn(
             estimate, model=w.model, geom=w.geom, params=w.params, actions=actions,
-            stops=stops, symmetry=w.symmetries[0], evidence=ev, config=cfg.turn_search,
+            stops=stops, symmetry=w.symmetries[0], evidence=ev, config=search,
             exec_config=cfg.execute)
 
     def relocalise(self, state: LoopState, view: sensing.DepthView,

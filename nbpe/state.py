@@ -9,7 +9,11 @@ Layout (format version :data:`FORMAT_VERSION`)::
     belief-<k>.npz   the belief after step k: poses [H, 7], log_w [H], log_odds [G]
     plan-<k>.json    the action planned at step k, as a robot driver reads it
     plan-<k>.npz     the same action as the planner holds it, and each hypothesis' predicted
-                     stop waypoint [H] (what ``update`` needs besides the outcome)
+                     stop waypoint [H] (what ``update`` needs besides the outcome); kept
+                     after its update, whose history record names it (the turn search
+                     replays every executed action)
+    view.npz         the table-frame depth view the prior came from: origin [3], points
+                     [N, 3], normals [N, 3], valid [N] (the turn search's eq. 1 term)
 
 Crash safety: every file is written atomically (:mod:`nbpe.io`: temporary sibling, fsync,
 rename), data files are written under new names, and ``state.json`` is replaced last. It is
@@ -45,6 +49,7 @@ from nbpe.limits import InputError
 FORMAT = "nbpe-state"
 FORMAT_VERSION = 1
 STATE_FILE = "state.json"
+VIEW_FILE = "view.npz"
 
 
 class StateError(InputError):
@@ -186,10 +191,13 @@ def _belief_name(step: int) -> str:
 
 def create(folder: str | pathlib.Path, *, scene_dict: dict[str, Any],
            config_dict: dict[str, Any], seed: int, world_from_table: Any, poses: Any,
-           log_w: Any, log_odds: Any, estimate: dict[str, Any]) -> SavedState:
+           log_w: Any, log_odds: Any, estimate: dict[str, Any],
+           view: dict[str, np.ndarray] | None = None) -> SavedState:
     """Write a new state folder at step 0 (the prior belief). ``folder`` must not already
     hold a state (``StateError``); ``estimate`` is stored as given (best pose, spread, input
-    summary)."""
+    summary); ``view``: the table-frame depth view's arrays (``origin``, ``points``,
+    ``normals``, ``valid``), kept as ``view.npz`` for the turn search's eq. 1 term
+    (:func:`load_view`)."""
     folder = pathlib.Path(folder)
     if (folder / STATE_FILE).exists():
         raise StateError(f"state folder {str(folder)!r}: already holds a state "
@@ -208,6 +216,8 @@ def create(folder: str | pathlib.Path, *, scene_dict: dict[str, Any],
         "belief": {"file": name, "sha256": digest},
         "pending_plan": None, "estimate": estimate, "history": [],
     }
+    if view is not None:
+        meta["view"] = {"file": VIEW_FILE, "sha256": _write_npz(folder / VIEW_FILE, **view)}
     nbpe_io.atomic_write_json(folder / STATE_FILE, meta)
     return load(folder)
 
@@ -242,6 +252,26 @@ def load(folder: str | pathlib.Path) -> SavedState:
         raise StateError(f"{where}: belief arrays have shapes {poses.shape}, {log_w.shape}, "
                          f"{log_odds.shape}; the configuration has H = {h}")
     return SavedState(folder=folder, meta=meta, poses=poses, log_w=log_w, log_odds=log_odds)
+
+
+def load_view(saved: SavedState) -> dict[str, np.ndarray] | None:
+    """The table-frame view's arrays the state was estimated from (``create``'s ``view``),
+    checked against their SHA-256; ``None`` for a state written without them."""
+    entry = saved.meta.get("view")
+    if entry is None:
+        return None
+    return _read_checked(saved.folder, entry, f"state folder {str(saved.folder)!r}")
+
+
+def load_executed_plan(saved: SavedState, record: dict[str, Any]) -> dict[str, np.ndarray]:
+    """The arrays of the plan that a history ``record`` answered (``plan-<k>.npz``, kept
+    after its update), checked against the SHA-256 the record holds."""
+    where = f"state folder {str(saved.folder)!r}, step {record.get('step')!r}"
+    if "plan_npz" not in record:
+        raise StateError(f"{where}: the history record does not name its plan's arrays "
+                         "(written by an older nbpe)")
+    return _read_checked(saved.folder, {"file": record["plan_npz"],
+                                        "sha256": record["plan_npz_sha256"]}, where)
 
 
 def _read_checked(folder: pathlib.Path, entry: dict[str, Any], where: str

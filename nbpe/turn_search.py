@@ -16,11 +16,12 @@ turned about the vertical through its centroid (the resting pose's free rotation
 position of the centroid is kept) by the offsets ``d_i`` of a grid of ``step_deg`` over
 ``+-range_deg``, and each turned pose ``x_i`` is scored by everything measured:
 
-    log pi(x_i) = log p(view, grid | x_i) + sum_k log p(s_k | physics' stop at x_i, action k)
+    log pi(x_i) = log p(view | x_i) + sum_k log p(s_k | physics' stop at x_i, action k)
 
-the first term is resample-move's accumulated view + occupancy likelihood on the final grid
-(``nbpe.refine.accumulated_log_likelihood``: eq. 1 and eqs. 2-3 with every action's swept
-free space), the second the physics check's likelihood of each observed stop against the
+the first term is eq. 1's score of the view (``nbpe.refine.view_log_score``; with
+``TurnSearch.grid`` also the grid's occupancy term of eqs. 2-3 on the final grid, resample-
+move's ``footprint_log_ratio``), the second the physics check's likelihood of each observed
+stop against the
 action replayed at ``x_i`` in the executor's physics (``nbpe.physics_check.
 stop_log_likelihood``, at the physics step, width ``sigma`` waypoints, floor ``eps``). The
 refined estimate is the turn by the posterior mean of the offsets over the contiguous run of
@@ -69,7 +70,12 @@ class TurnSearch:
       keep_nats: the turns averaged are the contiguous run around the best one scoring within
         this of it.
       view: include the view's eq. 1 term.
-      grid: include the grid's occupancy term (eqs. 2-3 with the swept free space).
+      grid: include the grid's occupancy term (eqs. 2-3 with the swept free space). Off by
+        default: the replays already say where the hand could pass at each turn, with the
+        robot's and the object's exact geometry, and the grid says it again in 5 mm cells,
+        whose footprint changes cell by cell as the pose turns (steps of 0.2-0.5 nats per
+        degree, as large as the replays' signal; session 11 in
+        ``experiments/results/evaluate/README.md``).
     """
 
     range_deg: float = 12.0
@@ -78,7 +84,7 @@ class TurnSearch:
     eps: float = 0.05
     keep_nats: float = 3.0
     view: bool = True
-    grid: bool = True
+    grid: bool = False
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.range_deg) and 0.0 < self.range_deg <= 90.0):
@@ -110,8 +116,9 @@ class TurnSearchResult:
       offsets_deg: ``[N]`` the turns searched.
       log_lik: ``[N]`` the total score of each turn (NaN where skipped).
       check: ``[N]`` its physics term, ``sum_k log p(s_k | replay)``.
-      view, grid: ``[N]`` its view and grid terms, each less its largest value (zeros where
-        not included).
+      view, grid: ``[N]`` the view and grid terms, each less its largest value, computed
+        whenever ``evidence`` is given (the view's where it holds one) and included in
+        ``log_lik`` as ``TurnSearch.view`` / ``grid`` say; zeros otherwise.
       stops: ``[K, N]`` the replayed stop (fractional waypoints, ``T``: completed) of each
         action at each turn.
       kept: ``(first, last)`` indices of the run averaged.
@@ -231,15 +238,14 @@ def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeome
     if evidence is not None:
         x = jnp.asarray(poses, jnp.float32)
         x = se3.make_pose(se3.position(x), se3.quat_normalize(se3.quaternion(x)))
-        if config.view:
+        if evidence.view is not None:
             view = np.asarray(refine.view_log_score(x, evidence.view), np.float64)
             view = view - np.max(view)
-        if config.grid:
-            grid = np.asarray(refine.footprint_log_ratio(
-                x, evidence.collision_points, evidence.cell_log_ratio, evidence.spec),
-                np.float64)
-            grid = grid - np.max(grid)
-    score = check + view + grid
+        # The grid term is computed (and reported) even where the score leaves it out.
+        grid = np.asarray(refine.footprint_log_ratio(
+            x, evidence.collision_points, evidence.cell_log_ratio, evidence.spec), np.float64)
+        grid = grid - np.max(grid)
+    score = check + config.view * view + config.grid * grid
     lo, hi = _kept_run(score, config.keep_nats)
     w = np.exp(score[lo:hi + 1] - score[lo:hi + 1].max())
     offset = float(np.sum(w * offsets[lo:hi + 1]) / np.sum(w))

@@ -98,6 +98,13 @@ def test_file_driven_loop_gives_the_run_belief(sim, tmp_path):
                                                                       rel=1e-5)
     np.testing.assert_array_equal(s.log_w, res.snapshots[-1].log_w)
     np.testing.assert_array_equal(s.log_odds, res.occupancy_final)
+    # The last update's estimate is the run's: both turn the belief's estimate by the turn
+    # search (on by default) over every executed action, with the same view and key.
+    rec = s.meta["history"][-1]
+    assert res.turn_search is not None and res.turn_search.skipped is None
+    assert rec["turn_search"]["offset_deg"] == pytest.approx(res.turn_search.offset_deg,
+                                                             abs=1e-6)
+    np.testing.assert_allclose(rec["estimate_pose_table"], res.final.estimate, atol=1e-6)
     # The outcome just applied is stale now.
     assert cli.main(["update", str(folder), str(out)]) == 2
     # A further plan says whether nbpe run stopped because the pose was known.

@@ -16,7 +16,7 @@ from nbpe.turn_search import TurnSearch, _kept_run, search_turn, turned_poses
 
 TINY = dict(n_hypotheses=16, n_points=80, n_candidates=8, n_waypoints=8, prior_steps=30,
             max_actions=1, entropy_threshold=0.0, spread_stop=None, look_again=None)
-SMALL_SEARCH = TurnSearch(range_deg=6.0, step_deg=2.0)
+SMALL_SEARCH = TurnSearch(range_deg=6.0, step_deg=2.0, grid=True)  # every term
 
 
 def _random_pose(rng):
@@ -100,7 +100,8 @@ def test_score_is_the_check_likelihood_of_replays_plus_view_and_grid(tiny_step):
     true = np.asarray(default_scene().object_pose, np.float64)
     start = turned_poses(true, w.symmetries[0].center, [0, 0, 1], [4.0])[0]
     key = jax.random.PRNGKey(3)
-    res = pipe.search_turn(state, view, start, [plan.action], [outcome], key=key)
+    res = pipe.search_turn(state, view, start, [plan.action],
+                           [(outcome.stop_time, outcome.stop_progress)], key=key)
     assert res.skipped is None and res.replays == SMALL_SEARCH.offsets_deg.size
     poses = turned_poses(start, w.symmetries[0].center, [0, 0, 1], res.offsets_deg)
     quiet = physics_check._quiet(pipe.config.execute)
@@ -145,7 +146,17 @@ def test_physics_alone_ignores_the_view(tiny_step):
     res = search_turn(true, model=w.model, geom=w.geom, params=w.params,
                       actions=[plan.action], stops=[(outcome.stop_time, outcome.stop_progress)],
                       symmetry=w.symmetries[0], config=cfg, exec_config=pipe.config.execute)
-    assert np.all(res.view == 0.0) and np.all(res.grid == 0.0)
+    assert np.all(res.view == 0.0) and np.all(res.grid == 0.0)  # no evidence given
+    np.testing.assert_allclose(res.log_lik, res.check)
+    # The default leaves the grid out of the score but reports it.
+    default = TurnSearch(range_deg=6.0, step_deg=2.0)
+    assert default.view and not default.grid
+    ev = refine.evidence(None, state.log_odds, w.collisions[0], w.spec, pipe.config.sensor)
+    res = search_turn(true, model=w.model, geom=w.geom, params=w.params,
+                      actions=[plan.action], stops=[(outcome.stop_time, outcome.stop_progress)],
+                      symmetry=w.symmetries[0], evidence=ev, config=default,
+                      exec_config=pipe.config.execute)
+    assert np.all(res.view == 0.0) and np.max(res.grid) == 0.0
     np.testing.assert_allclose(res.log_lik, res.check)
     with pytest.raises(ValueError, match="stops"):
         search_turn(true, model=w.model, geom=w.geom, params=w.params, actions=[plan.action],

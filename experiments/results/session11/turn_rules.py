@@ -44,7 +44,10 @@ RULES = {
     "estimator (no search)": None,
     "view+grid+check, 3 nats": dict(),
     "grid+check, 3 nats": dict(view=False),
+    "view+check, 3 nats": dict(grid=False),
     "check alone": dict(view=False, grid=False),
+    "view+check, 2 nats": dict(grid=False, keep=2.0),
+    "view+check, 5 nats": dict(grid=False, keep=5.0),
     "view+grid+check, bounded": dict(bounded=True),
     "grid+check, bounded": dict(view=False, bounded=True),
 }
