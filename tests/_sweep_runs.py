@@ -1,5 +1,12 @@
 """Kill-and-resume runs of the experiment scripts (their resume tests share this).
 
+``tests/test_evaluate_script.py`` kills a real ``evaluate.py`` process after its first trial
+(:func:`run_until_first_trial`). The other scripts' resume tests start from the log such a
+kill leaves, made in this process (:func:`log_of_first_trial`: a complete run whose log is
+cut back to its first line; ``nbpe.trials`` appends a trial's line whole or not at all, which
+``tests/test_trials.py`` checks), and test each script's own resume path from it, without a
+second interpreter's start-up and compile.
+
 The tests wait on events (a trial line in the log, the process's exit), never on a fixed time;
 the limits only catch a hang, so they are generous: a cold compile cache on a loaded 2-core
 machine takes many minutes for the first trial. ``NBPE_TEST_WAIT_S`` overrides them. Hitting a
@@ -77,3 +84,16 @@ def run_to_end(cmd: Sequence[str], *, cwd: os.PathLike, env: Mapping[str, str],
         pytest.fail(f"{' '.join(map(str, cmd[:3]))} ... did not finish within the {limit:.0f} s "
                     f"limit (a loaded machine or a cold compile cache; raise "
                     f"NBPE_TEST_WAIT_S); output:\n{out[-3000:]}")
+
+
+def log_of_first_trial(main, argv: Sequence[str], log: pathlib.Path) -> list[str]:
+    """Run ``main(argv)`` in this process to its end, then cut its trial ``log`` back to the
+    first line: the log a process killed during its second trial leaves. Returns that line
+    (in a list); fails the test if the run logged fewer than two trials."""
+    assert main(list(argv)) == 0
+    lines = log_lines(log)
+    if len(lines) < 2:
+        pytest.fail(f"{log} holds {len(lines)} trial(s) after a complete run; the resume "
+                    "test needs two")
+    log.write_text(lines[0] + "\n")
+    return lines[:1]

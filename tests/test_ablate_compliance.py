@@ -17,7 +17,7 @@ import types
 import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from _sweep_runs import log_lines, run_until_first_trial  # noqa: E402
+from _sweep_runs import log_lines, log_of_first_trial  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 EXP = ROOT / "experiments"
@@ -91,17 +91,13 @@ def test_actions_to_threshold_and_record() -> None:
 
 
 def test_quick_sweep_resumes_after_kill(tmp_path: pathlib.Path) -> None:
+    """From the log a run killed during its second trial leaves (``_sweep_runs``), the rerun
+    keeps the first trial's line and appends the other."""
     out = tmp_path / "sweep"
     cmd = [sys.executable, str(EXP / "ablate_compliance.py"), "--quick", "--seeds", "1",
            *TINY_FLAGS, "--out", str(out), "--no-progress"]
     log = out / "trials.jsonl"
-    first, stdout = run_until_first_trial(cmd + ["--no-figures"], log, cwd=ROOT, env=_env())
-    assert len(first) >= 1, f"no trial finished; output:\n{stdout[-3000:]}"
-    if len(first) == 2:
-        pytest.skip("both trials finished before the kill; the resume was not exercised")
-
-    # The rerun reads only what the killed process left on disk (the log), so it runs in this
-    # process: the same resume path without a second interpreter's start-up.
+    first = log_of_first_trial(_load().main, cmd[2:] + ["--no-figures"], log)
     assert _load().main(cmd[2:]) == 0
     final = log_lines(log)
     assert len(final) == 2 and final[0] == first[0]  # kept byte for byte, not rerun

@@ -15,7 +15,12 @@ import sys
 import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from _sweep_runs import log_lines, run_to_end, run_until_first_trial  # noqa: E402
+from _sweep_runs import (  # noqa: E402
+    log_lines,
+    log_of_first_trial,
+    run_to_end,
+    run_until_first_trial,
+)
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 EXP = ROOT / "experiments"
@@ -33,19 +38,13 @@ def _env(tmp_path: pathlib.Path) -> dict[str, str]:
 
 
 def test_planner_sweep_resumes_after_kill(tmp_path: pathlib.Path) -> None:
+    """From the log a run killed during its second trial leaves (``_sweep_runs``), the rerun
+    keeps the first trial's line and appends the other."""
     out = tmp_path / "sweep"
     cmd = [sys.executable, str(EXP / "ablate_planners.py"), "--tiny", "--seeds", "1",
            "--out", str(out), "--no-progress"]
     log = out / "trials.jsonl"
-    first, stdout = run_until_first_trial(cmd + ["--no-figures"], log, cwd=ROOT,
-                                          env=_env(tmp_path))
-    assert len(first) >= 1, f"the sweep exited before a trial finished; output:\n{stdout[-3000:]}"
-    if len(first) == 2:
-        pytest.skip("both trials finished before the kill; the resume was not exercised")
-    assert len(first) == 1
-
-    # The rerun reads only what the killed process left on disk (the log), so it runs in this
-    # process: the same resume path without a second interpreter's start-up.
+    first = log_of_first_trial(_load("ablate_planners").main, cmd[2:] + ["--no-figures"], log)
     assert _load("ablate_planners").main(cmd[2:]) == 0
     final = log_lines(log)
     assert len(final) == 2

@@ -324,40 +324,31 @@ def test_multi_episode_is_deterministic_for_a_seed(tiny_episode):
 
 def test_multi_object_sweep_resumes_after_kill(tmp_path):
     """``experiments/multi_object.py --tiny`` (mug + box, joint gain under both measurement
-    models: 2 trials) is killed once the first trial is logged, then rerun: the first line is
-    kept byte for byte and the second appended; summary and figures are written."""
+    models: 2 trials) rerun from the log of a run killed after its first trial: the first line
+    is kept byte for byte and the second appended; summary and figures are written."""
     import json
-    import os
     import pathlib
     import sys
 
     root = pathlib.Path(__file__).resolve().parents[1]
-    env = dict(os.environ, JAX_PLATFORMS="cpu", MPLBACKEND="Agg",
-               JAX_COMPILATION_CACHE_DIR=os.environ.get(
-                   "NBPE_JAX_CACHE", str(pathlib.Path.home() / ".cache" / "nbpe-jax")),
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5")
     out = tmp_path / "sweep"
     log = out / "trials.jsonl"
     cmd = [sys.executable, str(root / "experiments" / "multi_object.py"), "--tiny", "--out",
            str(out), "--no-progress"]
 
     sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-    from _sweep_runs import log_lines, run_until_first_trial
+    from _sweep_runs import log_lines, log_of_first_trial
 
     def lines():
         return log_lines(log)
 
-    first, stdout = run_until_first_trial(cmd + ["--no-figures"], log, cwd=root, env=env)
-    assert len(first) >= 1, f"no trial finished; output:\n{stdout[-3000:]}"
-    if len(first) == 2:
-        pytest.skip("both trials finished before the kill; the resume was not exercised")
-    # The rerun reads only what the killed process left on disk (the log), so it runs in this
-    # process: the same resume path without a second interpreter's start-up.
     sys.path.insert(0, str(root / "experiments"))
     try:
         import multi_object
     finally:
         sys.path.remove(str(root / "experiments"))
+    # From the log a run killed during its second trial leaves (``_sweep_runs``).
+    first = log_of_first_trial(multi_object.main, cmd[2:] + ["--no-figures"], log)
     assert multi_object.main(cmd[2:]) == 0
     final = lines()
     assert len(final) == 2 and final[0] == first[0]

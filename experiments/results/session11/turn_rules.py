@@ -52,10 +52,14 @@ RULES = {
     "grid+check, bounded": dict(view=False, bounded=True),
 }
 
-rows = []
+rows = {}
 for d in sys.argv[1:]:
-    for f in sorted(pathlib.Path(d).glob("**/trials.jsonl")):
-        rows += [json.loads(line) for line in f.read_text().splitlines() if line.strip()]
+    for f in sorted(pathlib.Path(d).glob("**/trials.jsonl")):  # workers' logs and merged ones
+        for line in f.read_text().splitlines():
+            if line.strip():
+                r = json.loads(line)
+                rows[(d, r["trial_id"])] = r
+rows = list(rows.values())
 rows.sort(key=lambda r: (r["setting"], r["params"]["seed"]))
 print(f"{len(rows)} trials")
 for name, rule in RULES.items():
