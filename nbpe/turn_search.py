@@ -4,8 +4,8 @@ scored by physics' replays of every executed action.
 After a few actions the belief's weight sits on a handful of the prior's particles, a few
 degrees apart, and the estimate can be no finer than they are: on the default scene the
 seeds that end 5-8 deg off have most of their weight within 15 deg of the truth but no
-particle within 4 deg of it (``experiments/results/session11``). The evidence itself is
-finer. The stop of an action, measured at the control step the rule tripped at
+particle within 4 deg of it (``experiments/results/evaluate/README.md``, session 11). The
+evidence itself is finer. The stop of an action, measured at the control step the rule tripped at
 (``Outcome.stop_progress``, 1/25 of a waypoint), moves with the object's turn about the
 vertical by about a waypoint per 5 deg where the hand meets the mug's handle, and physics
 reproduces it: replayed at poses turned 1 deg apart around the truth, the replays' stops

@@ -11,7 +11,11 @@ centroid by -15..15 deg around the true pose (and around the reported estimate),
     the final grid);
   * the belief's weight per 1-deg bin of yaw offset from the truth.
 
-    PYTHONPATH=$PWD python experiments/results/session11/diagnose_yaw.py SEED [OUT.json]
+Run at c4954d4 (the turn search was off by default then) for seeds 4 and 15: ``diag4.log``,
+``diag15.log`` and their JSON beside this file.
+
+    PYTHONPATH=$PWD python \
+        experiments/results/evaluate/session11/diagnose_yaw/diagnose_yaw.py SEED [OUT.json]
 """
 
 import json

@@ -9,7 +9,7 @@ is about the vertical through the centroid, so the position error is unchanged; 
 error is split into a tilt and a yaw, small angles, from the errors before and after the
 logged turn). An estimate to choose a rule by: the chosen one is then run for real.
 
-    python experiments/results/session11/turn_rules.py RUN_DIR [RUN_DIR ...]
+    python experiments/results/evaluate/session11/turn_rules.py RUN_DIR [RUN_DIR ...]
 """
 
 import json
