@@ -8,9 +8,11 @@ import pytest
 
 from nbpe import cli, episode, gain, pipeline, report, se3
 from nbpe.scene import default_scene
+from nbpe.turn_search import TurnSearch
 
 TINY = dict(n_hypotheses=32, n_points=120, n_candidates=16, n_waypoints=12, prior_steps=60,
-            max_actions=2, entropy_threshold=0.05)
+            max_actions=2, entropy_threshold=0.05,
+            turn_search=TurnSearch(range_deg=4.0, step_deg=2.0))  # a small search
 
 
 @pytest.fixture(scope="module")

@@ -23,9 +23,11 @@ from nbpe.physics_check import (
     stop_log_likelihood,
 )
 from nbpe.scene import default_scene
+from nbpe.turn_search import TurnSearch
 
 TINY = dict(n_hypotheses=16, n_points=80, n_candidates=8, n_waypoints=8, prior_steps=30,
-            max_actions=1, entropy_threshold=0.0, spread_stop=None, look_again=None)
+            max_actions=1, entropy_threshold=0.0, spread_stop=None, look_again=None,
+            turn_search=TurnSearch(range_deg=4.0, step_deg=2.0))  # a small search
 
 
 @pytest.mark.parametrize("sigma", [0.0, 1.5])
