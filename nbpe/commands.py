@@ -116,8 +116,8 @@ def _npy_bytes(arr: np.ndarray) -> bytes:
 def _belief_summary(pipe: Any, state: Any, world_from_table: np.ndarray,
                     searched: Any = None) -> dict[str, Any]:
     """The estimate (``EpisodeConfig.estimator``; ``searched``: refined by that turn search,
-    ``nbpe.turn_search.TurnSearchResult``) and the best pose (table and world frame),
-    entropy, ESS, spread of a loop state."""
+    ``nbpe.turn_search.TurnSearchResult``, or why it could not run) and the best pose (table
+    and world frame), entropy, ESS, spread of a loop state."""
     from nbpe import belief as belief_mod
     from nbpe import se3
     from nbpe.episode import estimate as estimate_pose
@@ -133,7 +133,9 @@ def _belief_summary(pipe: Any, state: Any, world_from_table: np.ndarray,
     best = np.asarray(belief_mod.best_pose(b), np.float64)
     est = np.asarray(estimate_pose(b, symmetry, pipe.config.estimator), np.float64)
     turn = None
-    if searched is not None:
+    if isinstance(searched, str):  # the search could not run: why
+        turn = {"skipped": searched}
+    elif searched is not None:
         turn = {"offset_deg": float(searched.offset_deg),
                 "kept_deg": [float(searched.offsets_deg[i]) for i in searched.kept],
                 "replays": int(searched.replays), "wall_s": float(searched.wall_s),
@@ -444,7 +446,12 @@ def update_step(folder: str | pathlib.Path, outcome: str | pathlib.Path | dict[s
               "new_cloud": cloud_view is not None}
     searched = None
     if pipe.config.turn_search is not None:
-        searched = _search_turn(pipe, new, saved, [*saved.meta["history"], record])
+        records = [*saved.meta["history"], record]
+        if all("plan_npz" in r for r in records):
+            searched = _search_turn(pipe, new, saved, records)
+        else:  # a state folder an older nbpe began: its first plans were not kept
+            searched = ("the first steps' plans were not kept (the state folder was begun by "
+                        "an older nbpe)")
     record.update(_belief_summary(pipe, new, saved.world_from_table, searched))
     return state_mod.save_update(saved, poses=new.belief.poses, log_w=new.belief.log_w,
                                  log_odds=new.log_odds, record=record,

@@ -296,3 +296,41 @@ def test_update_with_a_new_cloud(sim, tmp_path):
     assert after.meta["history"][-1]["new_cloud"] is True
     # The same view again makes its free cells freer (log-odds only go down there).
     assert np.sum(after.log_odds < before.log_odds - 1e-6) > 100
+
+
+def test_update_turns_the_estimate_and_copes_with_an_older_state(sim, tmp_path):
+    """Each update turns the estimate (``EpisodeConfig.turn_search``, on by default) over the
+    actions executed so far; a state folder without ``view.npz`` searches without the view
+    term, and one whose history does not name its plans' arrays (begun by an older nbpe)
+    updates as before, saying why the search did not run."""
+    folder = tmp_path / "state"
+    shutil.copytree(sim["root"] / "state", folder)
+    meta = json.loads((folder / state.STATE_FILE).read_text())
+    assert meta["view"]["file"] == state.VIEW_FILE and (folder / state.VIEW_FILE).is_file()
+    del meta["view"]
+    (folder / state.STATE_FILE).write_text(json.dumps(meta))
+
+    def update_completed():
+        doc = commands.plan_step(folder)
+        outcome = {"plan_id": doc["plan_id"], "stop_time": doc["n_waypoints"],
+                   "reason": "completed", "q_arm": [w["arm_joints"] for w in doc["waypoints"]]}
+        return commands.update_step(folder, outcome).meta["history"][-1]
+
+    rec = update_completed()
+    assert rec["plan_npz"] == "plan-0000.npz" and rec["stop_progress"] is None
+    turn = rec["turn_search"]
+    assert turn["skipped"] is None and turn["replays"] == 25
+    # The estimate is the estimator's pose turned by the search's offset.
+    from scipy.spatial.transform import Rotation
+
+    a, b = (Rotation.from_quat(np.asarray(p[3:])[[1, 2, 3, 0]])
+            for p in (rec["estimate_pose_table"], turn["estimator_pose_table"]))
+    assert np.degrees((a * b.inv()).magnitude()) == pytest.approx(abs(turn["offset_deg"]),
+                                                                  abs=1e-3)
+    meta = json.loads((folder / state.STATE_FILE).read_text())
+    for key in ("plan_npz", "plan_npz_sha256"):
+        del meta["history"][0][key]
+    (folder / state.STATE_FILE).write_text(json.dumps(meta))
+    rec = update_completed()
+    assert "older nbpe" in rec["turn_search"]["skipped"]
+    assert rec["estimate_pose_table"] is not None
