@@ -63,7 +63,7 @@ from nbpe.validation import make_c_rollout
 
 __all__ = ["PhysicsCheck", "PhysicsCheckResult", "PhysicsPlanning", "PushCheck",
            "check_outcome", "check_outcome_table", "expected_check_gain", "physics_gains",
-           "predicted_push", "push_refused", "stop_log_likelihood"]
+           "predicted_push", "push_refused", "replay_config", "stop_log_likelihood"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -227,7 +227,7 @@ def stop_log_likelihood(observed_stop: float, physics_stop: Any, n_waypoints: in
     return np.where(stopped, np.log(eps + (1.0 - eps) * close), np.log(eps))
 
 
-def _quiet(exec_config: ExecConfig) -> ExecConfig:
+def replay_config(exec_config: ExecConfig) -> ExecConfig:
     """The executor's settings without measurement noise: a replay is physics' answer at a
     hypothesis, not a second noisy measurement."""
     return dataclasses.replace(exec_config, ft_noise_force=0.0, ft_noise_torque=0.0,
@@ -300,7 +300,7 @@ def check_outcome(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
         raise ValueError("check_outcome: every hypothesis has zero weight")
     w = np.exp(np.asarray(log_normalize(belief.log_w), np.float64))
     chosen = _choose(w, config.top_k, config.mass)
-    quiet = _quiet(exec_config)
+    quiet = replay_config(exec_config)
     # The validation's C rollout: the executor itself, one fresh MjData per hypothesis.
     rollout = make_c_rollout(model, geom, params, quiet)
     one = jax.tree.map(lambda x: np.asarray(x)[None], action_one)
@@ -392,7 +392,7 @@ def physics_gains(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
     n = int(np.shape(actions.q_arm)[0])
     w = np.exp(np.asarray(log_normalize(belief.log_w), np.float64))
     chosen = _choose(w, planning.top_k, config.mass)
-    quiet = _quiet(exec_config)
+    quiet = replay_config(exec_config)
     rollout = make_c_rollout(model, geom, params, quiet)
     poses = np.asarray(belief.poses, np.float64)[chosen]
     acts = jax.tree.map(np.asarray, actions)
@@ -436,7 +436,7 @@ def _replay_pushes(belief, model, geom, params, action_one, config, exec_config,
     known (the displacements not replayed are NaN, and ``share`` is then only decisive)."""
     w = np.exp(np.asarray(log_normalize(belief.log_w), np.float64))
     chosen = _choose(w, config.top_k, 1.0)
-    quiet = _quiet(exec_config)
+    quiet = replay_config(exec_config)
     jnt = model.body("object").jntadr[0]
     qadr, vadr = int(model.jnt_qposadr[jnt]), int(model.jnt_dofadr[jnt])
     one = jax.tree.map(np.asarray, action_one)

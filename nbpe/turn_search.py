@@ -172,7 +172,7 @@ def _kept_run(score: np.ndarray, keep_nats: float) -> tuple[int, int]:
 
 def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeometry,
                 params: SynergyParams, actions: Sequence[Actions],
-                stops: Sequence[tuple[int, float]], symmetry: se3.Symmetry,
+                stops: Sequence[tuple[int, float | None]], symmetry: se3.Symmetry,
                 evidence: refine.Evidence | None = None,
                 config: TurnSearch = TurnSearch(),
                 exec_config: ExecConfig = ExecConfig()) -> TurnSearchResult:
@@ -218,9 +218,7 @@ def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeome
         if abs(float(axis @ up)) > np.cos(np.radians(1.0)):
             return unchanged("the object is a body of revolution about the vertical")
     poses = turned_poses(est, symmetry.center, up, offsets)
-    quiet = dataclasses.replace(exec_config, ft_noise_force=0.0, ft_noise_torque=0.0,
-                                joint_noise=0.0)
-    rollout = make_c_rollout(model, geom, params, quiet)
+    rollout = make_c_rollout(model, geom, params, physics_check.replay_config(exec_config))
     score = np.zeros(n)
     replayed = np.zeros((len(actions), n))
     for k, (action, (stop_time, progress)) in enumerate(zip(actions, stops, strict=True)):

@@ -104,7 +104,7 @@ def test_score_is_the_check_likelihood_of_replays_plus_view_and_grid(tiny_step):
                            [(outcome.stop_time, outcome.stop_progress)], key=key)
     assert res.skipped is None and res.replays == SMALL_SEARCH.offsets_deg.size
     poses = turned_poses(start, w.symmetries[0].center, [0, 0, 1], res.offsets_deg)
-    quiet = physics_check._quiet(pipe.config.execute)
+    quiet = physics_check.replay_config(pipe.config.execute)
     rollout = validation.make_c_rollout(w.model, w.geom, w.params, quiet)
     one = jax.tree.map(lambda x: np.asarray(x)[None], plan.action)
     rep = rollout(one, np.zeros(len(poses), np.int64), poses)

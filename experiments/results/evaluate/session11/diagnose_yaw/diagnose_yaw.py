@@ -80,7 +80,7 @@ def turned(pose, deg):
 
 
 offsets = np.arange(-15, 16, 1.0)
-rollout = make_c_rollout(w.model, w.geom, w.params, physics_check._quiet(cfg.execute))
+rollout = make_c_rollout(w.model, w.geom, w.params, physics_check.replay_config(cfg.execute))
 view_ev = refine.view_evidence(w.surfaces[0], record["view"], key=jax.random.PRNGKey(7))
 ev = refine.evidence(view_ev, state.log_odds, w.collisions[0], w.spec, cfg.sensor)
 rows = {}
