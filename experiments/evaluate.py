@@ -423,6 +423,7 @@ def evaluation_record(result: Any) -> dict[str, Any]:
             "kept_deg": [float(result.turn_search.offsets_deg[i])
                          for i in result.turn_search.kept],
             "replays": result.turn_search.replays, "wall_s": result.turn_search.wall_s,
+            "reach_deg": result.turn_search.reach_deg,
             # Each turn's terms, so that other rules can be judged from the same run.
             "offsets_deg": result.turn_search.offsets_deg.tolist(),
             "check": result.turn_search.check.tolist(),

@@ -139,7 +139,7 @@ def _belief_summary(pipe: Any, state: Any, world_from_table: np.ndarray,
         turn = {"offset_deg": float(searched.offset_deg),
                 "kept_deg": [float(searched.offsets_deg[i]) for i in searched.kept],
                 "replays": int(searched.replays), "wall_s": float(searched.wall_s),
-                "skipped": searched.skipped,
+                "reach_deg": float(searched.reach_deg), "skipped": searched.skipped,
                 "estimator_pose_table": est.tolist()}
         est = np.asarray(searched.pose, np.float64)
     spread = belief_mod.pose_spread(b, symmetry)

@@ -421,10 +421,11 @@ class Pipeline:
                     actions: list[Actions], stops: list[tuple[int, float | None]], *,
                     key: Array) -> turn_search_mod.TurnSearchResult:
         """The reported ``estimate [7]`` refined by ``nbpe.turn_search.search_turn`` with
-        ``EpisodeConfig.turn_search``: turned about the vertical, each turn scored by the
-        view's eq. 1 (``view``, subsample ``key``; ``None``: no view term), the current grid
-        and physics' replays of the executed ``actions`` against their observed ``stops``
-        (``(stop_time, stop_progress)`` each; those since the belief was last built)."""
+        ``EpisodeConfig.turn_search``: turned about the vertical (no further than the
+        belief's rotation spread allows), each turn scored by the view's eq. 1 (``view``,
+        subsample ``key``; ``None``: no view term), the current grid and physics' replays of
+        the executed ``actions`` against their observed ``stops`` (``(stop_time,
+        stop_progress)`` each; those since the belief was last built)."""
         cfg = self.config
         if cfg.turn_search is None:
             raise ValueError("Pipeline.search_turn needs EpisodeConfig.turn_search (it is None)")
@@ -433,10 +434,11 @@ class Pipeline:
         view_ev = None if view is None else refine_mod.view_evidence(
             w.surfaces[0], view, key=key, config=cfg.prior_config())
         ev = refine_mod.evidence(view_ev, state.log_odds, w.collisions[0], w.spec, cfg.sensor)
+        spread = belief_mod.pose_spread(state.belief, w.symmetries[0])
         return turn_search_mod.search_turn(
             estimate, model=w.model, geom=w.geom, params=w.params, actions=actions,
-            stops=stops, symmetry=w.symmetries[0], evidence=ev, config=search,
-            exec_config=cfg.execute)
+            stops=stops, symmetry=w.symmetries[0], evidence=ev,
+            spread_deg=float(spread.rotation_deg), config=search, exec_config=cfg.execute)
 
     def relocalise(self, state: LoopState, view: sensing.DepthView,
                    motion: motion_mod.MotionEstimate, *, key: Array) -> LoopState:

@@ -14,7 +14,9 @@ agree with the observed ones best within a degree or two of it.
 So, once the loop has ended, the reported estimate ``x`` (``EpisodeConfig.estimator``) is
 turned about the vertical through its centroid (the resting pose's free rotation; the
 position of the centroid is kept) by the offsets ``d_i`` of a grid of ``step_deg`` over
-``+-range_deg``, and each turned pose ``x_i`` is scored by everything measured:
+``+-range_deg``, those no further than ``spread_factor`` times the belief's rotation spread
+(the search refines within the belief's own uncertainty), and each turned pose ``x_i`` is
+scored by everything measured:
 
     log pi(x_i) = log p(view | x_i) + sum_k log p(s_k | physics' stop at x_i, action k)
 
@@ -69,6 +71,14 @@ class TurnSearch:
       eps: the likelihood floor of a replay that disagrees altogether (``PhysicsCheck.eps``).
       keep_nats: the turns averaged are the contiguous run around the best one scoring within
         this of it.
+      spread_factor: turn the estimate no further than this many times the belief's
+        weighted rotation spread (``nbpe.belief.pose_spread``, modulo the object's
+        symmetries; at least two steps); turns beyond are neither replayed nor kept.
+        ``None``: the whole range. The search refines the estimate within the belief's own
+        uncertainty: the belief holds evidence its terms do not (the prior's full eq. 1
+        score, the grid), and where that has pinned the turn (a thin plate in view: a
+        spread of 2-3 deg) a broad, lopsided score over the whole range would pull the mean
+        off by a degree or two.
       view: include the view's eq. 1 term.
       grid: include the grid's occupancy term (eqs. 2-3 with the swept free space). Off by
         default: the replays already say where the hand could pass at each turn, with the
@@ -83,6 +93,7 @@ class TurnSearch:
     sigma: float = 0.5
     eps: float = 0.05
     keep_nats: float = 3.0
+    spread_factor: float | None = 1.5
     view: bool = True
     grid: bool = False
 
@@ -98,6 +109,18 @@ class TurnSearch:
             raise ValueError(f"TurnSearch.eps must lie in (0, 0.5), got {self.eps}")
         if not (np.isfinite(self.keep_nats) and self.keep_nats >= 0):
             raise ValueError(f"TurnSearch.keep_nats must be >= 0, got {self.keep_nats}")
+        if self.spread_factor is not None and not (np.isfinite(self.spread_factor)
+                                                   and self.spread_factor > 0):
+            raise ValueError(f"TurnSearch.spread_factor must be positive or None, got "
+                             f"{self.spread_factor}")
+
+    def reach_deg(self, spread_deg: float | None) -> float:
+        """The largest turn searched (deg) for a belief of rotation spread ``spread_deg``
+        (``None``: unknown, the whole range)."""
+        if self.spread_factor is None or spread_deg is None or not np.isfinite(spread_deg):
+            return self.range_deg
+        return float(min(self.range_deg, max(self.spread_factor * spread_deg,
+                                             2.0 * self.step_deg)))
 
     @property
     def offsets_deg(self) -> np.ndarray:
@@ -114,13 +137,15 @@ class TurnSearchResult:
       pose: ``[7]`` the refined estimate (position + wxyz).
       offset_deg: its turn from the estimate searched from (deg).
       offsets_deg: ``[N]`` the turns searched.
-      log_lik: ``[N]`` the total score of each turn (NaN where skipped).
+      log_lik: ``[N]`` the total score of each turn (NaN where skipped; ``-inf`` beyond the
+        reach).
+      reach_deg: the largest turn searched (``TurnSearch.reach_deg``).
       check: ``[N]`` its physics term, ``sum_k log p(s_k | replay)``.
       view, grid: ``[N]`` the view and grid terms, each less its largest value, computed
         whenever ``evidence`` is given (the view's where it holds one) and included in
         ``log_lik`` as ``TurnSearch.view`` / ``grid`` say; zeros otherwise.
       stops: ``[K, N]`` the replayed stop (fractional waypoints, ``T``: completed) of each
-        action at each turn.
+        action at each turn (NaN beyond the reach).
       kept: ``(first, last)`` indices of the run averaged.
       replays: replays run.
       wall_s: seconds spent.
@@ -131,6 +156,7 @@ class TurnSearchResult:
     offset_deg: float
     offsets_deg: np.ndarray
     log_lik: np.ndarray
+    reach_deg: float
     check: np.ndarray
     view: np.ndarray
     grid: np.ndarray
@@ -174,6 +200,7 @@ def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeome
                 params: SynergyParams, actions: Sequence[Actions],
                 stops: Sequence[tuple[int, float | None]], symmetry: se3.Symmetry,
                 evidence: refine.Evidence | None = None,
+                spread_deg: float | None = None,
                 config: TurnSearch = TurnSearch(),
                 exec_config: ExecConfig = ExecConfig()) -> TurnSearchResult:
     """Refine ``estimate [7]`` by the turn search (module docstring).
@@ -188,6 +215,8 @@ def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeome
       symmetry: the object's symmetries; its ``center`` is the point the turn keeps in place.
       evidence: the view + grid evidence on the final grid (``nbpe.refine.evidence``);
         ``None``: physics' stops alone (``config.view`` / ``grid`` pick the terms).
+      spread_deg: the belief's rotation spread (deg), which bounds the turns searched
+        (``TurnSearch.spread_factor``); ``None``: the whole range.
       exec_config: the executor's settings (replayed without measurement noise).
     Returns:
       :class:`TurnSearchResult`; with no action, or a body of revolution about the vertical,
@@ -206,7 +235,8 @@ def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeome
 
     def unchanged(why: str) -> TurnSearchResult:
         return TurnSearchResult(pose=est, offset_deg=0.0, offsets_deg=offsets,
-                                log_lik=np.full(n, np.nan), check=np.zeros(n),
+                                log_lik=np.full(n, np.nan), reach_deg=0.0,
+                                check=np.zeros(n),
                                 view=np.zeros(n), grid=np.zeros(n),
                                 stops=np.zeros((len(actions), n)), kept=(n // 2, n // 2),
                                 replays=0, wall_s=time.perf_counter() - t0, skipped=why)
@@ -219,19 +249,20 @@ def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeome
             return unchanged("the object is a body of revolution about the vertical")
     poses = turned_poses(est, symmetry.center, up, offsets)
     rollout = make_c_rollout(model, geom, params, physics_check.replay_config(exec_config))
-    score = np.zeros(n)
-    replayed = np.zeros((len(actions), n))
+    reach = config.reach_deg(spread_deg)
+    inside = np.abs(offsets) <= reach + 1e-9
+    check = np.where(inside, 0.0, -np.inf)
+    replayed = np.full((len(actions), n), np.nan)
     for k, (action, (stop_time, progress)) in enumerate(zip(actions, stops, strict=True)):
         t_n = int(np.shape(action.q_arm)[0])
         if not 0 <= int(stop_time) <= t_n:
             raise ValueError(f"search_turn: stop {stop_time} of action {k} outside [0, {t_n}]")
         one = jax.tree.map(lambda x: np.asarray(x)[None], action)
-        rep = rollout(one, np.zeros(n, np.int64), poses)
-        replayed[k] = np.asarray(rep.stop_progress, np.float64)
+        rep = rollout(one, np.zeros(int(inside.sum()), np.int64), poses[inside])
+        replayed[k, inside] = np.asarray(rep.stop_progress, np.float64)
         observed = float(stop_time) if progress is None else float(progress)
-        score += physics_check.stop_log_likelihood(observed, replayed[k], t_n, eps=config.eps,
-                                                   sigma=config.sigma)
-    check = score.copy()
+        check[inside] += physics_check.stop_log_likelihood(
+            observed, replayed[k, inside], t_n, eps=config.eps, sigma=config.sigma)
     view, grid = np.zeros(n), np.zeros(n)
     if evidence is not None:
         x = jnp.asarray(poses, jnp.float32)
@@ -249,5 +280,7 @@ def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeome
     offset = float(np.sum(w * offsets[lo:hi + 1]) / np.sum(w))
     pose = turned_poses(est, symmetry.center, up, np.array([offset]))[0]
     return TurnSearchResult(pose=pose, offset_deg=offset, offsets_deg=offsets, log_lik=score,
-                            check=check, view=view, grid=grid, stops=replayed, kept=(lo, hi),
-                            replays=n * len(actions), wall_s=time.perf_counter() - t0)
+                            reach_deg=reach, check=check, view=view, grid=grid,
+                            stops=replayed, kept=(lo, hi),
+                            replays=int(inside.sum()) * len(actions),
+                            wall_s=time.perf_counter() - t0)

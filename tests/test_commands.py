@@ -13,6 +13,7 @@ import pytest
 from nbpe import cli, commands, episode, execute, measured, state
 from nbpe import scene as scene_mod
 from nbpe.pipeline import Outcome, Pipeline
+from nbpe.turn_search import TurnSearch
 
 SEED = 3
 SIZES = dict(n_hypotheses=8, n_points=50, n_candidates=8, n_waypoints=8, prior_steps=20,
@@ -319,7 +320,9 @@ def test_update_turns_the_estimate_and_copes_with_an_older_state(sim, tmp_path):
     rec = update_completed()
     assert rec["plan_npz"] == "plan-0000.npz" and rec["stop_progress"] is None
     turn = rec["turn_search"]
-    assert turn["skipped"] is None and turn["replays"] == 25
+    assert turn["skipped"] is None and 0 < turn["reach_deg"] <= 12.0
+    offsets = TurnSearch().offsets_deg
+    assert turn["replays"] == int(np.sum(np.abs(offsets) <= turn["reach_deg"] + 1e-9))
     # The estimate is the estimator's pose turned by the search's offset.
     from scipy.spatial.transform import Rotation
 

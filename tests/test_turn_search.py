@@ -16,7 +16,8 @@ from nbpe.turn_search import TurnSearch, _kept_run, search_turn, turned_poses
 
 TINY = dict(n_hypotheses=16, n_points=80, n_candidates=8, n_waypoints=8, prior_steps=30,
             max_actions=1, entropy_threshold=0.0, spread_stop=None, look_again=None)
-SMALL_SEARCH = TurnSearch(range_deg=6.0, step_deg=2.0, grid=True)  # every term
+# Every term, over the whole range.
+SMALL_SEARCH = TurnSearch(range_deg=6.0, step_deg=2.0, grid=True, spread_factor=None)
 
 
 def _random_pose(rng):
@@ -71,7 +72,8 @@ def test_offsets_are_symmetric_and_include_zero():
 
 @pytest.mark.parametrize("bad", [dict(range_deg=0.0), dict(range_deg=120.0), dict(step_deg=0.0),
                                  dict(range_deg=2.0, step_deg=3.0), dict(sigma=0.0),
-                                 dict(eps=0.0), dict(eps=0.5), dict(keep_nats=-1.0)])
+                                 dict(eps=0.0), dict(eps=0.5), dict(keep_nats=-1.0),
+                                 dict(spread_factor=0.0), dict(spread_factor=float("nan"))])
 def test_config_refuses_bad_values(bad):
     with pytest.raises(ValueError):
         TurnSearch(**bad)
@@ -136,6 +138,35 @@ def test_score_is_the_check_likelihood_of_replays_plus_view_and_grid(tiny_step):
     np.testing.assert_allclose(
         res.pose, turned_poses(start, w.symmetries[0].center, [0, 0, 1], [mean])[0],
         atol=1e-12)
+
+
+def test_reach_follows_the_belief_spread():
+    cfg = TurnSearch(range_deg=12.0, step_deg=1.0, spread_factor=1.5)
+    assert cfg.reach_deg(4.0) == 6.0
+    assert cfg.reach_deg(0.1) == 2.0  # at least two steps
+    assert cfg.reach_deg(60.0) == 12.0 and cfg.reach_deg(None) == 12.0
+    assert TurnSearch(spread_factor=None).reach_deg(1.0) == TurnSearch().range_deg
+
+
+def test_turns_beyond_the_reach_are_neither_replayed_nor_kept(tiny_step):
+    pipe, state, view, plan, outcome = tiny_step
+    w = pipe.world
+    true = np.asarray(default_scene().object_pose, np.float64)
+    kw = dict(model=w.model, geom=w.geom, params=w.params, actions=[plan.action],
+              stops=[(outcome.stop_time, outcome.stop_progress)], symmetry=w.symmetries[0],
+              exec_config=pipe.config.execute)
+    whole = search_turn(true, config=SMALL_SEARCH, **kw)
+    near = search_turn(true, config=dataclasses.replace(SMALL_SEARCH, spread_factor=1.5),
+                       spread_deg=1.0, **kw)
+    assert near.reach_deg == 4.0 and whole.reach_deg == 6.0
+    inside = np.abs(near.offsets_deg) <= near.reach_deg + 1e-9
+    assert near.replays == int(inside.sum()) < whole.replays
+    np.testing.assert_allclose(near.stops[:, inside], whole.stops[:, inside])
+    assert np.all(np.isnan(near.stops[:, ~inside]))
+    np.testing.assert_allclose(near.log_lik[inside], whole.log_lik[inside])
+    assert np.all(near.log_lik[~inside] == -np.inf)
+    lo, hi = near.kept
+    assert inside[lo] and inside[hi] and abs(near.offset_deg) <= near.reach_deg
 
 
 def test_physics_alone_ignores_the_view(tiny_step):

@@ -42,7 +42,8 @@ METRICS_SCHEMA: dict[str, tuple[type | tuple[type, ...], str]] = {
     "termination": (str, "why the loop stopped"),
     "turn_search": ((dict, type(None)), "EpisodeConfig.turn_search's refinement of the "
                     "estimate: offset_deg, kept_deg (the turns averaged), replays, wall_s, "
-                    "skipped (why it did not run, or null); null when off"),
+                    "reach_deg (the largest turn searched), skipped (why it did not run, or "
+                    "null); null when off"),
     "timings": (dict, "seconds per stage"),
     "integration": (dict, "depth-cloud integration counts (rays, non-finite, outside grid)"),
     "versions": (dict, "library versions, device, machine"),
@@ -133,7 +134,8 @@ def metrics_of(result) -> dict:
         "turn_search": None if ts is None else {
             "offset_deg": float(ts.offset_deg),
             "kept_deg": [float(ts.offsets_deg[i]) for i in ts.kept],
-            "replays": int(ts.replays), "wall_s": float(ts.wall_s), "skipped": ts.skipped},
+            "replays": int(ts.replays), "wall_s": float(ts.wall_s),
+            "reach_deg": float(ts.reach_deg), "skipped": ts.skipped},
         "timings": {k: float(v) for k, v in result.timings.items()},
         "integration": {k: int(v) for k, v in result.integration_stats.items()},
         "versions": episode.versions(),

@@ -29,10 +29,22 @@ def kept_run(score, keep):
     return lo, hi
 
 
-def rule_offset(ts, *, view=True, grid=True, keep=3.0, bounded=False):
+def rule_offset(ts, *, view=True, grid=True, keep=3.0, bounded=False, peak=False,
+                spread=None, spread_deg=None):
     off = np.asarray(ts["offsets_deg"])
     score = np.asarray(ts["check"]) + view * np.asarray(ts["view"]) \
         + grid * np.asarray(ts["grid"])
+    if spread is not None:  # turns no further than `spread` times the belief's spread
+        reach = max(spread * spread_deg, 2 * (off[1] - off[0]))
+        score = np.where(np.abs(off) <= reach + 1e-9, score, -np.inf)
+    if peak:  # the best turn, refined by the parabola through it and its neighbours
+        i = int(np.argmax(score))
+        if 0 < i < off.size - 1:
+            a, b, c = score[i - 1], score[i], score[i + 1]
+            den = a - 2 * b + c
+            frac = 0.5 * (a - c) / den if den < 0 else 0.0
+            return float(off[i] + np.clip(frac, -0.5, 0.5) * (off[1] - off[0]))
+        return float(off[i])
     lo, hi = kept_run(score, keep)
     if bounded and (lo == 0 or hi == off.size - 1):
         return 0.0
@@ -47,6 +59,11 @@ RULES = {
     "view+check, 3 nats": dict(grid=False),
     "check alone": dict(view=False, grid=False),
     "view+check, 2 nats": dict(grid=False, keep=2.0),
+    "view+check, 1 nat": dict(grid=False, keep=1.0),
+    "view+check, best turn": dict(grid=False, peak=True),
+    "view+check, within 1x the spread": dict(grid=False, spread=1.0),
+    "view+check, within 1.5x the spread": dict(grid=False, spread=1.5),
+    "view+check, within 2x the spread": dict(grid=False, spread=2.0),
     "view+check, 5 nats": dict(grid=False, keep=5.0),
     "view+grid+check, bounded": dict(bounded=True),
     "grid+check, bounded": dict(view=False, bounded=True),
@@ -75,7 +92,7 @@ for name, rule in RULES.items():
             # before, b^2 = t^2 + y^2; after the logged turn d0, L^2 = t^2 + (y + d0)^2.
             logged = [v for v in e["turn_search"] if v][-1]
             b, big_l, d0 = base[1], logged[1], ts["offset_deg"]
-            d = rule_offset(ts, **rule)
+            d = rule_offset(ts, **rule, spread_deg=r["rotation_spread_deg"][-1])
             if abs(d0) < 1e-6:
                 rot = b if abs(d) < 1e-6 else float("nan")
             else:
