@@ -287,22 +287,23 @@ def plot_episode_curves(path: str | os.PathLike, entropy, position_error, rotati
     return _save(fig, path)
 
 
-def plot_turn_search(path: str | os.PathLike, offsets_deg, check, view, grid, *,
+def plot_turn_search(path: str | os.PathLike, offsets_deg, check, view, grid, score, *,
                      kept: tuple[int, int], offset_deg: float, title: str = "") -> pathlib.Path:
-    """The turn search of the reported pose (``nbpe.turn_search``): each term's score and
-    their sum against the turn (deg), the run of turns averaged shaded and the chosen turn
-    marked."""
+    """The turn search of the reported pose (``nbpe.turn_search``): each term and the score
+    (``TurnSearchResult.log_lik``: the terms the search includes) against the turn (deg),
+    the run of turns averaged shaded and the chosen turn marked. Turns beyond the reach
+    (score ``-inf``) are left blank."""
     path = _png_path(path)
     x = np.asarray(offsets_deg, np.float64)
     terms = {"physics' stops": np.asarray(check, np.float64),
              "view (eq. 1)": np.asarray(view, np.float64),
              "grid (eqs. 2-3)": np.asarray(grid, np.float64)}
-    total = sum(terms.values())
+    total = np.asarray(score, np.float64)
     fig = Figure(figsize=(7, 3.8))
     ax = fig.subplots()
     for (name, y), style in zip(terms.items(), ("o-", "s--", "^--"), strict=True):
-        ax.plot(x, y, style, ms=3, lw=1, label=name)
-    ax.plot(x, total, "k-", lw=2, label="sum")
+        ax.plot(x, np.where(np.isfinite(y), y, np.nan), style, ms=3, lw=1, label=name)
+    ax.plot(x, np.where(np.isfinite(total), total, np.nan), "k-", lw=2, label="score")
     lo, hi = kept
     ax.axvspan(x[lo] - 0.5 * (x[1] - x[0]) if x.size > 1 else x[lo] - 0.5,
                x[hi] + 0.5 * (x[1] - x[0]) if x.size > 1 else x[hi] + 0.5,

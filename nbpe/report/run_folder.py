@@ -210,7 +210,7 @@ def write_run(out: str | os.PathLike, result, *, figures: bool = True) -> pathli
         ts = result.turn_search
         if ts is not None and ts.skipped is None:
             plot_turn_search(out / "turn_search.png", ts.offsets_deg, ts.check, ts.view,
-                             ts.grid, kept=ts.kept, offset_deg=ts.offset_deg,
+                             ts.grid, ts.log_lik, kept=ts.kept, offset_deg=ts.offset_deg,
                              title=f"turn search: {ts.replays} replays, estimate turned "
                                    f"{ts.offset_deg:+.1f} deg")
             figs.append(("turn_search.png", "the turn search of the reported pose"))
