@@ -419,16 +419,11 @@ def evaluation_record(result: Any) -> dict[str, Any]:
         "stage_timings": dict(result.timings),
         # EpisodeConfig.turn_search: the turn it moved the estimate by, and its cost.
         "turn_search": None if result.turn_search is None else {
-            "offset_deg": result.turn_search.offset_deg,
-            "kept_deg": [float(result.turn_search.offsets_deg[i])
-                         for i in result.turn_search.kept],
-            "replays": result.turn_search.replays, "wall_s": result.turn_search.wall_s,
-            "reach_deg": result.turn_search.reach_deg,
+            **result.turn_search.summary(),
             # Each turn's terms, so that other rules can be judged from the same run.
             "offsets_deg": result.turn_search.offsets_deg.tolist(),
             "check": result.turn_search.check.tolist(),
-            "view": result.turn_search.view.tolist(), "grid": result.turn_search.grid.tolist(),
-            "skipped": result.turn_search.skipped},
+            "view": result.turn_search.view.tolist(), "grid": result.turn_search.grid.tolist()},
         # Both estimators' errors per snapshot (whichever the episode reports): the tight
         # success of each, from one run.
         "errors_by_estimator": {name: [list(s.errors[name]) if name in s.errors else None

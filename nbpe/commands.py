@@ -136,11 +136,7 @@ def _belief_summary(pipe: Any, state: Any, world_from_table: np.ndarray,
     if isinstance(searched, str):  # the search could not run: why
         turn = {"skipped": searched}
     elif searched is not None:
-        turn = {"offset_deg": float(searched.offset_deg),
-                "kept_deg": [float(searched.offsets_deg[i]) for i in searched.kept],
-                "replays": int(searched.replays), "wall_s": float(searched.wall_s),
-                "reach_deg": float(searched.reach_deg), "skipped": searched.skipped,
-                "estimator_pose_table": est.tolist()}
+        turn = {**searched.summary(), "estimator_pose_table": est.tolist()}
         est = np.asarray(searched.pose, np.float64)
     spread = belief_mod.pose_spread(b, symmetry)
     return {"estimator": pipe.config.estimator, "turn_search": turn,

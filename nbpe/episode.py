@@ -697,7 +697,7 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
     searched = None
     if config.turn_search is not None and executed and np.any(
             np.isfinite(np.asarray(state.belief.log_w))):
-        with stages(f"turn search ({config.turn_search.offsets_deg.size} turns x "
+        with stages(f"turn search (at most {config.turn_search.offsets_deg.size} turns x "
                     f"{len(executed)} actions)"):
             searched = pipe.search_turn(
                 state, view, snapshots[-1].estimate, [a for a, _ in executed],

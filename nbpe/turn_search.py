@@ -43,6 +43,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -165,6 +166,15 @@ class TurnSearchResult:
     replays: int
     wall_s: float
     skipped: str | None = None
+
+    def summary(self) -> dict[str, Any]:
+        """The JSON-ready record of the search that ``metrics.json``, the state folder's
+        history and the evaluation logs keep: ``offset_deg``, ``kept_deg`` (the first and
+        last turn averaged), ``replays``, ``wall_s``, ``reach_deg`` and ``skipped``."""
+        return {"offset_deg": float(self.offset_deg),
+                "kept_deg": [float(self.offsets_deg[i]) for i in self.kept],
+                "replays": int(self.replays), "wall_s": float(self.wall_s),
+                "reach_deg": float(self.reach_deg), "skipped": self.skipped}
 
 
 def turned_poses(pose: np.ndarray, center: np.ndarray, up: np.ndarray,

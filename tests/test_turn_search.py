@@ -207,6 +207,9 @@ def test_nothing_to_search_returns_the_estimate(tiny_step):
     res = search_turn(true, model=w.model, geom=w.geom, params=w.params, actions=[], stops=[],
                       symmetry=w.symmetries[0], config=SMALL_SEARCH)
     assert res.skipped == "no action was executed" and res.replays == 0
+    assert json.loads(json.dumps(res.summary())) == {
+        "offset_deg": 0.0, "kept_deg": [0.0, 0.0], "replays": 0, "wall_s": res.wall_s,
+        "reach_deg": 0.0, "skipped": "no action was executed"}
     np.testing.assert_array_equal(res.pose, true)
     # A body of revolution about the vertical: any turn is the same pose.
     upright = se3.Symmetry(quats=np.array([[1.0, 0, 0, 0]]), axis=np.array([0.0, 0.0, 1.0]),
@@ -231,6 +234,10 @@ def test_episode_reports_the_refined_estimate(tmp_path):
     out = report.write_run(tmp_path / "run", res, figures=True)
     m = json.loads((out / "metrics.json").read_text())
     report.validate_metrics(m)
+    assert m["turn_search"] == json.loads(json.dumps(res.turn_search.summary()))
+    lo, hi = res.turn_search.kept
+    assert m["turn_search"]["kept_deg"] == [res.turn_search.offsets_deg[lo],
+                                            res.turn_search.offsets_deg[hi]]
     assert m["turn_search"]["offset_deg"] == pytest.approx(res.turn_search.offset_deg)
     np.testing.assert_allclose(m["estimated_pose"], res.turn_search.pose, atol=1e-6)
     assert (out / "turn_search.png").stat().st_size > 1000

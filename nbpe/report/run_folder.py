@@ -131,11 +131,7 @@ def metrics_of(result) -> dict:
         "mean_object_displacement": float(np.mean([s.object_displacement for s in steps]))
         if steps else 0.0,
         "termination": result.termination,
-        "turn_search": None if ts is None else {
-            "offset_deg": float(ts.offset_deg),
-            "kept_deg": [float(ts.offsets_deg[i]) for i in ts.kept],
-            "replays": int(ts.replays), "wall_s": float(ts.wall_s),
-            "reach_deg": float(ts.reach_deg), "skipped": ts.skipped},
+        "turn_search": None if ts is None else ts.summary(),
         "timings": {k: float(v) for k, v in result.timings.items()},
         "integration": {k: int(v) for k, v in result.integration_stats.items()},
         "versions": episode.versions(),
