@@ -49,6 +49,8 @@ def column(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     expected = sum(float(np.sum(r["expected_gain"])) for r in records)
     realised = sum(float(np.sum(r["realised_gain"])) for r in records)
     outside = [o for r in records for o in (r.get("stop_outside") or [])]
+    checked = [o for r in records for o in (r.get("stop_outside_checked") or [])
+               if o is not None]
     walls = [r["wall_s"] for r in records if not r.get("first_in_process")]
     return {
         "seeds": n,
@@ -64,6 +66,7 @@ def column(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         # expected gain is ~0, as for random actions).
         "gain_ratio": realised / expected if expected > 0 else math.nan,
         "stops_outside": f"{int(sum(outside))}/{len(outside)}",
+        "stops_outside_checked": f"{int(sum(checked))}/{len(checked)}" if checked else "-",
         "mean_push_mm": 1e3 * float(np.mean(disp)) if disp else 0.0,
         "max_push_mm": 1e3 * float(np.max(disp)) if disp else 0.0,
         "pushes_over_5mm_detected": (f"{sum(1 for m in big if m)}/{len(big)}"
@@ -94,7 +97,8 @@ ROWS = (
     ("actions per episode (mean)", lambda c: f"{c['actions']:.1f}"),
     ("entropy drop (nats, mean)", lambda c: f"{c['entropy_drop']:.2f}"),
     ("realised / expected gain (all actions)", lambda c: f"{c['gain_ratio']:.2f}"),
-    ("stops outside every prediction (+-1)", lambda c: c["stops_outside"]),
+    ("stops outside every prediction (+-1): fast model; check's stops", lambda c:
+     f"{c['stops_outside']}; {c['stops_outside_checked']}"),
     ("push per action mean / largest (mm)", lambda c: f"{c['mean_push_mm']:.2f} / "
      f"{c['max_push_mm']:.1f}"),
     ("pushes > 5 mm detected; detections without one", lambda c:

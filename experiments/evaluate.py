@@ -365,6 +365,11 @@ def evaluation_record(result: Any) -> dict[str, Any]:
     outside = [float(np.sum(s.predicted_stop_distribution[max(0, s.stop_time - 1):
                                                           s.stop_time + 2])) < 1e-3
                for s in result.steps]
+    # The same against the stops the physics check weighed the hypotheses by (each at its
+    # replay or kinematic stop; None where no check ran).
+    outside_checked = [None if s.checked_stop_distribution is None else float(
+        np.sum(s.checked_stop_distribution[max(0, s.stop_time - 1):s.stop_time + 2])) < 1e-3
+        for s in result.steps]
     rec.update({
         "success_tight": float(tight[-1] and len(result.steps) <= cfg.max_actions),
         "success_prior": float(loose[0]),
@@ -373,6 +378,7 @@ def evaluation_record(result: Any) -> dict[str, Any]:
         "gain_ratio": float(np.sum(rec["realised_gain"]) / expected) if expected > 0 else None,
         "stop_outside": outside,
         "stops_outside": float(np.mean(outside)) if outside else None,
+        "stop_outside_checked": outside_checked,
         "confident": float(confident),
         "confident_wrong": float(confident and not loose[-1]),
         "position_spread": [s.position_spread for s in result.snapshots],
@@ -505,6 +511,8 @@ def summary_text(records: Sequence[Mapping[str, Any]], env: Mapping[str, Any]) -
         return int(sum(bool(r.get(key)) for r in records))
 
     outside = [x for r in records for x in r.get("stop_outside", [])]
+    outside_checked = [x for r in records for x in r.get("stop_outside_checked") or []
+                       if x is not None]
     ratios = [r["gain_ratio"] for r in records if r.get("gain_ratio") is not None]
     tight_k = [r["actions_to_success_tight"] for r in records
                if r.get("actions_to_success_tight") is not None]
@@ -527,7 +535,9 @@ def summary_text(records: Sequence[Mapping[str, Any]], env: Mapping[str, Any]) -
         f"- realised / expected gain of the chosen actions: "
         f"{_fmt(float(np.mean(ratios)) if ratios else None)} (mean over seeds); stops "
         f"outside every hypothesis' predicted window (+-1 waypoint): "
-        f"{sum(outside)}/{len(outside)}",
+        f"{sum(outside)}/{len(outside)} by the planner's fast model, "
+        f"{sum(outside_checked)}/{len(outside_checked)} by the physics check's stops "
+        f"(replayed or kinematic)",
         _motion_line(records),
         f"- mean object displacement per action: **{disp[0] * 1000:.2f} mm** "
         f"[95% interval {disp[1] * 1000:.2f}, {disp[2] * 1000:.2f}]; largest single "

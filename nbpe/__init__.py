@@ -16,7 +16,9 @@ The public API, by stage (each module's docstring has the details):
 - robot and actions: :class:`RobotGeometry`, :class:`SynergyParams`, :func:`sweep`,
   :func:`solve_ik`, :func:`stiffen_hand` (the rigid-hand variant), :class:`ActionConfig`,
   :func:`sample_candidates`
-- planning: :class:`GainConfig`, :func:`make_scorer`, :func:`update_belief`
+- planning: :class:`GainConfig`, :func:`make_scorer`, :func:`update_belief`; the stop in the
+  executor's own geometry: :func:`kinematic_stops` (:func:`contact_free_motion`), which the
+  physics check (:class:`PhysicsCheck`) weighs the hypotheses it does not replay by
 - the loop as one object (the step API): :class:`Pipeline` (``observe``, ``plan``,
   ``execute``, ``update``), :class:`World`, :class:`LoopState`, :class:`Plan`,
   :class:`Outcome`; resample-move: :class:`RefineConfig`, :func:`resample_move` (under the
@@ -64,6 +66,7 @@ _EXPORTS: dict[str, str] = {
         ),
         "nbpe.gentle": ("GentleConfig", "PushResistance", "push_resistance", "wrench_threshold"),
         "nbpe.joint": ("JointGain", "joint_gain", "joint_gain_contact"),
+        "nbpe.kinematic_stop": ("contact_free_motion", "kinematic_stops"),
         "nbpe.motion": (
             "MotionConfig", "MotionEstimate", "detect_motion", "relocalise", "transport_belief",
         ),

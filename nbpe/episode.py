@@ -409,6 +409,9 @@ class StepRecord:
     # those whose replayed stop agreed with the observed one, before the check (NaN: none).
     physics_checked_mass: float = float("nan")
     physics_agreeing_mass: float = float("nan")
+    # The check's own stop distribution before it weighed the hypotheses: each at its replayed
+    # or kinematic stop ([T + 1]; None: no check, or nothing scored).
+    checked_stop_distribution: list[float] | None = None
     # The physics re-ranking (EpisodeConfig.physics_planning): the check's expected information
     # of the chosen action (nats; NaN: no re-ranking).
     physics_expected_gain: float = float("nan")
@@ -684,6 +687,8 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
             predicted_stop=np.asarray(plan.predicted_stop),
             physics_checked_mass=float("nan") if checked is None else checked.checked_mass,
             physics_agreeing_mass=float("nan") if checked is None else checked.agreeing_mass,
+            checked_stop_distribution=None if checked is None or not checked.stop_distribution.size
+            else checked.stop_distribution.tolist(),
             physics_expected_gain=plan.physics_gain, blocked_starts=blocked,
             push_refused=plan.push_refused,
         ))

@@ -35,9 +35,17 @@ the likelihoods of its own and its neighbours' replays: the share of the poses i
 that agree. Where the kind agrees, the Gaussian stands for that spread already, and nothing
 more is replayed (so the extra cost is paid only where the single replay is the knife edge).
 
-Hypotheses that are not checked (beyond ``top_k`` or past ``mass`` of the weight) get
-the likelihood of an exact agreement: they are neither confirmed nor refuted, and they stay
-behind the checked ones that agree. The free-space
+Hypotheses that are not replayed (beyond ``top_k`` or past ``mass`` of the weight) get, by
+default (``unchecked="kinematic"``), the same likelihood at their *kinematic* stop
+(``nbpe.kinematic_stop``: the robot posed at each planned waypoint, MuJoCo's collision test in
+the executor's geometry, no dynamics; about a millisecond a hypothesis, and within a waypoint
+of physics' stop far more often than the fast model: ``experiments/results/stopmodel``), so
+the stop weighs
+every hypothesis, not only the heaviest few: with a broad belief (an object whose feature is
+hidden: a hundred hypotheses alike) the replayed ones hold a fraction of the weight, and an
+early stop at a hidden feature said nothing of the rest. With ``unchecked="agree"`` (the check
+before) they get the likelihood of an exact agreement: neither confirmed nor refuted, they
+stay behind the replayed ones that agree. The free-space
 evidence of the swept cells (eqs. 8-9) is applied before, by :func:`nbpe.gain.update_belief`.
 
 On a real robot the replay is the robot's MuJoCo model, not the robot: the check is as good as
@@ -47,6 +55,7 @@ the model of the arm, hand and object (friction, mass); ``eps`` is the knob for 
 from __future__ import annotations
 
 import dataclasses
+import time
 from typing import Any
 
 import jax
@@ -57,13 +66,18 @@ from scipy.spatial.transform import Rotation
 
 from nbpe.belief import Belief, log_normalize
 from nbpe.execute import ExecConfig, execute_action
+from nbpe.kinematic_stop import kinematic_stops
 from nbpe.robot import RobotGeometry, SynergyParams
 from nbpe.types import Actions, replace
 from nbpe.validation import make_c_rollout
 
-__all__ = ["PhysicsCheck", "PhysicsCheckResult", "PhysicsPlanning", "PushCheck",
+__all__ = ["UNCHECKED", "PhysicsCheck", "PhysicsCheckResult", "PhysicsPlanning", "PushCheck",
            "check_outcome", "check_outcome_table", "expected_check_gain", "physics_gains",
            "predicted_push", "push_refused", "replay_config", "stop_log_likelihood"]
+
+
+UNCHECKED = ("kinematic", "agree")
+"""What :class:`PhysicsCheck` gives the hypotheses it does not replay (``unchecked``)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,6 +101,9 @@ class PhysicsCheck:
         the observed stop in kind (module docstring); ``0`` with ``neighbour_rotation_deg``
         ``0``: none.
       neighbour_rotation_deg: turn (deg) of those neighbours about the vertical.
+      unchecked: the likelihood of the hypotheses not replayed: ``"kinematic"`` (the same
+        likelihood at their kinematic stop, ``nbpe.kinematic_stop``; the waypoint, also with
+        ``sub_waypoint``) or ``"agree"`` (that of an exact agreement: no evidence).
     """
 
     top_k: int = 32
@@ -97,8 +114,12 @@ class PhysicsCheck:
     sub_waypoint: bool = False
     neighbour_position: float = 0.0
     neighbour_rotation_deg: float = 0.0
+    unchecked: str = "kinematic"
 
     def __post_init__(self) -> None:
+        if self.unchecked not in UNCHECKED:
+            raise ValueError(f"PhysicsCheck.unchecked must be one of {UNCHECKED}, got "
+                             f"{self.unchecked!r}")
         if not isinstance(self.top_k, int | np.integer) or self.top_k < 1:
             raise ValueError(f"PhysicsCheck.top_k must be a positive integer, got {self.top_k!r}")
         if not 0.0 < self.mass <= 1.0:
@@ -198,6 +219,13 @@ class PhysicsCheckResult:
       agreeing_mass: weight of the agreeing ones before the check.
       wall_s: seconds spent replaying.
       neighbour_replays: replays at neighbours of hypotheses that disagreed in kind.
+      kinematic: ``[M]`` indices of the hypotheses scored at their kinematic stop
+        (``PhysicsCheck.unchecked = "kinematic"``; empty otherwise).
+      kinematic_stop: ``[M]`` their kinematic stop waypoints (``T``: no contact).
+      kinematic_s: seconds spent on the kinematic stops.
+      stop_distribution: ``[T + 1]`` the probability of each stop waypoint under the weights
+        before the check, each hypothesis at its replayed or kinematic stop (the hypotheses
+        neither replayed nor scored left out); empty where none was scored.
     """
 
     checked: np.ndarray
@@ -208,6 +236,18 @@ class PhysicsCheckResult:
     agreeing_mass: float
     wall_s: float
     neighbour_replays: int = 0
+    kinematic: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
+    kinematic_stop: np.ndarray = dataclasses.field(
+        default_factory=lambda: np.zeros(0, np.int64))
+    kinematic_s: float = 0.0
+    stop_distribution: np.ndarray = dataclasses.field(
+        default_factory=lambda: np.zeros(0, np.float64))
+
+    @property
+    def scored(self) -> np.ndarray:
+        """``[K + M]`` every hypothesis whose likelihood came from a stop: the replayed ones,
+        then the kinematic ones."""
+        return np.concatenate([self.checked, self.kinematic]).astype(np.int64)
 
 
 def stop_log_likelihood(observed_stop: float, physics_stop: Any, n_waypoints: int, *,
@@ -339,13 +379,31 @@ def check_outcome(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
             ll_checked[edge] = np.logaddexp.reduce(both, axis=1) - np.log(j + 1)
     log_lik = np.zeros(log_w.shape)  # unchecked: as an exact agreement
     log_lik[chosen] = ll_checked
+    kin = np.zeros(0, np.int64)
+    kin_stop = np.zeros(0, np.int64)
+    kin_s = 0.0
+    if config.unchecked == "kinematic":
+        rest = np.ones(log_w.shape, bool)
+        rest[chosen] = False
+        kin = np.flatnonzero(rest & (w > 0))
+        t0 = time.perf_counter()
+        kin_stop = kinematic_stops(model, params, action_one,
+                                   np.asarray(belief.poses, np.float64)[kin], exec_config=quiet)
+        kin_s = time.perf_counter() - t0
+        log_lik[kin] = stop_log_likelihood(int(observed_stop), kin_stop, t_n, eps=config.eps,
+                                           sigma=config.sigma, window=config.window)
+    idx = np.concatenate([chosen, kin])
+    dist = np.bincount(np.concatenate([stops, kin_stop]).astype(np.int64),
+                       weights=w[idx], minlength=t_n + 1).astype(np.float64)
+    dist = dist / dist.sum() if dist.sum() > 0 else np.zeros(0, np.float64)
     new = log_w + log_lik
     new = new - np.logaddexp.reduce(new[np.isfinite(new)])
     agree = ll_checked > np.log(0.5)
     result = PhysicsCheckResult(
         checked=chosen, physics_stop=stops, agree=agree, log_lik=log_lik,
         checked_mass=float(w[chosen].sum()), agreeing_mass=float(w[chosen][agree].sum()),
-        wall_s=wall, neighbour_replays=n_nb)
+        wall_s=wall, neighbour_replays=n_nb, kinematic=kin, kinematic_stop=kin_stop,
+        kinematic_s=kin_s, stop_distribution=dist)
     return replace(belief, log_w=jnp.asarray(new, jnp.float32)), result
 
 

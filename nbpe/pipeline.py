@@ -636,10 +636,13 @@ class Pipeline:
         if checked is not None and self.config.refine is not None \
                 and self.config.refine.check_evidence:
             if checks is None:
+                pc = self.config.physics_check
                 checks = checked_evidence.CheckedHistory.empty(
-                    self.config.max_actions, self.config.physics_check.top_k)
-            checks = checks.append(np.asarray(b.poses)[checked.checked],
-                                   checked.log_lik[checked.checked])
+                    self.config.max_actions,
+                    max(self.config.n_hypotheses, int(np.shape(b.log_w)[0]))
+                    if pc.unchecked == "kinematic" else pc.top_k)
+            checks = checks.append(np.asarray(b.poses)[checked.scored],
+                                   checked.log_lik[checked.scored])
         b = belief_mod.prune(b, threshold=self.config.prune_threshold)
         executed = state.executed
         if self.config.refine is not None and self.config.refine.stop_evidence \

@@ -138,7 +138,7 @@ def test_fractional_stops_likelihood_is_the_gaussian_of_their_distance():
 def test_check_outcome_normalises_and_spares_unchecked(tiny_step):
     pipe, state, plan, ex = tiny_step
     w = pipe.world
-    cfg = PhysicsCheck(top_k=4, mass=1.0)
+    cfg = PhysicsCheck(top_k=4, mass=1.0, unchecked="agree")
     new, res = check_outcome(state.belief, w.model, w.geom, w.params, plan.action,
                              int(ex.stop_time), config=cfg, exec_config=pipe.config.execute)
     lw = np.asarray(new.log_w, np.float64)
