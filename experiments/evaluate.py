@@ -137,6 +137,10 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--check-stops", choices=("waypoint", "step"), default=None,
                     help="the physics check compares the stops at the waypoint or at the "
                          "physics step (PhysicsCheck.sub_waypoint; default: nbpe run's)")
+    ap.add_argument("--check-unchecked", choices=("kinematic", "agree"), default=None,
+                    help="the hypotheses the physics check does not replay: weighed at their "
+                         "kinematic stop, or spared (PhysicsCheck.unchecked; default: nbpe "
+                         "run's, kinematic)")
     ap.add_argument("--check-sigma", type=float, default=None,
                     help="PhysicsCheck.sigma, waypoints (default: nbpe run's)")
     ap.add_argument("--check-neighbours", type=_neighbours, default=None, metavar="MM,DEG",
@@ -225,8 +229,8 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
     # of the same configuration, and a log made with other ones is refused like other sizes.
     for name in ("measurement", "contact_window", "finger_stop", "collision_scale",
                  "sphere_margin", "free_space_margin", "free_space_test", "planner", "refine",
-                 "spread_stop", "physics_check", "check_stops", "check_sigma", "check_neighbours",
-                 "physics_planning", "push_check", "relocalise", "estimator", "gentle",
+                 "spread_stop", "physics_check", "check_stops", "check_unchecked", "check_sigma",
+                 "check_neighbours", "physics_planning", "push_check", "relocalise", "estimator", "gentle",
                  "turn_search"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)
@@ -264,12 +268,15 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
         when = {True: "all", False: "no"}.get(when, when)  # logs made with the boolean flag
         switches["refine"] = None if when == "no" else refine.RefineConfig(
             after_updates=when != "prior", check_evidence=when == "checks")
-    if {"physics_check", "check_stops", "check_sigma", "check_neighbours"} & set(opts):
+    if {"physics_check", "check_stops", "check_unchecked", "check_sigma",
+            "check_neighbours"} & set(opts):
         from nbpe import physics_check
 
         check = episode.EpisodeConfig().physics_check or physics_check.PhysicsCheck()
         if "check_stops" in opts:
             check = dataclasses.replace(check, sub_waypoint=opts.pop("check_stops") == "step")
+        if "check_unchecked" in opts:
+            check = dataclasses.replace(check, unchecked=opts.pop("check_unchecked"))
         if "check_sigma" in opts:
             check = dataclasses.replace(check, sigma=float(opts.pop("check_sigma")))
         if "check_neighbours" in opts:
