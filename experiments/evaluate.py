@@ -151,7 +151,8 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--physics-planning", type=_physics_planning, default=None,
                     metavar="N,K",
                     help="re-rank the fast model's N best candidates by physics replays at the "
-                         "K heaviest hypotheses (EpisodeConfig.physics_planning; 0: off; "
+                         "K heaviest hypotheses, or (N,kinematic) by their kinematic stops at "
+                         "every hypothesis (EpisodeConfig.physics_planning; 0: off; "
                          "default: nbpe run's)")
     ap.add_argument("--push-check", action=argparse.BooleanOptionalAction, default=None,
                     help="replay the chosen action at the heaviest hypotheses and refuse it "
@@ -201,10 +202,14 @@ def mode_of(args: argparse.Namespace) -> str:
 
 
 def _physics_planning(text: str) -> str:
-    """``N,K`` (two positive integers) or ``0``; kept as text, the log's parameter."""
+    """``N,K`` (two positive integers), ``N,kinematic`` or ``0``; kept as text, the log's
+    parameter."""
     parts = text.split(",")
-    if text != "0" and (len(parts) != 2 or not all(p.isdigit() and int(p) > 0 for p in parts)):
-        raise argparse.ArgumentTypeError(f"expected N,K (positive integers) or 0, got {text!r}")
+    if text != "0" and (len(parts) != 2 or not all(
+            p.isdigit() and int(p) > 0 for p in (parts[:1] if parts[-1] == "kinematic"
+                                                  else parts))):
+        raise argparse.ArgumentTypeError(f"expected N,K (positive integers), N,kinematic or 0, "
+                                         f"got {text!r}")
     return text
 
 
@@ -292,8 +297,10 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
         from nbpe import physics_check
 
         n_k = opts.pop("physics_planning")
-        switches["physics_planning"] = None if n_k == "0" else physics_check.PhysicsPlanning(
-            *(int(x) for x in n_k.split(",")))
+        n, k = (n_k.split(",") + [""])[:2]
+        switches["physics_planning"] = None if n_k == "0" else (
+            physics_check.PhysicsPlanning(int(n), stops="kinematic") if k == "kinematic"
+            else physics_check.PhysicsPlanning(int(n), int(k)))
     if "relocalise" in opts:
         from nbpe import motion
 

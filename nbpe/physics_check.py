@@ -157,15 +157,27 @@ class PhysicsPlanning:
     replayed stops carry the most information under the check's own likelihood
     (:func:`expected_check_gain`).
 
+    With ``stops="kinematic"`` the candidates' stops are their kinematic stops
+    (``nbpe.kinematic_stop``) at *every* hypothesis with weight, as the check weighs the ones it
+    does not replay (``PhysicsCheck.unchecked = "kinematic"``): one run of the robot alone per
+    candidate, then about a millisecond a hypothesis, so the information counts the whole
+    belief, not only its heaviest ``top_k``.
+
     Attributes:
       candidates: the fast model's best valid candidates replayed (``N``).
-      top_k: heaviest hypotheses each is replayed at (``K``; the check's ``mass`` applies).
+      top_k: heaviest hypotheses each is replayed at (``K``; the check's ``mass`` applies;
+        ``stops="physics"`` only).
+      stops: ``"physics"`` (replays) or ``"kinematic"`` (kinematic stops at every hypothesis).
     """
 
     candidates: int = 8
     top_k: int = 16
+    stops: str = "physics"
 
     def __post_init__(self) -> None:
+        if self.stops not in ("physics", "kinematic"):
+            raise ValueError(f"PhysicsPlanning.stops must be 'physics' or 'kinematic', got "
+                             f"{self.stops!r}")
         for name in ("candidates", "top_k"):
             v = getattr(self, name)
             if not isinstance(v, int | np.integer) or v < 1:
@@ -442,21 +454,31 @@ def physics_gains(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
                   config: PhysicsCheck = PhysicsCheck(),
                   exec_config: ExecConfig = ExecConfig()) -> tuple[np.ndarray, np.ndarray,
                                                                    np.ndarray]:
-    """Replay ``actions [N, ...]`` at the heaviest hypotheses of ``belief`` and return
-    ``(gain [N], physics_stop [N, K], checked [K])``: the check's expected information per
-    action (:func:`expected_check_gain`, times the replayed hypotheses' weight, since the
-    unchecked ones learn nothing from the stop), physics' stops, and the replayed indices."""
+    """Replay ``actions [N, ...]`` at the heaviest hypotheses of ``belief`` (or, with
+    ``planning.stops = "kinematic"``, take their kinematic stops at every hypothesis with
+    weight) and return ``(gain [N], stop [N, K], checked [K])``: the check's expected
+    information per action (:func:`expected_check_gain`, times the replayed hypotheses'
+    weight, since the unchecked ones learn nothing from the stop), the stops, and the
+    hypotheses' indices."""
     t_n = int(np.shape(actions.q_arm)[1])
     n = int(np.shape(actions.q_arm)[0])
     w = np.exp(np.asarray(log_normalize(belief.log_w), np.float64))
-    chosen = _choose(w, planning.top_k, config.mass)
     quiet = replay_config(exec_config)
-    rollout = make_c_rollout(model, geom, params, quiet)
-    poses = np.asarray(belief.poses, np.float64)[chosen]
     acts = jax.tree.map(np.asarray, actions)
-    stops = np.asarray(rollout(acts, np.repeat(np.arange(n), chosen.size),
-                               np.tile(poses, (n, 1))).stop_time, np.int64)
-    stops = stops.reshape(n, chosen.size)
+    if planning.stops == "kinematic":
+        chosen = np.flatnonzero(w > 0)
+        poses = np.asarray(belief.poses, np.float64)[chosen]
+        scratch = mujoco.MjData(model)
+        stops = np.stack([kinematic_stops(model, params, jax.tree.map(lambda x, i=i: x[i], acts),
+                                          poses, exec_config=quiet, geom=geom, data=scratch)
+                          for i in range(n)])
+    else:
+        chosen = _choose(w, planning.top_k, config.mass)
+        rollout = make_c_rollout(model, geom, params, quiet)
+        poses = np.asarray(belief.poses, np.float64)[chosen]
+        stops = np.asarray(rollout(acts, np.repeat(np.arange(n), chosen.size),
+                                   np.tile(poses, (n, 1))).stop_time, np.int64)
+        stops = stops.reshape(n, chosen.size)
     table = check_outcome_table(t_n, config)
     gains = expected_check_gain(stops, w[chosen], table) * float(w[chosen].sum())
     return gains, stops, chosen

@@ -194,3 +194,36 @@ def test_check_scores_the_hypotheses_it_does_not_replay_at_their_kinematic_stop(
     np.testing.assert_allclose(np.delete(old.log_lik, old.checked), 0.0)
     with pytest.raises(ValueError, match="unchecked"):
         PhysicsCheck(unchecked="nothing")
+
+
+def test_kinematic_planning_ranks_by_the_check_information_of_every_hypothesis(tiny):
+    """``PhysicsPlanning(stops="kinematic")``: each candidate's stops are its kinematic stops
+    at every hypothesis with weight, and its gain the check's expected information of them."""
+    from nbpe.belief import log_normalize
+    from nbpe.physics_check import (
+        PhysicsPlanning,
+        check_outcome_table,
+        expected_check_gain,
+        physics_gains,
+    )
+
+    pipe, state, _, _, cands = tiny
+    w = pipe.world
+    acts = jax.tree.map(lambda *x: np.stack(x), *cands[:3])
+    gains, stops, chosen = physics_gains(state.belief, w.model, w.geom, w.params, acts,
+                                         planning=PhysicsPlanning(3, stops="kinematic"),
+                                         exec_config=pipe.config.execute)
+    weights = np.exp(np.asarray(log_normalize(state.belief.log_w), np.float64))
+    np.testing.assert_array_equal(chosen, np.flatnonzero(weights > 0))
+    poses = np.asarray(state.belief.poses, np.float64)[chosen]
+    for i, action in enumerate(cands[:3]):
+        np.testing.assert_array_equal(
+            stops[i], kinematic_stops(w.model, w.params, action, poses,
+                                      exec_config=pipe.config.execute))
+    table = check_outcome_table(pipe.config.n_waypoints, PhysicsCheck())
+    # (times the weight of the hypotheses scored: all of it, to float32 rounding)
+    np.testing.assert_allclose(gains, expected_check_gain(stops, weights[chosen], table),
+                               rtol=1e-6, atol=1e-12)
+    assert np.all(gains >= 0)
+    with pytest.raises(ValueError, match="stops"):
+        PhysicsPlanning(stops="guessed")
