@@ -235,8 +235,8 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
     for name in ("measurement", "contact_window", "finger_stop", "collision_scale",
                  "sphere_margin", "free_space_margin", "free_space_test", "planner", "refine",
                  "spread_stop", "physics_check", "check_stops", "check_unchecked", "check_sigma",
-                 "check_neighbours", "physics_planning", "push_check", "relocalise", "estimator", "gentle",
-                 "turn_search"):
+                 "check_neighbours", "physics_planning", "push_check", "relocalise", "estimator",
+                 "gentle", "turn_search"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)
     return sizes
