@@ -140,7 +140,7 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--check-unchecked", choices=("kinematic", "agree"), default=None,
                     help="the hypotheses the physics check does not replay: weighed at their "
                          "kinematic stop, or spared (PhysicsCheck.unchecked; default: nbpe "
-                         "run's, kinematic)")
+                         "run's, agree)")
     ap.add_argument("--check-sigma", type=float, default=None,
                     help="PhysicsCheck.sigma, waypoints (default: nbpe run's)")
     ap.add_argument("--check-neighbours", type=_neighbours, default=None, metavar="MM,DEG",

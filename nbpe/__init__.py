@@ -17,8 +17,8 @@ The public API, by stage (each module's docstring has the details):
   :func:`solve_ik`, :func:`stiffen_hand` (the rigid-hand variant), :class:`ActionConfig`,
   :func:`sample_candidates`
 - planning: :class:`GainConfig`, :func:`make_scorer`, :func:`update_belief`; the stop in the
-  executor's own geometry: :func:`kinematic_stops` (:func:`contact_free_motion`), which the
-  physics check (:class:`PhysicsCheck`) weighs the hypotheses it does not replay by
+  executor's own geometry: :func:`kinematic_stops` (:func:`contact_free_motion`), by which
+  the physics check (:class:`PhysicsCheck`) can weigh the hypotheses it does not replay
 - the loop as one object (the step API): :class:`Pipeline` (``observe``, ``plan``,
   ``execute``, ``update``), :class:`World`, :class:`LoopState`, :class:`Plan`,
   :class:`Outcome`; resample-move: :class:`RefineConfig`, :func:`resample_move` (under the

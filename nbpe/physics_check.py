@@ -35,17 +35,21 @@ the likelihoods of its own and its neighbours' replays: the share of the poses i
 that agree. Where the kind agrees, the Gaussian stands for that spread already, and nothing
 more is replayed (so the extra cost is paid only where the single replay is the knife edge).
 
-Hypotheses that are not replayed (beyond ``top_k`` or past ``mass`` of the weight) get, by
-default (``unchecked="kinematic"``), the same likelihood at their *kinematic* stop
+Hypotheses that are not replayed (beyond ``top_k`` or past ``mass`` of the weight) can get
+(``unchecked="kinematic"``) the same likelihood at their *kinematic* stop
 (``nbpe.kinematic_stop``: the robot posed at each planned waypoint, MuJoCo's collision test in
 the executor's geometry, no dynamics; about a millisecond a hypothesis, and within a waypoint
 of physics' stop far more often than the fast model: ``experiments/results/stopmodel``), so
 the stop weighs
 every hypothesis, not only the heaviest few: with a broad belief (an object whose feature is
 hidden: a hundred hypotheses alike) the replayed ones hold a fraction of the weight, and an
-early stop at a hidden feature said nothing of the rest. With ``unchecked="agree"`` (the check
-before) they get the likelihood of an exact agreement: neither confirmed nor refuted, they
-stay behind the replayed ones that agree. The free-space
+early stop at a hidden feature said nothing of the rest. By default (``unchecked="agree"``)
+they get the likelihood of an exact agreement: neither confirmed nor refuted, they stay behind
+the replayed ones that agree. Why that is the default although the kinematic stops agree with
+physics: the likelihood, sharp enough for the replayed poses, is then applied to every
+particle, and the belief settles on particles a few degrees from the truth before the
+evidence can tell them apart (``experiments/results/evaluate/README.md``, session 12). The
+free-space
 evidence of the swept cells (eqs. 8-9) is applied before, by :func:`nbpe.gain.update_belief`.
 
 On a real robot the replay is the robot's MuJoCo model, not the robot: the check is as good as
@@ -101,9 +105,9 @@ class PhysicsCheck:
         the observed stop in kind (module docstring); ``0`` with ``neighbour_rotation_deg``
         ``0``: none.
       neighbour_rotation_deg: turn (deg) of those neighbours about the vertical.
-      unchecked: the likelihood of the hypotheses not replayed: ``"kinematic"`` (the same
-        likelihood at their kinematic stop, ``nbpe.kinematic_stop``; the waypoint, also with
-        ``sub_waypoint``) or ``"agree"`` (that of an exact agreement: no evidence).
+      unchecked: the likelihood of the hypotheses not replayed: ``"agree"`` (default: that of
+        an exact agreement, no evidence) or ``"kinematic"`` (the same likelihood at their
+        kinematic stop, ``nbpe.kinematic_stop``; the waypoint, also with ``sub_waypoint``).
     """
 
     top_k: int = 32
@@ -114,7 +118,7 @@ class PhysicsCheck:
     sub_waypoint: bool = False
     neighbour_position: float = 0.0
     neighbour_rotation_deg: float = 0.0
-    unchecked: str = "kinematic"
+    unchecked: str = "agree"
 
     def __post_init__(self) -> None:
         if self.unchecked not in UNCHECKED:

@@ -168,8 +168,7 @@ def test_check_scores_the_hypotheses_it_does_not_replay_at_their_kinematic_stop(
     pipe, state, plan, _, _ = tiny
     w = pipe.world
     ex = pipe.execute(plan, w.new_data())
-    cfg = PhysicsCheck(top_k=3, mass=1.0)
-    assert cfg.unchecked == "kinematic"  # the default
+    cfg = PhysicsCheck(top_k=3, mass=1.0, unchecked="kinematic")
     new, res = check_outcome(state.belief, w.model, w.geom, w.params, plan.action,
                              int(ex.stop_time), config=cfg, exec_config=pipe.config.execute)
     weighted = np.flatnonzero(np.isfinite(np.asarray(state.belief.log_w)))

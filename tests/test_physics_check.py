@@ -231,11 +231,17 @@ def test_knife_edge_hypotheses_get_their_neighbourhoods_mean_likelihood(tiny_ste
 
 
 def test_episode_with_physics_check_runs_and_is_deterministic():
-    config = episode.auto_config(backend="cpu", **TINY, physics_check=PhysicsCheck(top_k=4))
+    config = episode.auto_config(backend="cpu", **TINY,
+                                 physics_check=PhysicsCheck(top_k=4, unchecked="kinematic"))
     a = episode.run_episode(default_scene(), config, seed=3, progress=False)
     b = episode.run_episode(default_scene(), config, seed=3, progress=False)
     np.testing.assert_array_equal(a.snapshots[-1].log_w, b.snapshots[-1].log_w)
     assert np.isfinite(a.snapshots[-1].entropy)
+    # The check's own stop distribution (replayed and kinematic stops) is in every step.
+    for step in a.steps:
+        dist = np.asarray(step.checked_stop_distribution)
+        assert dist.shape == (config.n_waypoints + 1,)
+        assert dist.sum() == pytest.approx(1.0) and np.all(dist >= 0)
 
 
 # --- the physics re-ranking of the planner's candidates ---------------------------------------
