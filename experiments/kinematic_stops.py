@@ -70,6 +70,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=pathlib.Path, default=None, help="JSON path")
     ap.add_argument("--allow-other-fast-model", action="store_true",
                     help="go on when the recorded fast stops are not reproduced")
+    ap.add_argument("--problem", type=pathlib.Path, default=None, metavar="NPZ",
+                    help="the validation's hypotheses and actions (validate_stop_model.py "
+                         "--save-problem); default: the file the validation recorded, if here")
     args = ap.parse_args(argv)
     rec = json.loads(args.validation.read_text())
     sizes = rec["sizes"]
@@ -79,10 +82,17 @@ def main(argv: list[str] | None = None) -> int:
         seed = int(re.search(r"seed(\d+)", args.validation.name).group(1))
     config = execute.ExecConfig(**{k: v for k, v in rec["config"].items()
                                    if k in execute.ExecConfig.__dataclass_fields__})
+    saved = args.problem
+    if saved is None and (rec.get("problem") or {}).get("file"):
+        recorded = pathlib.Path(rec["problem"]["file"])
+        saved = recorded if recorded.is_file() else None
+    if saved is not None and not saved.is_file():
+        ap.error(f"--problem {saved}: no such file")
     prob = build_problem(Scene(object=sizes["object"]), config,
                          n_hypotheses=sizes["hypotheses"], n_candidates=sizes["candidates"],
                          n_waypoints=sizes["waypoints"], xy_noise=rec.get("xy_noise", 0.005),
-                         seed=seed, finger_touch=True, margin=float(rec["sphere_margin"]))
+                         seed=seed, finger_touch=True, margin=float(rec["sphere_margin"]),
+                         saved=saved)
     det = rec["pairs_detail"]
     pairs = np.asarray(det["pairs"])
     physics = np.asarray(det["physics_stop"])

@@ -24,6 +24,9 @@ With ``--c-workers N`` the same pairs are also rolled out in the C engine by ``N
 spawned CPU processes while MJX compiles and runs, and the two engines are compared pair for
 pair (stop waypoint, reason, first contact). The MJX rollout's compile time is read from JAX's
 compile events, so the throughput excluding compilation is reported without a warm-up call.
+Across machines, ``--save-problem P.npz`` on one and ``--problem P.npz`` on the other validate
+the same hypotheses and actions (candidate sampling depends on the machine's JAX: the GPU and
+the CPU draw different valid candidates from one seed), so their pairs compare one to one.
 
 Prints a table and writes JSON (machine, device, versions, sizes, throughput, agreement) to
 ``experiments/results/validate_stop_model_<platform>.json`` (or ``--out``).
@@ -117,13 +120,50 @@ def hypotheses(true_pose: np.ndarray, n: int, *, xy_noise: float, seed: int) -> 
     return np.concatenate([pos, quat], axis=1).astype(np.float32)
 
 
+_ACTION_FIELDS = ("primitive", "wrist", "sigma", "q_arm", "valid")
+
+
+def save_problem(prob: Problem, path: pathlib.Path) -> None:
+    """Write the problem's hypotheses and kept candidate actions to ``path`` (``.npz``), so
+    that another machine or engine replays exactly these pairs: candidate sampling runs on the
+    validating machine's JAX, and the valid candidates differ between a GPU and a CPU build of
+    the same seed (52 against 53 actions for the mug at seed 5)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {f"action_{f}": np.asarray(getattr(prob.actions, f)) for f in _ACTION_FIELDS}
+    with open(path, "wb") as fh:  # np.savez would append ".npz" to a path without it
+        np.savez(fh, poses=np.asarray(prob.poses), **arrays)
+
+
+def load_problem_arrays(path: pathlib.Path, n_hypotheses: int, n_waypoints: int
+                        ) -> tuple[np.ndarray, object]:
+    """``(poses [H, 7], Actions [A])`` from :func:`save_problem`'s file, checked against the
+    sizes asked for; a clear ``SystemExit`` otherwise."""
+    from nbpe.types import Actions
+
+    try:
+        with np.load(path) as data:
+            poses = np.asarray(data["poses"], np.float32)
+            acts = Actions(**{f: jnp.asarray(data[f"action_{f}"]) for f in _ACTION_FIELDS})
+    except (OSError, KeyError, ValueError) as err:  # missing, not an npz, other fields
+        raise SystemExit(f"--problem {path}: not a saved problem ({err})") from None
+    if poses.shape != (n_hypotheses, 7):
+        raise SystemExit(f"--problem {path}: {poses.shape[0]} hypotheses saved, "
+                         f"--hypotheses {n_hypotheses} asked")
+    if acts.wrist.shape[1] != n_waypoints:
+        raise SystemExit(f"--problem {path}: {acts.wrist.shape[1]} waypoints saved, "
+                         f"--waypoints {n_waypoints} asked")
+    return poses, acts
+
+
 def build_problem(scene: Scene, config: execute.ExecConfig, *, n_hypotheses: int,
                   n_candidates: int, n_waypoints: int, xy_noise: float, seed: int,
-                  points: int = 300, finger_touch: bool = False, margin: float = 0.0
-                  ) -> Problem:
+                  points: int = 300, finger_touch: bool = False, margin: float = 0.0,
+                  saved: pathlib.Path | None = None) -> Problem:
     """Model, hypotheses, valid candidate actions and the fast model's stop times (the paper's
     joint-offset model by default; ``finger_touch`` / ``margin`` as in
-    :meth:`Problem.fast_stops`)."""
+    :meth:`Problem.fast_stops`); ``saved``: the hypotheses and actions of
+    :func:`save_problem`'s file instead of drawn ones (the view, grid and fast stops are this
+    machine's)."""
     # The pipeline's world (physics model, robot, grid, collision model) and its view; the
     # beliefs here are chosen poses, not the prior, so the rest is built below.
     pipe = Pipeline.from_scene(scene, EpisodeConfig(n_points=points, execute=config), seed=seed)
@@ -144,6 +184,9 @@ def build_problem(scene: Scene, config: execute.ExecConfig, *, n_hypotheses: int
     if keep.size == 0:
         raise SystemExit("no valid candidate action; raise --candidates")
     acts = jax.tree.map(lambda x: x[keep], cands)
+    if saved is not None:
+        poses, acts = load_problem_arrays(saved, n_hypotheses, n_waypoints)
+        b = belief.make_belief(poses, np.zeros(n_hypotheses, np.float32), collision, spec)
     prob = Problem(scene=scene, model=model, geom=geom, params=params, poses=poses,
                    actions=acts, fast_stop=np.zeros((0, 0), np.int32),
                    n_candidates=n_candidates, config=config, belief=b, log_odds=log_odds)
@@ -266,8 +309,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup", action="store_true",
                     help="one throwaway call first, so the timing excludes compilation")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--save-problem", type=pathlib.Path, default=None, metavar="NPZ",
+                    help="write the hypotheses and candidate actions here, for --problem on "
+                         "another machine or engine (pair for pair)")
+    ap.add_argument("--problem", type=pathlib.Path, default=None, metavar="NPZ",
+                    help="validate the hypotheses and actions of a --save-problem file "
+                         "(--hypotheses, --waypoints and --seed must match the saving run)")
     ap.add_argument("--out", type=pathlib.Path, default=None, help="JSON path")
     args = ap.parse_args(argv)
+    if args.problem is not None:
+        try:  # the saved sizes against the asked ones, before any work
+            load_problem_arrays(args.problem, args.hypotheses, args.waypoints)
+        except SystemExit as err:
+            ap.error(str(err))
     for name in ("pairs", "hypotheses", "candidates", "waypoints", "substeps", "batch",
                  "devices"):
         if getattr(args, name) < 1:
@@ -291,7 +345,9 @@ def main(argv: list[str] | None = None) -> int:
     prob = build_problem(scene, config, n_hypotheses=args.hypotheses,
                          n_candidates=args.candidates, n_waypoints=args.waypoints,
                          xy_noise=args.xy_noise, seed=args.seed, finger_touch=True,
-                         margin=args.sphere_margin)
+                         margin=args.sphere_margin, saved=args.problem)
+    if args.save_problem is not None:
+        save_problem(prob, args.save_problem)
     setup_s = time.perf_counter() - t0
     a_n = int(np.shape(prob.actions.q_arm)[0])
     pairs = draw_pairs(a_n, args.hypotheses, args.pairs, args.seed)
@@ -399,6 +455,9 @@ def main(argv: list[str] | None = None) -> int:
                        f"validate_stop_model_{jax.devices()[0].platform}.json")
     atomic_write_json(out, dict(
         **machine_info(), engine=engine, sphere_margin=args.sphere_margin,
+        problem=None if (args.problem or args.save_problem) is None else dict(
+            file=str(args.problem or args.save_problem),
+            loaded=args.problem is not None),
         fast_model=(f"a finger's first touch stops; spheres grown by {args.sphere_margin} m "
                     f"(EpisodeConfig default {EpisodeConfig.sphere_margin} m)"),
         sizes=dict(pairs=len(pairs), actions=a_n, candidates=args.candidates,

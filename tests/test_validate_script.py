@@ -45,3 +45,42 @@ def test_bad_margin_is_one_clear_error(tmp_path: pathlib.Path) -> None:
     done = _run(["--sphere-margin", "0.5", "--out", str(tmp_path / "x.json")])
     assert done.returncode == 2 and "--sphere-margin" in done.stderr
     assert not (tmp_path / "x.json").exists()
+
+
+
+def test_saved_problem_is_the_one_validated(tmp_path: pathlib.Path) -> None:
+    """--save-problem then --problem with the hypotheses reversed: every pair is validated
+    (--pairs above A * H), and the C engine's stop of (a, h) in the second run is the first
+    run's of (a, H - 1 - h); a saved problem of other sizes is one clear error, before any
+    work."""
+    import numpy as np
+
+    npz, flipped = tmp_path / "p.npz", tmp_path / "flipped.npz"
+    first, again = tmp_path / "a.json", tmp_path / "b.json"
+    small = ["--pairs", "1000", "--hypotheses", "3", "--candidates", "8", "--waypoints", "8",
+             "--gain-q-thres", "8"]
+    done = _run([*small, "--save-problem", str(npz), "--out", str(first)])
+    assert done.returncode == 0, done.stderr[-2000:]
+    with np.load(npz) as data:
+        arrays = dict(data)
+    arrays["poses"] = arrays["poses"][::-1]
+    with open(flipped, "wb") as fh:
+        np.savez(fh, **arrays)
+    done = _run([*small, "--problem", str(flipped), "--out", str(again)])
+    assert done.returncode == 0, done.stderr[-2000:]
+    a, b = (json.loads(p.read_text()) for p in (first, again))
+    assert b["problem"] == {"file": str(flipped), "loaded": True}
+    n_act, n_hyp = a["sizes"]["actions"], 3
+    assert b["sizes"]["actions"] == n_act and len(a["pairs_detail"]["pairs"]) == n_act * n_hyp
+
+    def table(res: dict) -> dict:
+        det = res["pairs_detail"]
+        return {tuple(p): (s, r) for p, s, r in zip(det["pairs"], det["physics_stop"],
+                                                      det["reason"], strict=True)}
+
+    ta, tb = table(a), table(b)
+    assert {(i, h): tb[(i, n_hyp - 1 - h)] for i, h in ta} == ta
+    bad = _run([*small[:2], "--hypotheses", "4", *small[4:], "--problem", str(npz),
+                "--out", str(tmp_path / "c.json")])
+    assert bad.returncode == 2 and "4 asked" in bad.stderr
+    assert not (tmp_path / "c.json").exists()
