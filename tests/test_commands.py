@@ -108,9 +108,16 @@ def test_file_driven_loop_gives_the_run_belief(sim, tmp_path):
     np.testing.assert_allclose(rec["estimate_pose_table"], res.final.estimate, atol=1e-6)
     # The outcome just applied is stale now.
     assert cli.main(["update", str(folder), str(out)]) == 2
-    # A further plan says whether nbpe run stopped because the pose was known.
-    doc = commands.plan_step(folder)
-    assert doc["converged"] == res.termination.startswith(("entropy", "pose spread"))
+    # A further plan says whether nbpe run stopped because the pose was known, or, where none
+    # of the tiny run's 8 candidates is valid at a step nbpe run did not plan (its actions
+    # spent), says that instead.
+    try:
+        doc = commands.plan_step(folder)
+    except state.StateError as err:
+        assert "no candidate action is valid" in str(err), err
+        assert res.termination.startswith("max_actions"), res.termination
+    else:
+        assert doc["converged"] == res.termination.startswith(("entropy", "pose spread"))
 
 
 def test_plan_document_and_a_stale_outcome(sim, tmp_path, capsys):

@@ -15,6 +15,9 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from _forced_devices import run_with_devices, use_test_cache  # noqa: E402
 
 N_DEVICES = 2
+# float32 round-off between one host device and two, named (the outcomes compare exactly)
+ROUNDOFF_RTOL = 1e-4
+ROUNDOFF_ATOL = 1e-5
 
 
 def test_sharded_rollout_equals_one_device():
@@ -66,10 +69,11 @@ def _main() -> None:
     np.testing.assert_array_equal(sharded.stop_time, one.stop_time)
     np.testing.assert_array_equal(sharded.reason, one.reason)
     # The same per-device program; the float32 physics on two host devices differs from one
-    # device's by round-off (amplified at the contact spike), never in the outcome above.
+    # device's by round-off (amplified at the contact spike: 5.5e-5 relative in a 21 N wrench
+    # with mujoco-mjx 4.2.0), never in the outcome above.
     for field in ("wrench_offset", "joint_offset", "disp_pos"):
-        np.testing.assert_allclose(getattr(sharded, field), getattr(one, field), rtol=1e-5,
-                                   atol=1e-5, err_msg=field)
+        np.testing.assert_allclose(getattr(sharded, field), getattr(one, field),
+                                   rtol=ROUNDOFF_RTOL, atol=ROUNDOFF_ATOL, err_msg=field)
     print("sharded == one device")
 
 
