@@ -2,20 +2,18 @@
 the robot posed kinematically at each planned waypoint, MuJoCo's collision test per waypoint.
 
 The planner's fast model (``nbpe.gain``) tests cell centres against spheres inscribed in the
-hand, which is what lets it score thousands of candidates at once, and costs it agreement:
-against physics' stops it is a waypoint or two off on a tenth to a quarter of (action,
-hypothesis) pairs, most for the spring and grasp, whose palm box its spheres cover least
-(``experiments/results/validate_stop_model``). The
-physics check replays the executed action in full physics, 0.1-0.3 s a hypothesis, so only at
+hand, which is what lets it score thousands of candidates at once, and costs it agreement
+with physics' stops, most for the spring and grasp, whose palm box its spheres cover least.
+The physics check replays the executed action in full physics, 0.1-0.3 s a hypothesis, so only at
 the heaviest few. Between the two: for one action, put the robot at each waypoint's planned
 configuration (the arm's planned joints, the synergy model's contact-free hand posture,
 ``nbpe.robot.hand_posture``), the object at the hypothesis, and ask MuJoCo's collision
 detection whether a robot geom penetrates an object geom; the first waypoint at which one does
 is the *kinematic stop*. It uses the executor's exact geoms (the robot's capsules and boxes,
 the object's convex parts) and no dynamics (the arm's tracking, the fingers' deflection and
-the object's push before the wrench rule trips are what it leaves out), and it is the stop
-model that meets the issue's per-primitive agreement with physics
-(``experiments/kinematic_stops.py``; ``experiments/results/stopmodel/README.md``).
+the object's push before the wrench rule trips are what it leaves out); its agreement with
+physics is measured by ``experiments/kinematic_stops.py`` (results in
+``experiments/results/stopmodel/README.md``).
 
 The robot's joints at each waypoint are, by default, those the executor measures when it runs
 the action with the objects out of reach (``motion="contact_free"``, one run of the robot
