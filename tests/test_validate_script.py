@@ -8,6 +8,8 @@ import pathlib
 import subprocess
 import sys
 
+import pytest
+
 from nbpe.episode import EpisodeConfig
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -20,19 +22,31 @@ def _run(args: list[str]) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=600)
 
 
-def test_c_engine_validation_writes_agreement_and_variants(tmp_path: pathlib.Path) -> None:
-    out = tmp_path / "v.json"
-    done = _run(["--pairs", "6", "--hypotheses", "3", "--candidates", "12", "--waypoints", "8",
-                 "--gain-q-thres", "8", "--out", str(out)])
+SMALL = ["--pairs", "1000", "--hypotheses", "3", "--candidates", "8", "--waypoints", "8",
+         "--gain-q-thres", "8"]  # --pairs above A * H: every pair once
+
+
+@pytest.fixture(scope="module")
+def saved_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """One C-engine validation at a tiny size that also saves its problem (shared)."""
+    folder = tmp_path_factory.mktemp("validate")
+    out, npz = folder / "v.json", folder / "p.npz"
+    done = _run([*SMALL, "--save-problem", str(npz), "--out", str(out)])
     assert done.returncode == 0, done.stderr[-2000:]
-    res = json.loads(out.read_text())
+    return dict(result=json.loads(out.read_text()), npz=npz, folder=folder)
+
+
+def test_c_engine_validation_writes_agreement_and_variants(saved_run: dict) -> None:
+    res = saved_run["result"]
     assert res["engine"] == "c" and res["sphere_margin"] == EpisodeConfig.sphere_margin
     n = res["sizes"]["pairs"]
+    assert n == res["sizes"]["actions"] * 3  # every pair
     row = res["agreement"]["all"]
     assert row["pairs"] == n == len(res["pairs_detail"]["physics_stop"])
     assert row["both_stop"] + row["physics_only"] + row["fast_only"] + row["neither"] == n
     assert 0.0 <= row["agreement"] <= 1.0
     assert res["rollout"]["platform"] == "mujoco-c" and res["rollout"]["steps_per_s"] > 0
+    assert res["problem"] == {"file": str(saved_run["npz"]), "loaded": False}
     # The paper's model and the other margins are scored on the same physics.
     # The other margins than the run's own (the default's, 5 mm) are variants.
     assert {"joint_offset_no_margin", "finger_touch_margin_0mm", "finger_touch_margin_2.5mm"} \
@@ -48,27 +62,21 @@ def test_bad_margin_is_one_clear_error(tmp_path: pathlib.Path) -> None:
 
 
 
-def test_saved_problem_is_the_one_validated(tmp_path: pathlib.Path) -> None:
-    """--save-problem then --problem with the hypotheses reversed: every pair is validated
-    (--pairs above A * H), and the C engine's stop of (a, h) in the second run is the first
-    run's of (a, H - 1 - h); a saved problem of other sizes is one clear error, before any
-    work."""
+def test_saved_problem_is_the_one_validated(saved_run: dict, tmp_path: pathlib.Path) -> None:
+    """--problem with the saved hypotheses reversed: the C engine's stop of (a, h) is the
+    saving run's of (a, H - 1 - h); a saved problem of other sizes is one clear error, before
+    any work."""
     import numpy as np
 
-    npz, flipped = tmp_path / "p.npz", tmp_path / "flipped.npz"
-    first, again = tmp_path / "a.json", tmp_path / "b.json"
-    small = ["--pairs", "1000", "--hypotheses", "3", "--candidates", "8", "--waypoints", "8",
-             "--gain-q-thres", "8"]
-    done = _run([*small, "--save-problem", str(npz), "--out", str(first)])
-    assert done.returncode == 0, done.stderr[-2000:]
-    with np.load(npz) as data:
+    flipped, again = tmp_path / "flipped.npz", tmp_path / "b.json"
+    with np.load(saved_run["npz"]) as data:
         arrays = dict(data)
     arrays["poses"] = arrays["poses"][::-1]
     with open(flipped, "wb") as fh:
         np.savez(fh, **arrays)
-    done = _run([*small, "--problem", str(flipped), "--out", str(again)])
+    done = _run([*SMALL, "--problem", str(flipped), "--out", str(again)])
     assert done.returncode == 0, done.stderr[-2000:]
-    a, b = (json.loads(p.read_text()) for p in (first, again))
+    a, b = saved_run["result"], json.loads(again.read_text())
     assert b["problem"] == {"file": str(flipped), "loaded": True}
     n_act, n_hyp = a["sizes"]["actions"], 3
     assert b["sizes"]["actions"] == n_act and len(a["pairs_detail"]["pairs"]) == n_act * n_hyp
@@ -80,7 +88,7 @@ def test_saved_problem_is_the_one_validated(tmp_path: pathlib.Path) -> None:
 
     ta, tb = table(a), table(b)
     assert {(i, h): tb[(i, n_hyp - 1 - h)] for i, h in ta} == ta
-    bad = _run([*small[:2], "--hypotheses", "4", *small[4:], "--problem", str(npz),
+    bad = _run([*SMALL[:2], "--hypotheses", "4", *SMALL[4:], "--problem", str(saved_run["npz"]),
                 "--out", str(tmp_path / "c.json")])
     assert bad.returncode == 2 and "4 asked" in bad.stderr
     assert not (tmp_path / "c.json").exists()
