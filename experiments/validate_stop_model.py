@@ -37,6 +37,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import dataclasses
+import io
 import multiprocessing
 import os
 import pathlib
@@ -71,7 +72,7 @@ from nbpe import (  # noqa: E402
     validation,
 )
 from nbpe.episode import EpisodeConfig  # noqa: E402
-from nbpe.io import atomic_write_json  # noqa: E402
+from nbpe.io import atomic_write_bytes, atomic_write_json  # noqa: E402
 from nbpe.pipeline import Pipeline  # noqa: E402
 from nbpe.scene import Scene  # noqa: E402
 
@@ -123,29 +124,33 @@ def hypotheses(true_pose: np.ndarray, n: int, *, xy_noise: float, seed: int) -> 
 _ACTION_FIELDS = ("primitive", "wrist", "sigma", "q_arm", "valid")
 
 
-def save_problem(prob: Problem, path: pathlib.Path) -> None:
-    """Write the problem's hypotheses and kept candidate actions to ``path`` (``.npz``), so
-    that another machine or engine replays exactly these pairs: candidate sampling runs on the
-    validating machine's JAX, and the valid candidates differ between a GPU and a CPU build of
-    the same seed (52 against 53 actions for the mug at seed 5)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+def save_problem(prob: Problem, path: pathlib.Path, *, seed: int) -> None:
+    """Write the problem's hypotheses, kept candidate actions and ``seed`` (which draws the
+    pairs) to ``path`` (``.npz``, atomically), so that another machine or engine replays
+    exactly these pairs: candidate sampling runs on the validating machine's JAX, and the valid
+    candidates differ between a GPU and a CPU build of the same seed."""
     arrays = {f"action_{f}": np.asarray(getattr(prob.actions, f)) for f in _ACTION_FIELDS}
-    with open(path, "wb") as fh:  # np.savez would append ".npz" to a path without it
-        np.savez(fh, poses=np.asarray(prob.poses), **arrays)
+    buf = io.BytesIO()
+    np.savez(buf, poses=np.asarray(prob.poses), seed=np.int64(seed), **arrays)
+    atomic_write_bytes(path, buf.getvalue())
 
 
-def load_problem_arrays(path: pathlib.Path, n_hypotheses: int, n_waypoints: int
+def load_problem_arrays(path: pathlib.Path, n_hypotheses: int, n_waypoints: int, seed: int
                         ) -> tuple[np.ndarray, object]:
     """``(poses [H, 7], Actions [A])`` from :func:`save_problem`'s file, checked against the
-    sizes asked for; a clear ``SystemExit`` otherwise."""
+    sizes and seed asked for; a clear ``SystemExit`` otherwise."""
     from nbpe.types import Actions
 
     try:
         with np.load(path) as data:
             poses = np.asarray(data["poses"], np.float32)
             acts = Actions(**{f: jnp.asarray(data[f"action_{f}"]) for f in _ACTION_FIELDS})
+            saved_seed = int(data["seed"])
     except (OSError, KeyError, ValueError) as err:  # missing, not an npz, other fields
         raise SystemExit(f"--problem {path}: not a saved problem ({err})") from None
+    if saved_seed != seed:
+        raise SystemExit(f"--problem {path}: saved with --seed {saved_seed}, --seed {seed} "
+                         "asked (the seed draws the pairs)")
     if poses.shape != (n_hypotheses, 7):
         raise SystemExit(f"--problem {path}: {poses.shape[0]} hypotheses saved, "
                          f"--hypotheses {n_hypotheses} asked")
@@ -173,20 +178,21 @@ def build_problem(scene: Scene, config: execute.ExecConfig, *, n_hypotheses: int
     k_view, k_cand = jax.random.split(key)
     log_odds, _ = pipe.integrate(pipe.capture(world.new_data(), key=k_view))
     collision = world.collisions[0]
-    poses = hypotheses(np.asarray(scene.object_pose, np.float64), n_hypotheses,
-                       xy_noise=xy_noise, seed=seed)
-    b = belief.make_belief(poses, np.zeros(n_hypotheses, np.float32), collision, spec)
-    post = belief.occupancy_posterior(b, log_odds)
-    cands = actions.sample_candidates(geom, params, key=k_cand, n=n_candidates, posterior=post,
-                                      measured_log_odds=log_odds, spec=spec,
-                                      config=actions.ActionConfig(n_waypoints=n_waypoints))
-    keep = np.nonzero(np.asarray(cands.valid))[0]
-    if keep.size == 0:
-        raise SystemExit("no valid candidate action; raise --candidates")
-    acts = jax.tree.map(lambda x: x[keep], cands)
     if saved is not None:
-        poses, acts = load_problem_arrays(saved, n_hypotheses, n_waypoints)
-        b = belief.make_belief(poses, np.zeros(n_hypotheses, np.float32), collision, spec)
+        poses, acts = load_problem_arrays(saved, n_hypotheses, n_waypoints, seed)
+    else:
+        poses = hypotheses(np.asarray(scene.object_pose, np.float64), n_hypotheses,
+                           xy_noise=xy_noise, seed=seed)
+    b = belief.make_belief(poses, np.zeros(n_hypotheses, np.float32), collision, spec)
+    if saved is None:
+        post = belief.occupancy_posterior(b, log_odds)
+        cands = actions.sample_candidates(geom, params, key=k_cand, n=n_candidates,
+                                          posterior=post, measured_log_odds=log_odds, spec=spec,
+                                          config=actions.ActionConfig(n_waypoints=n_waypoints))
+        keep = np.nonzero(np.asarray(cands.valid))[0]
+        if keep.size == 0:
+            raise SystemExit("no valid candidate action; raise --candidates")
+        acts = jax.tree.map(lambda x: x[keep], cands)
     prob = Problem(scene=scene, model=model, geom=geom, params=params, poses=poses,
                    actions=acts, fast_stop=np.zeros((0, 0), np.int32),
                    n_candidates=n_candidates, config=config, belief=b, log_odds=log_odds)
@@ -314,12 +320,13 @@ def main(argv: list[str] | None = None) -> int:
                          "another machine or engine (pair for pair)")
     ap.add_argument("--problem", type=pathlib.Path, default=None, metavar="NPZ",
                     help="validate the hypotheses and actions of a --save-problem file "
-                         "(--hypotheses, --waypoints and --seed must match the saving run)")
+                         "(--hypotheses, --waypoints and --seed must match the saving run; "
+                         "no candidates are drawn)")
     ap.add_argument("--out", type=pathlib.Path, default=None, help="JSON path")
     args = ap.parse_args(argv)
     if args.problem is not None:
         try:  # the saved sizes against the asked ones, before any work
-            load_problem_arrays(args.problem, args.hypotheses, args.waypoints)
+            load_problem_arrays(args.problem, args.hypotheses, args.waypoints, args.seed)
         except SystemExit as err:
             ap.error(str(err))
     for name in ("pairs", "hypotheses", "candidates", "waypoints", "substeps", "batch",
@@ -347,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
                          xy_noise=args.xy_noise, seed=args.seed, finger_touch=True,
                          margin=args.sphere_margin, saved=args.problem)
     if args.save_problem is not None:
-        save_problem(prob, args.save_problem)
+        save_problem(prob, args.save_problem, seed=args.seed)
     setup_s = time.perf_counter() - t0
     a_n = int(np.shape(prob.actions.q_arm)[0])
     pairs = draw_pairs(a_n, args.hypotheses, args.pairs, args.seed)

@@ -8,6 +8,7 @@ import pathlib
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from nbpe.episode import EpisodeConfig
@@ -61,13 +62,10 @@ def test_bad_margin_is_one_clear_error(tmp_path: pathlib.Path) -> None:
     assert not (tmp_path / "x.json").exists()
 
 
-
 def test_saved_problem_is_the_one_validated(saved_run: dict, tmp_path: pathlib.Path) -> None:
     """--problem with the saved hypotheses reversed: the C engine's stop of (a, h) is the
-    saving run's of (a, H - 1 - h); a saved problem of other sizes is one clear error, before
-    any work."""
-    import numpy as np
-
+    saving run's of (a, H - 1 - h); a saved problem of other sizes or another seed (which
+    draws the pairs) is one clear error, before any work."""
     flipped, again = tmp_path / "flipped.npz", tmp_path / "b.json"
     with np.load(saved_run["npz"]) as data:
         arrays = dict(data)
@@ -92,3 +90,7 @@ def test_saved_problem_is_the_one_validated(saved_run: dict, tmp_path: pathlib.P
                 "--out", str(tmp_path / "c.json")])
     assert bad.returncode == 2 and "4 asked" in bad.stderr
     assert not (tmp_path / "c.json").exists()
+    bad = _run([*SMALL, "--seed", "1", "--problem", str(saved_run["npz"]),
+                "--out", str(tmp_path / "d.json")])
+    assert bad.returncode == 2 and "--seed 1 asked" in bad.stderr
+    assert not (tmp_path / "d.json").exists()
