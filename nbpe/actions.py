@@ -65,7 +65,18 @@ class ActionConfig:
       ik_iters: IK iterations per later waypoint (warm-started from the previous one).
       ik_damping: DLS damping (m).
       table_z: table top height (m).
-      table_clearance: every sphere at the pre-action pose must clear the table by this (m).
+      table_clearance: every sphere (and arm point, ``RobotGeometry.arm_point_*``) at the
+        pre-action pose must clear the table by this (m); with ``hold_at_table``, at every
+        waypoint.
+      hold_at_table: a path whose robot would come within ``table_clearance`` of the table
+        top is held at its last waypoint clear of it (the arm and the synergy stay there to
+        the end): the executor's contact-free twin reference presses on the table too, so
+        the wrench rule does not feel the table (and where an arm link above the wrist's
+        force sensor reaches it, no sensor could), and the robot would run on into it
+        against the stop model's prediction that the table stops it (measured: 237 of 1,024
+        (action, hypothesis) pairs of a knob-cylinder problem stopped in the fast model and
+        ran to the end in physics, `experiments/results/stopmodel/README.md`, session 14).
+        False keeps such paths as planned.
       occupied_threshold: a cell with measured occupancy probability above this is "seen
         occupied"; no sphere (centre or its 6 axis extremes) may be in one at the pre-action
         pose.
@@ -86,6 +97,7 @@ class ActionConfig:
     table_z: float = 0.0
     table_clearance: float = 0.005
     occupied_threshold: float = 0.5
+    hold_at_table: bool = True
 
     def __post_init__(self) -> None:
         if self.n_waypoints < 2:
@@ -212,16 +224,19 @@ def _sphere_probe_points(centers: Array, radii: Array) -> Array:
     return centers[..., :, None, :] + radii[:, None, None] * offs
 
 
-def _pre_action_clear(geom: RobotGeometry, params: SynergyParams, primitive: Array,
-                      q_arm0: Array, sigma0: Array, config: ActionConfig,
-                      measured_log_odds: Array | None, spec: GridSpec | None) -> Array:
-    """``[A]`` bool: at the pre-action pose no sphere or arm point is below the table (plus
-    clearance) and no sphere touches a cell seen occupied."""
-    q_hand = robot.hand_posture(params, primitive, sigma0)
-    poses = jax.vmap(lambda qa, qh: robot.forward_kinematics(geom, qa, qh))(q_arm0, q_hand)
+def _table_clear(geom: RobotGeometry, params: SynergyParams, primitive: Array, q_arm: Array,
+                 sigma: Array, config: ActionConfig) -> tuple[Array, Array]:
+    """``[A, T]`` bool: at each waypoint no sphere and no arm point is below the table top plus
+    ``config.table_clearance``; and ``[A, T, S, 3]`` the spheres' centres (world, m).
 
-    def points(body, local):  # body-frame points -> world, [A, K, 3]
-        sel = poses[:, body]
+    ``q_arm [A, T, n_arm]``, ``sigma [A, T]``; the hand at the synergy model's contact-free
+    posture."""
+    q_hand = robot.hand_posture(params, primitive[:, None], sigma)  # [A, T, NJ]
+    fk = jax.vmap(jax.vmap(lambda qa, qh: robot.forward_kinematics(geom, qa, qh)))
+    poses = fk(q_arm, q_hand)  # [A, T, nb, 7]
+
+    def points(body, local):  # body-frame points -> world, [A, T, K, 3]
+        sel = poses[:, :, body]
         return se3.quat_rotate(sel[..., 3:], local) + sel[..., :3]
 
     centers = points(geom.sphere_body, geom.sphere_local)
@@ -230,6 +245,27 @@ def _pre_action_clear(geom: RobotGeometry, params: SynergyParams, primitive: Arr
     if geom.arm_point_body.shape[0]:
         pts = points(geom.arm_point_body, geom.arm_point_local)
         clear &= jnp.all(pts[..., 2] - geom.arm_point_radius >= floor, axis=-1)
+    return clear, centers
+
+
+def _hold_at_table(clear: Array, *paths: Array) -> tuple[Array, ...]:
+    """Each of ``paths`` (``[A, T, ...]``: the wrist, arm joints, synergy) held from the first
+    waypoint that is not ``clear [A, T]`` on at the waypoint before it (a path not clear at
+    its first waypoint is left as it is: it is invalid)."""
+    t_n = clear.shape[1]
+    first = jnp.where(jnp.all(clear, axis=1), t_n, jnp.argmin(clear, axis=1))  # [A]
+    idx = jnp.minimum(jnp.arange(t_n)[None, :], jnp.maximum(first - 1, 0)[:, None])  # [A, T]
+    idx = jnp.where((first == 0)[:, None], jnp.arange(t_n)[None, :], idx)
+    return tuple(jnp.take_along_axis(x, idx.reshape(idx.shape + (1,) * (x.ndim - 2)), axis=1)
+                 for x in paths)
+
+
+def _pre_action_clear(geom: RobotGeometry, centers: Array, table_clear: Array, config: ActionConfig,
+                      measured_log_odds: Array | None, spec: GridSpec | None) -> Array:
+    """``[A]`` bool: at the pre-action pose no sphere or arm point is below the table (plus
+    clearance: ``table_clear [A]``) and no sphere (``centers [A, S, 3]``) touches a cell seen
+    occupied."""
+    clear = table_clear
     if measured_log_odds is not None:
         probes = _sphere_probe_points(centers, geom.sphere_radius)
         cells = spec.flat_index(probes)
@@ -249,9 +285,18 @@ def _build(geom, params, primitive, target, approach, roll, measured_log_odds, *
         tool_local, lead, target, approach, roll)
     sigma = _sigma_profile(primitive, config)
     q_arm, ok = _ik_along(geom, wrist, config)
+    sigma = jnp.broadcast_to(sigma, q_arm.shape[:2])
+    # Every waypoint's kinematics only where the hold needs it; the pre-action pose otherwise.
+    t_k = q_arm.shape[1] if config.hold_at_table else 1
+    table_clear, centers = _table_clear(geom, params, primitive, q_arm[:, :t_k], sigma[:, :t_k],
+                                        config)
+    clear = _pre_action_clear(geom, centers[:, 0], table_clear[:, 0], config, measured_log_odds,
+                              spec)
+    if config.hold_at_table:
+        # The path that runs: IK and joint limits are asked of it, not of the waypoints past
+        # the hold.
+        wrist, q_arm, sigma, ok = _hold_at_table(table_clear, wrist, q_arm, sigma, ok)
     in_limits = jnp.all((q_arm >= geom.arm_lower) & (q_arm <= geom.arm_upper), axis=(-1, -2))
-    clear = _pre_action_clear(geom, params, primitive, q_arm[:, 0], sigma[:, 0], config,
-                              measured_log_odds, spec)
     valid = jnp.all(ok, axis=-1) & in_limits & clear
     return Actions(primitive=primitive, wrist=wrist, sigma=sigma, q_arm=q_arm, valid=valid)
 

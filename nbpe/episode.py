@@ -325,9 +325,13 @@ class EpisodeConfig:
 
     def action_config(self) -> actions_mod.ActionConfig:
         """The candidate sampler's configuration: ``actions`` with this episode's waypoints and
-        primitives."""
-        return dataclasses.replace(self.actions, n_waypoints=self.n_waypoints,
-                                   primitives=tuple(self.primitives))
+        primitives, its table clearance at least ``sphere_margin``: paths are held that far
+        above the table (``ActionConfig.hold_at_table``), so the stop model's table rule, which
+        grows the spheres by the margin, does not predict a table stop the executor does not
+        make."""
+        return dataclasses.replace(
+            self.actions, n_waypoints=self.n_waypoints, primitives=tuple(self.primitives),
+            table_clearance=max(self.actions.table_clearance, self.sphere_margin))
 
     def planner_config(self, geom: robot.RobotGeometry | None = None) -> gain.GainConfig:
         """The scorer's model for the chosen planner (``geom``: see :meth:`gain_config`)."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -95,7 +96,9 @@ def test_build_actions_paths(geom, params):
                         (reps, 1))
     prim = jnp.tile(jnp.arange(3), reps)
     free = np.full(SPEC.num_cells, -2.0, np.float32)
-    kw = dict(config=CFG, measured_log_odds=free, spec=SPEC)
+    # The paths as planned: the first one's hand nears the table (the hold has its own test).
+    kw = dict(config=dataclasses.replace(CFG, hold_at_table=False), measured_log_odds=free,
+              spec=SPEC)
     a0 = actions.build_actions(geom, params, prim, target, approach, jnp.zeros(N), **kw)
     a1 = actions.build_actions(geom, params, prim, target, approach, jnp.full(N, 0.7), **kw)
     d = np.asarray(approach / jnp.linalg.norm(approach, axis=-1, keepdims=True))
@@ -124,6 +127,21 @@ def test_build_actions_paths(geom, params):
                               spec=SPEC)
 
 
+def _arm_low(model, data, idx, arm_geoms, q_arm) -> float:
+    """The lowest point (m) of the arm's MuJoCo link geoms (capsules, boxes) at ``q_arm``."""
+    data.qpos[list(idx.arm_qpos)] = np.asarray(q_arm)
+    mujoco.mj_kinematics(model, data)
+    low = np.inf
+    for g in arm_geoms:
+        zaxis = data.geom_xmat[g].reshape(3, 3)[2]  # z components of the geom's axes
+        size = model.geom_size[g]
+        if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE:
+            low = min(low, data.geom_xpos[g][2] - abs(zaxis[2]) * size[1] - size[0])
+        else:
+            low = min(low, data.geom_xpos[g][2] - np.abs(zaxis) @ size[:3])
+    return float(low)
+
+
 def _brute_force_validity(model, geom, params, acts, measured):
     """Recompute every validity condition with MuJoCo kinematics and numpy (slack 1e-5 so
     float32-vs-float64 boundary cases do not flip). Returns (surely_valid, surely_invalid)."""
@@ -149,17 +167,7 @@ def _brute_force_validity(model, geom, params, acts, measured):
             errs.append((pe / 1e-3, re / math.radians(1.0)))
         worst = np.max(errs)
         # Arm links outside the sphere model: lowest point of each capsule / box at t = 0.
-        data.qpos[list(idx.arm_qpos)] = np.asarray(acts.q_arm[a, 0])
-        mujoco.mj_kinematics(model, data)
-        arm_low = np.inf
-        for g in arm_geoms:
-            zaxis = data.geom_xmat[g].reshape(3, 3)[2]  # z components of the geom's axes
-            size = model.geom_size[g]
-            if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE:
-                low = data.geom_xpos[g][2] - abs(zaxis[2]) * size[1] - size[0]
-            else:
-                low = data.geom_xpos[g][2] - np.abs(zaxis) @ size[:3]
-            arm_low = min(arm_low, low)
+        arm_low = _arm_low(model, data, idx, arm_geoms, acts.q_arm[a, 0])
         q = np.asarray(acts.q_arm[a])
         limits = np.all((q >= lo - 1e-6) & (q <= hi + 1e-6))
         table = min(np.min(centers[a, :, 2] - radii), arm_low) - (CFG.table_z +
@@ -190,9 +198,15 @@ def test_candidates_shapes_and_validity(model, geom, params, seed):
         assert bool(jnp.all(jnp.isfinite(leaf)))
     np.testing.assert_allclose(jnp.linalg.norm(acts.wrist[..., 3:], axis=-1), 1.0, atol=1e-5)
     assert 0.1 <= float(jnp.mean(acts.valid)) < 1.0
-    # The tool point moves on a straight line, downwards or sideways (upper hemisphere).
+    # The tool point moves on a straight line, downwards or sideways (upper hemisphere), as
+    # planned before any hold at the table (the same draws: the hold comes after sampling).
+    planned = actions.sample_candidates(geom, params, key=jax.random.key(seed), n=N,
+                                        posterior=post, measured_log_odds=measured, spec=SPEC,
+                                        config=dataclasses.replace(CFG, hold_at_table=False))
+    # A hold can only make valid a path that failed IK or its limits past the hold.
+    assert not np.any(np.asarray(planned.valid) & ~np.asarray(acts.valid))
     tools = _tools(geom, params, acts.primitive, CFG)
-    pts = np.asarray(_apply(acts.wrist, tools))
+    pts = np.asarray(_apply(planned.wrist, tools))
     step = np.diff(pts, axis=1)
     np.testing.assert_allclose(step, step[:, :1].repeat(t - 1, 1), atol=1e-5)
     length = (CFG.standoff + CFG.through) / (t - 1)
@@ -203,6 +217,69 @@ def test_candidates_shapes_and_validity(model, geom, params, seed):
     valid = np.asarray(acts.valid)
     assert not np.any(valid & sure_bad)
     assert not np.any(~valid & sure_ok)
+
+
+def _lowest_points(model, geom, params, acts, a):
+    """``[T]`` per waypoint of action ``a``: the lowest sphere bottom (the sphere model) and
+    the lowest point of the arm's MuJoCo link geoms (capsules, boxes; MuJoCo's kinematics)."""
+    idx = robot.robot_index(model)
+    data = mujoco.MjData(model)
+    arm_geoms = [model.geom(robot.PREFIX + f"lwr_link{i}").id for i in range(1, 8)]
+    q_hand = _hand0(params, jnp.broadcast_to(acts.primitive[a], acts.sigma[a].shape), acts.sigma[a])
+    centers = np.asarray(_centers(geom, acts.q_arm[a], q_hand))
+    spheres = np.min(centers[..., 2] - np.asarray(geom.sphere_radius), axis=-1)
+    arm = [_arm_low(model, data, idx, arm_geoms, acts.q_arm[a, t])
+           for t in range(acts.q_arm.shape[1])]
+    return spheres, np.asarray(arm)
+
+
+def test_paths_are_held_above_the_table(model, geom, params):
+    """Straight down through targets at and below the table top: the planned paths reach into
+    it; held ones stop at their last waypoint clear of it by ``table_clearance`` and stay
+    there, equal to the plan before; a path high above the table is not held."""
+    reps = N // 3
+    target = jnp.tile(jnp.array([[0.0, 0.0, 0.005], [0.05, 0.0, -0.02], [0.0, 0.0, 0.4]]),
+                      (reps, 1))
+    approach = jnp.tile(jnp.array([[0.0, 0.2, -1.0], [0.0, 0.0, -1.0], [0.0, 0.0, -1.0]]),
+                        (reps, 1))
+    prim = jnp.arange(N) % 3
+    roll = jnp.zeros(N)
+    held = actions.build_actions(geom, params, prim, target, approach, roll, config=CFG)
+    planned = actions.build_actions(geom, params, prim, target, approach, roll,
+                                    config=dataclasses.replace(CFG, hold_at_table=False))
+    assert not np.any(np.asarray(planned.valid) & ~np.asarray(held.valid))
+    floor = CFG.table_z + CFG.table_clearance
+    t_n = CFG.n_waypoints
+    n_held = 0
+    for a in range(6):
+        if not bool(held.valid[a]):
+            continue
+        spheres, arm = _lowest_points(model, geom, params, planned, a)
+        low = np.minimum(spheres, arm)
+        # The first waypoint the plan brings within the clearance (arm points bound the
+        # MuJoCo capsules: a small slack for their rounding).
+        h = int(np.argmax(low < floor - 1e-4)) if np.any(low < floor - 1e-4) else t_n
+        if a % 3 == 2:
+            assert h == t_n  # high above the table
+        if h == t_n:
+            for x, y in ((held.q_arm, planned.q_arm), (held.sigma, planned.sigma),
+                         (held.wrist, planned.wrist)):
+                np.testing.assert_allclose(x[a], y[a], atol=1e-6)
+            continue
+        n_held += 1
+        assert h >= 1
+        k = int(np.argmax([np.allclose(held.q_arm[a, t], held.q_arm[a, -1], atol=1e-7)
+                           for t in range(t_n)]))
+        assert h - 3 <= k <= h  # held from about where the plan first nears the table
+        for x, y in ((held.q_arm, planned.q_arm), (held.sigma, planned.sigma),
+                     (held.wrist, planned.wrist)):
+            np.testing.assert_allclose(x[a, :k + 1], y[a, :k + 1], atol=1e-6)
+            np.testing.assert_allclose(x[a, k:], np.broadcast_to(x[a, k], x[a, k:].shape),
+                                       atol=1e-7)
+        spheres_h, arm_h = _lowest_points(model, geom, params, held, a)
+        assert np.all(spheres_h >= floor - 1e-5) and np.all(arm_h >= floor - 1e-3)
+        assert low.min() < CFG.table_z  # the plan went into the table
+    assert n_held >= 2
 
 
 def test_candidates_determinism_and_seen_occupied(geom, params):

@@ -48,7 +48,11 @@ class GainConfig:
       table_z: height (m) of the table top, a known obstacle: an action stops (the wrench
         rule) at the first waypoint where a sphere, grown by ``contact_margin``, reaches below
         it, whatever the object's pose, so every hypothesis' stop is at most that waypoint.
-        ``None``: the table is not modelled (the stop comes from the object alone).
+        ``None``: the table is not modelled (the stop comes from the object alone). Candidate
+        paths are held above the table by at least the margin
+        (``nbpe.actions.ActionConfig.hold_at_table``; the simulated executor's twin reference
+        does not feel the table), so for them this rule does not fire; it stands for actions
+        built without the hold.
       contact_noise: ``eps`` in (0, 1) of ``free_space_and_contact``: probability that the
         observed stop time is not the one the stop model predicts for the true pose (a false or
         missed contact detection, or a stop model error), spread uniformly over the ``T`` other
