@@ -10,6 +10,7 @@ few hundred physics steps.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -244,8 +245,9 @@ def test_far_action_completes_without_disturbing(results):
 
 
 def test_max_speed_paces_the_action_with_the_fewest_substeps(world):
-    """``max_speed`` runs an action with the least substep count at which no sphere of the
-    nominal sweep moves faster (brute force over the sweep), and only where it is needed."""
+    """``max_speed`` runs an action with the least substep count ``substeps * 2^k`` at which
+    no sphere of the nominal sweep moves faster (brute force over the sweep), and only where it
+    is needed."""
     geom, params, dt = world["geom"], world["params"], world["model"].opt.timestep
     one = _one(world["acts"], 3)  # the grasp closing in the air: fingertips faster than the wrist
     centers = np.asarray(robot.sweep(geom, params, one).centers, np.float64)
@@ -256,7 +258,9 @@ def test_max_speed_paces_the_action_with_the_fewest_substeps(world):
     assert execute.paced_substeps(geom, params, one, loose, dt) == CFG.substeps
     limit = dataclasses.replace(CFG, max_speed=unpaced / 3)
     n = execute.paced_substeps(geom, params, one, limit, dt)
-    assert step / (n * dt) <= limit.max_speed * (1 + 1e-9) < step / ((n - 1) * dt)
+    k = round(math.log2(n / CFG.substeps))
+    assert n == CFG.substeps * 2**k and k >= 1
+    assert step / (n * dt) <= limit.max_speed * (1 + 1e-9) < step / ((n // 2) * dt)
     paced, plain = _run(world, 3, config=limit), _run(world, 3)
     assert (paced.substeps, plain.substeps) == (n, CFG.substeps)
     assert paced.reason == plain.reason == "completed"

@@ -60,9 +60,14 @@ def test_step_api_reproduces_run_episode(pipe, config):
     np.testing.assert_array_equal(result.occupancy_final, np.asarray(states[-1].log_odds))
 
 
-def test_second_planning_step_does_not_retrace(pipe):
+def test_second_planning_step_does_not_retrace(config):
     """Static shapes: after the first step, planning and updating compile nothing new
-    (the real robot's sweep, the real candidate sampler, the real scorer)."""
+    (the real robot's sweep, the real candidate sampler, the real scorer). Without the gentle
+    speed limit: at this test's 8 waypoints a grasp closes fast enough for it to pace the
+    executor's control plan with more substeps (a new plan shape, ``paced_substeps``), which
+    the first grasp of an episode compiles whenever it comes."""
+    pipe = pipeline.Pipeline.from_scene(default_scene(), dataclasses.replace(config, gentle=None),
+                                        seed=0)
     k_view, k_prior, k_plan, k_choose = episode.episode_keys(1)
     data = pipe.world.new_data()
     state = pipe.observe(pipe.capture(data, key=k_view), key=k_prior)

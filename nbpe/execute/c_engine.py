@@ -102,17 +102,32 @@ _nominal_sweep = jax.jit(robot.sweep)
 _executed_centers = jax.jit(jax.vmap(robot.sphere_centers, in_axes=(None, 0, 0)))
 
 
+def _host(action_one: Actions) -> Actions:
+    """The action's arrays on the host (numpy): the control plan's jit then sees one input
+    signature whether the action came from the planner's device arrays or from numpy (a
+    device array is committed to its device, which would compile the plan a second time)."""
+    return jax.tree.map(np.asarray, action_one)
+
+
 def paced_substeps(geom: RobotGeometry, params: SynergyParams, action_one: Actions,
                    config: ExecConfig, dt: float) -> int:
     """Physics steps per segment for ``action_one`` under ``config.max_speed`` (m/s): the
-    least count ``>= config.substeps`` at which no sphere of the nominal sweep moves faster
-    than the limit, ``ceil(max_t,s ||c[t, s] - c[t - 1, s]|| / (max_speed * dt))`` (one count
-    for the whole action: the segments keep equal durations). ``dt``: the physics step (s)."""
+    least count ``config.substeps * 2^k`` (``k >= 0``) at which no sphere of the nominal sweep
+    moves faster than the limit, i.e. at least ``ceil(max_t,s ||c[t, s] - c[t - 1, s]|| /
+    (max_speed * dt))`` (one count for the whole action: the segments keep equal durations).
+    Doublings, not the least count itself: the control plan's shape follows the count, and a
+    handful of counts compiles it a handful of times rather than once per paced action.
+    ``dt``: the physics step (s)."""
+    base = int(config.substeps)
     if config.max_speed is None:
-        return int(config.substeps)
+        return base
     centers = np.asarray(_nominal_sweep(geom, params, action_one).centers, np.float64)  # [T,S,3]
     step = float(np.linalg.norm(np.diff(centers, axis=0), axis=-1).max(initial=0.0))  # m
-    return max(int(config.substeps), math.ceil(step / (config.max_speed * dt) - 1e-9))
+    need = math.ceil(step / (config.max_speed * dt) - 1e-9)
+    n = base
+    while n < need:
+        n *= 2
+    return n
 
 
 def _object_pose(data: mujoco.MjData, lay: ModelAddresses) -> np.ndarray:
@@ -296,7 +311,7 @@ def _start_plan(params: SynergyParams, action_one: Actions, lead: int, lay: Mode
                 config: ExecConfig) -> dict:
     """The control plan of ``action_one`` extended by ``lead`` segments, as :func:`_place`
     reads it."""
-    act = action_one if lead == 0 else _extended(action_one, lead)
+    act = _host(action_one if lead == 0 else _extended(action_one, lead))
     planned = plan_action(params, act, lay.lead, lay.ctrl_lo, lay.ctrl_hi,
                           substeps=config.substeps, dt=lay.timestep)
     plan = {f.name: np.asarray(getattr(planned, f.name), np.float64)
@@ -358,7 +373,7 @@ def _execute(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeometry,
                          f"model's robot {n_arm} and {n_hand}")
     config = dataclasses.replace(config, substeps=paced_substeps(geom, params, action_one, config,
                                                                  lay.timestep))
-    planned = plan_action(params, action_one, lay.lead, lay.ctrl_lo, lay.ctrl_hi,
+    planned = plan_action(params, _host(action_one), lay.lead, lay.ctrl_lo, lay.ctrl_hi,
                           substeps=config.substeps, dt=lay.timestep)
     plan = {f.name: np.asarray(getattr(planned, f.name), np.float64)
             for f in dataclasses.fields(planned)}

@@ -23,8 +23,9 @@ class ExecConfig:
       substeps: physics steps per waypoint segment (2 ms each with the scene's timestep).
       max_speed: m/s, the fastest any robot sphere may move along the nominal path (``None``:
         no limit). The C engine runs an action whose sphere centres move more than
-        ``max_speed * substeps * dt`` in a segment with proportionally more substeps
-        (:func:`nbpe.execute.paced_substeps`), the same for every segment of it, so the hand
+        ``max_speed * substeps * dt`` in a segment with more substeps (``substeps`` doubled
+        until it is slow enough, :func:`nbpe.execute.paced_substeps`), the same for every
+        segment of it, so the hand
         meets the object slowly enough not to knock it over (an episode with
         ``EpisodeConfig.gentle`` sets it from the object: ``nbpe.gentle``). The MJX rollouts,
         one substep count for a whole batch, refuse a config with a limit.
