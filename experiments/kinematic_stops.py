@@ -77,9 +77,12 @@ def main(argv: list[str] | None = None) -> int:
     rec = json.loads(args.validation.read_text())
     sizes = rec["sizes"]
     seed = int(rec.get("seed", -1))
-    if seed < 0:
+    if seed < 0:  # validations written before the seed was recorded: their file names hold it
         import re
-        seed = int(re.search(r"seed(\d+)", args.validation.name).group(1))
+        found = re.search(r"seed(\d+)", args.validation.name)
+        if found is None:
+            ap.error(f"{args.validation}: records no seed and its name holds none (seed<N>)")
+        seed = int(found.group(1))
     config = execute.ExecConfig(**{k: v for k, v in rec["config"].items()
                                    if k in execute.ExecConfig.__dataclass_fields__})
     saved = args.problem

@@ -461,7 +461,7 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or (pathlib.Path(__file__).resolve().parent / "results" /
                        f"validate_stop_model_{jax.devices()[0].platform}.json")
     atomic_write_json(out, dict(
-        **machine_info(), engine=engine, sphere_margin=args.sphere_margin,
+        **machine_info(), engine=engine, seed=args.seed, sphere_margin=args.sphere_margin,
         problem=None if (args.problem or args.save_problem) is None else dict(
             file=str(args.problem or args.save_problem),
             loaded=args.problem is not None),
