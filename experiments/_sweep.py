@@ -54,7 +54,7 @@ def add_common_args(ap: argparse.ArgumentParser, *, name: str) -> None:
     """Flags every episode sweep has: mode, seeds, output folder and size overrides."""
     # Every sweep script parses its arguments first: compiled programs then persist, so a
     # resumed (or repeated) sweep does not compile again.
-    from nbpe.cli import enable_compile_cache
+    from nbpe.compile_cache import enable_compile_cache
 
     enable_compile_cache()
     ap.add_argument("--quick", action="store_true",

@@ -644,7 +644,7 @@ def _run(args: argparse.Namespace, sizes: Mapping[str, Any], out: pathlib.Path
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from nbpe.cli import enable_compile_cache
+    from nbpe.compile_cache import enable_compile_cache
     from nbpe.io import atomic_write_json, atomic_write_text
     from nbpe.trials import summarize
 

@@ -164,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=str(OUT))
     args = ap.parse_args(argv)
 
-    from nbpe.cli import enable_compile_cache
+    from nbpe.compile_cache import enable_compile_cache
 
     enable_compile_cache()
     from nbpe import episode

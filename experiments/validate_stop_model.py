@@ -51,9 +51,9 @@ import time
 import jax
 
 # MJX programs take minutes to compile: keep them across runs (the tests' cache folder).
-jax.config.update("jax_compilation_cache_dir", os.environ.get(
-    "NBPE_JAX_CACHE", str(pathlib.Path.home() / ".cache" / "nbpe-jax")))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+from nbpe.compile_cache import enable_compile_cache  # noqa: E402
+
+enable_compile_cache(min_compile_secs=1.0)
 import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402

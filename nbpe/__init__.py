@@ -25,6 +25,8 @@ The public API, by stage (each module's docstring has the details):
   physics check's replays: :class:`CheckedHistory`, :func:`accumulated_with_checks`); when the
   pose is known: :func:`pose_spread`, :class:`SpreadCriterion`
 - the loop: :class:`EpisodeConfig`, :func:`run_episode`, :func:`write_run`
+- the persistent compilation cache, safe to share between processes:
+  :func:`enable_compile_cache`, :func:`compile_cache_environ`
 - several objects: :class:`ObjectSpec`, :func:`capture_objects`, :func:`run_multi_episode`,
   :func:`joint_gain`, :func:`write_multi_run`
 
@@ -55,6 +57,7 @@ _EXPORTS: dict[str, str] = {
         "nbpe.checked_evidence": (
             "CheckEvidence", "CheckedHistory", "accumulated_with_checks", "check_log_likelihood",
         ),
+        "nbpe.compile_cache": ("compile_cache_environ", "enable_compile_cache"),
         "nbpe.episode": ("EpisodeConfig", "EpisodeResult", "auto_config", "run_episode"),
         "nbpe.execute": (
             "ExecConfig", "ExecutionResult", "MjxRolloutResult", "build_execution_model",

@@ -272,6 +272,7 @@ def _apply_object_flags(sc: Any, args: argparse.Namespace, scene_mod: Any) -> An
 
 def _execute_run(plan: _RunPlan) -> int:
     from nbpe import episode, report
+    from nbpe.compile_cache import enable_compile_cache
 
     enable_compile_cache()
     if plan.scene.n_objects > 1:  # one belief per object, actions on the joint gain
@@ -429,19 +430,6 @@ def _parser() -> argparse.ArgumentParser:
         if cmd.add_arguments is not None:
             cmd.add_arguments(s)
     return p
-
-
-def enable_compile_cache() -> None:
-    """Persistent XLA compilation cache (``NBPE_JAX_CACHE``, default ``~/.cache/nbpe-jax``):
-    a second ``nbpe run`` (or a resumed sweep script) skips most compilation."""
-    import jax
-
-    path = os.environ.get("NBPE_JAX_CACHE", str(pathlib.Path.home() / ".cache" / "nbpe-jax"))
-    try:
-        jax.config.update("jax_compilation_cache_dir", path)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    except Exception as e:  # an unusable cache only costs speed
-        print(f"nbpe: compilation cache disabled ({e})", file=sys.stderr)
 
 
 def _show_warnings() -> None:

@@ -560,7 +560,7 @@ def cli_estimate(args: Any) -> int:
         inputs.update(depth=str(args.depth), intrinsics=list(intr), cloud_frame="camera")
         view = read_depth_view(args.depth, camera_pose=pose, intrinsics=intr,
                                depth_scale=args.depth_scale)
-    from nbpe.cli import enable_compile_cache
+    from nbpe.compile_cache import enable_compile_cache
 
     enable_compile_cache()
     saved = estimate(args.out, scene=sc, config=config, seed=seed, view=view,
@@ -576,7 +576,7 @@ def cli_estimate(args: Any) -> int:
 
 def cli_plan(args: Any) -> int:
     """``nbpe plan``: :func:`plan_step`, then one line per result."""
-    from nbpe.cli import enable_compile_cache
+    from nbpe.compile_cache import enable_compile_cache
 
     enable_compile_cache()
     doc = plan_step(args.state, out=args.out)
@@ -594,7 +594,7 @@ def cli_plan(args: Any) -> int:
 
 def cli_update(args: Any) -> int:
     """``nbpe update``: :func:`update_step` with the outcome file (and ``--cloud``)."""
-    from nbpe.cli import enable_compile_cache
+    from nbpe.compile_cache import enable_compile_cache
 
     enable_compile_cache()
     view = None

@@ -28,8 +28,6 @@ def run_with_devices(script: str | os.PathLike, n_devices: int, *, timeout: floa
 
 def use_test_cache() -> None:
     """The persistent compilation cache of tests/conftest.py, for the subprocess."""
-    import jax
+    from nbpe.compile_cache import enable_compile_cache
 
-    cache = os.environ.get("NBPE_JAX_CACHE", pathlib.Path.home() / ".cache" / "nbpe-jax")
-    jax.config.update("jax_compilation_cache_dir", str(cache))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    enable_compile_cache()

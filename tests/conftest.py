@@ -1,16 +1,16 @@
 """Shared test setup: CPU JAX, a persistent compilation cache so CI re-runs compile less."""
 
 import os
-import pathlib
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
-import jax  # noqa: E402
+from nbpe.compile_cache import compile_cache_environ, enable_compile_cache  # noqa: E402
 
-_CACHE = pathlib.Path(os.environ.get("NBPE_JAX_CACHE", pathlib.Path.home() / ".cache" / "nbpe-jax"))
-jax.config.update("jax_compilation_cache_dir", str(_CACHE))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+# One cache folder for every pytest-xdist worker and for the processes and CLI runs a test
+# starts (the environment carries it), locked for every read and write (nbpe.compile_cache).
+os.environ.update(compile_cache_environ())
+enable_compile_cache()
 
 
 # Robot fixtures shared by the robot and actions tests: the arm's base pose is the test

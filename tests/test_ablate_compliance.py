@@ -19,6 +19,8 @@ import pytest
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from _sweep_runs import log_lines, log_of_first_trial  # noqa: E402
 
+from nbpe.compile_cache import compile_cache_environ
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 EXP = ROOT / "experiments"
 TINY_FLAGS = ["--hypotheses", "8", "--points", "40", "--candidates", "4", "--waypoints", "6",
@@ -35,9 +37,7 @@ def _load():
 
 def _env() -> dict[str, str]:
     env = dict(os.environ, JAX_PLATFORMS="cpu", MPLBACKEND="Agg")
-    cache = os.environ.get("NBPE_JAX_CACHE", str(pathlib.Path.home() / ".cache" / "nbpe-jax"))
-    env["JAX_COMPILATION_CACHE_DIR"] = cache
-    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
+    env.update(compile_cache_environ())
     return env
 
 

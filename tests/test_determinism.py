@@ -21,10 +21,8 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 # on the command line; saved to the .npz named first. Small static sizes so it compiles fast.
 _SCRIPT = """
 import os, pathlib, sys
-import jax
-cache = os.environ.get("NBPE_JAX_CACHE", pathlib.Path.home() / ".cache" / "nbpe-jax")
-jax.config.update("jax_compilation_cache_dir", str(cache))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+from nbpe.compile_cache import enable_compile_cache
+enable_compile_cache()
 import numpy as np
 from nbpe import actions, robot
 from nbpe.occupancy import GridSpec

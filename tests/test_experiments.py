@@ -14,6 +14,8 @@ import sys
 
 import pytest
 
+from nbpe.compile_cache import compile_cache_environ
+
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from _sweep_runs import (  # noqa: E402
     log_lines,
@@ -31,9 +33,7 @@ def _env(tmp_path: pathlib.Path) -> dict[str, str]:
     env["JAX_PLATFORMS"] = "cpu"
     env["MPLBACKEND"] = "Agg"
     # The same persistent compile cache as conftest, so the rerun compiles little.
-    cache = os.environ.get("NBPE_JAX_CACHE", str(pathlib.Path.home() / ".cache" / "nbpe-jax"))
-    env["JAX_COMPILATION_CACHE_DIR"] = cache
-    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
+    env.update(compile_cache_environ())
     return env
 
 
