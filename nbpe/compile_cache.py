@@ -18,13 +18,19 @@ import pathlib
 import sys
 
 ENV_VAR = "NBPE_JAX_CACHE"
+OFF = "off"
+"""``NBPE_JAX_CACHE=off``: no persistent cache (an ephemeral CI runner gains little from one)."""
 MAX_BYTES = 16 << 30
 """Default size limit of the cache folder (bytes): the least recently used entries go first."""
 
 
-def cache_dir() -> pathlib.Path:
-    """The cache folder: ``$NBPE_JAX_CACHE``, else ``~/.cache/nbpe-jax``."""
-    return pathlib.Path(os.environ.get(ENV_VAR) or pathlib.Path.home() / ".cache" / "nbpe-jax")
+def cache_dir() -> pathlib.Path | None:
+    """The cache folder: ``$NBPE_JAX_CACHE``, else ``~/.cache/nbpe-jax``; ``None`` where
+    ``NBPE_JAX_CACHE=off``."""
+    value = os.environ.get(ENV_VAR)
+    if value is not None and value.strip().lower() == OFF:
+        return None
+    return pathlib.Path(value or pathlib.Path.home() / ".cache" / "nbpe-jax")
 
 
 def _locking() -> bool:
@@ -37,13 +43,16 @@ def enable_compile_cache(path: str | os.PathLike | None = None, *, min_compile_s
     programs that take at least ``min_compile_secs`` (s) to compile, the folder kept under
     ``max_bytes`` (> 0), which makes JAX lock the folder for every read and write (without
     ``filelock`` installed the cache runs unlocked, with a warning). Returns the folder, or
-    ``None`` where JAX refused it (an unusable cache only costs speed: a message on stderr)."""
+    ``None`` where the cache is off (``path=None`` with ``NBPE_JAX_CACHE=off``) or JAX
+    refused it (an unusable cache only costs speed: a message on stderr)."""
     import jax
 
     if max_bytes <= 0:
         raise ValueError(f"max_bytes must be positive (got {max_bytes}): 0 disables JAX's cache "
                          "and -1 turns its lock off")
     folder = pathlib.Path(path) if path is not None else cache_dir()
+    if folder is None:
+        return None
     try:
         jax.config.update("jax_compilation_cache_dir", str(folder))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_secs))
@@ -62,8 +71,12 @@ def compile_cache_environ(path: str | os.PathLike | None = None, *,
                           min_compile_secs: float = 0.5,
                           max_bytes: int = MAX_BYTES) -> dict[str, str]:
     """The environment variables that give a child process (a script that never calls
-    :func:`enable_compile_cache`) the same cache: JAX reads its options from them at start."""
-    folder = str(pathlib.Path(path) if path is not None else cache_dir())
+    :func:`enable_compile_cache`) the same cache: JAX reads its options from them at start
+    (just ``NBPE_JAX_CACHE=off`` where the cache is off)."""
+    folder = pathlib.Path(path) if path is not None else cache_dir()
+    if folder is None:
+        return {ENV_VAR: OFF}
+    folder = str(folder)
     env = {ENV_VAR: folder, "JAX_COMPILATION_CACHE_DIR": folder,
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": str(float(min_compile_secs))}
     if _locking():

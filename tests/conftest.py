@@ -1,4 +1,4 @@
-"""Shared test setup: CPU JAX, a persistent compilation cache so CI re-runs compile less."""
+"""Shared test setup: CPU JAX; a persistent compilation cache only where NBPE_JAX_CACHE is set."""
 
 import os
 
@@ -7,8 +7,13 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 
 from nbpe.compile_cache import compile_cache_environ, enable_compile_cache  # noqa: E402
 
-# One cache folder for every pytest-xdist worker and for the processes and CLI runs a test
-# starts (the environment carries it), locked for every read and write (nbpe.compile_cache).
+# No persistent compilation cache unless NBPE_JAX_CACHE names a folder: on this suite jaxlib
+# 0.10.2 aborted a pytest-xdist worker three times while serialising sample_candidates'
+# compiled program for the cache (jax's compilation_cache.put_executable_and_time), and a CI
+# runner starts with an empty cache anyway. A folder given is shared by every worker and by
+# the processes and CLI runs a test starts (the environment carries it), locked for every
+# read and write (nbpe.compile_cache).
+os.environ.setdefault("NBPE_JAX_CACHE", "off")
 os.environ.update(compile_cache_environ())
 enable_compile_cache()
 

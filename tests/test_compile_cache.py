@@ -60,6 +60,22 @@ def test_cache_dir_follows_the_environment(monkeypatch, tmp_path: pathlib.Path) 
     assert compile_cache.cache_dir() == pathlib.Path.home() / ".cache" / "nbpe-jax"
 
 
+def test_off_turns_the_cache_off(monkeypatch, tmp_path: pathlib.Path) -> None:
+    """``NBPE_JAX_CACHE=off``: nothing configured, and a child is told the same."""
+    monkeypatch.setenv(compile_cache.ENV_VAR, "OFF")
+    assert compile_cache.cache_dir() is None
+    assert compile_cache.enable_compile_cache() is None
+    assert compile_cache.compile_cache_environ() == {compile_cache.ENV_VAR: "off"}
+    probe = ("from nbpe.compile_cache import enable_compile_cache; import jax; "
+             "print(enable_compile_cache(), jax.config.jax_compilation_cache_dir)")
+    env = dict(_child_env(), **compile_cache.compile_cache_environ())
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    done = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split() == ["None", "None"]
+
+
 @pytest.mark.parametrize("size", [0, -1])
 def test_a_size_that_turns_the_lock_off_is_refused(size: int) -> None:
     with pytest.raises(ValueError, match="max_bytes"):
