@@ -32,6 +32,7 @@ from nbpe import gentle as gentle_mod
 from nbpe import motion as motion_mod
 from nbpe import physics_check as physics_check_mod
 from nbpe import refine as refine_mod
+from nbpe import resting as resting_mod
 from nbpe import scene as scene_mod
 from nbpe import turn_search as turn_search_mod
 from nbpe.pipeline import PLANNERS, Outcome, Pipeline, realised_gain
@@ -153,6 +154,11 @@ class EpisodeConfig:
         particles, which after a few actions lie a few degrees apart (why it is the default:
         ``experiments/results/evaluate/README.md``, session 11). ``None``: the estimator's
         pose.
+      rest: once the loop has ended, and before the turn search, the reported estimate
+        settled on the table: turned by the least rotation that puts its nearest stable
+        resting orientation upright and set on the table top (``nbpe.resting``: the object
+        rests on the known table, while the 6-DoF hypotheses may be tilted by a few degrees,
+        which the view and the touches barely see). ``None``: the estimate as it is.
       physics_check: after each action, replay it in the executor's physics at the belief's
         heaviest hypotheses and weigh each by whether physics' stop there agrees with the
         observed one (``nbpe.physics_check.PhysicsCheck``); the update's fast-model evidence is
@@ -217,6 +223,7 @@ class EpisodeConfig:
     push_check: physics_check_mod.PushCheck | None = physics_check_mod.PushCheck()
     estimator: Literal["best", "densest", "mode_mean"] = "mode_mean"
     turn_search: turn_search_mod.TurnSearch | None = turn_search_mod.TurnSearch()
+    rest: resting_mod.RestConfig | None = None
 
     def __post_init__(self) -> None:
         for name in ("n_hypotheses", "n_points", "n_candidates", "n_waypoints", "prior_steps",
@@ -471,6 +478,8 @@ class EpisodeResult:
     integration_stats: dict[str, int]
     # EpisodeConfig.turn_search's refinement of the final estimate (None: off or not run).
     turn_search: turn_search_mod.TurnSearchResult | None = None
+    # EpisodeConfig.rest's settling of the final estimate (None: off or not run).
+    settled: resting_mod.SettledPose | None = None
 
     @property
     def final(self) -> BeliefSnapshot:
@@ -513,17 +522,23 @@ def estimate(b: belief_mod.Belief, symmetry: se3.Symmetry,
 def snapshot(b: belief_mod.Belief, true_pose: np.ndarray, symmetry: se3.Symmetry, *,
              estimator: Literal["best", "densest", "mode_mean"] = "best",
              near: tuple[float, float] | None = None,
-             refined: np.ndarray | None = None) -> BeliefSnapshot:
+             refined: np.ndarray | None = None,
+             settled: np.ndarray | None = None) -> BeliefSnapshot:
     """The belief now; the pose error of its :func:`estimate` is taken modulo the object's
     symmetries (a box turned over, a bottle turned about its axis are the same pose), the
     position at the centroid. ``near = (position m, rotation deg)``: also the weight within
     those bounds of ``true_pose`` (:attr:`BeliefSnapshot.true_mass`). ``refined [7]``: the
     estimator's pose refined by the turn search (``nbpe.turn_search``), then the reported
-    estimate (``errors["turn_search"]``; the estimators' own errors are kept beside it)."""
+    estimate (``errors["turn_search"]``; the estimators' own errors are kept beside it).
+    ``settled [7]``: the estimator's pose settled on the table (``nbpe.resting``;
+    ``errors["settled"]``), the reported estimate where no ``refined`` is given."""
     if estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
     true = jnp.asarray(true_pose, jnp.float32)
     estimates = {name: estimate(b, symmetry, name) for name in ESTIMATORS}
+    if settled is not None:
+        estimates["settled"] = np.asarray(settled, np.float32)
+        estimator = "settled"
     if refined is not None:
         estimates["turn_search"] = np.asarray(refined, np.float32)
         estimator = "turn_search"
@@ -703,19 +718,28 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
     else:
         termination = known(config, snapshots[-1]) or termination
 
-    searched = None
-    if config.turn_search is not None and executed and np.any(
-            np.isfinite(np.asarray(state.belief.log_w))):
+    searched = settled = None
+    alive = bool(np.any(np.isfinite(np.asarray(state.belief.log_w))))
+    reported = snapshots[-1].estimate
+    if config.rest is not None and alive:
+        settled = pipe.settle(reported)
+        if settled.settled:
+            reported = settled.pose
+            snapshots[-1] = snapshot(state.belief, _object_pose(world.model, data), symmetry,
+                                     estimator=config.estimator, near=near,
+                                     settled=settled.pose)
+    if config.turn_search is not None and executed and alive:
         with stages(f"turn search (at most {config.turn_search.offsets_deg.size} turns x "
                     f"{len(executed)} actions)"):
             searched = pipe.search_turn(
-                state, view, snapshots[-1].estimate, [a for a, _ in executed],
+                state, view, reported, [a for a, _ in executed],
                 [(o.stop_time, o.stop_progress) for _, o in executed],
                 key=turn_search_key(seed))
         if searched.skipped is None:
-            snapshots[-1] = snapshot(state.belief, _object_pose(world.model, data), symmetry,
-                                     estimator=config.estimator, near=near,
-                                     refined=searched.pose)
+            snapshots[-1] = snapshot(
+                state.belief, _object_pose(world.model, data), symmetry,
+                estimator=config.estimator, near=near, refined=searched.pose,
+                settled=None if settled is None or not settled.settled else settled.pose)
 
     return EpisodeResult(
         scene=scene, config=config, seed=seed, true_pose=true_pose,
@@ -728,7 +752,7 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
                                                                   state.log_odds)),
         snapshots=snapshots, steps=steps, termination=termination,
         timings=dict(stages.timings), integration_stats=stats.as_dict(),
-        turn_search=searched,
+        turn_search=searched, settled=settled,
     )
 
 

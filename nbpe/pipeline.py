@@ -46,6 +46,7 @@ from nbpe import (
 from nbpe import gentle as gentle_mod
 from nbpe import motion as motion_mod
 from nbpe import refine as refine_mod
+from nbpe import resting as resting_mod
 from nbpe import scene as scene_mod
 from nbpe import turn_search as turn_search_mod
 from nbpe.belief import Belief
@@ -439,6 +440,20 @@ class Pipeline:
             estimate, model=w.model, geom=w.geom, params=w.params, actions=actions,
             stops=stops, symmetry=w.symmetries[0], evidence=ev,
             spread_deg=float(spread.rotation_deg), config=search, exec_config=cfg.execute)
+
+    def settle(self, estimate: Any) -> resting_mod.SettledPose:
+        """The reported ``estimate [7]`` settled on the table top (``GainConfig.table_z``) by
+        ``nbpe.resting.settle_pose`` with ``EpisodeConfig.rest`` (left as it is, with the
+        reason, where the table is not modelled)."""
+        cfg = self.config
+        if cfg.rest is None:
+            raise ValueError("Pipeline.settle needs EpisodeConfig.rest (it is None)")
+        est = np.asarray(estimate, np.float64)
+        if cfg.gain.table_z is None:
+            return resting_mod.SettledPose(est, False, float("nan"), float("nan"),
+                                           "no table modelled (GainConfig.table_z is None)")
+        return resting_mod.settle_pose(est, self.world.shapes[0].mesh,
+                                       table_z=float(cfg.gain.table_z), config=cfg.rest)
 
     def relocalise(self, state: LoopState, view: sensing.DepthView,
                    motion: motion_mod.MotionEstimate, *, key: Array) -> LoopState:
