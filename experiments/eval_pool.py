@@ -52,6 +52,9 @@ def _parse(argv: Sequence[str] | None) -> tuple[argparse.Namespace, list[str]]:
                     help="comma-separated evaluate.py settings (see evaluate.SETTINGS)")
     ap.add_argument("--seeds", type=int, default=20, help="seeds 0..N-1 per setting")
     ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--seed-list", default=None,
+                    help="comma-separated seeds instead of --first-seed/--seeds (say, the "
+                         "seeds an earlier run failed)")
     ap.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2) - 1),
                     help="worker processes, one CPU each (default: all CPUs but one)")
     ap.add_argument("--cpu-offset", type=int, default=0,
@@ -76,6 +79,15 @@ def _parse(argv: Sequence[str] | None) -> tuple[argparse.Namespace, list[str]]:
                  f"{', '.join(evaluate.SETTINGS)}")
     if args.seeds < 1 or args.first_seed < 0 or args.workers < 1:
         ap.error("--seeds and --workers must be >= 1, --first-seed >= 0")
+    if args.seed_list is None:
+        args.seed_values = list(range(args.first_seed, args.first_seed + args.seeds))
+    else:
+        try:
+            args.seed_values = sorted({int(x) for x in args.seed_list.split(",") if x.strip()})
+        except ValueError:
+            ap.error(f"--seed-list: comma-separated integers, got {args.seed_list!r}")
+        if not args.seed_values or min(args.seed_values) < 0:
+            ap.error(f"--seed-list: one or more seeds >= 0, got {args.seed_list!r}")
     args.names = names
     return args, extra
 
@@ -140,7 +152,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _worker(args, extra)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    seeds = args.seed_values
     t0 = time.time()
     procs = []
     for k, items in enumerate(deal(args.names, seeds, args.workers)):
@@ -155,7 +167,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         log = open(out / f"worker{k}.log", "a")  # noqa: SIM115 (closed below)
         procs.append((subprocess.Popen([*cmd, "--", *extra], stdout=log,
                                        stderr=subprocess.STDOUT), log))
-    print(f"eval_pool: {len(procs)} workers, {len(args.names)} settings x {args.seeds} seeds; "
+    print(f"eval_pool: {len(procs)} workers, {len(args.names)} settings x {len(seeds)} seeds; "
           f"logs in {out}/worker*.log", flush=True)
     failed = 0
     for proc, log in procs:

@@ -164,6 +164,9 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                     help="refine the reported pose by the turn about the vertical that physics' "
                          "replays of the executed actions agree with best "
                          "(EpisodeConfig.turn_search; default: nbpe run's)")
+    ap.add_argument("--rest", action=argparse.BooleanOptionalAction, default=None,
+                    help="settle the reported pose on the table, on its nearest stable face, "
+                         "before the turn search (EpisodeConfig.rest; default: nbpe run's)")
     ap.add_argument("--relocalise", choices=("reset", "transport", "mixture"), default=None,
                     help="after a detected motion: build the belief again or move it "
                          "(MotionConfig.relocalise; default: nbpe run's)")
@@ -236,7 +239,7 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
                  "sphere_margin", "free_space_margin", "free_space_test", "planner", "refine",
                  "spread_stop", "physics_check", "check_stops", "check_unchecked", "check_sigma",
                  "check_neighbours", "physics_planning", "push_check", "relocalise", "estimator",
-                 "gentle", "turn_search"):
+                 "gentle", "turn_search", "rest"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)
     return sizes
@@ -309,6 +312,10 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
         from nbpe import turn_search
 
         switches["turn_search"] = turn_search.TurnSearch() if opts.pop("turn_search") else None
+    if "rest" in opts:
+        from nbpe import resting
+
+        switches["rest"] = resting.RestConfig() if opts.pop("rest") else None
     if "spread_stop" in opts:
         switches["spread_stop"] = belief.SpreadCriterion() if opts.pop("spread_stop") else None
     if "gentle" in opts and not opts.pop("gentle"):
@@ -334,6 +341,21 @@ def _true_mass(poses: np.ndarray, log_w: np.ndarray, true_pose: np.ndarray, *,
     rot = np.degrees(2.0 * np.arccos(np.clip(np.abs(q @ qt), 0.0, 1.0)))
     near = (pos < max_pos) & (rot < max_rot_deg)
     return float(np.sum(np.where(near, w, 0.0)))
+
+
+def tilt_error_deg(estimate: np.ndarray, true_pose: np.ndarray) -> float:
+    """The estimate's tilt against the true pose (deg): the angle between the world's vertical
+    seen in the true body frame and in the estimated one. A turn about the vertical leaves it
+    at 0; the rotation error beyond it is the turn. ``estimate``, ``true_pose`` ``[7]``
+    (position + wxyz)."""
+    from scipy.spatial.transform import Rotation
+
+    def up_in_body(pose: np.ndarray) -> np.ndarray:
+        w, x, y, z = np.asarray(pose, np.float64)[3:7]
+        return Rotation.from_quat([x, y, z, w]).inv().apply([0.0, 0.0, 1.0])
+
+    c = float(np.clip(np.dot(up_in_body(estimate), up_in_body(true_pose)), -1.0, 1.0))
+    return float(np.degrees(np.arccos(c)))
 
 
 def actions_to_success(position_error: Sequence[float], rotation_error_deg: Sequence[float],
@@ -437,6 +459,17 @@ def evaluation_record(result: Any) -> dict[str, Any]:
             float(np.sum(s.predicted_stop_distribution[:s.stop_time + 1]))
             for s in result.steps],
         "stage_timings": dict(result.timings),
+        # The reported estimate per snapshot and the true pose (position + wxyz), and the
+        # estimate's tilt against it (deg): what of the rotation error is not a turn about
+        # the vertical.
+        "true_pose": true.tolist(),
+        "estimates": [np.asarray(s.estimate, np.float64).tolist() for s in result.snapshots],
+        "tilt_error_deg": [tilt_error_deg(s.estimate, true) for s in result.snapshots],
+        # EpisodeConfig.rest: the final estimate's tilt from its nearest stable orientation
+        # and its gap to the table before settling, and whether it was settled.
+        "settled": None if result.settled is None else {
+            "settled": result.settled.settled, "tilt_deg": result.settled.tilt_deg,
+            "gap_mm": result.settled.gap * 1000.0, "why": result.settled.why},
         # EpisodeConfig.turn_search: the turn it moved the estimate by, and its cost.
         "turn_search": None if result.turn_search is None else {
             **result.turn_search.summary(),

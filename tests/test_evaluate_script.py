@@ -93,6 +93,28 @@ def test_actions_to_success_is_the_first_step_that_stays_solved() -> None:
     assert ev.actions_to_success([0.002, 0.02, 0.002], [5.0, 5.0, 5.0], **bounds) == 2
 
 
+def test_tilt_error_ignores_turns_about_the_vertical() -> None:
+    """Against scipy: a true pose tilted about a random horizontal axis by ``a`` and turned
+    about the vertical is ``a`` off its upright estimate, however either is turned."""
+    from scipy.spatial.transform import Rotation
+
+    ev = _load()
+    rng = np.random.default_rng(0)
+
+    def pose(rot: Rotation) -> np.ndarray:
+        x, y, z, w = rot.as_quat()
+        return np.array([0.1, 0.2, 0.05, w, x, y, z])
+
+    for a in (0.0, 3.0, 40.0, 170.0):
+        axis = np.array([*rng.normal(size=2), 0.0])
+        tilt = Rotation.from_rotvec(np.radians(a) * axis / np.linalg.norm(axis))
+        turn_t, turn_e = (Rotation.from_euler("z", d, degrees=True) for d in rng.uniform(
+            -180, 180, 2))
+        body = Rotation.from_euler("xyz", rng.uniform(-180, 180, 3), degrees=True)
+        got = ev.tilt_error_deg(pose(turn_e * body), pose(tilt * turn_t * body))
+        assert got == pytest.approx(a, abs=1e-6)
+
+
 def test_true_mass_counts_weight_within_the_bounds() -> None:
     ev = _load()
     half = np.radians(20.0) / 2  # a 20 degree turn about z: outside 15 degrees
@@ -206,3 +228,20 @@ def test_eval_pool_skips_seeds_any_earlier_worker_logged(tmp_path: pathlib.Path)
                                for k in seeds))
     assert eval_pool.finished_seeds(tmp_path, "default") == {0, 3, 5, 7}
     assert eval_pool.finished_seeds(tmp_path, "other") == set()
+
+
+def test_eval_pool_seed_list_names_the_seeds_to_run() -> None:
+    sys.path.insert(0, str(EXP))
+    try:
+        import eval_pool
+    finally:
+        sys.path.remove(str(EXP))
+    args, extra = eval_pool._parse(["--settings", "default", "--out", "/tmp/x",
+                                    "--seed-list", "31,20,27,20", "--", "--quick"])
+    assert args.seed_values == [20, 27, 31] and extra == ["--quick"]
+    args, _ = eval_pool._parse(["--settings", "default", "--out", "/tmp/x", "--first-seed", "3",
+                                "--seeds", "2"])
+    assert args.seed_values == [3, 4]
+    for bad in ("a,b", "-1", ","):
+        with pytest.raises(SystemExit):
+            eval_pool._parse(["--settings", "default", "--out", "/tmp/x", "--seed-list", bad])
