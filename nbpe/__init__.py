@@ -25,6 +25,8 @@ The public API, by stage (each module's docstring has the details):
   physics check's replays: :class:`CheckedHistory`, :func:`accumulated_with_checks`); when the
   pose is known: :func:`pose_spread`, :class:`SpreadCriterion`
 - the loop: :class:`EpisodeConfig`, :func:`run_episode`, :func:`write_run`
+- the reported pose settled on the table on its nearest stable face: :class:`RestConfig`,
+  :func:`settle_pose`, :func:`resting_downs` (:class:`SettledPose`)
 - the persistent compilation cache, safe to share between processes:
   :func:`enable_compile_cache`, :func:`compile_cache_environ`
 - several objects: :class:`ObjectSpec`, :func:`capture_objects`, :func:`run_multi_episode`,
@@ -95,6 +97,7 @@ _EXPORTS: dict[str, str] = {
         ),
         "nbpe.refine": ("RefineConfig", "RefineStats", "resample_move"),
         "nbpe.report": ("write_multi_run", "write_run"),
+        "nbpe.resting": ("RestConfig", "SettledPose", "resting_downs", "settle_pose"),
         "nbpe.robot": (
             "HANDS", "RobotDescription", "RobotGeometry", "SweepModel", "SynergyParams",
             "describe", "solve_ik", "stiffen_hand", "sweep",
