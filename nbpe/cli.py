@@ -151,6 +151,9 @@ def _add_run_arguments(r: argparse.ArgumentParser) -> None:
                    help="report the belief's estimate as it is, without turning it about the "
                         "vertical to where physics' replays of the executed actions agree "
                         "best (nbpe.turn_search; saves the replays' time)")
+    r.add_argument("--rest", action=argparse.BooleanOptionalAction, default=None,
+                   help="settle the reported pose on the table, on its nearest stable face, "
+                        "before the turn search (nbpe.resting; default: EpisodeConfig.rest)")
     r.add_argument("--no-figures", action="store_true", help="write metrics only")
     r.add_argument("--quiet", action="store_true", help="no progress display")
 
@@ -243,6 +246,7 @@ def _check_run(args: argparse.Namespace) -> _RunPlan:
         config = dataclasses.replace(config, physics_check=None)
     if args.no_turn_search:
         config = dataclasses.replace(config, turn_search=None)
+    config = rest_option(config, args.rest)
     preflight.check_memory(sc, config)
     return _RunPlan(scene=sc, config=config, seed=seed, out=out, figures=not args.no_figures,
                     progress=not args.quiet)
@@ -363,6 +367,9 @@ def _add_estimate_arguments(e: argparse.ArgumentParser) -> None:
     e.add_argument("--no-turn-search", action="store_true",
                    help="nbpe update reports the belief's estimate as it is (no turn search "
                         "over physics' replays of the executed actions)")
+    e.add_argument("--rest", action=argparse.BooleanOptionalAction, default=None,
+                   help="settle the reported pose on the table before the turn search "
+                        "(nbpe.resting; default: EpisodeConfig.rest)")
     e.add_argument("--no-figures", action="store_true", help="no belief.png")
 
 
@@ -430,6 +437,15 @@ def _parser() -> argparse.ArgumentParser:
         if cmd.add_arguments is not None:
             cmd.add_arguments(s)
     return p
+
+
+def rest_option(config: Any, rest: bool | None) -> Any:
+    """``config`` with ``--rest`` / ``--no-rest`` applied (``None``: as it is)."""
+    if rest is None or (config.rest is not None) == rest:
+        return config
+    from nbpe import resting
+
+    return dataclasses.replace(config, rest=resting.RestConfig() if rest else None)
 
 
 def _show_warnings() -> None:

@@ -115,7 +115,8 @@ def _npy_bytes(arr: np.ndarray) -> bytes:
 
 def _belief_summary(pipe: Any, state: Any, world_from_table: np.ndarray,
                     searched: Any = None) -> dict[str, Any]:
-    """The estimate (``EpisodeConfig.estimator``; ``searched``: refined by that turn search,
+    """The estimate (``EpisodeConfig.estimator``, settled on the table with
+    ``EpisodeConfig.rest``; ``searched``: refined by that turn search,
     ``nbpe.turn_search.TurnSearchResult``, or why it could not run) and the best pose (table
     and world frame), entropy, ESS, spread of a loop state."""
     from nbpe import belief as belief_mod
@@ -132,6 +133,13 @@ def _belief_summary(pipe: Any, state: Any, world_from_table: np.ndarray,
 
     best = np.asarray(belief_mod.best_pose(b), np.float64)
     est = np.asarray(estimate_pose(b, symmetry, pipe.config.estimator), np.float64)
+    rest = None
+    if pipe.config.rest is not None:
+        settled = pipe.settle(est)
+        rest = {"settled": settled.settled, "tilt_deg": settled.tilt_deg,
+                "gap_m": settled.gap, "why": settled.why,
+                "estimator_pose_table": est.tolist()}
+        est = np.asarray(settled.pose, np.float64)
     turn = None
     if isinstance(searched, str):  # the search could not run: why
         turn = {"skipped": searched}
@@ -139,7 +147,7 @@ def _belief_summary(pipe: Any, state: Any, world_from_table: np.ndarray,
         turn = {**searched.summary(), "estimator_pose_table": est.tolist()}
         est = np.asarray(searched.pose, np.float64)
     spread = belief_mod.pose_spread(b, symmetry)
-    return {"estimator": pipe.config.estimator, "turn_search": turn,
+    return {"estimator": pipe.config.estimator, "rest": rest, "turn_search": turn,
             "estimate_pose_table": est.tolist(),
             "estimate_pose_world": in_world(est),
             "best_pose_table": best.tolist(), "best_pose_world": in_world(best),
@@ -471,6 +479,8 @@ def _search_turn(pipe: Any, state: Any, saved: SavedState, records: list[dict[st
     view = None if arrays is None else DepthView(
         **{k: jnp.asarray(v) for k, v in arrays.items()})
     est = episode.estimate(state.belief, pipe.world.symmetries[0], pipe.config.estimator)
+    if pipe.config.rest is not None:  # the search starts from the settled pose, as in run_episode
+        est = pipe.settle(est).pose
     return pipe.search_turn(state, view, est, actions, stops,
                             key=episode.turn_search_key(saved.seed))
 
@@ -537,7 +547,10 @@ def cli_estimate(args: Any) -> int:
     config = episode.auto_config(**{k: v for k, v in overrides.items() if v is not None})
     if args.no_turn_search:
         config = dataclasses.replace(config, turn_search=None)
+    from nbpe import cli as cli_mod
     from nbpe import preflight
+
+    config = cli_mod.rest_option(config, args.rest)
 
     preflight.check_memory(sc, config)
     if args.camera_pose is not None:

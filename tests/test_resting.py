@@ -116,3 +116,14 @@ def test_bad_poses_are_refused() -> None:
         resting.settle_pose(np.zeros(6), mesh, table_z=0.0)
     with pytest.raises(ValueError, match="table_z"):
         resting.settle_pose(np.array([0, 0, 0, 1.0, 0, 0, 0]), mesh, table_z=float("nan"))
+
+
+@pytest.mark.parametrize("flag, want", [([], None), (["--rest"], True), (["--no-rest"], False)])
+def test_run_flags_set_episode_rest(flag, want) -> None:
+    """``nbpe run --rest / --no-rest`` switch ``EpisodeConfig.rest``; neither keeps the
+    default."""
+    from nbpe import cli, episode
+
+    plan = cli._check_run(cli._parser().parse_args(["run", *flag]))
+    default = episode.EpisodeConfig().rest is not None
+    assert (plan.config.rest is not None) == (default if want is None else want)
