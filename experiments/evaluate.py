@@ -167,6 +167,9 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--rest", action=argparse.BooleanOptionalAction, default=None,
                     help="settle the reported pose on the table, on its nearest stable face, "
                          "before the turn search (EpisodeConfig.rest; default: nbpe run's)")
+    ap.add_argument("--rest-hypotheses", action=argparse.BooleanOptionalAction, default=None,
+                    help="with --rest, also settle the prior's hypotheses on the table "
+                         "(RestConfig.hypotheses)")
     ap.add_argument("--relocalise", choices=("reset", "transport", "mixture"), default=None,
                     help="after a detected motion: build the belief again or move it "
                          "(MotionConfig.relocalise; default: nbpe run's)")
@@ -239,7 +242,7 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
                  "sphere_margin", "free_space_margin", "free_space_test", "planner", "refine",
                  "spread_stop", "physics_check", "check_stops", "check_unchecked", "check_sigma",
                  "check_neighbours", "physics_planning", "push_check", "relocalise", "estimator",
-                 "gentle", "turn_search", "rest"):
+                 "gentle", "turn_search", "rest", "rest_hypotheses"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)
     return sizes
@@ -312,10 +315,11 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
         from nbpe import turn_search
 
         switches["turn_search"] = turn_search.TurnSearch() if opts.pop("turn_search") else None
-    if "rest" in opts:
+    if "rest" in opts or "rest_hypotheses" in opts:
         from nbpe import resting
 
-        switches["rest"] = resting.RestConfig() if opts.pop("rest") else None
+        hyp = bool(opts.pop("rest_hypotheses", False))
+        switches["rest"] = resting.RestConfig(hypotheses=hyp) if opts.pop("rest", hyp) else None
     if "spread_stop" in opts:
         switches["spread_stop"] = belief.SpreadCriterion() if opts.pop("spread_stop") else None
     if "gentle" in opts and not opts.pop("gentle"):

@@ -97,7 +97,9 @@ _EXPORTS: dict[str, str] = {
         ),
         "nbpe.refine": ("RefineConfig", "RefineStats", "resample_move"),
         "nbpe.report": ("write_multi_run", "write_run"),
-        "nbpe.resting": ("RestConfig", "SettledPose", "resting_downs", "settle_pose"),
+        "nbpe.resting": (
+            "RestConfig", "SettledPose", "resting_downs", "settle_pose", "settle_poses",
+        ),
         "nbpe.robot": (
             "HANDS", "RobotDescription", "RobotGeometry", "SweepModel", "SynergyParams",
             "describe", "solve_ik", "stiffen_hand", "sweep",

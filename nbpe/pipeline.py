@@ -339,10 +339,17 @@ class Pipeline:
 
     def prior_stages(self, view: sensing.DepthView, log_odds: Array, *, key: Array,
                      index: int = 0) -> PriorStages:
-        """The prior of object ``index`` stage by stage (see :class:`PriorStages`)."""
+        """The prior of object ``index`` stage by stage (see :class:`PriorStages`); with
+        ``EpisodeConfig.rest`` of ``hypotheses=True`` the chains' poses are settled on the
+        table (``nbpe.resting.settle_poses``) before they are weighed."""
         cfg = self.config
         sample = prior.sample_prior(self.world.surfaces[index], view, key=key,
                                     config=cfg.prior_config())
+        if cfg.rest is not None and cfg.rest.hypotheses and cfg.gain.table_z is not None:
+            settled, _ = resting_mod.settle_poses(
+                np.asarray(sample.poses, np.float64), self.world.shapes[index].mesh,
+                table_z=float(cfg.gain.table_z), config=cfg.rest)
+            sample = replace(sample, poses=jnp.asarray(settled, jnp.float32))
         scored = belief_mod.make_belief(sample.poses, prior.prior_log_weights(sample),
                                         self.world.collisions[index], self.world.spec)
         reweighted = belief_mod.reweight_by_occupancy(scored, log_odds, cfg.sensor)

@@ -27,7 +27,7 @@ import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation
 
-__all__ = ["RestConfig", "SettledPose", "resting_downs", "settle_pose"]
+__all__ = ["RestConfig", "SettledPose", "resting_downs", "settle_pose", "settle_poses"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,11 +41,16 @@ class RestConfig:
         its centroid, lies within this (m) of the table top, above or below it.
       min_probability: stable orientations of lower quasi-static probability (trimesh's) are
         not considered.
+      hypotheses: also settle the prior's hypotheses (``nbpe.Pipeline.prior_stages``, before
+        they are weighed), so the belief holds only poses at rest on the table, and the
+        physics check replays the object where physics could find it. Their eq. 1 scores
+        are those of the poses before settling.
     """
 
     max_tilt_deg: float = 10.0
     max_gap: float = 0.01
     min_probability: float = 0.0
+    hypotheses: bool = False
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.max_tilt_deg) and 0.0 < self.max_tilt_deg <= 90.0):
@@ -93,9 +98,43 @@ def resting_downs(mesh: trimesh.Trimesh, *, min_probability: float = 0.0) -> np.
     return _stable(mesh, float(min_probability))[0].copy()
 
 
-def _as_rotation(pose: np.ndarray) -> Rotation:
-    w, x, y, z = pose[3:7]
-    return Rotation.from_quat([x, y, z, w])
+def _settle(poses: np.ndarray, mesh: trimesh.Trimesh, table_z: float, config: RestConfig
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``poses [N, 7]`` -> ``(settled poses [N, 7], moved [N] bool, tilt [N] deg, gap [N] m)``;
+    a pose not moved is returned as it is."""
+    downs, hull = _stable(mesh, float(config.min_probability))
+    rot = Rotation.from_quat(poses[:, [4, 5, 6, 3]])
+    down_body = rot.inv().apply(np.tile([0.0, 0.0, -1.0], (len(poses), 1)))  # [N, 3]
+    angles = np.degrees(np.arccos(np.clip(down_body @ downs.T, -1.0, 1.0)))  # [N, R]
+    k = np.argmin(angles, axis=1)
+    tilt = angles[np.arange(len(poses)), k]
+    # The least world-frame rotation taking the stable face's down direction to -z, about
+    # the centroid.
+    d_world = rot.apply(downs[k])
+    axis = np.cross(d_world, [0.0, 0.0, -1.0])
+    s = np.linalg.norm(axis, axis=1)
+    c = np.clip(-d_world[:, 2], -1.0, 1.0)
+    unit = np.where(s[:, None] > 1e-12, axis / np.maximum(s, 1e-12)[:, None], 0.0)
+    new_rot = Rotation.from_rotvec(unit * np.arctan2(s, c)[:, None]) * rot
+    centroid = np.array(mesh.centroid, np.float64)
+    pos = rot.apply(centroid) + poses[:, :3] - new_rot.apply(centroid)
+    lowest = np.array([np.min(r.apply(hull)[:, 2]) for r in new_rot]) if len(poses) else \
+        np.zeros(0)
+    gap = lowest + pos[:, 2] - table_z
+    moved = (tilt < config.max_tilt_deg) & (np.abs(gap) <= config.max_gap)
+    pos[:, 2] -= gap
+    q = new_rot.as_quat()[:, [3, 0, 1, 2]]
+    q = np.where(np.sum(q * poses[:, 3:7], axis=1, keepdims=True) >= 0, q, -q)  # the input's
+    out = np.where(moved[:, None], np.concatenate([pos, q], axis=1), poses)     # hemisphere
+    return out, moved, tilt, gap
+
+
+def _checked(poses: np.ndarray, table_z: float, what: str) -> np.ndarray:
+    if not np.isfinite(table_z):
+        raise ValueError(f"{what}: table_z must be finite, got {table_z}")
+    if poses.ndim != 2 or poses.shape[1] != 7 or not np.all(np.isfinite(poses)):
+        raise ValueError(f"{what}: poses must be finite 7-vectors, got shape {poses.shape}")
+    return poses
 
 
 def settle_pose(pose: np.ndarray, mesh: trimesh.Trimesh, *, table_z: float,
@@ -104,34 +143,21 @@ def settle_pose(pose: np.ndarray, mesh: trimesh.Trimesh, *, table_z: float,
     (m; module docstring): the least rotation taking its nearest stable orientation upright,
     about its centroid, then the height at which its convex hull touches the table."""
     pose = np.asarray(pose, np.float64)
-    if not np.isfinite(table_z):
-        raise ValueError(f"settle_pose: table_z must be finite, got {table_z}")
-    if pose.shape != (7,) or not np.all(np.isfinite(pose)):
+    if pose.shape != (7,):
         raise ValueError(f"settle_pose: pose must be 7 finite numbers, got shape {pose.shape}")
-    downs, hull = _stable(mesh, float(config.min_probability))
-    rot = _as_rotation(pose)
-    down_body = rot.inv().apply([0.0, 0.0, -1.0])
-    angles = np.degrees(np.arccos(np.clip(downs @ down_body, -1.0, 1.0)))
-    k = int(np.argmin(angles))
-    tilt = float(angles[k])
-    # The least world-frame rotation taking the stable face's down direction to -z, about
-    # the centroid.
-    d_world = rot.apply(downs[k])
-    axis = np.cross(d_world, [0.0, 0.0, -1.0])
-    s, c = np.linalg.norm(axis), float(np.clip(-d_world[2], -1.0, 1.0))
-    fix = Rotation.identity() if s < 1e-12 else Rotation.from_rotvec(axis / s * np.arctan2(s, c))
-    new_rot = fix * rot
-    centroid = np.array(mesh.centroid, np.float64)
-    pos = rot.apply(centroid) + pose[:3] - new_rot.apply(centroid)
-    gap = float(np.min(new_rot.apply(hull)[:, 2]) + pos[2] - table_z)
-    if tilt >= config.max_tilt_deg:
-        return SettledPose(pose, False, tilt, gap,
-                           f"{tilt:.1f} deg from every stable orientation")
-    if abs(gap) > config.max_gap:
-        return SettledPose(pose, False, tilt, gap,
-                           f"{gap * 1000:.1f} mm from the table top, set upright")
-    pos[2] -= gap
-    x, y, z, w = new_rot.as_quat()
-    q = np.array([w, x, y, z])
-    q = q if np.dot(q, pose[3:7]) >= 0 else -q  # the hemisphere of the input
-    return SettledPose(np.concatenate([pos, q]), True, tilt, gap)
+    _checked(pose[None], table_z, "settle_pose")
+    out, moved, tilt, gap = _settle(pose[None], mesh, float(table_z), config)
+    why = None
+    if tilt[0] >= config.max_tilt_deg:
+        why = f"{tilt[0]:.1f} deg from every stable orientation"
+    elif not moved[0]:
+        why = f"{gap[0] * 1000:.1f} mm from the table top, set upright"
+    return SettledPose(out[0], bool(moved[0]), float(tilt[0]), float(gap[0]), why)
+
+
+def settle_poses(poses: np.ndarray, mesh: trimesh.Trimesh, *, table_z: float,
+                 config: RestConfig = RestConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`settle_pose` of every row of ``poses [N, 7]``: ``(poses [N, 7], moved [N])``."""
+    poses = _checked(np.asarray(poses, np.float64), table_z, "settle_poses")
+    out, moved, _, _ = _settle(poses, mesh, float(table_z), config)
+    return out, moved

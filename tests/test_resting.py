@@ -127,3 +127,46 @@ def test_run_flags_set_episode_rest(flag, want) -> None:
     plan = cli._check_run(cli._parser().parse_args(["run", *flag]))
     default = episode.EpisodeConfig().rest is not None
     assert (plan.config.rest is not None) == (default if want is None else want)
+
+
+def test_settle_poses_is_settle_pose_row_by_row() -> None:
+    mesh = objects.load_object("mug").mesh
+    rng = np.random.default_rng(5)
+    rows = []
+    for k in range(12):
+        true = _resting(mesh, 0, rng.uniform(-180, 180), rng.uniform(-0.1, 0.1, 2))
+        axis = np.array([*rng.normal(size=2), 0.0])
+        tilt = Rotation.from_rotvec(np.radians(rng.uniform(0, 20)) * axis / np.linalg.norm(axis))
+        rows.append(_pose(tilt * _rot(true), true[:3] + [0, 0, 0.02 * (k % 4 == 0)]))
+    poses = np.array(rows)
+    out, moved = resting.settle_poses(poses, mesh, table_z=TABLE_Z)
+    singles = [resting.settle_pose(p, mesh, table_z=TABLE_Z) for p in poses]
+    np.testing.assert_allclose(out, np.array([s.pose for s in singles]), atol=1e-12)
+    np.testing.assert_array_equal(moved, [s.settled for s in singles])
+    assert 0 < moved.sum() < len(poses)  # some settled, some left (tilt or lifted)
+
+
+def test_prior_hypotheses_are_settled_with_rest_hypotheses() -> None:
+    """``RestConfig(hypotheses=True)``: every chain pose of the prior is at rest on the table
+    (no tilt from its nearest stable face, its mesh on the table top) unless it was too far
+    from any rest to be settled."""
+    from nbpe import episode, pipeline
+    from nbpe.scene import default_scene
+
+    cfg = episode.auto_config(backend="cpu", n_hypotheses=16, n_points=60, n_candidates=8,
+                              n_waypoints=8, prior_steps=20, max_actions=1,
+                              rest=resting.RestConfig(hypotheses=True))
+    pipe = pipeline.Pipeline.from_scene(default_scene(), cfg, seed=0)
+    k_view, k_prior, _, _ = episode.episode_keys(0)
+    view = pipe.capture(pipe.world.new_data(), key=k_view)
+    log_odds, _ = pipe.integrate(view)
+    poses = np.asarray(pipe.prior_stages(view, log_odds, key=k_prior).sample.poses, np.float64)
+    mesh = pipe.world.shapes[0].mesh
+    again = [resting.settle_pose(p, mesh, table_z=0.0) for p in poses]
+    settled = [a for a in again if a.tilt_deg < 1e-3]
+    assert len(settled) >= len(poses) // 2
+    for a, p in zip(again, poses, strict=True):
+        if a.tilt_deg < 1e-3:
+            assert _lowest(mesh, p) == pytest.approx(0.0, abs=1e-5)  # float32 poses
+        else:
+            assert a.tilt_deg >= 10.0 - 1e-3 or abs(a.gap) > 0.01 - 1e-6
