@@ -44,6 +44,10 @@ METRICS_SCHEMA: dict[str, tuple[type | tuple[type, ...], str]] = {
                     "estimate: offset_deg, kept_deg (the turns averaged), replays, wall_s, "
                     "reach_deg (the largest turn searched), skipped (why it did not run, or "
                     "null); null when off"),
+    "rest": ((dict, type(None)), "EpisodeConfig.rest's settling of the estimate on the table: "
+             "settled (bool), tilt_deg (from the nearest stable face), gap_m (the upright "
+             "estimate's lowest point above the table), why (null, or why it was not settled); "
+             "null when off"),
     "timings": (dict, "seconds per stage"),
     "integration": (dict, "depth-cloud integration counts (rays, non-finite, outside grid)"),
     "versions": (dict, "library versions, device, machine"),
@@ -69,7 +73,7 @@ STEP_SCHEMA: dict[str, tuple[type | tuple[type, ...], str]] = {
     "object_rotation_deg": (float, "degrees, object turned by this action"),
     "timings": (dict, "seconds: candidates, scoring, execution, update"),
 }
-_SCHEMA_VERSION = 2
+_SCHEMA_VERSION = 3  # 3: "rest"
 
 
 def validate_metrics(metrics: dict) -> None:
@@ -132,6 +136,9 @@ def metrics_of(result) -> dict:
         if steps else 0.0,
         "termination": result.termination,
         "turn_search": None if ts is None else ts.summary(),
+        "rest": None if result.settled is None else {
+            "settled": bool(result.settled.settled), "tilt_deg": float(result.settled.tilt_deg),
+            "gap_m": float(result.settled.gap), "why": result.settled.why},
         "timings": {k: float(v) for k, v in result.timings.items()},
         "integration": {k: int(v) for k, v in result.integration_stats.items()},
         "versions": episode.versions(),
@@ -215,6 +222,17 @@ def write_run(out: str | os.PathLike, result, *, figures: bool = True) -> pathli
     return out
 
 
+def _rest_lines(rest: dict | None) -> list[str]:
+    """The report's line on the settling of the estimate (none when it was off)."""
+    if rest is None:
+        return []
+    if not rest["settled"]:
+        return [f"- the estimate was not settled on the table: {rest['why']}."]
+    return [f"- the estimate was settled on the table: turned upright by "
+            f"{rest['tilt_deg']:.1f} deg onto its nearest stable face and moved "
+            f"{-rest['gap_m'] * 1000:+.1f} mm vertically onto the table top."]
+
+
 def _turn_search_lines(ts: dict | None) -> list[str]:
     """The report's line on the turn search (none when it was off)."""
     if ts is None:
@@ -250,6 +268,7 @@ def _report_md(m: dict, figs: list[tuple[str, str]]) -> str:
         f"{' → '.join(f'{e:.2f}' for e in ent)}"
         + (f" (the loop stops below {cfg['entropy_threshold']})" if ent else ""),
         f"- the loop ended because: {m['termination']}",
+        *_rest_lines(m.get("rest")),
         *_turn_search_lines(m["turn_search"]),
         f"- the hand moved the object by {m['mean_object_displacement'] * 1000:.1f} mm per "
         "action on average (the belief assumes it stays put).",
