@@ -166,7 +166,9 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                          "(EpisodeConfig.turn_search; default: nbpe run's)")
     ap.add_argument("--rest", action=argparse.BooleanOptionalAction, default=None,
                     help="settle the reported pose on the table, on its nearest stable face, "
-                         "before the turn search (EpisodeConfig.rest; default: nbpe run's)")
+                         "before the turn search (the estimate alone, unless with "
+                         "--rest-hypotheses); --no-rest: neither (EpisodeConfig.rest; "
+                         "default: nbpe run's, both)")
     ap.add_argument("--rest-hypotheses", action=argparse.BooleanOptionalAction, default=None,
                     help="with --rest, also settle the prior's hypotheses on the table "
                          "(RestConfig.hypotheses)")

@@ -154,11 +154,14 @@ class EpisodeConfig:
         particles, which after a few actions lie a few degrees apart (why it is the default:
         ``experiments/results/evaluate/README.md``, session 11). ``None``: the estimator's
         pose.
-      rest: once the loop has ended, and before the turn search, the reported estimate
-        settled on the table: turned by the least rotation that puts its nearest stable
-        resting orientation upright and set on the table top (``nbpe.resting``: the object
-        rests on the known table, while the 6-DoF hypotheses may be tilted by a few degrees,
-        which the view and the touches barely see). ``None``: the estimate as it is.
+      rest: the object rests on the known table on one of its stable faces, while the
+        prior's 6-DoF hypotheses come out tilted by a few degrees, which the view and the
+        touches barely see (``nbpe.resting``): the prior's hypotheses are settled on the
+        table before they are weighed (``RestConfig.hypotheses``), and once the loop has
+        ended, before the turn search, so is the reported estimate (turned by the least
+        rotation that puts its nearest stable face down, then set on the table top). On by
+        default (why: ``experiments/results/evaluate/README.md``, session 15). ``None``:
+        neither.
       physics_check: after each action, replay it in the executor's physics at the belief's
         heaviest hypotheses and weigh each by whether physics' stop there agrees with the
         observed one (``nbpe.physics_check.PhysicsCheck``); the update's fast-model evidence is
@@ -223,7 +226,7 @@ class EpisodeConfig:
     push_check: physics_check_mod.PushCheck | None = physics_check_mod.PushCheck()
     estimator: Literal["best", "densest", "mode_mean"] = "mode_mean"
     turn_search: turn_search_mod.TurnSearch | None = turn_search_mod.TurnSearch()
-    rest: resting_mod.RestConfig | None = None
+    rest: resting_mod.RestConfig | None = resting_mod.RestConfig()
 
     def __post_init__(self) -> None:
         for name in ("n_hypotheses", "n_points", "n_candidates", "n_waypoints", "prior_steps",

@@ -240,7 +240,9 @@ def test_relocalise_transport_moves_the_belief_and_keeps_its_weights(config):
     mixed = pipeline.Pipeline.from_scene(default_scene(), mix_cfg, seed=0).relocalise(
         state, new_view, est, key=jax.random.fold_in(k_prior, 1))
     heaviest = int(np.argmax(np.asarray(state.belief.log_w)))
-    np.testing.assert_allclose(np.asarray(mixed.belief.poses[0]), np.asarray(
-        se3.pose_compose(est.transform, state.belief.poses[heaviest])), atol=1e-5)
+    got = np.asarray(mixed.belief.poses[0])
+    want = np.asarray(se3.pose_compose(est.transform, state.belief.poses[heaviest]))
+    np.testing.assert_allclose(got[:3], want[:3], atol=1e-5)
+    assert abs(float(np.dot(got[3:], want[3:]))) == pytest.approx(1.0, abs=1e-5)  # q ~ -q
     assert np.isfinite(np.asarray(mixed.belief.log_w)).any()
     assert not np.any(np.isnan(np.asarray(mixed.belief.poses)))
