@@ -156,12 +156,12 @@ class EpisodeConfig:
         pose.
       rest: the object rests on the known table on one of its stable faces, while the
         prior's 6-DoF hypotheses come out tilted by a few degrees, which the view and the
-        touches barely see (``nbpe.resting``): the prior's hypotheses are settled on the
-        table before they are weighed (``RestConfig.hypotheses``), and once the loop has
-        ended, before the turn search, so is the reported estimate (turned by the least
-        rotation that puts its nearest stable face down, then set on the table top). On by
-        default (why: ``experiments/results/evaluate/README.md``, session 15). ``None``:
-        neither.
+        touches barely see (``nbpe.resting``): once the loop has ended, before the turn
+        search, the reported estimate is settled on the table (turned by the least rotation
+        that puts its nearest stable face down, then set on the table top), and with
+        ``RestConfig(hypotheses=True)`` so are the prior's hypotheses before they are
+        weighed. On by default, the estimate alone (why:
+        ``experiments/results/evaluate/README.md``, session 15). ``None``: neither.
       physics_check: after each action, replay it in the executor's physics at the belief's
         heaviest hypotheses and weigh each by whether physics' stop there agrees with the
         observed one (``nbpe.physics_check.PhysicsCheck``); the update's fast-model evidence is

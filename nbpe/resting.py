@@ -44,15 +44,16 @@ class RestConfig:
       hypotheses: also settle the prior's hypotheses (``nbpe.Pipeline.prior_stages``, before
         they are weighed), so the belief holds only poses at rest on the table, and the
         physics check replays the object where physics could find it. Their eq. 1 scores
-        are those of the poses before settling. On by default (why:
-        ``experiments/results/evaluate/README.md``, session 15); False settles the reported
-        estimate alone.
+        are those of the poses before settling. Off by default: on the default scene it
+        solved 37 of 40 seeds against 34 with the estimate settled alone, but on the knob
+        cylinder 5 of 16 against 7 (8 against 13 within 1 cm / 15 deg;
+        ``experiments/results/evaluate/README.md``, session 15).
     """
 
     max_tilt_deg: float = 10.0
     max_gap: float = 0.01
     min_probability: float = 0.0
-    hypotheses: bool = True
+    hypotheses: bool = False
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.max_tilt_deg) and 0.0 < self.max_tilt_deg <= 90.0):
