@@ -23,6 +23,7 @@ _SCRIPT = """
 import os, pathlib, sys
 from nbpe.compile_cache import enable_compile_cache
 enable_compile_cache()
+import jax
 import numpy as np
 from nbpe import actions, robot
 from nbpe.occupancy import GridSpec
