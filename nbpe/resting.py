@@ -121,8 +121,7 @@ def _settle(poses: np.ndarray, mesh: trimesh.Trimesh, table_z: float, config: Re
     new_rot = Rotation.from_rotvec(unit * np.arctan2(s, c)[:, None]) * rot
     centroid = np.array(mesh.centroid, np.float64)
     pos = rot.apply(centroid) + poses[:, :3] - new_rot.apply(centroid)
-    lowest = np.array([np.min(r.apply(hull)[:, 2]) for r in new_rot]) if len(poses) else \
-        np.zeros(0)
+    lowest = np.min(new_rot.as_matrix()[:, 2, :] @ hull.T, axis=1)  # [N]: hull heights
     gap = lowest + pos[:, 2] - table_z
     moved = (tilt < config.max_tilt_deg) & (np.abs(gap) <= config.max_gap)
     pos[:, 2] -= gap
