@@ -7,7 +7,11 @@ collision geoms of groups
 :data:`~nbpe.robot.mjcf.RIGID_GROUP` (sensor, palm) and
 :data:`~nbpe.robot.mjcf.COMPLIANT_GROUP` (finger phalanges): inscribed in them (an inner
 approximation, ``"inscribed"``) or covering them (the union of the spheres contains every geom,
-``"covering"``); the arm links outside it get bounding points for the table check.
+``"covering"``); the arm links outside it get bounding points for the table check. The last
+``arm_links`` links of the arm above the sensor (:meth:`RobotGeometry.from_mjmodel`) can join
+the sphere model too, as rigid spheres: in physics the wrist's links touch an object the hand
+reaches around, and the executor stops there (the arm's joints are held back), so a stop model
+without them predicts such stops late or never.
 """
 
 from __future__ import annotations
@@ -54,7 +58,8 @@ class RobotGeometry:
       sphere_radius: ``[S]`` m.
       rigid: ``[S]`` bool, rigid link (sensor, palm) vs compliant finger phalanx.
       link: ``[S]`` int32 compliant link index in ``[0, L)``, -1 for rigid spheres.
-      in_hand: ``[S]`` bool, sphere on ``hand_base`` or a finger (not the F/T sensor).
+      in_hand: ``[S]`` bool, sphere on ``hand_base`` or a finger (not the F/T sensor, not an
+        arm link).
       link_body: ``[L]`` int32 local body of each compliant link (one per phalanx, L = 15).
       link_point: ``[L, 3]`` representative contact point (centre of the phalanx capsule axis)
         in the body frame.
@@ -135,7 +140,8 @@ class RobotGeometry:
     @classmethod
     def from_mjmodel(cls, model: mujoco.MjModel, *, prefix: str = PREFIX,
                      sphere_spacing: float = 1.25,
-                     sphere_cover: SphereCover = "inscribed") -> RobotGeometry:
+                     sphere_cover: SphereCover = "inscribed",
+                     arm_links: int = 0) -> RobotGeometry:
         """Build from a compiled model that contains the robot (alone or in a scene).
 
         Args:
@@ -152,12 +158,19 @@ class RobotGeometry:
             every geom: a capsule by spheres on its axis, a box by the circumscribed spheres of
             a grid of near-cubic cells, of side at most ``sphere_spacing`` times its smallest
             half-size; the hand as the fast model sees it touches no later than the real one).
+          arm_links: how many of the arm's links nearest the sensor (on the chain from the
+            base to the sensor body, counting the bodies with collision geoms) join the sphere
+            model as rigid spheres (``in_hand`` false), fitted like the hand's; 0: the hand
+            alone. Their bounding points for the table check stay.
         """
+        if isinstance(arm_links, bool) or not isinstance(arm_links, int | np.integer) or \
+                arm_links < 0:
+            raise ValueError(f"arm_links must be an int >= 0, got {arm_links!r}")
         if not 0.2 <= sphere_spacing <= 2.0:
             raise ValueError(f"sphere_spacing must lie in [0.2, 2], got {sphere_spacing}")
         if sphere_cover not in SPHERE_COVERS:
             raise ValueError(f"sphere_cover must be one of {SPHERE_COVERS}, got {sphere_cover!r}")
-        return _build_geometry(model, prefix, sphere_spacing, sphere_cover)
+        return _build_geometry(model, prefix, sphere_spacing, sphere_cover, int(arm_links))
 
 
 def _subtree(model: mujoco.MjModel, root: int) -> list[int]:
@@ -232,8 +245,27 @@ def _geom_bound_points(model: mujoco.MjModel, g: int) -> list[tuple[np.ndarray, 
     return [(c, radius) for c in local @ rot.T + model.geom_pos[g]]
 
 
+def _geom_ids(model: mujoco.MjModel, b: int) -> range:
+    return range(model.body_geomadr[b], model.body_geomadr[b] + model.body_geomnum[b])
+
+
+def _arm_sphere_bodies(model: mujoco.MjModel, root: int, sensor: int, n: int) -> set[int]:
+    """The ``n`` bodies with collision geoms nearest ``sensor`` on its chain to ``root``
+    (neither included)."""
+    out: list[int] = []
+    b = int(model.body_parentid[sensor])
+    while b != root and b > 0 and len(out) < n:
+        if any(model.geom_group[g] in (RIGID_GROUP, COMPLIANT_GROUP) for g in _geom_ids(model, b)):
+            out.append(b)
+        b = int(model.body_parentid[b])
+    if len(out) < n:
+        raise ValueError(f"arm_links={n}: the arm has only {len(out)} links with collision "
+                         "geoms above the sensor")
+    return set(out)
+
+
 def _build_geometry(model: mujoco.MjModel, prefix: str, spacing: float,
-                    cover: SphereCover) -> RobotGeometry:
+                    cover: SphereCover, arm_links: int = 0) -> RobotGeometry:
     body_id = mujoco.mjtObj.mjOBJ_BODY
     desc = describe(model, prefix=prefix)
     n_arm, n_hand = desc.n_arm, desc.n_hand
@@ -321,8 +353,9 @@ def _build_geometry(model: mujoco.MjModel, prefix: str, spacing: float,
     s_body, s_local, s_radius, s_rigid, s_link, s_hand = [], [], [], [], [], []
     link_body, link_point, a_body, a_local, a_radius = [], [], [], [], []
     link_of_body: dict[int, int] = {}
+    arm_sphere = _arm_sphere_bodies(model, root, sweep_root, arm_links) if arm_links else set()
     for b in bodies:
-        for g in range(model.body_geomadr[b], model.body_geomadr[b] + model.body_geomnum[b]):
+        for g in _geom_ids(model, b):
             group = model.geom_group[g]
             if group not in (RIGID_GROUP, COMPLIANT_GROUP):
                 continue
@@ -332,7 +365,9 @@ def _build_geometry(model: mujoco.MjModel, prefix: str, spacing: float,
                         a_body.append(local[b])
                         a_local.append(c)
                         a_radius.append(r)
-                continue
+                if b not in arm_sphere:
+                    continue
+                group = RIGID_GROUP  # an arm link is rigid whatever its group
             compliant = group == COMPLIANT_GROUP
             if compliant and b not in link_of_body:
                 if model.geom_type[g] != mujoco.mjtGeom.mjGEOM_CAPSULE:
