@@ -944,3 +944,28 @@ def test_is_traced_tells_tracers_from_values():
     jax.jit(lambda u: gm.swept_cells(one, SPEC, u))(jnp.int32(SIZES["T"] + 5))
     with pytest.raises(ValueError, match="until"):
         gm.swept_cells(one, SPEC, SIZES["T"] + 5)
+
+
+@pytest.mark.parametrize("measurement", ["free_space", "free_space_and_contact"])
+def test_stop_override_with_the_fields_own_rigid_stops_changes_nothing(measurement):
+    """``scorer(..., stop=)``: given the stops the fields predict for an all-rigid hand, the
+    scores are the same; given other stops, the outcome distribution follows them (a
+    hypothesis' stop is the override's, or the table's where that comes first)."""
+    belief, log_odds, actions, qw = make_problem(21, L=0)
+    config = config_for(measurement)
+    scorer = scorer_for(config, len(qw))
+    res = scorer(belief, log_odds, actions)
+    again = scorer(belief, log_odds, actions, stop=res.stop_time)
+    for f in ("gain", "kl", "p_stop", "survival", "impact", "expected_stop"):
+        np.testing.assert_allclose(np.asarray(getattr(again, f)), np.asarray(getattr(res, f)),
+                                   atol=1e-6, err_msg=f)
+    t_n = SIZES["T"]
+    never = np.full(np.shape(res.stop_time), t_n, np.int32)
+    free = scorer(belief, log_odds, actions, stop=never)
+    # Only the table can stop an action now, for every hypothesis at once.
+    table = np.asarray(res.stop_time).min(axis=1, initial=t_n)
+    got = np.asarray(free.stop_time)
+    assert np.all((got == t_n) | (got == got[:, :1]))
+    assert np.all(got[:, 0] >= table)
+    with pytest.raises(ValueError, match="stop must be"):
+        scorer(belief, log_odds, actions, stop=never[:, :2])

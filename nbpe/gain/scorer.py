@@ -52,6 +52,7 @@ from nbpe.gain.measurement import (
     _outcome_terms,
 )
 from nbpe.gain.raster import _belief_region, _class_bounds, _stencil, _truncated
+from nbpe.gain.stop import _table_times
 from nbpe.occupancy import GridSpec
 from nbpe.types import Actions, Sweep
 
@@ -59,15 +60,25 @@ Array = jax.Array
 
 def _score_chunk(ctx: _Context, sweeps: Sweep, spec: GridSpec, config: GainConfig,
                  q_dim: int, region: tuple[int, int, int] | None,
-                 primitive: Array | None = None) -> dict[str, Array]:
+                 primitive: Array | None = None, stop: Array | None = None
+                 ) -> dict[str, Array]:
     """Scores of the ``C`` actions of ``sweeps`` (batched over ``C``; ``primitive [C]`` their
-    primitive indices, for the ``calibrated`` measurement)."""
+    primitive indices, for the ``calibrated`` measurement). ``stop [C, H]``: each hypothesis'
+    predicted stop from another stop model (every stop a rigid contact), instead of the
+    fields'; the table's stop (``GainConfig.table_z``) still applies."""
     t_n, _, _, nj = _sweep_sizes(jax.tree.map(lambda x: x[0], sweeps))
     _check_time_dtype(t_n, config)
     if nj != q_dim:
         raise ValueError(f"q_weights has {q_dim} entries but the sweep's hand has NJ = {nj} "
                          f"joints")
-    ev = _evaluate_chunk(ctx, sweeps, spec, config, region=region, primitive=primitive)
+    rigid = None
+    if stop is not None:
+        stop = jnp.minimum(jnp.asarray(stop, jnp.int32), _table_times(sweeps, config)[:, None])
+        rigid = stop < t_n
+    ev = _evaluate_chunk(ctx, sweeps, spec, config, stop=stop, region=region,
+                         primitive=primitive)
+    if rigid is not None:
+        ev = ev._replace(rigid_stop=rigid)
     out = jax.vmap(_outcome_terms, in_axes=(None, 0, None))(ctx.log_w, ev, config)
     del out["kl_raw"]
     grown = sweeps if config.contact_margin == 0 else _grown(sweeps, config.contact_margin)
@@ -77,24 +88,27 @@ def _score_chunk(ctx: _Context, sweeps: Sweep, spec: GridSpec, config: GainConfi
     return out
 
 
-def _map_actions(ctx: _Context, sweep_args: tuple[Any, ...], actions: Any, *,
-                 sweep_fn: Callable[..., Sweep], spec: GridSpec, config: GainConfig,
-                 chunk: int, region: tuple[int, int, int] | None) -> dict[str, Array]:
+def _map_actions(ctx: _Context, sweep_args: tuple[Any, ...], actions: Any,
+                 stop: Array | None = None, *, sweep_fn: Callable[..., Sweep], spec: GridSpec,
+                 config: GainConfig, chunk: int, region: tuple[int, int, int] | None
+                 ) -> dict[str, Array]:
     """Score a (local) batch of actions whose leading size is a multiple of ``chunk``: a
-    sequential map over chunks, each chunk's actions evaluated together."""
+    sequential map over chunks, each chunk's actions evaluated together (``stop [A, H]``:
+    predicted stops to use instead of the fields')."""
     q_dim = int(ctx.q_weights.shape[0])
 
-    def one_chunk(a: Any) -> dict[str, Array]:
+    def one_chunk(args: tuple[Any, Array | None]) -> dict[str, Array]:
+        a, s = args
         sweeps = jax.vmap(lambda one: sweep_fn(*sweep_args, one))(a)
         if not isinstance(sweeps, Sweep):
             raise ValueError(f"sweep_fn must return an nbpe.types.Sweep, got "
                              f"{type(sweeps).__name__}")
         primitive = _primitive_leaf(a)
-        return _score_chunk(ctx, sweeps, spec, config, q_dim, region, primitive)
+        return _score_chunk(ctx, sweeps, spec, config, q_dim, region, primitive, s)
 
     # Explicit sizes: a -1 cannot be inferred when a leaf has a zero-size axis (L = 0).
     chunks = jax.tree.map(lambda x: x.reshape(x.shape[0] // chunk, chunk, *x.shape[1:]),
-                          actions)
+                          (actions, stop))
     out = lax.map(one_chunk, chunks)
     return jax.tree.map(lambda x: x.reshape(x.shape[0] * x.shape[1], *x.shape[2:]), out)
 
@@ -135,7 +149,8 @@ def _pad(x: Array, n: int) -> Array:
 @functools.partial(jax.jit, static_argnames=("spec", "config", "sweep_fn", "chunk", "mesh",
                                              "region"))
 def _score(belief: Belief, log_odds: Array, actions: Any, valid: Array,
-           sweep_args: tuple[Any, ...], q_weights: Array, origin: Array, *, spec: GridSpec,
+           sweep_args: tuple[Any, ...], q_weights: Array, origin: Array,
+           stop: Array | None = None, *, spec: GridSpec,
            config: GainConfig, sweep_fn: Callable[..., Sweep], chunk: int, mesh: Mesh | None,
            region: tuple[int, int, int] | None) -> GainResult:
     """The compiled scorer. Everything that is data (belief, grid, actions, the sweep model's
@@ -147,13 +162,14 @@ def _score(belief: Belief, log_odds: Array, actions: Any, valid: Array,
     a = _leading_size(actions)
     a_pad = -(-a // (chunk * n_dev)) * chunk * n_dev
     padded = jax.tree.map(lambda x: _pad(jnp.asarray(x), a_pad), actions)
+    stop = None if stop is None else _pad(jnp.asarray(stop, jnp.int32), a_pad)
     ctx = _context(belief, log_odds, q_weights, spec, config, region, origin)
     fn = functools.partial(_map_actions, sweep_fn=sweep_fn, spec=spec, config=config,
                            chunk=chunk, region=region)
     if mesh is not None:  # actions split over the devices, the rest replicated
-        fn = jax.shard_map(fn, mesh=mesh, in_specs=(P(), P(), P("a")), out_specs=P("a"),
-                           check_vma=False)
-    out = jax.tree.map(lambda x: x[:a], fn(ctx, sweep_args, padded))
+        fn = jax.shard_map(fn, mesh=mesh, in_specs=(P(), P(), P("a"), P("a")),
+                           out_specs=P("a"), check_vma=False)
+    out = jax.tree.map(lambda x: x[:a], fn(ctx, sweep_args, padded, stop))
     if config.max_start_contact is not None:  # not placed into the object at the start
         valid = valid & (out["p_stop"][:, 0] <= config.max_start_contact)
     score = jnp.where(valid, out["gain"] - config.impact_weight * out["impact"], -jnp.inf)
@@ -181,7 +197,7 @@ class _Scorer:
         self.region: tuple[int, int, int] | None = None
 
     def __call__(self, belief: Belief, log_odds: Array, actions: Any,
-                 valid: Array | None = None) -> GainResult:
+                 valid: Array | None = None, *, stop: Array | None = None) -> GainResult:
         spec, config = self.spec, self.config
         _check_belief(belief, spec)
         _check_log_odds(log_odds, spec)
@@ -190,12 +206,17 @@ class _Scorer:
             valid = actions.valid if isinstance(actions, Actions) else jnp.ones((a,), bool)
         if jnp.shape(valid) != (a,):
             raise ValueError(f"valid must be [A] = [{a}], got {jnp.shape(valid)}")
+        h = int(jnp.shape(belief.log_w)[0])
+        if stop is not None and jnp.shape(stop) != (a, h):
+            raise ValueError(f"stop must be [A, H] = [{a}, {h}], got {jnp.shape(stop)}")
         region, origin = None, np.zeros(3, np.int32)
         if config.region == "belief" and not _is_traced(belief.cells):
             region, origin = _belief_region(belief.cells, spec, at_least=self.region)
             self.region = region
         return _score(belief, log_odds, actions, jnp.asarray(valid, bool), self.sweep_args,
-                      self.q_weights, jnp.asarray(origin), spec=spec, config=config,
+                      self.q_weights, jnp.asarray(origin),
+                      None if stop is None else jnp.asarray(stop, jnp.int32), spec=spec,
+                      config=config,
                       sweep_fn=self.sweep_fn, chunk=self.chunk, mesh=self.mesh, region=region)
 
 
@@ -221,11 +242,15 @@ def make_scorer(spec: GridSpec, config: GainConfig = _DEFAULT_CONFIG, *,
       mesh: a 1-D ``jax.sharding.Mesh`` with axis ``"a"`` to shard it over.
 
     Returns:
-      ``scorer(belief, log_odds, actions, valid=None) -> GainResult`` where ``belief`` is an
+      ``scorer(belief, log_odds, actions, valid=None, *, stop=None) -> GainResult`` where
+      ``belief`` is an
       :class:`nbpe.belief.Belief` (``H`` hypotheses of ``P`` points), ``log_odds [G]`` the
       measured grid, ``actions`` any PyTree with leading axis ``A`` (if it is an
       :class:`nbpe.types.Actions`, its ``valid`` is the default mask; ``calibrated`` reads
-      its ``primitive``, or a dict's ``"primitive"`` entry) and ``valid [A]`` bool.
+      its ``primitive``, or a dict's ``"primitive"`` entry) and ``valid [A]`` bool;
+      ``stop [A, H]`` int32, each hypothesis' predicted stop from another stop model (e.g.
+      ``nbpe.sdf.first_touch``; every stop a rigid contact, the table's still applied) to
+      score with instead of the fields' (eqs. 10-13); the free space still comes from them.
       The compiled program is shared by every scorer with equal ``(spec, config, sweep_fn,
       devices)`` and the same shapes (and fields' region size), across scorers and episodes.
     """
