@@ -154,6 +154,11 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                          "K heaviest hypotheses, or (N,kinematic) by their kinematic stops at "
                          "every hypothesis (EpisodeConfig.physics_planning; 0: off; "
                          "default: nbpe run's)")
+    ap.add_argument("--sdf-planning", type=int, default=None, metavar="N",
+                    help="score the fast model's N best candidates again with the cell-free "
+                         "stop (the object's signed distance at the hand's and the wrist's "
+                         "covering spheres; EpisodeConfig.sdf_planning; 0: off; default: nbpe "
+                         "run's)")
     ap.add_argument("--push-check", action=argparse.BooleanOptionalAction, default=None,
                     help="replay the chosen action at the heaviest hypotheses and refuse it "
                          "while it would push the object (EpisodeConfig.push_check; default: "
@@ -243,7 +248,8 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
     for name in ("measurement", "contact_window", "finger_stop", "collision_scale",
                  "sphere_margin", "free_space_margin", "free_space_test", "planner", "refine",
                  "spread_stop", "physics_check", "check_stops", "check_unchecked", "check_sigma",
-                 "check_neighbours", "physics_planning", "push_check", "relocalise", "estimator",
+                 "check_neighbours", "physics_planning", "sdf_planning", "push_check",
+                 "relocalise", "estimator",
                  "gentle", "turn_search", "rest", "rest_hypotheses"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)
@@ -309,6 +315,13 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
         switches["physics_planning"] = None if n_k == "0" else (
             physics_check.PhysicsPlanning(int(n), stops="kinematic") if k == "kinematic"
             else physics_check.PhysicsPlanning(int(n), int(k)))
+    if "sdf_planning" in opts:
+        from nbpe import sdf
+
+        n = int(opts.pop("sdf_planning"))
+        if n < 0:
+            raise SystemExit(f"--sdf-planning must be >= 0, got {n}")
+        switches["sdf_planning"] = sdf.SdfPlanning(candidates=n) if n else None
     if "relocalise" in opts:
         from nbpe import motion
 

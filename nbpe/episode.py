@@ -34,6 +34,7 @@ from nbpe import physics_check as physics_check_mod
 from nbpe import refine as refine_mod
 from nbpe import resting as resting_mod
 from nbpe import scene as scene_mod
+from nbpe import sdf as sdf_mod
 from nbpe import turn_search as turn_search_mod
 from nbpe.pipeline import PLANNERS, Outcome, Pipeline, realised_gain
 from nbpe.progress import Stages
@@ -170,6 +171,10 @@ class EpisodeConfig:
         heaviest hypotheses and execute the one whose stops the check will find most
         informative (``nbpe.physics_check.PhysicsPlanning``; with the information-gain
         planner). ``None``: eq. 19's argmax of the fast model.
+      sdf_planning: score the fast model's best candidates again with each hypothesis' stop
+        from the object's signed distance field, in a sphere model that covers the hand and
+        the arm's links nearest the wrist (``nbpe.sdf.SdfPlanning``; with the
+        information-gain planner, before ``physics_planning``). ``None``: the fields' stops.
       push_check: replay the chosen action at the heaviest hypotheses before running it and
         take the next choice while it would move the object more than a few mm there
         (``nbpe.physics_check.PushCheck``; on by default: with the 5 mm contact margin a
@@ -222,6 +227,7 @@ class EpisodeConfig:
     spread_stop: belief_mod.SpreadCriterion | None = belief_mod.SpreadCriterion()
     physics_check: physics_check_mod.PhysicsCheck | None = physics_check_mod.PhysicsCheck()
     physics_planning: physics_check_mod.PhysicsPlanning | None = None
+    sdf_planning: sdf_mod.SdfPlanning | None = None
     max_blocked_starts: int = 16
     push_check: physics_check_mod.PushCheck | None = physics_check_mod.PushCheck()
     estimator: Literal["best", "densest", "mode_mean"] = "mode_mean"

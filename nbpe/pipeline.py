@@ -40,6 +40,7 @@ from nbpe import (
     physics_check,
     prior,
     robot,
+    sdf,
     se3,
     sensing,
 )
@@ -282,6 +283,24 @@ def realised_gain(new_log_w: Any, old_log_w: Any) -> float:
     return float(np.sum(w[keep] * (new[keep] - old[keep])))
 
 
+_ROW_FIELDS = ("gain", "score", "kl", "p_stop", "p_outcome", "survival", "stop_time", "impact",
+               "expected_stop", "truncated", "valid")
+"""The per-candidate fields of a ``GainResult`` (leading axis ``A``)."""
+
+
+@jax.jit
+def _sdf_stops(field: sdf.ObjectSDF, geom: robot.RobotGeometry, params: robot.SynergyParams,
+               cands: Actions, poses: Array, margin: Array) -> Array:
+    """``[A, H]`` :func:`nbpe.sdf.first_touch` of every candidate's rigid-hand sweep."""
+    model = robot.SweepModel(rigid_hand=True)
+
+    def one(action: Actions) -> Array:
+        sw = model(geom, params, action)
+        return sdf.first_touch(field, sw.centers, sw.radii, poses, margin)
+
+    return jax.lax.map(one, cands)
+
+
 class Pipeline:
     """The loop of one episode: ``observe``, ``plan``, ``execute``, ``update``.
 
@@ -309,6 +328,16 @@ class Pipeline:
                                        sweep_fn=cfg.planner_sweep_fn(),
                                        sweep_args=(world.geom, world.params),
                                        q_weights=world.q_weights)
+        # The cell-free stop of the re-scoring (EpisodeConfig.sdf_planning): the object's
+        # field and the sphere model that covers the hand and the wrist's links.
+        self.sdf_field: sdf.ObjectSDF | None = None
+        self.sdf_geom: robot.RobotGeometry | None = None
+        if cfg.sdf_planning is not None:
+            sp = cfg.sdf_planning
+            self.sdf_field = sdf.object_sdf(world.shapes[0], cell=sp.cell)
+            self.sdf_geom = robot.RobotGeometry.from_mjmodel(
+                world.model, sphere_cover=sp.sphere_cover, sphere_spacing=sp.sphere_spacing,
+                arm_links=sp.arm_links)
 
     @classmethod
     def from_scene(cls, scene: scene_mod.Scene, config: Any = None, *,
@@ -515,6 +544,10 @@ class Pipeline:
                        key=choice_key if choice_key is not None else key)
         jax.block_until_ready(res)
         timings = {"candidates_s": t1 - t0, "scoring_s": time.perf_counter() - t1}
+        if self.config.sdf_planning is not None and self.config.planner == "information_gain":
+            t2 = time.perf_counter()
+            res, index = self._sdf_rescored(state.belief, state.log_odds, cands, res, index)
+            timings["sdf_planning_s"] = time.perf_counter() - t2
         physics = None
         planning = self.config.physics_planning
         if planning is not None and self.config.planner == "information_gain":
@@ -546,6 +579,43 @@ class Pipeline:
                 break
             plan, refused = nxt, refused + 1
         return dataclasses.replace(plan, push_refused=plan.push_refused + refused)
+
+    def sdf_stops(self, belief: Belief, cands: Actions) -> np.ndarray:
+        """``[A, H]`` each hypothesis' stop for each of ``cands`` by the cell-free stop
+        (``nbpe.sdf.first_touch`` in ``EpisodeConfig.sdf_planning``'s sphere model, every
+        sphere rigid; the table's stop is the scorer's)."""
+        sp = self.config.sdf_planning
+        if sp is None or self.sdf_field is None:
+            raise ValueError("EpisodeConfig.sdf_planning is off")
+        return np.asarray(_sdf_stops(self.sdf_field, self.sdf_geom, self.world.params, cands,
+                                     belief.poses, jnp.float32(sp.margin)))
+
+    def _sdf_rescored(self, belief: Belief, log_odds: Array, cands: Actions,
+                      res: gain.GainResult, index: int) -> tuple[gain.GainResult, int]:
+        """``res`` with the fields' best ``sdf_planning.candidates`` valid candidates scored
+        again under the cell-free stop (their rows replaced), and the best of those; ``res``
+        and ``index`` as they are when no candidate is valid."""
+        k = self.config.sdf_planning.candidates
+        score = np.where(np.asarray(res.valid), np.asarray(res.score), -np.inf)
+        order = np.argsort(-score, kind="stable")[:k]
+        order = order[np.isfinite(score[order])]
+        if order.size == 0:
+            return res, index
+        padded = np.resize(order, k)  # a static size: the first ones repeated
+        top = jax.tree.map(lambda x: np.asarray(x)[padded], cands)
+        again = self.scorer(belief, log_odds, top, valid=np.asarray(res.valid)[padded],
+                            stop=self.sdf_stops(belief, top))
+        n = order.size
+        rows = {f: np.asarray(getattr(res, f)).copy() for f in _ROW_FIELDS
+                if getattr(res, f) is not None}
+        for f, arr in rows.items():
+            arr[order] = np.asarray(getattr(again, f))[:n]
+        mine = rows["score"][order]
+        best = int(order[int(np.argmax(mine))] if np.isfinite(mine).any()
+                   else np.argmax(rows["score"]))
+        out = replace(res, **{f: jnp.asarray(v) for f, v in rows.items()},
+                      best=jnp.asarray(best, jnp.int32))
+        return out, best
 
     def _physics_rerank(self, belief: Belief, cands: Actions, res: gain.GainResult,
                         index: int, planning: physics_check.PhysicsPlanning

@@ -26,10 +26,19 @@ where the nearest surface point lies along the grid's normal, an overestimate el
 ``min_s sdf(R_h^T (c_ts - p_h)) - r_s - margin < 0`` (``T``: never). Cost ``H T S`` field
 reads (8 gathers each) per action.
 
+**In the planner** (:class:`SdfPlanning`, ``EpisodeConfig.sdf_planning``): the fields score
+every candidate (cheap: a raster per action, a gather per model point); the best
+``candidates`` of them are scored again with each hypothesis' stop from :func:`first_touch`,
+in a sphere model that covers the hand and the arm's links nearest the wrist, and the best of
+those is executed. On a CPU the dense test of every candidate would cost about ``A H T S =
+512 x 256 x 32 x 542`` field reads per step, a minute; the re-scoring of 32 costs a few seconds.
+
 Shapes: ``T`` waypoints, ``S`` robot spheres, ``H`` poses (position + wxyz quaternion, world).
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -43,7 +52,7 @@ from nbpe.types import pytree_dataclass
 
 Array = jax.Array
 
-__all__ = ["ObjectSDF", "first_touch", "object_sdf", "signed_distance"]
+__all__ = ["ObjectSDF", "SdfPlanning", "first_touch", "object_sdf", "signed_distance"]
 
 
 @pytree_dataclass
@@ -173,3 +182,40 @@ def first_touch(sdf: ObjectSDF, centers: Array, radii: Array, poses: Array,
         return jnp.where(jnp.any(hit), jnp.argmax(hit), t_n).astype(jnp.int32)
 
     return jax.vmap(one)(poses)
+
+
+@dataclasses.dataclass(frozen=True)
+class SdfPlanning:
+    """Re-score the fields' best candidates with the cell-free stop (module docstring).
+
+    Attributes:
+      candidates: how many of the fields' best valid candidates are scored again (static: the
+        re-scoring compiles once for this many).
+      margin: added to every sphere radius of the stop model (m; negative: the covering
+        spheres exceed the robot's geoms by up to a few mm).
+      sphere_cover, sphere_spacing, arm_links: the stop model's spheres
+        (``nbpe.robot.RobotGeometry.from_mjmodel``).
+      cell: the object field's node spacing (m, :func:`object_sdf`).
+
+    The defaults were chosen on the held-out mug problem of session 14 (4,096 pairs, MJX's
+    stops): within +-1 waypoint of physics on 0.975 of the pairs (spring 0.968, grasp 0.969,
+    poke 0.989) against the fields' 0.871 (``experiments/results/stopmodel/README.md``).
+    """
+
+    candidates: int = 32
+    margin: float = -0.001
+    sphere_cover: str = "covering"
+    sphere_spacing: float = 0.75
+    arm_links: int = 2
+    cell: float = 0.0025
+
+    def __post_init__(self) -> None:
+        if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or \
+                self.candidates < 1:
+            raise ValueError(f"SdfPlanning.candidates must be an int >= 1, got "
+                             f"{self.candidates!r}")
+        if not -0.005 <= self.margin <= 0.01:
+            raise ValueError(f"SdfPlanning.margin must lie in [-0.005, 0.01] m, got "
+                             f"{self.margin}")
+        if not 5e-4 <= self.cell <= 0.01:
+            raise ValueError(f"SdfPlanning.cell must lie in [0.0005, 0.01] m, got {self.cell}")
