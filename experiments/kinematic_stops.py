@@ -22,6 +22,7 @@ import json
 import pathlib
 import sys
 import time
+from typing import Any, NamedTuple
 
 import jax
 import mujoco
@@ -64,6 +65,66 @@ def _commit() -> str:
         return "unknown"
 
 
+class Validation(NamedTuple):
+    """A validation JSON's problem rebuilt here, with its recorded physics."""
+
+    prob: Any  # validate_stop_model.Problem
+    seed: int
+    sizes: dict
+    pairs: np.ndarray  # [N, 2] (action, hypothesis)
+    physics: np.ndarray  # [N] physics' stop waypoints
+    first: np.ndarray  # [N] physics' first penetration
+    primitive: np.ndarray  # [N]
+    fast: np.ndarray  # [N] the recorded fast model's stops
+    t_n: int
+
+
+def load_validation(path: pathlib.Path, problem: pathlib.Path | None = None, *,
+                    allow_other_fast_model: bool = False) -> Validation:
+    """Rebuild ``path``'s problem (``validate_stop_model.py`` JSON; ``problem`` its
+    ``--save-problem`` file, default the one it recorded if here) and check that the recorded
+    fast stops come out again (a clear ``SystemExit`` if not, unless
+    ``allow_other_fast_model``)."""
+    rec = json.loads(path.read_text())
+    sizes = rec["sizes"]
+    seed = int(rec.get("seed", -1))
+    if seed < 0:  # validations written before the seed was recorded: their file names hold it
+        import re
+        found = re.search(r"seed(\d+)", path.name)
+        if found is None:
+            raise SystemExit(f"{path}: records no seed and its name holds none (seed<N>)")
+        seed = int(found.group(1))
+    config = execute.ExecConfig(**{k: v for k, v in rec["config"].items()
+                                   if k in execute.ExecConfig.__dataclass_fields__})
+    saved = problem
+    if saved is None and (rec.get("problem") or {}).get("file"):
+        recorded = pathlib.Path(rec["problem"]["file"])
+        saved = recorded if recorded.is_file() else None
+    if saved is not None and not saved.is_file():
+        raise SystemExit(f"--problem {saved}: no such file")
+    prob = build_problem(Scene(object=sizes["object"]), config,
+                         n_hypotheses=sizes["hypotheses"], n_candidates=sizes["candidates"],
+                         n_waypoints=sizes["waypoints"], xy_noise=rec.get("xy_noise", 0.005),
+                         seed=seed, finger_touch=True, margin=float(rec["sphere_margin"]),
+                         saved=saved)
+    det = rec["pairs_detail"]
+    pairs = np.asarray(det["pairs"])
+    fast = np.asarray(det["fast_stop"])
+    same = prob.fast_stop[pairs[:, 0], pairs[:, 1]] == fast
+    print(f"{path.name}: seed {seed}, {len(pairs)} pairs; recorded fast stops "
+          f"reproduced in {same.sum()}/{len(same)}", flush=True)
+    if not same.all() and not allow_other_fast_model:
+        raise SystemExit("the rebuilt problem's fast stops differ from the recorded ones (the "
+                         "fast model changed since, or the problem did); --allow-other-fast-model "
+                         "goes on (the kinematic stops against first_contact then say whether "
+                         "the actions are the same)")
+    return Validation(prob=prob, seed=seed, sizes=sizes, pairs=pairs,
+                      physics=np.asarray(det["physics_stop"]),
+                      first=np.asarray(det["first_contact"]),
+                      primitive=np.asarray(det["primitive"]), fast=fast,
+                      t_n=int(sizes["waypoints"]))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("validation", type=pathlib.Path, help="validate_stop_model.py JSON")
@@ -74,42 +135,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="the validation's hypotheses and actions (validate_stop_model.py "
                          "--save-problem); default: the file the validation recorded, if here")
     args = ap.parse_args(argv)
-    rec = json.loads(args.validation.read_text())
-    sizes = rec["sizes"]
-    seed = int(rec.get("seed", -1))
-    if seed < 0:  # validations written before the seed was recorded: their file names hold it
-        import re
-        found = re.search(r"seed(\d+)", args.validation.name)
-        if found is None:
-            ap.error(f"{args.validation}: records no seed and its name holds none (seed<N>)")
-        seed = int(found.group(1))
-    config = execute.ExecConfig(**{k: v for k, v in rec["config"].items()
-                                   if k in execute.ExecConfig.__dataclass_fields__})
-    saved = args.problem
-    if saved is None and (rec.get("problem") or {}).get("file"):
-        recorded = pathlib.Path(rec["problem"]["file"])
-        saved = recorded if recorded.is_file() else None
-    if saved is not None and not saved.is_file():
-        ap.error(f"--problem {saved}: no such file")
-    prob = build_problem(Scene(object=sizes["object"]), config,
-                         n_hypotheses=sizes["hypotheses"], n_candidates=sizes["candidates"],
-                         n_waypoints=sizes["waypoints"], xy_noise=rec.get("xy_noise", 0.005),
-                         seed=seed, finger_touch=True, margin=float(rec["sphere_margin"]),
-                         saved=saved)
-    det = rec["pairs_detail"]
-    pairs = np.asarray(det["pairs"])
-    physics = np.asarray(det["physics_stop"])
-    first = np.asarray(det["first_contact"])
-    primitive = np.asarray(det["primitive"])
-    t_n = sizes["waypoints"]
-    same = prob.fast_stop[pairs[:, 0], pairs[:, 1]] == np.asarray(det["fast_stop"])
-    print(f"{args.validation.name}: seed {seed}, {len(pairs)} pairs; recorded fast stops "
-          f"reproduced in {same.sum()}/{len(same)}", flush=True)
-    if not same.all() and not args.allow_other_fast_model:
-        raise SystemExit("the rebuilt problem's fast stops differ from the recorded ones (the "
-                         "fast model changed since, or the problem did); --allow-other-fast-model "
-                         "goes on (the kinematic stops against first_contact then say whether "
-                         "the actions are the same)")
+    val = load_validation(args.validation, args.problem,
+                          allow_other_fast_model=args.allow_other_fast_model)
+    prob, seed, sizes, pairs = val.prob, val.seed, val.sizes, val.pairs
+    physics, first, primitive, t_n, det_fast = (val.physics, val.first, val.primitive, val.t_n,
+                                                val.fast)
     results, stops, wall = {}, {}, {}
     for motion in MOTIONS:
         t0 = time.perf_counter()
@@ -119,8 +149,7 @@ def main(argv: list[str] | None = None) -> int:
         results[f"kinematic_{motion}"] = offsets_table(physics, kin, primitive, t_n)
         results[f"kinematic_{motion}_vs_first_contact"] = offsets_table(first, kin, primitive,
                                                                         t_n)
-    results["recorded_fast"] = offsets_table(physics, np.asarray(det["fast_stop"]), primitive,
-                                             t_n)
+    results["recorded_fast"] = offsets_table(physics, det_fast, primitive, t_n)
     for name, tab in results.items():
         print(f"{name:<42}" + "  ".join(
             f"{k} {tab[k]['agree_1']:.3f}/{tab[k]['agree_2']:.3f} "

@@ -94,3 +94,32 @@ def test_saved_problem_is_the_one_validated(saved_run: dict, tmp_path: pathlib.P
                 "--out", str(tmp_path / "d.json")])
     assert bad.returncode == 2 and "--seed 1 asked" in bad.stderr
     assert not (tmp_path / "d.json").exists()
+
+
+def test_sdf_stops_reads_the_validation_and_its_problem(saved_run: dict,
+                                                       tmp_path: pathlib.Path) -> None:
+    """experiments/sdf_stops.py on the saved tiny validation: one stop per recorded pair in
+    [0, T] per variant, agreement tables beside the recorded fast model's; a malformed variant
+    is one clear error."""
+    script = ROOT / "experiments" / "sdf_stops.py"
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    out = tmp_path / "sdf.json"
+    done = subprocess.run([sys.executable, str(script), str(saved_run["folder"] / "v.json"),
+                           "--problem", str(saved_run["npz"]), "--variant", "covering:1.25:2:0",
+                           "--variant", "inscribed:1.25:0:2", "--cell", "0.004", "--out",
+                           str(out)], cwd=ROOT, env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    res = json.loads(out.read_text())
+    n = len(saved_run["result"]["pairs_detail"]["pairs"])
+    assert set(res["sdf_stop"]) == {"sdf_covering_1.25_arm2_+0mm", "sdf_inscribed_1.25_arm0_+2mm"}
+    for stops in res["sdf_stop"].values():
+        assert len(stops) == n and 0 <= min(stops) and max(stops) <= 8
+    for tab in res["results"].values():
+        assert 0.0 <= tab["all"]["agree_1"] <= 1.0 and tab["all"]["pairs"] == n
+    assert res["spheres"]["sdf_covering_1.25_arm2_+0mm"] > res["spheres"][
+        "sdf_inscribed_1.25_arm0_+2mm"]
+    bad = subprocess.run([sys.executable, str(script), str(saved_run["folder"] / "v.json"),
+                          "--variant", "covering:1.25"], cwd=ROOT, env=env, capture_output=True,
+                         text=True, timeout=600)
+    assert bad.returncode == 2 and "cover:spacing:arm_links:margin_mm" in bad.stderr
