@@ -196,3 +196,78 @@ def test_arm_links_rejects_bad_counts():
             robot.RobotGeometry.from_mjmodel(model, arm_links=bad)
     with pytest.raises(ValueError, match="only"):
         robot.RobotGeometry.from_mjmodel(model, arm_links=50)
+
+
+# --- the re-scoring in the planner (EpisodeConfig.sdf_planning) ------------------------------
+
+def test_sdf_planning_refuses_bad_values():
+    for bad in (dict(candidates=0), dict(candidates=2.0), dict(margin=0.05), dict(cell=0.1)):
+        with pytest.raises(ValueError, match="SdfPlanning"):
+            sdf.SdfPlanning(**bad)
+
+
+@pytest.fixture(scope="module")
+def rescoring():
+    import dataclasses
+
+    from _compiles import compile_messages  # noqa: F401  (the no-retrace instrument)
+
+    from nbpe import episode, pipeline
+    from nbpe.scene import default_scene
+    from nbpe.turn_search import TurnSearch
+
+    tiny = dict(n_hypotheses=16, n_points=80, n_candidates=8, n_waypoints=8, prior_steps=30,
+                max_actions=2, entropy_threshold=0.0, spread_stop=None, look_again=None,
+                turn_search=TurnSearch(range_deg=4.0, step_deg=2.0), push_check=None,
+                gentle=None)
+    config = episode.auto_config(backend="cpu", **tiny)
+    plain = pipeline.Pipeline.from_scene(default_scene(), config, seed=0)
+    sp = sdf.SdfPlanning(candidates=3, cell=0.004)
+    pipe = pipeline.Pipeline.from_scene(default_scene(),
+                                        dataclasses.replace(config, sdf_planning=sp), seed=0)
+    k_view, k_prior, k_plan, k_choose = episode.episode_keys(0)
+    data = pipe.world.new_data()
+    state = pipe.observe(pipe.capture(data, key=k_view), key=k_prior)
+    keys = dict(key=jax.random.fold_in(k_plan, 0), choice_key=jax.random.fold_in(k_choose, 0))
+    return plain, pipe, state, keys, data
+
+
+def test_rescoring_replaces_the_fields_best_with_the_cell_free_stop(rescoring):
+    plain, pipe, state, keys, _ = rescoring
+    before = plain.plan(state, **keys)
+    plan = pipe.plan(state, **keys)
+    assert "sdf_planning_s" in plan.timings
+    score = np.where(np.asarray(before.scores.valid), np.asarray(before.scores.score), -np.inf)
+    top = np.argsort(-score, kind="stable")[:3]
+    top = top[np.isfinite(score[top])]
+    assert top.size and plan.index in top
+    rest = np.setdiff1d(np.arange(score.size), top)
+    # The others keep the fields' scores; the re-scored ones carry the cell-free stops.
+    np.testing.assert_array_equal(np.asarray(plan.scores.gain)[rest],
+                                  np.asarray(before.scores.gain)[rest])
+    cands = jax.tree.map(lambda x: np.asarray(x)[top], plan.candidates)
+    stops = pipe.sdf_stops(state.belief, cands)
+    got = np.asarray(plan.scores.stop_time)[top]
+    # Each hypothesis stops at its cell-free stop, or earlier at the table's stop, which is
+    # the same for every hypothesis of an action.
+    assert np.all(got <= stops)
+    table = np.where(got < stops, got, pipe.config.n_waypoints).min(axis=1, keepdims=True)
+    assert np.all((got == stops) | (got == table))
+    assert plan.index == int(top[int(np.argmax(np.asarray(plan.scores.score)[top]))])
+    assert np.all(np.asarray(plan.scores.gain) >= 0.0)
+    assert np.all(np.isfinite(np.asarray(plan.scores.gain)))
+
+
+def test_rescoring_a_second_step_compiles_nothing(rescoring):
+    from _compiles import compile_messages
+
+    from nbpe import pipeline
+
+    _, pipe, state, keys, data = rescoring
+    plan = pipe.plan(state, **keys)
+    state = pipe.update(state, plan, pipeline.Outcome.from_execution(pipe.execute(plan, data)))
+    k2 = {k: jax.random.fold_in(v, 1) for k, v in keys.items()}
+    pipe.plan(state, **k2)  # the update's shapes settle once
+    with compile_messages() as compiled:
+        pipe.plan(state, **{k: jax.random.fold_in(v, 2) for k, v in keys.items()})
+    assert not compiled, compiled
