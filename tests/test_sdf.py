@@ -210,8 +210,6 @@ def test_sdf_planning_refuses_bad_values():
 def rescoring():
     import dataclasses
 
-    from _compiles import compile_messages  # noqa: F401  (the no-retrace instrument)
-
     from nbpe import episode, pipeline
     from nbpe.scene import default_scene
     from nbpe.turn_search import TurnSearch
@@ -221,7 +219,6 @@ def rescoring():
                 turn_search=TurnSearch(range_deg=4.0, step_deg=2.0), push_check=None,
                 gentle=None)
     config = episode.auto_config(backend="cpu", **tiny)
-    plain = pipeline.Pipeline.from_scene(default_scene(), config, seed=0)
     sp = sdf.SdfPlanning(candidates=3, cell=0.004)
     pipe = pipeline.Pipeline.from_scene(default_scene(),
                                         dataclasses.replace(config, sdf_planning=sp), seed=0)
@@ -229,22 +226,22 @@ def rescoring():
     data = pipe.world.new_data()
     state = pipe.observe(pipe.capture(data, key=k_view), key=k_prior)
     keys = dict(key=jax.random.fold_in(k_plan, 0), choice_key=jax.random.fold_in(k_choose, 0))
-    return plain, pipe, state, keys, data
+    return pipe, state, keys, data
 
 
 def test_rescoring_replaces_the_fields_best_with_the_cell_free_stop(rescoring):
-    plain, pipe, state, keys, _ = rescoring
-    before = plain.plan(state, **keys)
+    pipe, state, keys, _ = rescoring
     plan = pipe.plan(state, **keys)
+    before = pipe.score(state.belief, state.log_odds, plan.candidates)  # the fields alone
     assert "sdf_planning_s" in plan.timings
-    score = np.where(np.asarray(before.scores.valid), np.asarray(before.scores.score), -np.inf)
+    score = np.where(np.asarray(before.valid), np.asarray(before.score), -np.inf)
     top = np.argsort(-score, kind="stable")[:3]
     top = top[np.isfinite(score[top])]
     assert top.size and plan.index in top
     rest = np.setdiff1d(np.arange(score.size), top)
     # The others keep the fields' scores; the re-scored ones carry the cell-free stops.
     np.testing.assert_array_equal(np.asarray(plan.scores.gain)[rest],
-                                  np.asarray(before.scores.gain)[rest])
+                                  np.asarray(before.gain)[rest])
     cands = jax.tree.map(lambda x: np.asarray(x)[top], plan.candidates)
     stops = pipe.sdf_stops(state.belief, cands)
     got = np.asarray(plan.scores.stop_time)[top]
@@ -263,7 +260,7 @@ def test_rescoring_a_second_step_compiles_nothing(rescoring):
 
     from nbpe import pipeline
 
-    _, pipe, state, keys, data = rescoring
+    pipe, state, keys, data = rescoring
     plan = pipe.plan(state, **keys)
     state = pipe.update(state, plan, pipeline.Outcome.from_execution(pipe.execute(plan, data)))
     k2 = {k: jax.random.fold_in(v, 1) for k, v in keys.items()}
