@@ -8,7 +8,10 @@ spheres' centres, moved into each hypothesis' frame. A variant
 ``cover:spacing:arm_links:margin_mm`` names the sphere model of the robot
 (``RobotGeometry.from_mjmodel(sphere_cover=, sphere_spacing=, arm_links=)``) and the margin
 added to every radius. Prints agreement within +-1 / +-2 waypoints per primitive (and the mean
-model - physics offset where both stop) beside the recorded fast model's (the planner's cells).
+model - physics offset where both stop) beside the recorded fast model's (the planner's cells),
+and against physics' own first penetration (``_vs_first_contact``): where physics touches
+without stopping (a light object yielding, a finger brushing), no geometric model can follow
+its stop, and ``physics_vs_first_contact`` says how often.
 
     python experiments/sdf_stops.py VALIDATION.json --problem PROBLEM.npz \\
         --variant covering:0.75:2:-1 --variant inscribed:1.25:0:2 --out sdf.json
@@ -91,7 +94,9 @@ def main(argv: list[str] | None = None) -> int:
     build_s = time.perf_counter() - t0
     print(f"field {field.shape} nodes, cell {args.cell * 1000:.1f} mm, in {build_s:.1f} s",
           flush=True)
-    results = {"recorded_fast": offsets_table(val.physics, val.fast, val.primitive, val.t_n)}
+    results = {"recorded_fast": offsets_table(val.physics, val.fast, val.primitive, val.t_n),
+               "physics_vs_first_contact": offsets_table(val.first, val.physics, val.primitive,
+                                                         val.t_n)}
     stops, wall, spheres = {}, {}, {}
     for cover, spacing, arm, margin in variants:
         name = f"sdf_{cover}_{spacing:g}_arm{arm}_{margin * 1000:+g}mm"
@@ -102,8 +107,10 @@ def main(argv: list[str] | None = None) -> int:
         wall[name] = time.perf_counter() - t0
         spheres[name] = geom.num_spheres
         results[name] = offsets_table(val.physics, stops[name], val.primitive, val.t_n)
+        results[f"{name}_vs_first_contact"] = offsets_table(val.first, stops[name],
+                                                            val.primitive, val.t_n)
     for name, tab in results.items():
-        print(f"{name:<40}" + "  ".join(
+        print(f"{name:<52}" + "  ".join(
             f"{k} {tab[k]['agree_1']:.3f}/{tab[k]['agree_2']:.3f} "
             f"({tab[k]['fast_minus_physics_mean']:+.2f})" for k in ("all", *actions.PRIMITIVES))
             + (f"  [{spheres[name]} spheres, {wall[name]:.1f} s]" if name in wall else ""),
