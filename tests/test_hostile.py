@@ -584,8 +584,11 @@ def test_bad_inputs_of_plan_and_update(work):
 def test_a_plausible_run_passes_the_checks_and_writes_files_by_the_umask(work):
     """The checks let a real (tiny) run through; its files follow the umask, and the same
     --out is then refused as a previous run."""
+    # Without the physics check's and the turn search's replays (a quarter of the run's time
+    # here), which the checks and the files' modes do not depend on.
     args = ["run", "--hypotheses", "16", "--points", "50", "--candidates", "8", "--waypoints",
-            "8", "--max-actions", "1", "--no-figures", "--quiet", "--out", "run"]
+            "8", "--max-actions", "1", "--no-physics-check", "--no-turn-search", "--no-figures",
+            "--quiet", "--out", "run"]
     env = dict(os.environ, PYTHONPATH=str(REPO))
     r = subprocess.run([sys.executable, "-c", "import os, sys; os.umask(0o027); "
                         "from nbpe import cli; sys.exit(cli.main(sys.argv[1:]))", *args],
