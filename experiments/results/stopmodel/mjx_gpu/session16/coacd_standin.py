@@ -14,9 +14,11 @@ _DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "precomputed.np
 
 
 class Mesh:
-    def __init__(self, vertices=np.zeros((0, 3)), indices=np.zeros((0, 3), np.int32)):
-        self.vertices = np.ascontiguousarray(vertices, dtype=np.double)
-        self.indices = np.ascontiguousarray(indices, dtype=np.int32)
+    def __init__(self, vertices=None, indices=None):
+        self.vertices = np.ascontiguousarray(np.zeros((0, 3)) if vertices is None else vertices,
+                                             dtype=np.double)
+        self.indices = np.ascontiguousarray(np.zeros((0, 3)) if indices is None else indices,
+                                            dtype=np.int32)
 
 
 def _key(v, f, kw):
