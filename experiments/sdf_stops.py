@@ -24,7 +24,6 @@ import pathlib
 import sys
 import time
 
-import jax
 import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
@@ -59,17 +58,12 @@ def parse_variant(text: str) -> tuple[str, float, int, float]:
 def pair_stops(field: sdf.ObjectSDF, geom: robot.RobotGeometry, prob, pairs: np.ndarray,
                margin: float) -> np.ndarray:
     """``[N]`` SDF stop of each (action, hypothesis) pair, the robot posed at the planned
-    waypoints (the planner's sweep, every sphere rigid)."""
-    sweep = jax.jit(jax.vmap(robot.SweepModel(rigid_hand=True), in_axes=(None, None, 0)))
-    touch = jax.jit(sdf.first_touch)
-    poses = np.asarray(prob.poses, np.float32)
-    out = np.zeros(len(pairs), np.int64)
-    sw = sweep(geom, prob.params, prob.actions)
-    for a in np.unique(pairs[:, 0]):
-        sel = np.flatnonzero(pairs[:, 0] == a)
-        out[sel] = np.asarray(touch(field, sw.centers[a], sw.radii[a], poses[pairs[sel, 1]],
-                                    np.float32(margin)))
-    return out
+    waypoints (the planner's sweep, every sphere rigid): every action at every hypothesis in
+    one compiled call (``nbpe.sdf.sweep_first_touch``), then the pairs read off."""
+    stops = np.asarray(sdf.sweep_first_touch(field, geom, prob.params, prob.actions,
+                                             np.asarray(prob.poses, np.float32),
+                                             np.float32(margin)))
+    return stops[pairs[:, 0], pairs[:, 1]].astype(np.int64)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -20,8 +20,9 @@ The public API, by stage (each module's docstring has the details):
   executor's own geometry: :func:`kinematic_stops` (:func:`contact_free_motion`), by which
   the physics check (:class:`PhysicsCheck`) can weigh the hypotheses it does not replay;
   the cell-free stop: the object's signed distance field (:func:`object_sdf`,
-  :class:`ObjectSDF`, :func:`signed_distance`) read at the robot's spheres (:func:`first_touch`),
-  by which the planner can re-score its best candidates (:class:`SdfPlanning`)
+  :class:`ObjectSDF`, :func:`signed_distance`) read at the robot's spheres
+  (:func:`first_touch`; of whole actions: :func:`sweep_first_touch`), by which the planner can
+  re-score its best candidates (:class:`SdfPlanning`)
 - the loop as one object (the step API): :class:`Pipeline` (``observe``, ``plan``,
   ``execute``, ``update``), :class:`World`, :class:`LoopState`, :class:`Plan`,
   :class:`Outcome`; resample-move: :class:`RefineConfig`, :func:`resample_move` (under the
@@ -108,7 +109,10 @@ _EXPORTS: dict[str, str] = {
             "describe", "solve_ik", "stiffen_hand", "sweep",
         ),
         "nbpe.scene": ("ObjectSpec", "Scene", "build_model", "default_scene", "load_scene"),
-        "nbpe.sdf": ("ObjectSDF", "SdfPlanning", "first_touch", "object_sdf", "signed_distance"),
+        "nbpe.sdf": (
+            "ObjectSDF", "SdfPlanning", "first_touch", "object_sdf", "signed_distance",
+            "sweep_first_touch",
+        ),
         "nbpe.se3": ("Symmetry", "adds", "pose_error_sym", "rotation_error_sym"),
         "nbpe.sensing": (
             "capture", "capture_objects", "load_cloud", "render_depth", "segment_view",

@@ -288,17 +288,11 @@ _ROW_FIELDS = ("gain", "score", "kl", "p_stop", "p_outcome", "survival", "stop_t
 """The per-candidate fields of a ``GainResult`` (leading axis ``A``)."""
 
 
-@jax.jit
-def _sdf_stops(field: sdf.ObjectSDF, geom: robot.RobotGeometry, params: robot.SynergyParams,
-               cands: Actions, poses: Array, margin: Array) -> Array:
-    """``[A, H]`` :func:`nbpe.sdf.first_touch` of every candidate's rigid-hand sweep."""
-    model = robot.SweepModel(rigid_hand=True)
-
-    def one(action: Actions) -> Array:
-        sw = model(geom, params, action)
-        return sdf.first_touch(field, sw.centers, sw.radii, poses, margin)
-
-    return jax.lax.map(one, cands)
+def _best_valid(res: gain.GainResult, k: int) -> np.ndarray:
+    """Indices of the (at most) ``k`` best valid candidates of ``res`` by score, best first."""
+    score = np.where(np.asarray(res.valid), np.asarray(res.score), -np.inf)
+    order = np.argsort(-score, kind="stable")[:k]
+    return order[np.isfinite(score[order])]
 
 
 class Pipeline:
@@ -584,11 +578,11 @@ class Pipeline:
         """``[A, H]`` each hypothesis' stop for each of ``cands`` by the cell-free stop
         (``nbpe.sdf.first_touch`` in ``EpisodeConfig.sdf_planning``'s sphere model, every
         sphere rigid; the table's stop is the scorer's)."""
-        sp = self.config.sdf_planning
-        if sp is None or self.sdf_field is None:
+        if self.sdf_field is None:
             raise ValueError("EpisodeConfig.sdf_planning is off")
-        return np.asarray(_sdf_stops(self.sdf_field, self.sdf_geom, self.world.params, cands,
-                                     belief.poses, jnp.float32(sp.margin)))
+        return np.asarray(sdf.sweep_first_touch(
+            self.sdf_field, self.sdf_geom, self.world.params, cands, belief.poses,
+            jnp.float32(self.config.sdf_planning.margin)))
 
     def _sdf_rescored(self, belief: Belief, log_odds: Array, cands: Actions,
                       res: gain.GainResult, index: int) -> tuple[gain.GainResult, int]:
@@ -596,9 +590,7 @@ class Pipeline:
         again under the cell-free stop (their rows replaced), and the best of those; ``res``
         and ``index`` as they are when no candidate is valid."""
         k = self.config.sdf_planning.candidates
-        score = np.where(np.asarray(res.valid), np.asarray(res.score), -np.inf)
-        order = np.argsort(-score, kind="stable")[:k]
-        order = order[np.isfinite(score[order])]
+        order = _best_valid(res, k)
         if order.size == 0:
             return res, index
         padded = np.resize(order, k)  # a static size: the first ones repeated
@@ -623,9 +615,7 @@ class Pipeline:
         """The best of the fast model's ``planning.candidates`` best valid candidates by the
         physics check's expected information (``nbpe.physics_check.PhysicsPlanning``);
         ``index`` (eq. 19's choice) where no replayed candidate promises any."""
-        score = np.where(np.asarray(res.valid), np.asarray(res.score), -np.inf)
-        order = np.argsort(-score, kind="stable")[:planning.candidates]
-        order = order[np.isfinite(score[order])]
+        order = _best_valid(res, planning.candidates)
         if order.size == 0 or not np.any(np.isfinite(np.asarray(belief.log_w))):
             return index, None
         w = self.world

@@ -48,11 +48,13 @@ from scipy.spatial import ConvexHull, cKDTree
 
 from nbpe import se3
 from nbpe.objects import ObjectModel
-from nbpe.types import pytree_dataclass
+from nbpe.robot import RobotGeometry, SweepModel, SynergyParams
+from nbpe.types import Actions, pytree_dataclass
 
 Array = jax.Array
 
-__all__ = ["ObjectSDF", "SdfPlanning", "first_touch", "object_sdf", "signed_distance"]
+__all__ = ["ObjectSDF", "SdfPlanning", "first_touch", "object_sdf", "signed_distance",
+           "sweep_first_touch"]
 
 
 @pytree_dataclass
@@ -76,14 +78,14 @@ class ObjectSDF:
         return nx, ny, nz
 
 
-def _inside_parts(parts: tuple[trimesh.Trimesh, ...], x: np.ndarray, tol: float,
+def _inside_parts(planes: list[np.ndarray], x: np.ndarray, tol: float,
                   skip: int = -1) -> np.ndarray:
-    """``[N]`` bool: ``x [N, 3]`` within ``tol`` (m) of inside some convex part (not ``skip``)."""
+    """``[N]`` bool: ``x [N, 3]`` within ``tol`` (m) of inside some convex part (not ``skip``),
+    each part given by its hull's planes ``[F, 4]`` (``n . x + d <= 0`` inside)."""
     out = np.zeros(len(x), bool)
-    for k, part in enumerate(parts):
+    for k, eq in enumerate(planes):
         if k == skip:
             continue
-        eq = ConvexHull(np.asarray(part.vertices, np.float64)).equations  # n . x + d <= 0
         for lo in range(0, len(x), 65536):
             chunk = x[lo:lo + 65536]
             out[lo:lo + 65536] |= np.all(chunk @ eq[:, :3].T + eq[:, 3] <= tol, axis=1)
@@ -112,12 +114,13 @@ def object_sdf(obj: ObjectModel, *, cell: float = 0.0015, pad: float = 0.03,
     if not 5e-5 <= sample_spacing <= cell:
         raise ValueError(f"sample_spacing must lie in [5e-5, cell] m, got {sample_spacing}")
     parts = tuple(obj.parts)
+    planes = [ConvexHull(np.asarray(p.vertices, np.float64)).equations for p in parts]
     rng = np.random.default_rng(seed)
     samples = []
     for k, part in enumerate(parts):
         n = max(64, int(np.ceil(part.area / sample_spacing**2)))
         pts, _ = trimesh.sample.sample_surface(part, n, seed=int(rng.integers(2**31)))
-        keep = ~_inside_parts(parts, pts, 1e-6, skip=k)  # off every other part: the boundary
+        keep = ~_inside_parts(planes, pts, 1e-6, skip=k)  # off every other part: the boundary
         samples.append(pts[keep])
     surface = np.concatenate(samples)
     lo = np.min([p.bounds[0] for p in parts], axis=0) - pad
@@ -126,7 +129,7 @@ def object_sdf(obj: ObjectModel, *, cell: float = 0.0015, pad: float = 0.03,
     axes = [lo[k] + cell * np.arange(shape[k]) for k in range(3)]
     nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     dist, _ = cKDTree(surface).query(nodes, workers=-1)
-    inside = _inside_parts(parts, nodes, 0.0)
+    inside = _inside_parts(planes, nodes, 0.0)
     values = np.where(inside, -dist, dist).reshape(tuple(shape))
     return ObjectSDF(values=jnp.asarray(values, jnp.float32), origin=jnp.asarray(lo, jnp.float32),
                      cell=jnp.asarray(cell, jnp.float32))
@@ -182,6 +185,22 @@ def first_touch(sdf: ObjectSDF, centers: Array, radii: Array, poses: Array,
         return jnp.where(jnp.any(hit), jnp.argmax(hit), t_n).astype(jnp.int32)
 
     return jax.vmap(one)(poses)
+
+
+@jax.jit
+def sweep_first_touch(sdf: ObjectSDF, geom: RobotGeometry, params: SynergyParams,
+                      actions: Actions, poses: Array, margin: float | Array = 0.0) -> Array:
+    """``[A, H]`` int32 :func:`first_touch` of each action's sweep in ``geom``'s spheres, every
+    sphere rigid (``nbpe.robot.SweepModel(rigid_hand=True)``: a touch anywhere stops), at each
+    of ``poses [H, 7]``. A sequential map over the ``A`` actions, so memory holds one action's
+    ``[H, T, S]`` reads at a time."""
+    model = SweepModel(rigid_hand=True)
+
+    def one(action: Actions) -> Array:
+        sw = model(geom, params, action)
+        return first_touch(sdf, sw.centers, sw.radii, poses, margin)
+
+    return jax.lax.map(one, actions)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -268,3 +268,32 @@ def test_rescoring_a_second_step_compiles_nothing(rescoring):
     with compile_messages() as compiled:
         pipe.plan(state, **{k: jax.random.fold_in(v, 2) for k, v in keys.items()})
     assert not compiled, compiled
+
+
+def test_sweep_first_touch_is_first_touch_of_each_rigid_hand_sweep(box_sdf):
+    """The batched stop of whole actions equals first_touch of each action's rigid-hand sweep,
+    one action at a time (the real robot's sweep of built candidate actions)."""
+    from nbpe import actions
+
+    _, field = box_sdf
+    model = robot.load_robot_model()
+    geom = robot.RobotGeometry.from_mjmodel(model, sphere_cover="covering", arm_links=2)
+    params = robot.SynergyParams.from_mjmodel(model)
+    acts = actions.build_actions(
+        geom, params, jnp.asarray([robot.POKE, robot.SPRING, robot.GRASP]),
+        jnp.asarray([[0.45, 0.0, 0.08], [0.45, 0.05, 0.06], [0.5, 0.0, 0.05]], jnp.float32),
+        jnp.asarray([[0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], jnp.float32),
+        jnp.asarray([0.0, 0.5, -0.5], jnp.float32),
+        config=actions.ActionConfig(n_waypoints=6))
+    poses = np.array([[0.45, 0.0, 0.04, 1, 0, 0, 0], [0.5, 0.05, 0.04, 1, 0, 0, 0],
+                      [2.0, 2.0, 0.04, 1, 0, 0, 0]], np.float32)
+    got = np.asarray(sdf.sweep_first_touch(field, geom, params, acts, poses, -0.001))
+    assert got.shape == (3, 3) and got.dtype == np.int32
+    sweep = robot.SweepModel(rigid_hand=True)
+    for a in range(3):
+        one = jax.tree.map(lambda x, a=a: x[a], acts)
+        sw = sweep(geom, params, one)
+        np.testing.assert_array_equal(got[a], sdf.first_touch(field, sw.centers, sw.radii,
+                                                               poses, -0.001))
+    assert np.all(got[:, 2] == 6)  # 2 m away: never
+    assert np.any(got[:, :2] < 6)  # and some actions do touch the box
