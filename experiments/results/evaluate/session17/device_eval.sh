@@ -19,7 +19,7 @@ WATCH=$!
 nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 20 > "$R/eval_gpu_mon.csv" 2>&1 &
 MON=$!
 timeout $(( LIMIT - 15 - ($(date +%s) - T0) )) python3 experiments/eval_pool.py --settings default \
-  --seeds 8 --workers 4 --deadline "${DEADLINE:-300}" --out "$R/accel_default" -- \
+  --seeds "${SEEDS:-8}" --workers 4 --deadline "${DEADLINE:-300}" --out "$R/accel_default" -- \
   --hypotheses 1024 --points 500 --candidates 4096 --prior-steps 300 --no-progress \
   > "$R/accel_default.log" 2>&1
 echo "eval_pool rc=$? wall $(( $(date +%s) - T0 )) s" | tee -a "$R/accel_default.log"
