@@ -42,3 +42,13 @@ def params(model):
     from nbpe import robot
 
     return robot.SynergyParams.from_mjmodel(model)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Every test in an ``xdist_group`` for ``--dist loadgroup``: its module's ``XDIST_GROUP``
+    (tests sharing one compiled configuration, ``tests/_tiny.py``), else its own file (so a
+    module's fixtures are built once, as under ``--dist loadfile``)."""
+    for item in items:
+        module = getattr(item, "module", None)
+        group = getattr(module, "XDIST_GROUP", None) or item.nodeid.split("::")[0]
+        item.add_marker(pytest.mark.xdist_group(group))

@@ -8,12 +8,15 @@ import jax
 import numpy as np
 import pytest
 from _compiles import compile_messages
+from _tiny import GROUP, TINY_SIZES
 from scipy.spatial.transform import Rotation
 
 from nbpe import checked_evidence, episode, pipeline, refine
 from nbpe.checked_evidence import POSE_SCALE, CheckedHistory, check_log_likelihood
 from nbpe.physics_check import PhysicsCheck
 from nbpe.scene import default_scene
+
+XDIST_GROUP = GROUP  # one compiled tiny loop for the group (tests/_tiny.py)
 
 
 def _poses(rng, n, spread=0.01):
@@ -76,8 +79,8 @@ def test_nearest_replay_log_likelihood_matches_a_loop(seed):
                                np.asarray(h.log_lik[1, :2]), atol=1e-6)
 
 def test_pipeline_moves_under_the_checks_and_does_not_recompile():
-    tiny = dict(n_hypotheses=16, n_points=80, n_candidates=8, n_waypoints=8, prior_steps=30,
-                max_actions=2, entropy_threshold=0.0, spread_stop=None, look_again=None)
+    tiny = dict(**TINY_SIZES, max_actions=2, entropy_threshold=0.0, spread_stop=None,
+                look_again=None)
     cfg = episode.auto_config(backend="cpu", **tiny, physics_check=PhysicsCheck(top_k=4),
                               refine=refine.RefineConfig(n_moves=2, check_evidence=True))
     pipe = pipeline.Pipeline.from_scene(default_scene(), cfg, seed=0)

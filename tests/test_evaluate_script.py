@@ -4,13 +4,14 @@ success bookkeeping against hand-made curves."""
 from __future__ import annotations
 
 import json
-import os
 import pathlib
-import subprocess
 import sys
 
 import numpy as np
 import pytest
+from _tiny import GROUP, TINY_SIZES
+
+XDIST_GROUP = GROUP  # one compiled tiny loop for the group (tests/_tiny.py)
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 EXP = ROOT / "experiments"
@@ -25,21 +26,24 @@ def _load():
     return evaluate
 
 
-def _env() -> dict[str, str]:
-    env = dict(os.environ)
-    env["JAX_PLATFORMS"] = "cpu"
-    env["MPLBACKEND"] = "Agg"
-    return env
+def _tiny_flags() -> list[str]:
+    """evaluate.py's size flags for the suite's tiny loop."""
+    flags = {"n_hypotheses": "--hypotheses", "n_points": "--points",
+             "n_candidates": "--candidates", "n_waypoints": "--waypoints",
+             "prior_steps": "--prior-steps"}
+    return [x for name, flag in flags.items() for x in (flag, str(TINY_SIZES[name]))]
 
 
 def test_quick_run_writes_log_summary_and_figure_and_resumes(tmp_path: pathlib.Path,
-                                                            capsys) -> None:
+                                                            capsys, monkeypatch) -> None:
     out = tmp_path / "eval"
-    argv = ["--quick", "--out", str(out), "--no-progress"]
-    cmd = [sys.executable, str(EXP / "evaluate.py"), *argv]
-    done = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True,
-                          timeout=400)
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    # --quick at the suite's tiny sizes (tests/_tiny.py), run by main in this process: the
+    # worker group has compiled that loop once already, and a fresh interpreter would compile
+    # it again (most of this test's time).
+    argv = ["--quick", *_tiny_flags(), "--out", str(out), "--no-progress"]
+    ev = _load()
+    monkeypatch.setitem(ev._STATE, "trials_run", 0)  # this run's first trial is the first
+    assert ev.main(argv) == 0, capsys.readouterr().err[-3000:]
     log = (out / "trials.jsonl").read_text().splitlines()
     assert len(log) == 2
     records = [json.loads(x) for x in log]
@@ -68,10 +72,7 @@ def test_quick_run_writes_log_summary_and_figure_and_resumes(tmp_path: pathlib.P
     assert text.count("\n| 0 |") == 1 and text.count("\n| 1 |") == 1
     assert (out / "curves.png").stat().st_size > 0
 
-    # Rerun: both seeds are in the log, nothing is run again. The reruns read only the files
-    # the run above left, so they run in this process (a fresh interpreter would only add its
-    # start-up).
-    ev = _load()
+    # Rerun: both seeds are in the log, nothing is run again.
     capsys.readouterr()
     assert ev.main(argv + ["--no-figures"]) == 0, capsys.readouterr()
     assert (out / "trials.jsonl").read_text().splitlines() == log

@@ -12,6 +12,7 @@ import mujoco
 import numpy as np
 import pytest
 import trimesh
+from _tiny import GROUP, TINY_SIZES
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
@@ -21,6 +22,8 @@ from nbpe.execute import ExecConfig
 from nbpe.objects import ObjectModel
 from nbpe.pipeline import World
 from nbpe.stop_rule import WRENCH_THRESHOLD
+
+XDIST_GROUP = GROUP  # one compiled tiny loop for the group (tests/_tiny.py)
 
 _UPRIGHT = (0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
 _SECTIONS = 64
@@ -273,8 +276,7 @@ def test_scorer_refuses_actions_placed_into_the_object():
     ``GainConfig.max_start_contact``) is invalid for the scorer and for every planner."""
     from nbpe import episode, pipeline
 
-    cfg = episode.auto_config(backend="cpu", n_hypotheses=16, n_points=80, n_candidates=8,
-                              n_waypoints=8, prior_steps=30, max_actions=1, look_again=None,
+    cfg = episode.auto_config(backend="cpu", **TINY_SIZES, max_actions=1, look_again=None,
                               spread_stop=None)
     pipe = pipeline.Pipeline.from_scene(scene.default_scene(), cfg, seed=0)
     w = pipe.world

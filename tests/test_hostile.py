@@ -22,7 +22,9 @@ import warnings
 import numpy as np
 import pytest
 import trimesh
+from _tiny import GROUP, TINY_CLI
 
+XDIST_GROUP = GROUP  # one compiled tiny loop for the group (tests/_tiny.py)
 REPO = pathlib.Path(__file__).resolve().parent.parent
 LIMIT_S = 300  # a validation failure takes seconds; this bounds a loaded 2-core machine
 
@@ -584,15 +586,17 @@ def test_bad_inputs_of_plan_and_update(work):
 def test_a_plausible_run_passes_the_checks_and_writes_files_by_the_umask(work):
     """The checks let a real (tiny) run through; its files follow the umask, and the same
     --out is then refused as a previous run."""
-    # Without the physics check's and the turn search's replays (a quarter of the run's time
-    # here), which the checks and the files' modes do not depend on.
-    args = ["run", "--hypotheses", "16", "--points", "50", "--candidates", "8", "--waypoints",
-            "8", "--max-actions", "1", "--no-physics-check", "--no-turn-search", "--no-figures",
-            "--quiet", "--out", "run"]
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    r = subprocess.run([sys.executable, "-c", "import os, sys; os.umask(0o027); "
-                        "from nbpe import cli; sys.exit(cli.main(sys.argv[1:]))", *args],
-                       cwd=work, env=env, capture_output=True, text=True, timeout=1800)
+    # The suite's tiny loop (tests/_tiny.py: compiled once in this file's worker group), and
+    # without the physics check's and the turn search's replays, which the checks and the
+    # files' modes do not depend on. The umask is the process's: set for the run, then restored
+    # (a pytest worker runs one test at a time).
+    args = ["run", *TINY_CLI, "--max-actions", "1", "--no-physics-check", "--no-turn-search",
+            "--no-figures", "--quiet", "--out", "run"]
+    old = os.umask(0o027)
+    try:
+        r = _nbpe(args, work)
+    finally:
+        os.umask(old)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "Traceback" not in r.stderr
     files = [p for p in (work / "run").rglob("*") if p.is_file()]

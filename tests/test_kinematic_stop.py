@@ -8,6 +8,7 @@ import jax
 import mujoco
 import numpy as np
 import pytest
+from _tiny import GROUP, TINY_SIZES
 
 from nbpe import belief, episode, pipeline, robot, validation
 from nbpe.execute.c_engine import robot_object_contact
@@ -17,8 +18,9 @@ from nbpe.physics_check import PhysicsCheck, check_outcome, stop_log_likelihood
 from nbpe.scene import default_scene
 from nbpe.turn_search import TurnSearch
 
-TINY = dict(n_hypotheses=16, n_points=80, n_candidates=8, n_waypoints=8, prior_steps=30,
-            max_actions=1, entropy_threshold=0.0, spread_stop=None, look_again=None,
+XDIST_GROUP = GROUP  # one compiled tiny loop for the group (tests/_tiny.py)
+
+TINY = dict(**TINY_SIZES, max_actions=1, entropy_threshold=0.0, spread_stop=None, look_again=None,
             turn_search=TurnSearch(range_deg=4.0, step_deg=2.0))
 
 

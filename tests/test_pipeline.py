@@ -7,13 +7,15 @@ import jax
 import numpy as np
 import pytest
 from _compiles import compile_messages
+from _tiny import GROUP, TINY_SIZES
 
 from nbpe import belief, episode, execute, gain, pipeline, prior, refine
 from nbpe.scene import default_scene
 from nbpe.turn_search import TurnSearch
 
-TINY = dict(n_hypotheses=16, n_points=80, n_candidates=8, n_waypoints=8, prior_steps=30,
-            max_actions=2, entropy_threshold=0.0, spread_stop=None, look_again=None,
+XDIST_GROUP = GROUP  # one compiled tiny loop for the group (tests/_tiny.py)
+
+TINY = dict(**TINY_SIZES, max_actions=2, entropy_threshold=0.0, spread_stop=None, look_again=None,
             turn_search=TurnSearch(range_deg=4.0, step_deg=2.0))  # a small search
 
 

@@ -10,10 +10,13 @@ import mujoco
 import numpy as np
 import pytest
 import trimesh
+from _tiny import GROUP, TINY_SIZES
 from scipy.spatial.transform import Rotation
 
 from nbpe import robot, sdf
 from nbpe.objects import ObjectModel
+
+XDIST_GROUP = GROUP  # one compiled tiny loop for the group (tests/_tiny.py)
 
 TOL_FLAT = 4e-4  # m: near flat faces (sample spacing + interpolation)
 TOL_GRID = 6e-4  # m: anywhere within the grid, edges and corners included
@@ -214,8 +217,8 @@ def rescoring():
     from nbpe.scene import default_scene
     from nbpe.turn_search import TurnSearch
 
-    tiny = dict(n_hypotheses=16, n_points=80, n_candidates=8, n_waypoints=8, prior_steps=30,
-                max_actions=2, entropy_threshold=0.0, spread_stop=None, look_again=None,
+    tiny = dict(**TINY_SIZES, max_actions=2, entropy_threshold=0.0, spread_stop=None,
+                look_again=None,
                 turn_search=TurnSearch(range_deg=4.0, step_deg=2.0), push_check=None,
                 gentle=None)
     config = episode.auto_config(backend="cpu", **tiny)

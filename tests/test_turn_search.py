@@ -8,14 +8,16 @@ import json
 import jax
 import numpy as np
 import pytest
+from _tiny import GROUP, TINY_SIZES
 from scipy.spatial.transform import Rotation
 
 from nbpe import episode, physics_check, pipeline, refine, report, se3, validation
 from nbpe.scene import default_scene
 from nbpe.turn_search import TurnSearch, _kept_run, search_turn, turned_poses
 
-TINY = dict(n_hypotheses=16, n_points=80, n_candidates=8, n_waypoints=8, prior_steps=30,
-            max_actions=1, entropy_threshold=0.0, spread_stop=None, look_again=None)
+XDIST_GROUP = GROUP  # one compiled tiny loop for the group (tests/_tiny.py)
+
+TINY = dict(**TINY_SIZES, max_actions=1, entropy_threshold=0.0, spread_stop=None, look_again=None)
 # Every term, over the whole range.
 SMALL_SEARCH = TurnSearch(range_deg=6.0, step_deg=2.0, grid=True, spread_factor=None)
 

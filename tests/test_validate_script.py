@@ -1,11 +1,16 @@
-"""experiments/validate_stop_model.py end to end on the C engine, at a tiny size."""
+"""experiments/validate_stop_model.py (and sdf_stops.py on its output) end to end on the C engine,
+at a tiny size.
+
+The scripts run in this process through their ``main(argv)``: every run here builds a problem of
+the same sizes, so they share one compilation (a fresh interpreter per run compiled it again:
+most of this file's time). Their command-line refusals are argparse's ``SystemExit(2)`` with the
+message on stderr, read here through ``capsys``."""
 
 from __future__ import annotations
 
+import importlib
 import json
-import os
 import pathlib
-import subprocess
 import sys
 
 import numpy as np
@@ -14,13 +19,26 @@ import pytest
 from nbpe.episode import EpisodeConfig
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-SCRIPT = ROOT / "experiments" / "validate_stop_model.py"
+EXP = ROOT / "experiments"
 
 
-def _run(args: list[str]) -> subprocess.CompletedProcess:
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
-    return subprocess.run([sys.executable, str(SCRIPT), *args], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=600)
+def _script(name: str):
+    if str(EXP) not in sys.path:
+        sys.path.insert(0, str(EXP))
+    return importlib.import_module(name)
+
+
+def _run(args: list[str], capsys: pytest.CaptureFixture | None = None,
+         script: str = "validate_stop_model") -> tuple[int, str]:
+    """``script``'s exit status (``main``'s return or its ``SystemExit``) and stderr."""
+    if capsys is not None:
+        capsys.readouterr()
+    try:
+        code = _script(script).main([str(a) for a in args])
+    except SystemExit as stop:
+        code = stop.code if isinstance(stop.code, int) else 1
+    err = capsys.readouterr().err if capsys is not None else ""
+    return int(code or 0), err
 
 
 SMALL = ["--pairs", "1000", "--hypotheses", "3", "--candidates", "8", "--waypoints", "8",
@@ -32,8 +50,8 @@ def saved_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
     """One C-engine validation at a tiny size that also saves its problem (shared)."""
     folder = tmp_path_factory.mktemp("validate")
     out, npz = folder / "v.json", folder / "p.npz"
-    done = _run([*SMALL, "--save-problem", str(npz), "--out", str(out)])
-    assert done.returncode == 0, done.stderr[-2000:]
+    code, _ = _run([*SMALL, "--save-problem", npz, "--out", out])
+    assert code == 0
     return dict(result=json.loads(out.read_text()), npz=npz, folder=folder)
 
 
@@ -56,13 +74,14 @@ def test_c_engine_validation_writes_agreement_and_variants(saved_run: dict) -> N
     assert all(0.0 <= v["all"]["agreement"] <= 1.0 for v in res["agreement_variants"].values())
 
 
-def test_bad_margin_is_one_clear_error(tmp_path: pathlib.Path) -> None:
-    done = _run(["--sphere-margin", "0.5", "--out", str(tmp_path / "x.json")])
-    assert done.returncode == 2 and "--sphere-margin" in done.stderr
+def test_bad_margin_is_one_clear_error(tmp_path: pathlib.Path, capsys) -> None:
+    code, err = _run(["--sphere-margin", "0.5", "--out", tmp_path / "x.json"], capsys)
+    assert code == 2 and "--sphere-margin" in err
     assert not (tmp_path / "x.json").exists()
 
 
-def test_saved_problem_is_the_one_validated(saved_run: dict, tmp_path: pathlib.Path) -> None:
+def test_saved_problem_is_the_one_validated(saved_run: dict, tmp_path: pathlib.Path,
+                                           capsys) -> None:
     """--problem with the saved hypotheses reversed: the C engine's stop of (a, h) is the
     saving run's of (a, H - 1 - h); a saved problem of other sizes or another seed (which
     draws the pairs) is one clear error, before any work."""
@@ -72,8 +91,8 @@ def test_saved_problem_is_the_one_validated(saved_run: dict, tmp_path: pathlib.P
     arrays["poses"] = arrays["poses"][::-1]
     with open(flipped, "wb") as fh:
         np.savez(fh, **arrays)
-    done = _run([*SMALL, "--problem", str(flipped), "--out", str(again)])
-    assert done.returncode == 0, done.stderr[-2000:]
+    code, err = _run([*SMALL, "--problem", flipped, "--out", again], capsys)
+    assert code == 0, err[-2000:]
     a, b = saved_run["result"], json.loads(again.read_text())
     assert b["problem"] == {"file": str(flipped), "loaded": True}
     n_act, n_hyp = a["sizes"]["actions"], 3
@@ -86,30 +105,26 @@ def test_saved_problem_is_the_one_validated(saved_run: dict, tmp_path: pathlib.P
 
     ta, tb = table(a), table(b)
     assert {(i, h): tb[(i, n_hyp - 1 - h)] for i, h in ta} == ta
-    bad = _run([*SMALL[:2], "--hypotheses", "4", *SMALL[4:], "--problem", str(saved_run["npz"]),
-                "--out", str(tmp_path / "c.json")])
-    assert bad.returncode == 2 and "4 asked" in bad.stderr
+    code, err = _run([*SMALL[:2], "--hypotheses", "4", *SMALL[4:], "--problem", saved_run["npz"],
+                      "--out", tmp_path / "c.json"], capsys)
+    assert code == 2 and "4 asked" in err
     assert not (tmp_path / "c.json").exists()
-    bad = _run([*SMALL, "--seed", "1", "--problem", str(saved_run["npz"]),
-                "--out", str(tmp_path / "d.json")])
-    assert bad.returncode == 2 and "--seed 1 asked" in bad.stderr
+    code, err = _run([*SMALL, "--seed", "1", "--problem", saved_run["npz"],
+                      "--out", tmp_path / "d.json"], capsys)
+    assert code == 2 and "--seed 1 asked" in err
     assert not (tmp_path / "d.json").exists()
 
 
-def test_sdf_stops_reads_the_validation_and_its_problem(saved_run: dict,
-                                                       tmp_path: pathlib.Path) -> None:
+def test_sdf_stops_reads_the_validation_and_its_problem(saved_run: dict, tmp_path: pathlib.Path,
+                                                       capsys) -> None:
     """experiments/sdf_stops.py on the saved tiny validation: one stop per recorded pair in
     [0, T] per variant, agreement tables beside the recorded fast model's; a malformed variant
     is one clear error."""
-    script = ROOT / "experiments" / "sdf_stops.py"
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
     out = tmp_path / "sdf.json"
-    done = subprocess.run([sys.executable, str(script), str(saved_run["folder"] / "v.json"),
-                           "--problem", str(saved_run["npz"]), "--variant", "covering:1.25:2:0",
-                           "--variant", "inscribed:1.25:0:2", "--cell", "0.004", "--out",
-                           str(out)], cwd=ROOT, env=env, capture_output=True, text=True,
-                          timeout=600)
-    assert done.returncode == 0, done.stderr[-2000:]
+    code, err = _run([saved_run["folder"] / "v.json", "--problem", saved_run["npz"],
+                      "--variant", "covering:1.25:2:0", "--variant", "inscribed:1.25:0:2",
+                      "--cell", "0.004", "--out", out], capsys, script="sdf_stops")
+    assert code == 0, err[-2000:]
     res = json.loads(out.read_text())
     n = len(saved_run["result"]["pairs_detail"]["pairs"])
     assert set(res["sdf_stop"]) == {"sdf_covering_1.25_arm2_+0mm", "sdf_inscribed_1.25_arm0_+2mm"}
@@ -119,7 +134,26 @@ def test_sdf_stops_reads_the_validation_and_its_problem(saved_run: dict,
         assert 0.0 <= tab["all"]["agree_1"] <= 1.0 and tab["all"]["pairs"] == n
     assert res["spheres"]["sdf_covering_1.25_arm2_+0mm"] > res["spheres"][
         "sdf_inscribed_1.25_arm0_+2mm"]
-    bad = subprocess.run([sys.executable, str(script), str(saved_run["folder"] / "v.json"),
-                          "--variant", "covering:1.25"], cwd=ROOT, env=env, capture_output=True,
-                         text=True, timeout=600)
-    assert bad.returncode == 2 and "cover:spacing:arm_links:margin_mm" in bad.stderr
+    code, err = _run([saved_run["folder"] / "v.json", "--variant", "covering:1.25"], capsys,
+                     script="sdf_stops")
+    assert code == 2 and "cover:spacing:arm_links:margin_mm" in err
+
+
+def test_cross_check_of_an_engine_with_itself_is_exact(tmp_path: pathlib.Path, capsys) -> None:
+    """--c-workers: the engine's rollouts against the C engine's in spawned processes, pair for
+    pair (here C against C, so every pair must be equal). The problem's sizes are the file's,
+    so its compilation is shared."""
+    out = tmp_path / "v.json"
+    code, err = _run(["--engine", "c", "--c-workers", "2", "--pairs", "5", *SMALL[2:8],
+                      "--gain-q-thres", "--out", out], capsys)
+    assert code == 0, err[-2000:]
+    res = json.loads(out.read_text())
+    cc, detail = res["c_engine_cross_check"], res["pairs_detail"]
+    n = res["sizes"]["pairs"]
+    assert cc["pairs"] == n == len(detail["c_stop"]) and cc["workers"] == 2
+    assert detail["c_stop"] == detail["physics_stop"] and detail["c_reason"] == detail["reason"]
+    assert cc["stop_equal"] == cc["reason_equal"] == cc["first_contact_equal"] == n
+    assert cc["mismatches"] == [] and cc["physics_steps"] == res["rollout"]["physics_steps"]
+    assert sum(p["pairs"] for p in cc["by_primitive"].values()) == n
+    tp = res["throughput"]
+    assert tp["physics_steps"] == res["rollout"]["physics_steps"] and tp["steps_per_s"] > 0

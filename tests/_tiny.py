@@ -1,0 +1,17 @@
+"""The suite's one tiny configuration of the default loop, and the test group that shares it.
+
+Compiling the loop's programs (the prior's chains, the candidates, the sweep, the scorer) takes
+most of a tiny test's time, and a program compiled once serves every later pipeline of equal
+sizes and settings in the same process. So the tests that only need *a* small default loop take
+these sizes (``TINY_SIZES``; ``TINY_CLI`` are the same as ``nbpe run`` flags) and set
+``XDIST_GROUP = GROUP`` in their module: ``conftest.py`` marks each test with its module's group
+(its file otherwise), and ``--dist loadgroup`` runs one group's tests in one worker, which then
+compiles the loop once for all of them."""
+
+from __future__ import annotations
+
+GROUP = "tiny_default_loop"
+
+TINY_SIZES = dict(n_hypotheses=16, n_points=80, n_candidates=8, n_waypoints=8, prior_steps=30)
+
+TINY_CLI = ["--hypotheses", "16", "--points", "80", "--candidates", "8", "--waypoints", "8"]
