@@ -1,8 +1,8 @@
 """Kill-and-resume runs of the experiment scripts (their resume tests share this).
 
-``tests/test_evaluate_script.py`` kills a real ``evaluate.py`` process after its first trial
-(:func:`run_until_first_trial`). The other scripts' resume tests start from the log such a
-kill leaves, made in this process (:func:`log_of_first_trial`: a complete run whose log is
+:func:`run_until_first_trial` kills a real process after its first trial (its own test is in
+``tests/test_experiments.py``). The scripts' resume tests start from the log such a kill
+leaves, made in this process (:func:`log_of_first_trial`: a complete run whose log is
 cut back to its first line; ``nbpe.trials`` appends a trial's line whole or not at all, which
 ``tests/test_trials.py`` checks), and test each script's own resume path from it, without a
 second interpreter's start-up and compile.

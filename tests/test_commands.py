@@ -9,17 +9,18 @@ import shutil
 
 import numpy as np
 import pytest
+from _tiny import GROUP, TINY_CLI, TINY_SIZES
 
 from nbpe import cli, commands, episode, execute, measured, state
 from nbpe import scene as scene_mod
 from nbpe.pipeline import Outcome, Pipeline
 from nbpe.turn_search import TurnSearch
 
+XDIST_GROUP = GROUP  # one compiled tiny loop for the group (tests/_tiny.py)
 SEED = 3
-SIZES = dict(n_hypotheses=8, n_points=50, n_candidates=8, n_waypoints=8, prior_steps=20,
-             max_actions=2)
-FLAGS = ["--hypotheses", "8", "--points", "50", "--candidates", "8", "--waypoints", "8",
-         "--prior-steps", "20", "--max-actions", "2", "--seed", str(SEED)]
+SIZES = dict(**TINY_SIZES, max_actions=2)
+FLAGS = [*TINY_CLI, "--prior-steps", str(TINY_SIZES["prior_steps"]), "--max-actions", "2",
+         "--seed", str(SEED)]
 
 
 @pytest.fixture(scope="module")

@@ -5,9 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
+from _tiny import GROUP, TINY_SIZES
 from scipy.spatial.transform import Rotation
 
 from nbpe import objects, resting
+
+XDIST_GROUP = GROUP  # one compiled tiny loop for the group (tests/_tiny.py)
 
 NAMES = ("mug", "bottle", "box", "bowl", "drill")
 TABLE_Z = 0.0
@@ -153,8 +156,7 @@ def test_prior_hypotheses_are_settled_with_rest_hypotheses() -> None:
     from nbpe import episode, pipeline
     from nbpe.scene import default_scene
 
-    cfg = episode.auto_config(backend="cpu", n_hypotheses=16, n_points=60, n_candidates=8,
-                              n_waypoints=8, prior_steps=20, max_actions=1,
+    cfg = episode.auto_config(backend="cpu", **TINY_SIZES, max_actions=1,
                               rest=resting.RestConfig(hypotheses=True))
     pipe = pipeline.Pipeline.from_scene(default_scene(), cfg, seed=0)
     k_view, k_prior, _, _ = episode.episode_keys(0)
