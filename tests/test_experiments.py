@@ -23,6 +23,9 @@ from _sweep_runs import (  # noqa: E402
     run_to_end,
     run_until_first_trial,
 )
+from _tiny import GROUP, TINY_CLI, TINY_SIZES  # noqa: E402
+
+XDIST_GROUP = GROUP  # one compiled tiny loop for the group (tests/_tiny.py)
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 EXP = ROOT / "experiments"
@@ -41,7 +44,9 @@ def test_planner_sweep_resumes_after_kill(tmp_path: pathlib.Path) -> None:
     """From the log a run killed during its second trial leaves (``_sweep_runs``), the rerun
     keeps the first trial's line and appends the other."""
     out = tmp_path / "sweep"
-    cmd = [sys.executable, str(EXP / "ablate_planners.py"), "--tiny", "--seeds", "1",
+    # --tiny's one action per trial at the suite's tiny sizes, compiled once in the group.
+    cmd = [sys.executable, str(EXP / "ablate_planners.py"), "--tiny", *TINY_CLI,
+           "--prior-steps", str(TINY_SIZES["prior_steps"]), "--seeds", "1",
            "--out", str(out), "--no-progress"]
     log = out / "trials.jsonl"
     first = log_of_first_trial(_load("ablate_planners").main, cmd[2:] + ["--no-figures"], log)
