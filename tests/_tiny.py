@@ -15,3 +15,10 @@ GROUP = "tiny_default_loop"
 TINY_SIZES = dict(n_hypotheses=16, n_points=80, n_candidates=8, n_waypoints=8, prior_steps=30)
 
 TINY_CLI = ["--hypotheses", "16", "--points", "80", "--candidates", "8", "--waypoints", "8"]
+
+# The README's library example's sizes, which test_episode's end-to-end learning assertion
+# needs (the true pose keeps weight): those two files form a second group.
+SMALL_GROUP = "small_default_loop"
+
+SMALL_SIZES = dict(n_hypotheses=32, n_points=120, n_candidates=16, n_waypoints=12,
+                   prior_steps=60)

@@ -18,13 +18,15 @@ import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from _sweep_runs import log_lines, log_of_first_trial  # noqa: E402
+from _tiny import GROUP, TINY_CLI, TINY_SIZES  # noqa: E402
 
 from nbpe.compile_cache import compile_cache_environ
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 EXP = ROOT / "experiments"
-TINY_FLAGS = ["--hypotheses", "8", "--points", "40", "--candidates", "4", "--waypoints", "6",
-              "--prior-steps", "10", "--max-actions", "1"]
+XDIST_GROUP = GROUP  # one compiled tiny loop for the group (tests/_tiny.py)
+# The suite's tiny loop (tests/_tiny.py), compiled once in its worker group.
+TINY_FLAGS = [*TINY_CLI, "--prior-steps", str(TINY_SIZES["prior_steps"]), "--max-actions", "1"]
 
 
 def _load():

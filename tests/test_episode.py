@@ -5,13 +5,15 @@ import math
 
 import numpy as np
 import pytest
+from _tiny import SMALL_GROUP, SMALL_SIZES
 
 from nbpe import cli, episode, gain, pipeline, report, se3
 from nbpe.scene import default_scene
 from nbpe.turn_search import TurnSearch
 
-TINY = dict(n_hypotheses=32, n_points=120, n_candidates=16, n_waypoints=12, prior_steps=60,
-            max_actions=2, entropy_threshold=0.05,
+XDIST_GROUP = SMALL_GROUP  # compiled once with the README example (tests/_tiny.py)
+
+TINY = dict(**SMALL_SIZES, max_actions=2, entropy_threshold=0.05,
             turn_search=TurnSearch(range_deg=4.0, step_deg=2.0))  # a small search
 
 

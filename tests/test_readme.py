@@ -4,7 +4,10 @@ import pathlib
 import re
 
 import numpy as np
+from _tiny import SMALL_GROUP, SMALL_SIZES
 
+# The example's sizes are test_episode's: one compilation for both (tests/_tiny.py).
+XDIST_GROUP = SMALL_GROUP
 README = pathlib.Path(__file__).resolve().parents[1] / "README.md"
 
 
@@ -18,7 +21,11 @@ def _block(after: str) -> str:
 
 def test_scoring_example_reproduces_the_planner():
     env: dict = {}
-    exec(compile(_block("Scoring candidates, the core of the method"), "README", "exec"), env)
+    code = _block("Scoring candidates, the core of the method")
+    sizes = ",".join(f"{k}={v}" for k, v in SMALL_SIZES.items())
+    assert sizes in "".join(code.split()), \
+        "the example's sizes are no longer tests/_tiny.py's SMALL_SIZES"
+    exec(compile(code, "README", "exec"), env)
     pipe, state, cands, result = env["pipe"], env["state"], env["candidates"], env["result"]
     planner = pipe.score(state.belief, state.log_odds, cands)
     np.testing.assert_array_equal(np.asarray(result.gain), np.asarray(planner.gain))
