@@ -18,7 +18,7 @@ import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from _sweep_runs import log_lines, log_of_first_trial  # noqa: E402
-from _tiny import GROUP, TINY_CLI, TINY_SIZES  # noqa: E402
+from _tiny import GROUP, TINY_SCRIPT  # noqa: E402
 
 from nbpe.compile_cache import compile_cache_environ
 
@@ -26,7 +26,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 EXP = ROOT / "experiments"
 XDIST_GROUP = GROUP  # one compiled tiny loop for the group (tests/_tiny.py)
 # The suite's tiny loop (tests/_tiny.py), compiled once in its worker group.
-TINY_FLAGS = [*TINY_CLI, "--prior-steps", str(TINY_SIZES["prior_steps"]), "--max-actions", "1"]
+TINY_FLAGS = [*TINY_SCRIPT, "--max-actions", "1"]
 
 
 def _load():

@@ -9,7 +9,7 @@ import shutil
 
 import numpy as np
 import pytest
-from _tiny import GROUP, TINY_CLI, TINY_SIZES
+from _tiny import GROUP, TINY_SCRIPT, TINY_SIZES
 
 from nbpe import cli, commands, episode, execute, measured, state
 from nbpe import scene as scene_mod
@@ -19,8 +19,7 @@ from nbpe.turn_search import TurnSearch
 XDIST_GROUP = GROUP  # one compiled tiny loop for the group (tests/_tiny.py)
 SEED = 3
 SIZES = dict(**TINY_SIZES, max_actions=2)
-FLAGS = [*TINY_CLI, "--prior-steps", str(TINY_SIZES["prior_steps"]), "--max-actions", "2",
-         "--seed", str(SEED)]
+FLAGS = [*TINY_SCRIPT, "--max-actions", "2", "--seed", str(SEED)]
 
 
 @pytest.fixture(scope="module")

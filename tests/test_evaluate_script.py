@@ -9,7 +9,7 @@ import sys
 
 import numpy as np
 import pytest
-from _tiny import GROUP, TINY_SIZES
+from _tiny import GROUP, TINY_SCRIPT
 
 XDIST_GROUP = GROUP  # one compiled tiny loop for the group (tests/_tiny.py)
 
@@ -26,21 +26,13 @@ def _load():
     return evaluate
 
 
-def _tiny_flags() -> list[str]:
-    """evaluate.py's size flags for the suite's tiny loop."""
-    flags = {"n_hypotheses": "--hypotheses", "n_points": "--points",
-             "n_candidates": "--candidates", "n_waypoints": "--waypoints",
-             "prior_steps": "--prior-steps"}
-    return [x for name, flag in flags.items() for x in (flag, str(TINY_SIZES[name]))]
-
-
 def test_quick_run_writes_log_summary_and_figure_and_resumes(tmp_path: pathlib.Path,
                                                             capsys, monkeypatch) -> None:
     out = tmp_path / "eval"
     # --quick at the suite's tiny sizes (tests/_tiny.py), run by main in this process: the
     # worker group has compiled that loop once already, and a fresh interpreter would compile
     # it again (most of this test's time).
-    argv = ["--quick", *_tiny_flags(), "--out", str(out), "--no-progress"]
+    argv = ["--quick", *TINY_SCRIPT, "--out", str(out), "--no-progress"]
     ev = _load()
     monkeypatch.setitem(ev._STATE, "trials_run", 0)  # this run's first trial is the first
     assert ev.main(argv) == 0, capsys.readouterr().err[-3000:]

@@ -23,7 +23,7 @@ from _sweep_runs import (  # noqa: E402
     run_to_end,
     run_until_first_trial,
 )
-from _tiny import GROUP, TINY_CLI, TINY_SIZES  # noqa: E402
+from _tiny import GROUP, TINY_SCRIPT  # noqa: E402
 
 XDIST_GROUP = GROUP  # one compiled tiny loop for the group (tests/_tiny.py)
 
@@ -45,8 +45,7 @@ def test_planner_sweep_resumes_after_kill(tmp_path: pathlib.Path) -> None:
     keeps the first trial's line and appends the other."""
     out = tmp_path / "sweep"
     # --tiny's one action per trial at the suite's tiny sizes, compiled once in the group.
-    cmd = [sys.executable, str(EXP / "ablate_planners.py"), "--tiny", *TINY_CLI,
-           "--prior-steps", str(TINY_SIZES["prior_steps"]), "--seeds", "1",
+    cmd = [sys.executable, str(EXP / "ablate_planners.py"), "--tiny", *TINY_SCRIPT, "--seeds", "1",
            "--out", str(out), "--no-progress"]
     log = out / "trials.jsonl"
     first = log_of_first_trial(_load("ablate_planners").main, cmd[2:] + ["--no-figures"], log)

@@ -25,6 +25,7 @@ import trimesh
 from _tiny import GROUP, TINY_CLI
 
 XDIST_GROUP = GROUP  # one compiled tiny loop for the group (tests/_tiny.py)
+
 REPO = pathlib.Path(__file__).resolve().parent.parent
 LIMIT_S = 300  # a validation failure takes seconds; this bounds a loaded 2-core machine
 
