@@ -159,6 +159,13 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                          "stop (the object's signed distance at the hand's and the wrist's "
                          "covering spheres; EpisodeConfig.sdf_planning; 0: off; default: nbpe "
                          "run's)")
+    ap.add_argument("--sweep-directions", type=int, default=None, metavar="K",
+                    help="draws of (approach, roll, aimed hand point) per candidate, the one "
+                         "whose hand sweeps the most disagreement kept "
+                         "(ActionConfig.sweep_directions; default: nbpe run's)")
+    ap.add_argument("--oversample", type=int, default=None, metavar="N",
+                    help="draw and build N x A candidates and score the first A valid "
+                         "(ActionConfig.oversample; default: nbpe run's)")
     ap.add_argument("--push-check", action=argparse.BooleanOptionalAction, default=None,
                     help="replay the chosen action at the heaviest hypotheses and refuse it "
                          "while it would push the object (EpisodeConfig.push_check; default: "
@@ -249,7 +256,7 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
                  "sphere_margin", "free_space_margin", "free_space_test", "planner", "refine",
                  "spread_stop", "physics_check", "check_stops", "check_unchecked", "check_sigma",
                  "check_neighbours", "physics_planning", "sdf_planning", "push_check",
-                 "relocalise", "estimator",
+                 "relocalise", "estimator", "sweep_directions", "oversample",
                  "gentle", "turn_search", "rest", "rest_hypotheses"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)
@@ -322,6 +329,12 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
         if n < 0:
             raise SystemExit(f"--sdf-planning must be >= 0, got {n}")
         switches["sdf_planning"] = sdf.SdfPlanning(candidates=n) if n else None
+    if {"sweep_directions", "oversample"} & set(opts):
+        acts = episode.EpisodeConfig().actions
+        for name in ("sweep_directions", "oversample"):
+            if name in opts:
+                acts = dataclasses.replace(acts, **{name: int(opts.pop(name))})
+        switches["actions"] = acts
     if "relocalise" in opts:
         from nbpe import motion
 

@@ -80,6 +80,20 @@ class ActionConfig:
       occupied_threshold: a cell with measured occupancy probability above this is "seen
         occupied"; no sphere (centre or its 6 axis extremes) may be in one at the pre-action
         pose.
+      sweep_directions: K draws per target of (approach direction, roll, the hand point that
+        passes through the target: the tool point, or half the time one of the hand's
+        spheres); the draw whose hand sweeps the most disagreement before it is likely
+        stopped is kept (:func:`swept_disagreement`). 1: one draw, the tool point straight at
+        the target from anywhere on the cap. Why: a tool point aimed at the band where the
+        hypotheses disagree (a small feature's possible places around a symmetric body)
+        crosses it for a cell or two and then stops on the body every hypothesis shares; a
+        hand passing along the band tests many of its places at once.
+      oversample: ``oversample x A`` candidates are drawn and built, and the first ``A`` valid
+        ones kept (in draw order; invalid ones fill the rest when too few are valid). Why:
+        on a cluttered or low object most straight paths fail IK, the joint limits or the
+        table (188 of 512 valid on the knob cylinder's first step), and scoring costs more
+        than building (2 s to score 512 candidates on the 2-core CPU, 1.25 s to build 2,048),
+        so the scorer's budget goes to paths the robot can run. 1: keep all ``A`` drawn.
     """
 
     n_waypoints: int = 32
@@ -98,6 +112,8 @@ class ActionConfig:
     table_clearance: float = 0.005
     occupied_threshold: float = 0.5
     hold_at_table: bool = True
+    sweep_directions: int = 1
+    oversample: int = 1
 
     def __post_init__(self) -> None:
         if self.n_waypoints < 2:
@@ -118,6 +134,12 @@ class ActionConfig:
                              f"{self.min_elevation}")
         if not 0 < self.occupied_threshold < 1:
             raise ValueError("ActionConfig.occupied_threshold must lie in (0, 1)")
+        if not isinstance(self.sweep_directions, int) or self.sweep_directions < 1:
+            raise ValueError(f"ActionConfig.sweep_directions must be an int >= 1, got "
+                             f"{self.sweep_directions!r}")
+        if not isinstance(self.oversample, int) or self.oversample < 1:
+            raise ValueError(f"ActionConfig.oversample must be an int >= 1, got "
+                             f"{self.oversample!r}")
         if self.ik_iters_first < 1 or self.ik_iters < 1:
             raise ValueError("ActionConfig: IK iteration counts must be >= 1")
         prims = tuple(self.primitives)
@@ -276,9 +298,10 @@ def _pre_action_clear(geom: RobotGeometry, centers: Array, table_clear: Array, c
 
 
 @partial(jax.jit, static_argnames=("config", "spec"))
-def _build(geom, params, primitive, target, approach, roll, measured_log_odds, *, config, spec):
+def _build(geom, params, primitive, target, approach, roll, measured_log_odds, aim=None, *,
+           config, spec):
     tools = jax.vmap(lambda p: tool_point(geom, params, p, config))(jnp.arange(len(PRIMITIVES)))
-    tool_local = tools[primitive]
+    tool_local = tools[primitive] if aim is None else aim
     lead = lead_direction(primitive, geom)
     s = jnp.linspace(-config.standoff, config.through, config.n_waypoints)
     wrist = jax.vmap(lambda t, ld, tg, ap, r: _one_path(t, ld, tg, ap, r, s))(
@@ -382,15 +405,89 @@ def _sample_approach(key: Array, n: int, min_elevation: float) -> Array:
     return -jnp.stack([rho * jnp.cos(phi), rho * jnp.sin(phi), z], axis=-1)
 
 
+def _hand_local(geom: RobotGeometry, params: SynergyParams, primitive: Array) -> Array:
+    """Hand-frame centres ``[S, 3]`` of the spheres in ``primitive``'s open posture."""
+    q_arm = jnp.zeros((geom.n_arm,), jnp.float32)
+    world = robot.sphere_centers(geom, q_arm, robot.hand_posture(params, primitive, 0.0))
+    return se3.pose_apply(se3.pose_inverse(robot.wrist_pose(geom, q_arm)), world)
+
+
+def swept_disagreement(posterior: Array, spec: GridSpec, points: Array,
+                       mask: Array | None = None) -> Array:
+    """Expected disagreement a moving set of points sweeps. ``points [..., T, S, 3]`` (world,
+    m): ``S`` points (a hand's spheres; ``mask [S]`` the ones that count) at ``T`` steps of a
+    path -> ``[...]``.
+
+    With ``p`` the occupancy posterior at each point (0 outside the grid), step ``t`` adds
+    ``sum_s p (1 - p)`` (the hypotheses' disagreement the points meet there) times
+    ``prod_{t' < t} prod_s (1 - p)`` (the probability that nothing stopped them before). A
+    path into the body every hypothesis shares stops counting at its surface; a path along the
+    band where they disagree counts all of it. A proposal score for sampling candidates only;
+    the scorer (eqs. 12-19) judges them.
+    """
+    cells = spec.flat_index(points)
+    p = jnp.where(cells >= 0, jnp.clip(posterior, 0.0, 1.0)[jnp.maximum(cells, 0)], 0.0)
+    if mask is not None:
+        p = jnp.where(mask, p, 0.0)
+    log_free = jnp.sum(jnp.log1p(-jnp.minimum(p, 1.0 - 1e-6)), axis=-1)  # [..., T]
+    before = jnp.cumsum(log_free, axis=-1) - log_free
+    return jnp.sum(jnp.sum(p * (1.0 - p), axis=-1) * jnp.exp(before), axis=-1)
+
+
+def _pick_sweeps(key, geom, params, posterior, primitive, target, *, spec, config):
+    """``approach [n, 3]``, ``roll [n]`` and ``aim [n, 3]`` (the hand-frame point carried
+    through ``target``): of ``config.sweep_directions`` draws per candidate, the one whose
+    hand sweeps the most disagreement (:func:`swept_disagreement`). A draw aims the
+    primitive's tool point or, half the time, one of the hand's spheres at the target, so a
+    hand's edge can pass along a band the tool point could only cross."""
+    n, k_dirs = target.shape[0], config.sweep_directions
+    k_a, k_r, k_s, k_u = jax.random.split(key, 4)
+    approach = _sample_approach(k_a, n * k_dirs, config.min_elevation).reshape(n, k_dirs, 3)
+    roll = jax.random.uniform(k_r, (n, k_dirs), minval=-math.pi, maxval=math.pi)
+    prims = jnp.arange(len(PRIMITIVES))
+    tools = jax.vmap(lambda q: tool_point(geom, params, q, config))(prims)  # [3, 3]
+    local = jax.vmap(lambda q: _hand_local(geom, params, q))(prims)  # [3, S, 3]
+    hand = jnp.flatnonzero(geom.in_hand, size=int(geom.in_hand.shape[0]), fill_value=0)
+    n_hand = jnp.sum(geom.in_hand)
+    pick = hand[jax.random.randint(k_s, (n, k_dirs), 0, n_hand)]
+    use_sphere = jax.random.uniform(k_u, (n, k_dirs)) < 0.5
+    aim = jnp.where(use_sphere[..., None], local[primitive[:, None], pick],
+                    tools[primitive][:, None, :])  # [n, K, 3]
+    lead = lead_direction(primitive, geom)
+    spheres = local[primitive]  # [n, S, 3]
+    s = jnp.linspace(-config.standoff, config.through, config.n_waypoints)
+
+    def score(draw):
+        ap, rl, am = draw  # [n, 3], [n], [n, 3]
+        quat = jax.vmap(lambda a, ld, r: se3.quat_mul(se3.quat_from_axis_angle(a, r),
+                                                      _align(ld, a)))(ap, lead, rl)
+        rel = se3.quat_rotate(quat[:, None, :], spheres - am[:, None, :])  # [n, S, 3]
+        pts = (target[:, None, None, :] + s[None, :, None, None] * ap[:, None, None, :]
+               + rel[:, None, :, :])  # [n, T, S, 3]
+        return swept_disagreement(posterior, spec, pts, geom.in_hand)
+
+    swept = jax.lax.map(score, (jnp.swapaxes(approach, 0, 1), roll.T,
+                                jnp.swapaxes(aim, 0, 1))).T  # [n, K]
+    best = jnp.argmax(swept, axis=1)
+    def take(x):
+        return jnp.take_along_axis(x, best.reshape((n, 1) + (1,) * (x.ndim - 2)), axis=1)[:, 0]
+
+    return take(approach), take(roll), take(aim)
+
+
 @partial(jax.jit, static_argnames=("n", "spec", "config"))
-def _sample_parameters(key, posterior, *, n, spec, config):
+def _sample_parameters(key, geom, params, posterior, *, n, spec, config):
     k_t, k_a, k_r = jax.random.split(key, 3)
     enabled = jnp.asarray([primitive_id(p) for p in config.primitives], jnp.int32)
     primitive = enabled[jnp.arange(n) % enabled.shape[0]]
     target = _sample_targets(k_t, posterior, spec, n, config)
-    approach = _sample_approach(k_a, n, config.min_elevation)
-    roll = jax.random.uniform(k_r, (n,), minval=-math.pi, maxval=math.pi)
-    return primitive, target, approach, roll
+    if config.sweep_directions == 1:
+        approach = _sample_approach(k_a, n, config.min_elevation)
+        roll = jax.random.uniform(k_r, (n,), minval=-math.pi, maxval=math.pi)
+        return primitive, target, approach, roll, None
+    approach, roll, aim = _pick_sweeps(k_a, geom, params, posterior, primitive, target,
+                                       spec=spec, config=config)
+    return primitive, target, approach, roll, aim
 
 
 def sample_candidates(geom: RobotGeometry, params: SynergyParams, *, key: Array, n: int,
@@ -424,7 +521,16 @@ def sample_candidates(geom: RobotGeometry, params: SynergyParams, *, key: Array,
     measured_log_odds = _check_grid("measured_log_odds", measured_log_odds, spec)
     # Two jitted stages (sampling, then the paths) rather than one: build_actions with the
     # same sizes reuses the compiled paths.
-    primitive, target, approach, roll = _sample_parameters(key, posterior, n=n, spec=spec,
-                                                           config=config)
-    return _build(geom, params, primitive, target, approach, roll, measured_log_odds,
-                  config=config, spec=spec)
+    drawn = n * config.oversample
+    primitive, target, approach, roll, aim = _sample_parameters(
+        key, geom, params, posterior, n=drawn, spec=spec, config=config)
+    cands = _build(geom, params, primitive, target, approach, roll, measured_log_odds, aim,
+                   config=config, spec=spec)
+    return cands if drawn == n else _first_valid(cands, n=n)
+
+
+@partial(jax.jit, static_argnames=("n",))
+def _first_valid(cands: Actions, *, n: int) -> Actions:
+    """The first ``n`` valid of ``cands`` in order, then invalid ones if too few are valid."""
+    keep = jnp.argsort(~cands.valid, stable=True)[:n]
+    return jax.tree.map(lambda x: x[keep], cands)
