@@ -298,10 +298,8 @@ def _pre_action_clear(geom: RobotGeometry, centers: Array, table_clear: Array, c
 
 
 @partial(jax.jit, static_argnames=("config", "spec"))
-def _build(geom, params, primitive, target, approach, roll, measured_log_odds, aim=None, *,
+def _build(geom, params, primitive, tool_local, target, approach, roll, measured_log_odds, *,
            config, spec):
-    tools = jax.vmap(lambda p: tool_point(geom, params, p, config))(jnp.arange(len(PRIMITIVES)))
-    tool_local = tools[primitive] if aim is None else aim
     lead = lead_direction(primitive, geom)
     s = jnp.linspace(-config.standoff, config.through, config.n_waypoints)
     wrist = jax.vmap(lambda t, ld, tg, ap, r: _one_path(t, ld, tg, ap, r, s))(
@@ -322,6 +320,16 @@ def _build(geom, params, primitive, target, approach, roll, measured_log_odds, a
     in_limits = jnp.all((q_arm >= geom.arm_lower) & (q_arm <= geom.arm_upper), axis=(-1, -2))
     valid = jnp.all(ok, axis=-1) & in_limits & clear
     return Actions(primitive=primitive, wrist=wrist, sigma=sigma, q_arm=q_arm, valid=valid)
+
+
+def _path_config(config: ActionConfig) -> ActionConfig:
+    """``config`` with the sampler's own fields at their defaults: the paths' compiled program
+    does not read them, so changing one of them does not compile the paths again."""
+    d = ActionConfig()
+    return dataclasses.replace(config, primitives=d.primitives, aim_fraction=d.aim_fraction,
+                               region_threshold=d.region_threshold,
+                               min_elevation=d.min_elevation,
+                               sweep_directions=d.sweep_directions, oversample=d.oversample)
 
 
 def build_actions(geom: RobotGeometry, params: SynergyParams, primitive: Array, target: Array,
@@ -353,8 +361,9 @@ def build_actions(geom: RobotGeometry, params: SynergyParams, primitive: Array, 
         raise ValueError("build_actions: pass measured_log_odds and spec together")
     if spec is not None:
         measured_log_odds = _check_grid("measured_log_odds", measured_log_odds, spec)
-    return _build(geom, params, primitive, target, approach, roll, measured_log_odds,
-                  config=config, spec=spec)
+    tools, _ = _hand_points(geom, params, grasp_depth=config.grasp_depth)
+    return _build(geom, params, primitive, tools[primitive], target, approach, roll,
+                  measured_log_odds, config=_path_config(config), spec=spec)
 
 
 # --------------------------------------------------------------------------------------------
@@ -412,6 +421,18 @@ def _hand_local(geom: RobotGeometry, params: SynergyParams, primitive: Array) ->
     return se3.pose_apply(se3.pose_inverse(robot.wrist_pose(geom, q_arm)), world)
 
 
+@partial(jax.jit, static_argnames=("grasp_depth",))
+def _hand_points(geom: RobotGeometry, params: SynergyParams, *, grasp_depth: float
+                 ) -> tuple[Array, Array]:
+    """Per primitive, the hand-frame tool point ``[3, 3]`` and sphere centres ``[3, S, 3]``.
+    Their own small program, so the sampler's and the paths' programs do not each compile the
+    hand's kinematics."""
+    prims = jnp.arange(len(PRIMITIVES))
+    cfg = ActionConfig(grasp_depth=grasp_depth)
+    tools = jax.vmap(lambda q: tool_point(geom, params, q, cfg))(prims)
+    return tools, jax.vmap(lambda q: _hand_local(geom, params, q))(prims)
+
+
 def swept_disagreement(posterior: Array, spec: GridSpec, points: Array,
                        mask: Array | None = None) -> Array:
     """Expected disagreement a moving set of points sweeps. ``points [..., T, S, 3]`` (world,
@@ -434,7 +455,7 @@ def swept_disagreement(posterior: Array, spec: GridSpec, points: Array,
     return jnp.sum(jnp.sum(p * (1.0 - p), axis=-1) * jnp.exp(before), axis=-1)
 
 
-def _pick_sweeps(key, geom, params, posterior, primitive, target, *, spec, config):
+def _pick_sweeps(key, geom, tools, local, posterior, primitive, target, *, spec, config):
     """``approach [n, 3]``, ``roll [n]`` and ``aim [n, 3]`` (the hand-frame point carried
     through ``target``): of ``config.sweep_directions`` draws per candidate, the one whose
     hand sweeps the most disagreement (:func:`swept_disagreement`). A draw aims the
@@ -444,9 +465,6 @@ def _pick_sweeps(key, geom, params, posterior, primitive, target, *, spec, confi
     k_a, k_r, k_s, k_u = jax.random.split(key, 4)
     approach = _sample_approach(k_a, n * k_dirs, config.min_elevation).reshape(n, k_dirs, 3)
     roll = jax.random.uniform(k_r, (n, k_dirs), minval=-math.pi, maxval=math.pi)
-    prims = jnp.arange(len(PRIMITIVES))
-    tools = jax.vmap(lambda q: tool_point(geom, params, q, config))(prims)  # [3, 3]
-    local = jax.vmap(lambda q: _hand_local(geom, params, q))(prims)  # [3, S, 3]
     hand = jnp.flatnonzero(geom.in_hand, size=int(geom.in_hand.shape[0]), fill_value=0)
     n_hand = jnp.sum(geom.in_hand)
     pick = hand[jax.random.randint(k_s, (n, k_dirs), 0, n_hand)]
@@ -476,7 +494,10 @@ def _pick_sweeps(key, geom, params, posterior, primitive, target, *, spec, confi
 
 
 @partial(jax.jit, static_argnames=("n", "spec", "config"))
-def _sample_parameters(key, geom, params, posterior, *, n, spec, config):
+def _sample_parameters(key, geom, tools, local, posterior, *, n, spec, config):
+    """``primitive [n]``, ``aim [n, 3]`` (the hand-frame point carried through the target),
+    ``target [n, 3]``, ``approach [n, 3]``, ``roll [n]``; ``tools``, ``local``:
+    :func:`_hand_points`."""
     k_t, k_a, k_r = jax.random.split(key, 3)
     enabled = jnp.asarray([primitive_id(p) for p in config.primitives], jnp.int32)
     primitive = enabled[jnp.arange(n) % enabled.shape[0]]
@@ -484,10 +505,10 @@ def _sample_parameters(key, geom, params, posterior, *, n, spec, config):
     if config.sweep_directions == 1:
         approach = _sample_approach(k_a, n, config.min_elevation)
         roll = jax.random.uniform(k_r, (n,), minval=-math.pi, maxval=math.pi)
-        return primitive, target, approach, roll, None
-    approach, roll, aim = _pick_sweeps(k_a, geom, params, posterior, primitive, target,
+        return primitive, tools[primitive], target, approach, roll
+    approach, roll, aim = _pick_sweeps(k_a, geom, tools, local, posterior, primitive, target,
                                        spec=spec, config=config)
-    return primitive, target, approach, roll, aim
+    return primitive, aim, target, approach, roll
 
 
 def sample_candidates(geom: RobotGeometry, params: SynergyParams, *, key: Array, n: int,
@@ -522,10 +543,11 @@ def sample_candidates(geom: RobotGeometry, params: SynergyParams, *, key: Array,
     # Two jitted stages (sampling, then the paths) rather than one: build_actions with the
     # same sizes reuses the compiled paths.
     drawn = n * config.oversample
-    primitive, target, approach, roll, aim = _sample_parameters(
-        key, geom, params, posterior, n=drawn, spec=spec, config=config)
-    cands = _build(geom, params, primitive, target, approach, roll, measured_log_odds, aim,
-                   config=config, spec=spec)
+    tools, local = _hand_points(geom, params, grasp_depth=config.grasp_depth)
+    primitive, aim, target, approach, roll = _sample_parameters(
+        key, geom, tools, local, posterior, n=drawn, spec=spec, config=config)
+    cands = _build(geom, params, primitive, aim, target, approach, roll, measured_log_odds,
+                   config=_path_config(config), spec=spec)
     return cands if drawn == n else _first_valid(cands, n=n)
 
 

@@ -55,7 +55,8 @@ def test_primitive_names_and_config_validation():
     bad = [dict(n_waypoints=1), dict(standoff=-0.1), dict(close_fraction=0.0),
            dict(aim_fraction=1.5), dict(min_elevation=2.0), dict(primitives=()),
            dict(primitives=("spring", "spring")), dict(primitives=("wave",)), dict(ik_iters=0),
-           dict(occupied_threshold=1.0)]
+           dict(occupied_threshold=1.0), dict(sweep_directions=0), dict(oversample=0),
+           dict(sweep_directions=2.0)]
     for kwargs in bad:
         with pytest.raises(ValueError, match="ActionConfig|primitive"):
             actions.ActionConfig(**kwargs)
@@ -355,3 +356,89 @@ def test_bad_inputs(geom, params):
     with pytest.raises(ValueError, match="target"):
         actions.build_actions(geom, params, jnp.zeros(2, jnp.int32), jnp.zeros((3, 3)),
                               jnp.zeros((2, 3)), jnp.zeros(2), config=CFG)
+
+
+def test_swept_disagreement_against_a_loop():
+    """The proposal score of moving points, against a plain loop over steps and points."""
+    spec = GridSpec.from_bounds((0, 0, 0), (0.04, 0.04, 0.02), 0.01)
+    rng = np.random.default_rng(3)
+    post = rng.uniform(size=spec.num_cells).astype(np.float32)
+    post[rng.uniform(size=spec.num_cells) < 0.3] = 0.0
+    pts = rng.uniform(-0.005, 0.045, size=(5, 6, 4, 3)).astype(np.float32)  # [B, T, S, 3]
+    mask = np.array([True, False, True, True])
+    got = np.asarray(actions.swept_disagreement(jnp.asarray(post), spec, jnp.asarray(pts),
+                                                jnp.asarray(mask)))
+    want = np.zeros(5)
+    for b in range(5):
+        free = 1.0
+        for t in range(6):
+            ps = []
+            for k in np.flatnonzero(mask):
+                ijk = np.floor((pts[b, t, k] - np.asarray(spec.lower)) / spec.cell).astype(int)
+                inside = np.all((ijk >= 0) & (ijk < np.asarray(spec.shape)))
+                ps.append(post[(ijk[0] * 4 + ijk[1]) * 2 + ijk[2]] if inside else 0.0)
+            want[b] += free * sum(p * (1 - p) for p in ps)
+            free *= np.prod([1 - p for p in ps])
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6)
+    # A path that meets a certainly occupied cell first scores nothing after it.
+    assert float(actions.swept_disagreement(jnp.ones(spec.num_cells), spec,
+                                            jnp.asarray(pts[:1]))[0]) == 0.0
+
+
+def test_oversampled_candidates_keep_the_first_valid(geom, params):
+    """``oversample`` builds N x A candidates (the same draws as A' = N x A without it) and
+    keeps the first A valid in draw order."""
+    post, measured = _grids()
+    kw = dict(posterior=post, measured_log_odds=measured, spec=SPEC)
+    every = actions.sample_candidates(geom, params, key=jax.random.key(4), n=N, config=CFG,
+                                      **kw)
+    for a in (N // 8, N // 2):
+        kept = actions.sample_candidates(geom, params, key=jax.random.key(4), n=a,
+                                         config=dataclasses.replace(CFG, oversample=N // a),
+                                         **kw)
+        valid = np.asarray(every.valid)
+        order = np.concatenate([np.flatnonzero(valid), np.flatnonzero(~valid)])[:a]
+        np.testing.assert_array_equal(kept.wrist, np.asarray(every.wrist)[order])
+        np.testing.assert_array_equal(kept.valid, valid[order])
+        assert int(np.sum(np.asarray(kept.valid))) == min(a, int(valid.sum()))
+    assert N // 2 > int(valid.sum()) > N // 8  # both cases: enough valid ones, too few
+
+
+
+_carry = jax.jit(jax.vmap(se3.pose_apply))  # [A, T, 7] poses, [A, C, 3] points -> [A, T, C, 3]
+_hand_local = jax.jit(jax.vmap(actions._hand_local, in_axes=(None, None, 0)))
+
+
+def test_sweep_directions_aim_hand_points_along_the_disagreement(geom, params):
+    """With K draws per target the hands sweep more disagreement than one draw's (by the same
+    score, recomputed from the built paths), every point of the rigid hand still moves on a
+    straight line of the path's length, and the draws are deterministic in the key."""
+    post, measured = _grids()
+    kw = dict(posterior=post, measured_log_odds=measured, spec=SPEC)
+    swept_cfg = dataclasses.replace(CFG, sweep_directions=8, hold_at_table=False)
+    one = actions.sample_candidates(geom, params, key=jax.random.key(5), n=N,
+                                    config=dataclasses.replace(CFG, hold_at_table=False), **kw)
+    many = actions.sample_candidates(geom, params, key=jax.random.key(5), n=N, config=swept_cfg,
+                                     **kw)
+    local = _hand_local(geom, params, jnp.arange(3))  # [3, S, 3]
+
+    def score(acts):
+        pts = _carry(acts.wrist, local[acts.primitive])  # [N, T, S, 3]
+        return np.asarray(actions.swept_disagreement(jnp.asarray(post), SPEC, pts,
+                                                     geom.in_hand))
+
+    assert np.mean(score(many)) > 1.5 * np.mean(score(one))
+    pts = np.asarray(_carry(many.wrist, local[many.primitive]))[:, :, np.asarray(geom.in_hand)]
+    step = pts[:, -1] - pts[:, 0]  # [N, S_hand, 3]
+    np.testing.assert_allclose(np.diff(pts, axis=1),
+                               np.broadcast_to(step[:, None] / (CFG.n_waypoints - 1),
+                                               np.diff(pts, axis=1).shape), atol=1e-5)
+    length = CFG.standoff + CFG.through
+    np.testing.assert_allclose(np.linalg.norm(step, axis=-1), length, rtol=1e-4)
+    assert np.all(step[..., 2] <= -math.sin(CFG.min_elevation) * length + 1e-6)
+    again = actions.sample_candidates(geom, params, key=jax.random.key(5), n=N,
+                                      config=swept_cfg, **kw)
+    other = actions.sample_candidates(geom, params, key=jax.random.key(6), n=N,
+                                      config=swept_cfg, **kw)
+    np.testing.assert_array_equal(again.wrist, many.wrist)
+    assert not np.allclose(other.wrist, many.wrist)
