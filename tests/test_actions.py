@@ -406,7 +406,6 @@ def test_oversampled_candidates_keep_the_first_valid(geom, params):
 
 
 _carry = jax.jit(jax.vmap(se3.pose_apply))  # [A, T, 7] poses, [A, C, 3] points -> [A, T, C, 3]
-_hand_local = jax.jit(jax.vmap(actions._hand_local, in_axes=(None, None, 0)))
 
 
 def test_sweep_directions_aim_hand_points_along_the_disagreement(geom, params):
@@ -420,7 +419,12 @@ def test_sweep_directions_aim_hand_points_along_the_disagreement(geom, params):
                                     config=dataclasses.replace(CFG, hold_at_table=False), **kw)
     many = actions.sample_candidates(geom, params, key=jax.random.key(5), n=N, config=swept_cfg,
                                      **kw)
-    local = _hand_local(geom, params, jnp.arange(3))  # [3, S, 3]
+    # The sampler's own hand points (compiled already), checked against MuJoCo's geoms by
+    # test_robot's sphere tests and against the tool points here.
+    tools, local = actions._hand_points(geom, params, grasp_depth=CFG.grasp_depth)  # [3, S, 3]
+    np.testing.assert_allclose(
+        tools, np.concatenate([_tools(geom, params, jnp.asarray([p]), CFG) for p in range(3)]),
+        atol=1e-6)
 
     def score(acts):
         pts = _carry(acts.wrist, local[acts.primitive])  # [N, T, S, 3]
