@@ -126,7 +126,11 @@ class EpisodeConfig:
         defaults there). :meth:`prior_config` is the sampler's full configuration.
       actions: the primitives' and the candidate sampler's settings
         (``nbpe.actions.ActionConfig``); ``n_waypoints`` and ``primitives`` come from here.
-        :meth:`action_config`.
+        :meth:`action_config`. The loop's default sweeps: 8 draws of (approach, roll, aimed
+        hand point) per target, the hand that sweeps the most disagreement kept, and 4x the
+        candidates built so that ``n_candidates`` valid ones are scored
+        (``ActionConfig(sweep_directions=8, oversample=4)``; the plain sampler,
+        ``ActionConfig()``, aims the tool point from one random direction).
       gain: the scorer's settings (``nbpe.gain.GainConfig``); ``measurement``,
         ``contact_window``, ``sensor`` come from here, ``q_thres`` from ``execute`` and the
         stencil from the robot's geometry. :meth:`gain_config`.
@@ -218,7 +222,8 @@ class EpisodeConfig:
     success_rotation_deg: float = 15.0
     sensor: occupancy.SensorModel = occupancy.SensorModel()
     prior: prior.PriorConfig = prior.PriorConfig()
-    actions: actions_mod.ActionConfig = actions_mod.ActionConfig()
+    actions: actions_mod.ActionConfig = actions_mod.ActionConfig(sweep_directions=8,
+                                                                 oversample=4)
     gain: gain.GainConfig = gain.GainConfig()
     execute: execute.ExecConfig = execute.ExecConfig()
     gentle: gentle_mod.GentleConfig | None = gentle_mod.GentleConfig()
