@@ -204,11 +204,16 @@ def _align(a: Array, b: Array) -> Array:
     return se3.quat_normalize(q)
 
 
+def _hand_orientation(lead: Array, approach: Array, roll: Array) -> Array:
+    """The hand's world orientation ``[4]`` (wxyz): hand-frame ``lead`` along unit
+    ``approach``, then turned by ``roll`` (rad) about it."""
+    return se3.quat_mul(se3.quat_from_axis_angle(approach, roll), _align(lead, approach))
+
+
 def _one_path(tool_local: Array, lead: Array, target: Array, approach: Array, roll: Array,
               s: Array) -> Array:
     """Wrist poses ``[T, 7]`` carrying ``tool_local`` along ``target + s * approach``."""
-    q_align = _align(lead, approach)
-    quat = se3.quat_mul(se3.quat_from_axis_angle(approach, roll), q_align)
+    quat = _hand_orientation(lead, approach, roll)
     tool = target + s[:, None] * approach  # [T, 3]
     pos = tool - se3.quat_rotate(quat, tool_local)
     return se3.make_pose(pos, jnp.broadcast_to(quat, (s.shape[0], 4)))
@@ -477,8 +482,7 @@ def _pick_sweeps(key, geom, tools, local, posterior, primitive, target, *, spec,
 
     def score(draw):
         ap, rl, am = draw  # [n, 3], [n], [n, 3]
-        quat = jax.vmap(lambda a, ld, r: se3.quat_mul(se3.quat_from_axis_angle(a, r),
-                                                      _align(ld, a)))(ap, lead, rl)
+        quat = jax.vmap(_hand_orientation)(lead, ap, rl)
         rel = se3.quat_rotate(quat[:, None, :], spheres - am[:, None, :])  # [n, S, 3]
         pts = (target[:, None, None, :] + s[None, :, None, None] * ap[:, None, None, :]
                + rel[:, None, :, :])  # [n, T, S, 3]
@@ -487,6 +491,7 @@ def _pick_sweeps(key, geom, tools, local, posterior, primitive, target, *, spec,
     swept = jax.lax.map(score, (jnp.swapaxes(approach, 0, 1), roll.T,
                                 jnp.swapaxes(aim, 0, 1))).T  # [n, K]
     best = jnp.argmax(swept, axis=1)
+
     def take(x):
         return jnp.take_along_axis(x, best.reshape((n, 1) + (1,) * (x.ndim - 2)), axis=1)[:, 0]
 
