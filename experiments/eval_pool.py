@@ -27,15 +27,19 @@ import pathlib
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 HERE = pathlib.Path(__file__).resolve().parent
 _OWN = ("--setting", "--first-seed", "--seeds", "--out", "--report-only")
 
 
-def deal(settings: Sequence[str], seeds: Sequence[int], workers: int) -> list[list[tuple]]:
-    """``workers`` lists of ``(setting, seed)``, dealt seed-major round robin."""
-    items = [(s, seed) for seed in seeds for s in settings]
+def deal(settings: Sequence[str], seeds: Sequence[int], workers: int, *,
+         done: Mapping[str, set[int]] | None = None) -> list[list[tuple]]:
+    """``workers`` lists of ``(setting, seed)``, dealt seed-major round robin; the seeds of
+    ``done[setting]`` (an earlier run's finished trials) are left out before dealing, so a
+    resumed run spreads what is left over every worker."""
+    done = done or {}
+    items = [(s, seed) for seed in seeds for s in settings if seed not in done.get(s, set())]
     return [items[k::workers] for k in range(workers)]
 
 
@@ -155,7 +159,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     seeds = args.seed_values
     t0 = time.time()
     procs = []
-    for k, items in enumerate(deal(args.names, seeds, args.workers)):
+    done = {s: finished_seeds(out, s) for s in args.names}
+    for k, items in enumerate(deal(args.names, seeds, args.workers, done=done)):
         if not items:
             continue
         cmd = [sys.executable, str(pathlib.Path(__file__).resolve()), "--settings",

@@ -221,6 +221,12 @@ def test_eval_pool_skips_seeds_any_earlier_worker_logged(tmp_path: pathlib.Path)
                                for k in seeds))
     assert eval_pool.finished_seeds(tmp_path, "default") == {0, 3, 5, 7}
     assert eval_pool.finished_seeds(tmp_path, "other") == set()
+    # what is left is dealt over every worker, not where the first run put it
+    done = {"default": eval_pool.finished_seeds(tmp_path, "default")}
+    hands = eval_pool.deal(["default", "other"], range(8), 3, done=done)
+    left = [("default", k) for k in (1, 2, 4, 6)] + [("other", k) for k in range(8)]
+    assert sorted(i for h in hands for i in h) == sorted(left)
+    assert [len(h) for h in hands] == [4, 4, 4]
 
 
 def test_eval_pool_seed_list_names_the_seeds_to_run() -> None:
