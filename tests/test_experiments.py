@@ -147,6 +147,18 @@ def test_scale_defaults_span_the_issue_sizes() -> None:
     assert (args.hypotheses[0], args.hypotheses[-1]) == (128, 8192)
 
 
+@pytest.mark.parametrize("argv", [["--configs", "8"], ["--configs", "0x4"], ["--configs", "ax2"],
+                                  ["--configs", "8x4x2"], ["--repeat", "0"]])
+def test_bench_candidates_flags_rejected(argv: list[str]) -> None:
+    with pytest.raises(SystemExit):
+        _load("bench_candidates")._parse(argv)
+
+
+def test_bench_candidates_configs_parse() -> None:
+    args = _load("bench_candidates")._parse(["--configs", "1x1,8X4"])
+    assert args.pairs == [(1, 1), (8, 4)]
+
+
 def test_sweep_refuses_a_log_of_other_sizes(tmp_path: pathlib.Path) -> None:
     mod = _load("ablate_planners")
     sweep = _load("_sweep")
