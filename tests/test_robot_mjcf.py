@@ -23,7 +23,9 @@ INSIDE_TOL = 1e-6
 """(m) how far an inscribed sphere may poke out of its geom (rounding)."""
 RUN_FLAGS = ["--hypotheses", "8", "--points", "50", "--candidates", "8", "--waypoints", "8",
              "--max-actions", "1", "--seed", "3"]
-FLAGS = [*RUN_FLAGS, "--prior-steps", "20"]
+SIZES = dict(n_hypotheses=8, n_points=50, n_candidates=8, n_waypoints=8)
+"""``RUN_FLAGS``' sizes, the prior's steps left at the CPU default as ``nbpe run`` leaves them, so
+every pipeline here shares the programs the first run compiled."""
 
 
 @pytest.fixture(scope="module")
@@ -185,8 +187,7 @@ def test_estimate_plan_update_with_the_new_robot(tmp_path):
     from nbpe import scene as scene_mod
 
     sc = scene_mod.default_scene()
-    cfg = episode.auto_config(robot=str(ROBOT), n_hypotheses=8, n_points=50, n_candidates=8,
-                              n_waypoints=8, prior_steps=20)
+    cfg = episode.auto_config(robot=str(ROBOT), **SIZES)
     from nbpe.pipeline import Pipeline
 
     pipe = Pipeline.from_scene(sc, cfg, seed=3)
@@ -196,7 +197,7 @@ def test_estimate_plan_update_with_the_new_robot(tmp_path):
     folder = tmp_path / "state"
     assert cli.main(["estimate", "--cloud", str(tmp_path / "cloud.ply"), "--table-plane",
                      "0,0,1,0", "--robot", str(ROBOT), "--out", str(folder), "--no-figures",
-                     *FLAGS]) == 0
+                     *RUN_FLAGS]) == 0
     assert cli.main(["plan", str(folder), "--out", str(tmp_path / "plan.json")]) == 0
     doc = json.loads((tmp_path / "plan.json").read_text())
     desc = robot.describe_file(ROBOT)
@@ -239,30 +240,35 @@ def test_rigid_variant_of_the_new_robot():
                                robot.hand_posture(p_soft, robot.GRASP, 1.0), rtol=1e-5)
 
 
-def test_run_with_a_robot_without_poke(tmp_path):
-    """A robot without poke equalities runs with the primitives it offers; asking it for a
-    poke is refused."""
+def test_plan_with_a_robot_without_poke(tmp_path):
+    """A robot without poke equalities plans with the primitives it offers (the configuration
+    ``nbpe run --robot`` builds for it: ``robot_file.robot_overrides``, tested above); asking
+    it for a poke is refused. The plan, not a whole run: the run's other stages are the new
+    robot's, run by ``test_run_with_the_new_robot``."""
     text = ROBOT.read_text()
     start, end = text.index("<equality>"), text.index("</equality>") + len("</equality>")
     no_poke = tmp_path / "no_poke.xml"
     no_poke.write_text(text[:start] + text[end:])
-    out = tmp_path / "run"
-    assert cli.main(["run", "--robot", str(no_poke), "--out", str(out), "--no-figures",
-                     "--quiet", *RUN_FLAGS]) == 0
-    metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["config"]["primitives"] == ["spring", "grasp"]
-    assert {s["primitive"] for s in metrics["steps"]} <= {"spring", "grasp"}
     from nbpe import episode
     from nbpe import scene as scene_mod
     from nbpe.pipeline import Pipeline
 
-    cfg = episode.auto_config(robot=str(no_poke), n_hypotheses=8, n_points=50, n_candidates=8,
-                              n_waypoints=8, prior_steps=20)
-    pipe = Pipeline.from_scene(scene_mod.default_scene(), cfg, seed=3)
-    state0 = pipe.observe(pipe.capture(pipe.world.new_data(), key=jax.random.PRNGKey(0)),
-                          key=jax.random.PRNGKey(1))
-    with pytest.raises(ValueError, match="does not offer"):
-        pipe.plan(state0, key=jax.random.PRNGKey(2))
+    offered = robot_file.robot_overrides(no_poke)
+    assert offered["primitives"] == ("spring", "grasp")
+    for primitives, refused in ((offered["primitives"], False), (None, True)):
+        extra = {} if primitives is None else {"primitives": primitives}
+        cfg = episode.auto_config(robot=str(no_poke), **SIZES, **extra)
+        pipe = Pipeline.from_scene(scene_mod.default_scene(), cfg, seed=3)
+        state0 = pipe.observe(pipe.capture(pipe.world.new_data(), key=jax.random.PRNGKey(0)),
+                              key=jax.random.PRNGKey(1))
+        if refused:
+            with pytest.raises(ValueError, match="does not offer"):
+                pipe.plan(state0, key=jax.random.PRNGKey(2))
+            continue
+        plan = pipe.plan(state0, key=jax.random.PRNGKey(2))
+        prims = np.asarray(plan.candidates.primitive)
+        assert set(prims.tolist()) == {robot.SPRING, robot.GRASP}
+        assert np.any(np.asarray(plan.candidates.valid))
 
 
 RIGID = ROBOT.with_name("arm6_rigid_gripper.xml")
