@@ -261,16 +261,29 @@ def test_own_gain_targets_objects_in_turn_skipping_solved_ones():
 # --------------------------------------------------------------------------------------------
 
 
+def _multi_object_script():
+    import pathlib
+    import sys
+
+    exp = pathlib.Path(__file__).resolve().parents[1] / "experiments"
+    sys.path.insert(0, str(exp))
+    try:
+        import multi_object
+    finally:
+        sys.path.remove(str(exp))
+    return multi_object
+
+
 @pytest.fixture(scope="module")
 def tiny_episode():
+    """The sweep script's mug + box scene and tiny sizes (``_sweep.SIZES["tiny"]``), so the
+    sweep test below reuses the programs this episode compiled."""
     from nbpe.episode import auto_config
-    from nbpe.scene import ObjectSpec, Scene
 
-    scene = Scene(objects=(ObjectSpec("mug", pose=(0.0, 0.08, 0.0, 1.0, 0.0, 0.0, 0.0)),
-                           ObjectSpec("box", pose=(0.0, -0.08, 0.0, 1.0, 0.0, 0.0, 0.0))))
+    mo = _multi_object_script()
+    scene = mo.make_scene("mug+box")
     cfg = multi.MultiConfig(episode=auto_config(
-        backend="cpu", n_hypotheses=8, n_points=40, n_candidates=4, n_waypoints=6,
-        prior_steps=10, max_actions=1, entropy_threshold=0.0))
+        backend="cpu", **mo._sweep.SIZES["tiny"], entropy_threshold=0.0))
     return scene, cfg, multi.run_multi_episode(scene, cfg, seed=1, progress=False)
 
 
@@ -342,11 +355,7 @@ def test_multi_object_sweep_resumes_after_kill(tmp_path):
     def lines():
         return log_lines(log)
 
-    sys.path.insert(0, str(root / "experiments"))
-    try:
-        import multi_object
-    finally:
-        sys.path.remove(str(root / "experiments"))
+    multi_object = _multi_object_script()
     # From the log a run killed during its second trial leaves (``_sweep_runs``).
     first = log_of_first_trial(multi_object.main, cmd[2:] + ["--no-figures"], log)
     assert multi_object.main(cmd[2:]) == 0
