@@ -4,6 +4,12 @@ import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MPLBACKEND", "Agg")
+# The suite's programs run at tiny sizes, so compiling them is most of its time: XLA's backend
+# optimisations off (jax's own switch, not an XLA_FLAGS entry; ``=0`` turns them back on) cut
+# the suite's summed test time 1855 -> 1353 s on the 2-core VM (session 19), while the few
+# tests that run long got up to 1.4x slower. Set in the environment, so the scripts and CLI
+# runs a test starts in a subprocess compile the same way.
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
 from nbpe.compile_cache import compile_cache_environ, enable_compile_cache  # noqa: E402
 
@@ -16,6 +22,19 @@ from nbpe.compile_cache import compile_cache_environ, enable_compile_cache  # no
 os.environ.setdefault("NBPE_JAX_CACHE", "off")
 os.environ.update(compile_cache_environ())
 enable_compile_cache()
+
+
+def _jax_optimisations() -> None:
+    """Apply ``JAX_DISABLE_MOST_OPTIMIZATIONS`` even where a plugin imported JAX first."""
+    import jax
+
+    if "jax_disable_most_optimizations" not in jax.config.values:
+        return  # a JAX without the switch compiles as it always does
+    value = os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"].strip().lower()
+    jax.config.update("jax_disable_most_optimizations", value in ("1", "true", "yes", "on"))
+
+
+_jax_optimisations()
 
 
 # Robot fixtures shared by the robot and actions tests: the arm's base pose is the test

@@ -375,7 +375,10 @@ def test_mean_pose_matches_scipy_rotation_mean():
     # Same rotation up to the quaternion sign; float32 eigen-solve vs float64.
     ang = (Rotation.from_quat(np.roll(got[3:], -1)) * ref.inv()).magnitude()
     assert ang < 1e-4
-    np.testing.assert_array_equal(np.asarray(bm.best_pose(b)), poses[np.argmax(log_w)])
+    # the stored hypothesis itself (make_belief renormalises the quaternions, which may
+    # move them by an ulp from the input)
+    np.testing.assert_array_equal(np.asarray(bm.best_pose(b)),
+                                  np.asarray(b.poses)[np.argmax(log_w)])
 
 
 def test_bad_inputs_raise_value_error():
