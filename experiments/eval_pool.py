@@ -2,7 +2,8 @@
 
 The (setting, seed) trials are dealt to ``--workers`` processes seed-major (seed 0 of every
 setting, then seed 1, ...), so a run cut by ``--deadline`` still has about as many seeds of
-each setting. Each worker is pinned to one CPU and runs its trials one after another through
+each setting. Each worker is pinned to one CPU (not with ``--no-pin``: workers sharing a GPU,
+whose compiles would otherwise run on one CPU each) and runs its trials one after another through
 ``evaluate.main`` (its compiled programs are reused from trial to trial and setting to setting),
 logging them to ``<out>/<setting>/w<k>/trials.jsonl``; a worker starts no trial after the
 deadline. At the end the workers' logs of each setting are merged into
@@ -61,6 +62,10 @@ def _parse(argv: Sequence[str] | None) -> tuple[argparse.Namespace, list[str]]:
                          "seeds an earlier run failed)")
     ap.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2) - 1),
                     help="worker processes, one CPU each (default: all CPUs but one)")
+    ap.add_argument("--no-pin", action="store_true",
+                    help="leave the workers unpinned: for workers sharing a GPU, whose XLA "
+                         "compiles (minutes for the prior at the accelerator sizes) would "
+                         "otherwise run on one CPU each")
     ap.add_argument("--cpu-offset", type=int, default=0,
                     help="worker k runs on CPU (offset + k) mod #CPUs: pools run side by side")
     ap.add_argument("--deadline", type=float, default=None,
@@ -99,7 +104,7 @@ def _parse(argv: Sequence[str] | None) -> tuple[argparse.Namespace, list[str]]:
 def _worker(args: argparse.Namespace, extra: list[str]) -> int:
     """Run this worker's trials in this process, pinned to one CPU."""
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
-    if cpus:
+    if cpus and not args.no_pin:
         os.sched_setaffinity(0, {cpus[(args.cpu_offset + args.worker) % len(cpus)]})
     sys.path.insert(0, str(HERE))
     import evaluate
@@ -165,7 +170,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             continue
         cmd = [sys.executable, str(pathlib.Path(__file__).resolve()), "--settings",
                args.settings, "--out", str(out), "--worker", str(k), "--t0", str(t0),
-               "--cpu-offset", str(args.cpu_offset),
+               "--cpu-offset", str(args.cpu_offset), *(["--no-pin"] if args.no_pin else []),
                "--items", ",".join(f"{s}:{seed}" for s, seed in items)]
         if args.deadline is not None:
             cmd += ["--deadline", str(args.deadline)]

@@ -229,6 +229,27 @@ def test_eval_pool_skips_seeds_any_earlier_worker_logged(tmp_path: pathlib.Path)
     assert [len(h) for h in hands] == [4, 4, 4]
 
 
+@pytest.mark.parametrize("no_pin", [False, True])
+def test_eval_pool_pins_each_worker_unless_told_not_to(no_pin, tmp_path, monkeypatch) -> None:
+    sys.path.insert(0, str(EXP))
+    try:
+        import eval_pool
+    finally:
+        sys.path.remove(str(EXP))
+    if not hasattr(eval_pool.os, "sched_setaffinity"):
+        pytest.skip("no CPU affinity on this platform")
+    calls = []
+    monkeypatch.setattr(eval_pool.os, "sched_setaffinity", lambda pid, cpus: calls.append(cpus))
+    argv = ["--settings", "default", "--out", str(tmp_path), "--worker", "1", "--items", "",
+            "--cpu-offset", "0", *(["--no-pin"] if no_pin else [])]
+    args, extra = eval_pool._parse(argv)
+    assert eval_pool._worker(args, extra) == 0
+    if no_pin:
+        assert calls == []
+    else:
+        assert len(calls) == 1 and len(calls[0]) == 1  # one CPU
+
+
 def test_eval_pool_seed_list_names_the_seeds_to_run() -> None:
     sys.path.insert(0, str(EXP))
     try:
