@@ -71,3 +71,20 @@ def pytest_collection_modifyitems(config, items):
         module = getattr(item, "module", None)
         group = getattr(module, "XDIST_GROUP", None) or item.nodeid.split("::")[0]
         item.add_marker(pytest.mark.xdist_group(group))
+
+
+@pytest.fixture
+def optimised():
+    """XLA's optimisations on for one test that runs long rather than compiles long (the
+    prior at the CPU defaults, MJX contact rollouts), restored after it."""
+    import jax
+
+    if "jax_disable_most_optimizations" not in jax.config.values:
+        yield
+        return
+    before = jax.config.values["jax_disable_most_optimizations"]
+    jax.config.update("jax_disable_most_optimizations", False)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_disable_most_optimizations", before)

@@ -367,6 +367,7 @@ def test_bad_config_and_inputs_raise():
 _DEFAULT = prior.PriorConfig(n_chains=192, n_steps=80, refine_steps=0)
 
 
+@pytest.mark.usefixtures("optimised")  # runs long at the CPU defaults
 def test_default_scene_prior_contains_the_true_pose():
     from nbpe import objects, scene, sensing
 
@@ -396,6 +397,7 @@ def test_default_scene_prior_contains_the_true_pose():
             np.testing.assert_array_equal(np.asarray(again.poses), np.asarray(smp.poses))
 
 
+@pytest.mark.usefixtures("optimised")  # runs long at the CPU defaults
 def test_default_scene_eq1_does_not_tell_hidden_handle_angles_apart():
     """Eq. 1 scores only the visible surface: turning the mug about its axis while its handle
     stays hidden changes the score little, and no handle angle scores far above the true one.
