@@ -21,6 +21,8 @@ each, so a run cut short keeps what it measured.
     python experiments/bench_candidates.py                       # CPU sizes, default scene
     python experiments/bench_candidates.py --configs 1x1,8x4 --setting knob_hidden
     python experiments/bench_candidates.py --out /tmp/bench.json  # GPU: accelerator sizes
+    python experiments/bench_candidates.py --configs 1x1 --prior-overlap matmul   # the prior's
+        # other overlap form (PriorConfig.overlap_form): compare setup_s
 """
 
 from __future__ import annotations
@@ -49,6 +51,9 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
                     help="A (default: nbpe run's for this backend)")
     ap.add_argument("--hypotheses", type=int, default=None, help="H (default: nbpe run's)")
     ap.add_argument("--no-score", action="store_true", help="skip the scorer")
+    ap.add_argument("--prior-overlap", choices=("fused", "matmul"), default="fused",
+                    help="PriorConfig.overlap_form of the prior the bench starts from (its "
+                         "time, compile included, is the JSON's setup_s)")
     ap.add_argument("--out", type=pathlib.Path, default=None,
                     help="JSON (default experiments/results/bench_candidates_<platform>.json)")
     args = ap.parse_args(argv)
@@ -105,6 +110,8 @@ def main(argv: list[str] | None = None) -> int:
     overrides = {k: v for k, v in (("n_candidates", args.candidates),
                                    ("n_hypotheses", args.hypotheses)) if v is not None}
     cfg = episode.auto_config(**overrides)
+    cfg = dataclasses.replace(cfg, prior=dataclasses.replace(cfg.prior,
+                                                             overlap_form=args.prior_overlap))
     out = args.out or HERE / "results" / f"bench_candidates_{jax.default_backend()}.json"
     scene = evaluate.scene_of(args.setting)
     t = time.perf_counter()
@@ -120,7 +127,8 @@ def main(argv: list[str] | None = None) -> int:
         "environment": environment({"n_candidates": n, "n_hypotheses": cfg.n_hypotheses,
                                     "n_points": cfg.n_points, "n_waypoints": cfg.n_waypoints},
                                    "bench_candidates"),
-        "setting": args.setting, "seed": args.seed, "setup_s": setup_s, "rows": []}
+        "setting": args.setting, "seed": args.seed, "prior_overlap": args.prior_overlap,
+        "setup_s": setup_s, "rows": []}
     print(f"{report['environment']['device']}, A {n}, H {cfg.n_hypotheses}, "
           f"T {cfg.n_waypoints}; prior in {setup_s:.1f} s", flush=True)
     header = ("K x N", "stage", "compile s", "run s", "temp MiB")

@@ -156,7 +156,8 @@ def test_bench_candidates_flags_rejected(argv: list[str]) -> None:
 
 def test_bench_candidates_configs_parse() -> None:
     args = _load("bench_candidates")._parse(["--configs", "1x1,8X4"])
-    assert args.pairs == [(1, 1), (8, 4)]
+    assert args.pairs == [(1, 1), (8, 4)] and args.prior_overlap == "fused"
+    assert _load("bench_candidates")._parse(["--prior-overlap", "matmul"]).prior_overlap == "matmul"
 
 
 def test_sweep_refuses_a_log_of_other_sizes(tmp_path: pathlib.Path) -> None:

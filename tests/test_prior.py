@@ -71,7 +71,8 @@ def _surface(mesh, n, seed=0) -> SurfaceModel:
 # ----------------------------------------------------------------------- the score
 
 
-def test_overlap_score_matches_brute_force():
+@pytest.mark.parametrize("form", ["fused", "matmul"])
+def test_overlap_score_matches_brute_force(form):
     rng = np.random.default_rng(0)
     model = rng.normal(scale=0.03, size=(6, 3)).astype(np.float32)
     model_n = _unit(rng.normal(size=(6, 3))).astype(np.float32)
@@ -80,7 +81,7 @@ def test_overlap_score_matches_brute_force():
     valid = rng.random(10) < 0.7
     rot = Rotation.from_rotvec([0.2, -0.1, 0.3])
     pose = _pose(rot, [0.005, -0.002, 0.02])
-    cfg = prior.PriorConfig(table_tolerance=0.004)
+    cfg = prior.PriorConfig(table_tolerance=0.004, overlap_form=form)
     sigma, kappa = 0.01, 3.0
     score = jax.jit(prior.overlap_score, static_argnums=6)
     got = float(score(pose, model, model_n, scene, scene_n, valid, cfg, sigma_pos=sigma,
@@ -102,6 +103,11 @@ def test_overlap_score_matches_brute_force():
     got_off = float(score(pose, model, model_n, scene, scene_n, valid, off, sigma_pos=sigma,
                           kappa=kappa))
     np.testing.assert_allclose(got_off, np.log(total / len(model) + 1e-12), rtol=1e-4)
+
+
+def test_overlap_form_is_checked():
+    with pytest.raises(ValueError, match="overlap_form"):
+        prior.PriorConfig(overlap_form="dense")
 
 
 def test_overlap_score_is_maximal_near_the_true_pose():

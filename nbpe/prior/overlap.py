@@ -27,14 +27,24 @@ def object_extent_of(points: Array) -> Array:
 
 
 def _log_overlap(world_pts: Array, world_nrm: Array, scene_pts: Array, scene_nrm: Array,
-                 scene_valid: Array, sigma: Array, kappa: Array) -> Array:
+                 scene_valid: Array, sigma: Array, kappa: Array, form: str = "fused") -> Array:
     """Exact log of mean_m phi_B(world_pts[m], world_nrm[m]); ``[M, 3]`` vs ``[N, 3]``.
 
-    One elementwise expression reduced over N, so XLA fuses it without materialising the
-    ``[M, N]`` kernel matrix in the forward pass.
+    ``form="fused"``: one elementwise expression reduced over N, so XLA fuses it without
+    materialising the ``[M, N]`` kernel matrix in the forward pass (the coordinate sums nest
+    inside the sum over N). ``"matmul"``: the squared distances and the normals' dot products
+    as matrix products (``|a|^2 + |b|^2 - 2 a.b`` of points centred on the moved model's
+    mean, so the cancellation error stays ~1e-9 m^2 near the object), then one reduction.
     """
-    d2 = jnp.sum(jnp.square(world_pts[:, None, :] - scene_pts[None, :, :]), axis=-1)
-    dots = jnp.sum(world_nrm[:, None, :] * scene_nrm[None, :, :], axis=-1)
+    if form == "matmul":
+        centre = jnp.mean(world_pts, axis=0)
+        a, b = world_pts - centre, scene_pts - centre
+        d2 = jnp.maximum(jnp.sum(a * a, axis=-1)[:, None] + jnp.sum(b * b, axis=-1)[None, :]
+                         - 2.0 * (a @ b.T), 0.0)
+        dots = world_nrm @ scene_nrm.T
+    else:
+        d2 = jnp.sum(jnp.square(world_pts[:, None, :] - scene_pts[None, :, :]), axis=-1)
+        dots = jnp.sum(world_nrm[:, None, :] * scene_nrm[None, :, :], axis=-1)
     k = jnp.exp(-0.5 * d2 / jnp.square(sigma) + kappa * (dots - 1.0))
     k = jnp.where(scene_valid[None, :], k, 0.0)
     n_valid = jnp.maximum(jnp.sum(scene_valid), 1)
@@ -68,7 +78,8 @@ def _score(pose: Array, model_pts: Array, model_nrm: Array, scene_pts: Array, sc
            support: Array) -> Array:
     world_pts = se3.pose_apply(pose, model_pts)
     world_nrm = se3.pose_rotate(pose, model_nrm)
-    return (_log_overlap(world_pts, world_nrm, scene_pts, scene_nrm, scene_valid, sigma, kappa)
+    return (_log_overlap(world_pts, world_nrm, scene_pts, scene_nrm, scene_valid, sigma, kappa,
+                         config.overlap_form)
             - _table_penalty(pose, support, config))
 
 
