@@ -404,7 +404,6 @@ def test_oversampled_candidates_keep_the_first_valid(geom, params):
     assert N // 2 > int(valid.sum()) > N // 8  # both cases: enough valid ones, too few
 
 
-
 _carry = jax.jit(jax.vmap(se3.pose_apply))  # [A, T, 7] poses, [A, C, 3] points -> [A, T, C, 3]
 
 

@@ -379,6 +379,7 @@ def test_mean_pose_matches_scipy_rotation_mean():
     # move them by an ulp from the input)
     np.testing.assert_array_equal(np.asarray(bm.best_pose(b)),
                                   np.asarray(b.poses)[np.argmax(log_w)])
+    np.testing.assert_allclose(np.asarray(bm.best_pose(b)), poses[np.argmax(log_w)], atol=1e-6)
 
 
 def test_bad_inputs_raise_value_error():
