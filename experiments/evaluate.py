@@ -166,6 +166,9 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--oversample", type=int, default=None, metavar="N",
                     help="draw and build N x A candidates and score the first A valid "
                          "(ActionConfig.oversample; default: nbpe run's)")
+    ap.add_argument("--prior-overlap", choices=("fused", "matmul"), default=None,
+                    help="how the prior's exact eq. 1 overlap is computed "
+                         "(PriorConfig.overlap_form; default: nbpe run's)")
     ap.add_argument("--push-check", action=argparse.BooleanOptionalAction, default=None,
                     help="replay the chosen action at the heaviest hypotheses and refuse it "
                          "while it would push the object (EpisodeConfig.push_check; default: "
@@ -256,7 +259,7 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
                  "sphere_margin", "free_space_margin", "free_space_test", "planner", "refine",
                  "spread_stop", "physics_check", "check_stops", "check_unchecked", "check_sigma",
                  "check_neighbours", "physics_planning", "sdf_planning", "push_check",
-                 "relocalise", "estimator", "sweep_directions", "oversample",
+                 "relocalise", "estimator", "sweep_directions", "oversample", "prior_overlap",
                  "gentle", "turn_search", "rest", "rest_hypotheses"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)
@@ -335,6 +338,9 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
             if name in opts:
                 acts = dataclasses.replace(acts, **{name: int(opts.pop(name))})
         switches["actions"] = acts
+    if "prior_overlap" in opts:
+        switches["prior"] = dataclasses.replace(episode.EpisodeConfig().prior,
+                                                overlap_form=opts.pop("prior_overlap"))
     if "relocalise" in opts:
         from nbpe import motion
 

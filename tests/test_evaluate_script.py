@@ -125,7 +125,7 @@ def test_true_mass_counts_weight_within_the_bounds() -> None:
 @pytest.mark.parametrize("argv", [["--seeds", "0"], ["--first-seed", "-1"],
                                   ["--hypotheses", "0"], ["--entropy-threshold", "-1"],
                                   ["--contact-window", "-1"], ["--collision-scale", "1.5"],
-                                  ["--finger-stop", "never"]])
+                                  ["--finger-stop", "never"], ["--prior-overlap", "loop"]])
 def test_bad_flags_are_rejected(argv: list[str]) -> None:
     ev = _load()
     with pytest.raises(SystemExit):
@@ -140,6 +140,15 @@ def test_full_sizes_are_the_cpu_defaults_of_nbpe_run() -> None:
     full = ev.SIZES["full"]
     for name, value in full.items():
         assert getattr(cfg, name) == value, name
+
+
+def test_prior_overlap_flag_reaches_the_prior_and_keeps_its_sizes() -> None:
+    ev = _load()
+    sizes = ev.sizes_of(ev._parse(["--prior-overlap", "matmul", "--prior-steps", "7"]))
+    assert sizes["prior_overlap"] == "matmul"
+    cfg = ev.config_of(sizes, 0.3).prior_config()
+    assert (cfg.overlap_form, cfg.n_steps) == ("matmul", 7)
+    assert ev.config_of(ev.sizes_of(ev._parse([])), 0.3).prior_config().overlap_form == "fused"
 
 
 def _record(seed: int, tight: dict | None) -> dict:
