@@ -51,7 +51,10 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
                     help="A (default: nbpe run's for this backend)")
     ap.add_argument("--hypotheses", type=int, default=None, help="H (default: nbpe run's)")
     ap.add_argument("--no-score", action="store_true", help="skip the scorer")
-    ap.add_argument("--prior-overlap", choices=("fused", "matmul"), default="fused",
+    ap.add_argument("--compare-overlap", type=int, default=0, metavar="N",
+                    help="score the prior's first N poses with both overlap forms and report "
+                         "the largest difference (default 0: skip)")
+    ap.add_argument("--prior-overlap", choices=("matmul", "fused"), default="matmul",
                     help="PriorConfig.overlap_form of the prior the bench starts from (its "
                          "time, compile included, is the JSON's setup_s)")
     ap.add_argument("--out", type=pathlib.Path, default=None,
@@ -65,6 +68,8 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
         ap.error(f"--configs must be KxN pairs of positive ints, got {args.configs!r}")
     if args.repeat < 1:
         ap.error("--repeat must be >= 1")
+    if args.compare_overlap < 0:
+        ap.error("--compare-overlap must be >= 0")
     return args
 
 
@@ -104,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     import numpy as np
     from _sweep import environment
 
-    from nbpe import actions, belief, episode, pipeline
+    from nbpe import actions, belief, episode, pipeline, prior
     from nbpe.io import atomic_write_text
 
     overrides = {k: v for k, v in (("n_candidates", args.candidates),
@@ -121,6 +126,22 @@ def main(argv: list[str] | None = None) -> int:
     jax.block_until_ready(state.belief)
     setup_s = time.perf_counter() - t
     w = pipe.world
+    # The two overlap forms' final scores of the same poses on this device (one key: the same
+    # scene subsample), so a form's speed is weighed with its agreement; chunks of 8 poses,
+    # not the prior's program's shape (whose fused form compiles slowly on a GPU).
+    overlap_diff, n_finite = None, 0
+    if args.compare_overlap:
+        view = pipe.capture(w.new_data(), key=k_view)
+        poses = state.belief.poses[:args.compare_overlap]
+        scores = {form: np.asarray(prior.score_poses(
+            w.surfaces[0], view, poses, key=k_prior,
+            config=dataclasses.replace(cfg.prior_config(), overlap_form=form, chunk=8)))
+            for form in ("fused", "matmul")}
+        finite = np.isfinite(scores["fused"]) & np.isfinite(scores["matmul"])
+        n_finite = int(finite.sum())
+        overlap_diff = float(np.max(np.abs(scores["fused"] - scores["matmul"])[finite]))
+        print(f"overlap forms on {len(poses)} poses: largest |fused - matmul| "
+              f"{overlap_diff:.3g} ({n_finite} finite)", flush=True)
     posterior = belief.occupancy_posterior(state.belief, state.log_odds)
     n = cfg.n_candidates
     report: dict[str, Any] = {
@@ -128,7 +149,8 @@ def main(argv: list[str] | None = None) -> int:
                                     "n_points": cfg.n_points, "n_waypoints": cfg.n_waypoints},
                                    "bench_candidates"),
         "setting": args.setting, "seed": args.seed, "prior_overlap": args.prior_overlap,
-        "setup_s": setup_s, "rows": []}
+        "setup_s": setup_s, "overlap_forms_max_abs_diff": overlap_diff,
+        "overlap_forms_finite": n_finite, "rows": []}
     print(f"{report['environment']['device']}, A {n}, H {cfg.n_hypotheses}, "
           f"T {cfg.n_waypoints}; prior in {setup_s:.1f} s", flush=True)
     header = ("K x N", "stage", "compile s", "run s", "temp MiB")

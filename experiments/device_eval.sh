@@ -5,14 +5,16 @@
 # by side, results under /tmp/r, packed into $OUT/r.tgz at the end or by a watchdog at
 # CALL_LIMIT s (default 570):
 #   BENCH="matmul fused"  experiments/bench_candidates.py --no-score per prior overlap form
-#                         (PriorConfig.overlap_form), one unpinned process each, the GPU's
-#                         fraction MEMB (0.2), configs CONFIGS (1x1), limit BENCH_LIMIT s (330);
-#                         no compilation cache, so setup_s is the prior's whole compile
+#                         (PriorConfig.overlap_form), one unpinned process each, configs
+#                         CONFIGS (1x1), extra args BENCH_ARGS, limit BENCH_LIMIT s (330); no
+#                         compilation cache, so setup_s is the prior's whole compile
 #   WG > 0 (default 0)    eval_pool "accel": the default scene at nbpe run's accelerator sizes
 #                         (H 1024, 500 points, A 4096, 300 prior steps) on the GPU, WG workers
-#                         sharing it (fraction MEMG, 0.15 each), seeds FIRSTG..+SEEDSG-1, extra
-#                         evaluate args AG; unpinned unless ACCEL_PIN=1 (a pinned worker
+#                         sharing it, seeds FIRSTG..+SEEDSG-1 (or the list LISTG, "2,3,6"),
+#                         extra evaluate args AG; unpinned unless ACCEL_PIN=1 (a pinned worker
 #                         compiles on one CPU)
+# GPU processes run with GPU_ENV (default XLA_PYTHON_CLIENT_PREALLOCATE=false: each takes the
+# memory it uses, not a fixed fraction; fractions summing to 1 starved two workers once).
 #   S1 / S2               eval_pool pools of settings S1 (S2) on the CPU at the CPU sizes, seeds
 #                         FIRST1..+SEEDS1-1, W1 workers pinned from CPU WG on, args A1 (and
 #                         FIRST2, SEEDS2, W2, A2 after them); names N1, N2
@@ -37,19 +39,21 @@ WATCH=$!
   python3 -c "import mujoco, jax; print(mujoco.__version__, jax.__version__, jax.devices())"; } > "$R/machine.txt" 2>&1
 nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 20 > "$R/gpu_mon.csv" 2>&1 &
 MON=$!
+GPU_ENV=${GPU_ENV:-XLA_PYTHON_CLIENT_PREALLOCATE=false}
 PIDS=
 for form in ${BENCH:-}; do
-  ( XLA_PYTHON_CLIENT_MEM_FRACTION=${MEMB:-0.2} NBPE_JAX_CACHE=off timeout "${BENCH_LIMIT:-330}" \
+  # shellcheck disable=SC2086
+  ( env $GPU_ENV NBPE_JAX_CACHE=off timeout "${BENCH_LIMIT:-330}" \
       python3 experiments/bench_candidates.py --configs "${CONFIGS:-1x1}" --no-score \
-      --prior-overlap "$form" --out "$R/bench_$form.json" > "$R/bench_$form.log" 2>&1
+      --prior-overlap "$form" ${BENCH_ARGS:-} --out "$R/bench_$form.json" > "$R/bench_$form.log" 2>&1
     echo "[bench $form] rc=$? at $(( $(date +%s) - T0 )) s" | tee -a "$R/bench_$form.log" ) &
   PIDS="$PIDS $!"
 done
-run_pool() {  # name settings first seeds workers cpu-offset pin-flag platform args
-  local name=$1 settings=$2 first=$3 seeds=$4 w=$5 off=$6 pin=$7 plat=$8 args=$9
+run_pool() {  # name settings seeds workers cpu-offset pin-flag platform args
+  local name=$1 settings=$2 seeds=$3 w=$4 off=$5 pin=$6 plat=$7 args=$8
   # shellcheck disable=SC2086
   env $plat timeout $(( LIMIT - 20 - ($(date +%s) - T0) )) python3 experiments/eval_pool.py \
-    --settings "$settings" --first-seed "$first" --seeds "$seeds" --workers "$w" \
+    --settings "$settings" $seeds --workers "$w" \
     --cpu-offset "$off" $pin --deadline "${DEADLINE:-380}" --out "$R/$name" -- --no-progress $args \
     >> "$R/$name.log" 2>&1
   echo "[$name] rc=$? at $(( $(date +%s) - T0 )) s" | tee -a "$R/$name.log"
@@ -57,17 +61,20 @@ run_pool() {  # name settings first seeds workers cpu-offset pin-flag platform a
 WG=${WG:-0}; W1=${W1:-7}; W2=${W2:-4}
 if [ "$WG" -gt 0 ]; then
   pin=--no-pin; [ "${ACCEL_PIN:-0}" = 1 ] && pin=
-  run_pool accel default "${FIRSTG:-0}" "${SEEDSG:-20}" "$WG" 0 "$pin" \
-    "XLA_PYTHON_CLIENT_MEM_FRACTION=${MEMG:-0.15}" \
+  seeds="--first-seed ${FIRSTG:-0} --seeds ${SEEDSG:-20}"
+  [ -n "${LISTG:-}" ] && seeds="--seed-list $LISTG"
+  run_pool accel default "$seeds" "$WG" 0 "$pin" "$GPU_ENV" \
     "--hypotheses 1024 --points 500 --candidates 4096 --prior-steps 300 ${AG:-}" &
   PIDS="$PIDS $!"
 fi
 if [ -n "${S1:-}" ]; then
-  run_pool "${N1:-pool1}" "$S1" "${FIRST1:-0}" "${SEEDS1:-20}" "$W1" "$WG" "" JAX_PLATFORMS=cpu "${A1:-}" &
+  run_pool "${N1:-pool1}" "$S1" "--first-seed ${FIRST1:-0} --seeds ${SEEDS1:-20}" "$W1" "$WG" "" \
+    JAX_PLATFORMS=cpu "${A1:-}" &
   PIDS="$PIDS $!"
 fi
 if [ -n "${S2:-}" ]; then
-  run_pool "${N2:-pool2}" "$S2" "${FIRST2:-0}" "${SEEDS2:-20}" "$W2" $(( WG + W1 )) "" JAX_PLATFORMS=cpu "${A2:-}" &
+  run_pool "${N2:-pool2}" "$S2" "--first-seed ${FIRST2:-0} --seeds ${SEEDS2:-20}" "$W2" \
+    $(( WG + W1 )) "" JAX_PLATFORMS=cpu "${A2:-}" &
   PIDS="$PIDS $!"
 fi
 # shellcheck disable=SC2086

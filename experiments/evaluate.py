@@ -166,7 +166,7 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--oversample", type=int, default=None, metavar="N",
                     help="draw and build N x A candidates and score the first A valid "
                          "(ActionConfig.oversample; default: nbpe run's)")
-    ap.add_argument("--prior-overlap", choices=("fused", "matmul"), default=None,
+    ap.add_argument("--prior-overlap", choices=("matmul", "fused"), default=None,
                     help="how the prior's exact eq. 1 overlap is computed "
                          "(PriorConfig.overlap_form; default: nbpe run's)")
     ap.add_argument("--push-check", action=argparse.BooleanOptionalAction, default=None,

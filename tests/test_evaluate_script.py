@@ -144,11 +144,11 @@ def test_full_sizes_are_the_cpu_defaults_of_nbpe_run() -> None:
 
 def test_prior_overlap_flag_reaches_the_prior_and_keeps_its_sizes() -> None:
     ev = _load()
-    sizes = ev.sizes_of(ev._parse(["--prior-overlap", "matmul", "--prior-steps", "7"]))
-    assert sizes["prior_overlap"] == "matmul"
+    sizes = ev.sizes_of(ev._parse(["--prior-overlap", "fused", "--prior-steps", "7"]))
+    assert sizes["prior_overlap"] == "fused"
     cfg = ev.config_of(sizes, 0.3).prior_config()
-    assert (cfg.overlap_form, cfg.n_steps) == ("matmul", 7)
-    assert ev.config_of(ev.sizes_of(ev._parse([])), 0.3).prior_config().overlap_form == "fused"
+    assert (cfg.overlap_form, cfg.n_steps) == ("fused", 7)
+    assert ev.config_of(ev.sizes_of(ev._parse([])), 0.3).prior_config().overlap_form == "matmul"
 
 
 def _record(seed: int, tight: dict | None) -> dict:

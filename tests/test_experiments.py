@@ -148,7 +148,8 @@ def test_scale_defaults_span_the_issue_sizes() -> None:
 
 
 @pytest.mark.parametrize("argv", [["--configs", "8"], ["--configs", "0x4"], ["--configs", "ax2"],
-                                  ["--configs", "8x4x2"], ["--repeat", "0"]])
+                                  ["--configs", "8x4x2"], ["--repeat", "0"],
+                                  ["--compare-overlap", "-1"]])
 def test_bench_candidates_flags_rejected(argv: list[str]) -> None:
     with pytest.raises(SystemExit):
         _load("bench_candidates")._parse(argv)
@@ -156,8 +157,8 @@ def test_bench_candidates_flags_rejected(argv: list[str]) -> None:
 
 def test_bench_candidates_configs_parse() -> None:
     args = _load("bench_candidates")._parse(["--configs", "1x1,8X4"])
-    assert args.pairs == [(1, 1), (8, 4)] and args.prior_overlap == "fused"
-    assert _load("bench_candidates")._parse(["--prior-overlap", "matmul"]).prior_overlap == "matmul"
+    assert args.pairs == [(1, 1), (8, 4)] and args.prior_overlap == "matmul"
+    assert _load("bench_candidates")._parse(["--prior-overlap", "fused"]).prior_overlap == "fused"
 
 
 def test_sweep_refuses_a_log_of_other_sizes(tmp_path: pathlib.Path) -> None:

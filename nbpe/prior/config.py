@@ -94,10 +94,12 @@ class PriorConfig:
       explain_grid: lattice nodes per axis of the object-frame distance field of that surface.
       chunk: chains per batch in the refinement and the final scoring (bounds memory).
       overlap_form: how the exact eq. 1 overlap (the final scores, :func:`overlap_score`) is
-        computed: ``"fused"`` (default), one elementwise expression with nested reductions;
-        ``"matmul"``, matrix products of centred points then one reduction, the same score
-        to float32 rounding. An option to time on a GPU, whose compiler spent about 3 min on
-        the fused form's reduction at the accelerator sizes (session 19); not measured there.
+        computed: ``"matmul"`` (default), the squared distances and the normals' dot products
+        as full-precision matrix products of centred points, then one reduction; ``"fused"``,
+        one elementwise expression with the coordinate sums nested in the sum over scene
+        points. The same score to float32 rounding; the default because a GPU's compiler is
+        slow on the fused form's nested reduction at the accelerator sizes (measured in
+        ``experiments/results/evaluate/README.md``, session 20).
     """
 
     n_chains: int = 1024
@@ -140,11 +142,11 @@ class PriorConfig:
     explain_disc: float = 2.0
     explain_grid: int = 64
     chunk: int = 256
-    overlap_form: str = "fused"
+    overlap_form: str = "matmul"
 
     def __post_init__(self) -> None:
-        if self.overlap_form not in ("fused", "matmul"):
-            raise ValueError(f"PriorConfig.overlap_form must be 'fused' or 'matmul', got "
+        if self.overlap_form not in ("matmul", "fused"):
+            raise ValueError(f"PriorConfig.overlap_form must be 'matmul' or 'fused', got "
                              f"{self.overlap_form!r}")
         for name in ("n_chains", "n_steps", "n_model_points", "n_score_points",
                      "n_scene_points", "n_levels", "chunk", "jump_tries", "init_jumps",

@@ -27,7 +27,7 @@ def object_extent_of(points: Array) -> Array:
 
 
 def _log_overlap(world_pts: Array, world_nrm: Array, scene_pts: Array, scene_nrm: Array,
-                 scene_valid: Array, sigma: Array, kappa: Array, form: str = "fused") -> Array:
+                 scene_valid: Array, sigma: Array, kappa: Array, form: str = "matmul") -> Array:
     """Exact log of mean_m phi_B(world_pts[m], world_nrm[m]); ``[M, 3]`` vs ``[N, 3]``.
 
     ``form="fused"``: one elementwise expression reduced over N, so XLA fuses it without
@@ -39,9 +39,12 @@ def _log_overlap(world_pts: Array, world_nrm: Array, scene_pts: Array, scene_nrm
     if form == "matmul":
         centre = jnp.mean(world_pts, axis=0)
         a, b = world_pts - centre, scene_pts - centre
+        # HIGHEST: a GPU's default float32 matmul may round its inputs to TF32 (10-bit
+        # mantissa), ~1e-6 m^2 of error here against sigma^2 ~ 4e-6 m^2.
+        full = jax.lax.Precision.HIGHEST
         d2 = jnp.maximum(jnp.sum(a * a, axis=-1)[:, None] + jnp.sum(b * b, axis=-1)[None, :]
-                         - 2.0 * (a @ b.T), 0.0)
-        dots = world_nrm @ scene_nrm.T
+                         - 2.0 * jnp.matmul(a, b.T, precision=full), 0.0)
+        dots = jnp.matmul(world_nrm, scene_nrm.T, precision=full)
     else:
         d2 = jnp.sum(jnp.square(world_pts[:, None, :] - scene_pts[None, :, :]), axis=-1)
         dots = jnp.sum(world_nrm[:, None, :] * scene_nrm[None, :, :], axis=-1)
