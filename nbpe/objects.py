@@ -326,6 +326,13 @@ SYMMETRY_REL_TOL = 0.01
 """Default :func:`symmetries` tolerance: this fraction of :func:`object_extent` (the enclosing
 sphere's radius), e.g. 0.9 mm for the built-in box."""
 
+SYMMETRY_FEATURE_FACTOR = 5.0
+"""A candidate symmetry is also refused if any surface sample lands farther than this many
+tolerances from the surface (4.5 mm for the built-in box). The mean distance alone passes a
+small feature: a 2 x 1.6 x 1.6 cm knob on a 7 x 10 cm cylinder is 3 % of its surface, and
+the cylinder flipped or turned by 45 deg lands its samples 0.4-0.6 mm from the surface on
+average (under a 0.6 mm tolerance), while the knob's own samples land 1-2 cm off."""
+
 # Angles (rad) a body of revolution must map onto itself under: unrelated to each other and to
 # the n-fold rotations, so a prism with a few sides (or a mesh with few facets) fails some.
 _REVOLUTION_ANGLES = (0.37, 1.18, 2.29, 3.03, 4.41)
@@ -347,7 +354,9 @@ def symmetries(obj: ObjectModel, *, tol: float | None = None) -> Symmetry:
     of inertia onto +-axes, the same 24 for the object-frame axes (the principal axes are
     arbitrary when moments coincide, e.g. a cube), and 2-, 3-, 4-, 5-, 6- and 8-fold rotations
     about each of those axes. A candidate ``S`` is accepted if the mean distance from the
-    surface samples moved by ``S`` (and by ``S^-1``) to the mesh surface is below ``tol``.
+    surface samples moved by ``S`` (and by ``S^-1``) to the mesh surface is below ``tol`` and
+    none of them lands farther than :data:`SYMMETRY_FEATURE_FACTOR` ``* tol`` from it (so a
+    small feature, such as a knob on a cylinder, breaks the symmetries it breaks).
     The object is a body of revolution about axis ``u`` (a candidate axis) if rotations by five
     unrelated angles about ``u`` all pass the same test.
 
@@ -378,7 +387,9 @@ def _symmetries(obj: ObjectModel, tol: float) -> Symmetry:
     pts = np.asarray(pts, np.float64) - center
 
     def residual(rot: Rotation) -> float:
-        """Mean distance (m) of the samples moved by rot and by rot^-1 to the surface."""
+        """Mean distance (m) of the samples moved by rot and by rot^-1 to the surface; ``inf``
+        where one sample lands farther than ``SYMMETRY_FEATURE_FACTOR * tol`` (a feature the
+        rotation does not keep, however small its share of the surface)."""
         worst = 0.0
         for r in (rot, rot.inv()):
             for n in (100, _N_SAMPLES):  # cheap rejection of the many non-symmetries first
@@ -386,6 +397,8 @@ def _symmetries(obj: ObjectModel, tol: float) -> Symmetry:
                 mean = float(np.mean(d))
                 if mean > (3.0 * tol if n < _N_SAMPLES else tol):
                     return mean
+                if float(np.max(d)) > SYMMETRY_FEATURE_FACTOR * tol:
+                    return float("inf")
             worst = max(worst, mean)
         return worst
 

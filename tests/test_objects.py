@@ -305,6 +305,25 @@ def test_plain_cylinder_is_a_revolution_with_an_upside_down_flip(tmp_path):
     assert flip @ sym.axis @ sym.axis == pytest.approx(-1.0, abs=1e-6)
 
 
+def test_a_small_knob_breaks_the_cylinders_symmetries(tmp_path):
+    """A 2 x 1.6 x 1.6 cm knob on a 7 x 10 cm cylinder (3 % of the surface, so the flipped or
+    turned cylinder's samples land under the tolerance from the surface on average): only the
+    identity is left, no axis of revolution."""
+    body = trimesh.creation.cylinder(radius=0.035, height=0.10, sections=48)
+    body.apply_translation([0, 0, 0.05])
+    knob = trimesh.creation.box(extents=[0.02, 0.016, 0.016])
+    knob.apply_translation([0.041, 0, 0.06])
+    path = tmp_path / "knob.stl"
+    trimesh.util.concatenate([body, knob]).export(path)
+    sym = objects.symmetries(load_object(path))
+    assert sym.axis is None and sym.is_trivial
+    np.testing.assert_allclose(sym.quats, [[1, 0, 0, 0]])
+    # Without the knob the same cylinder keeps its axis and its flip.
+    body.export(tmp_path / "plain.stl")
+    plain = objects.symmetries(load_object(tmp_path / "plain.stl"))
+    assert plain.axis is not None and plain.order == 2
+
+
 def test_symmetries_rejects_bad_tolerance():
     with pytest.raises(ValueError, match="tol"):
         objects.symmetries(load_object("box"), tol=0.0)
