@@ -122,7 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     t = time.perf_counter()
     pipe = pipeline.Pipeline.from_scene(scene, cfg, seed=args.seed)
     k_view, k_prior, k_plan, _ = episode.episode_keys(args.seed)
-    state = pipe.observe(pipe.capture(pipe.world.new_data(), key=k_view), key=k_prior)
+    view = pipe.capture(pipe.world.new_data(), key=k_view)
+    state = pipe.observe(view, key=k_prior)
     jax.block_until_ready(state.belief)
     setup_s = time.perf_counter() - t
     w = pipe.world
@@ -131,7 +132,6 @@ def main(argv: list[str] | None = None) -> int:
     # not the prior's program's shape (whose fused form compiles slowly on a GPU).
     overlap_diff, n_finite = None, 0
     if args.compare_overlap:
-        view = pipe.capture(w.new_data(), key=k_view)
         poses = state.belief.poses[:args.compare_overlap]
         scores = {form: np.asarray(prior.score_poses(
             w.surfaces[0], view, poses, key=k_prior,

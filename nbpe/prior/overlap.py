@@ -27,14 +27,15 @@ def object_extent_of(points: Array) -> Array:
 
 
 def _log_overlap(world_pts: Array, world_nrm: Array, scene_pts: Array, scene_nrm: Array,
-                 scene_valid: Array, sigma: Array, kappa: Array, form: str = "matmul") -> Array:
+                 scene_valid: Array, sigma: Array, kappa: Array, form: str) -> Array:
     """Exact log of mean_m phi_B(world_pts[m], world_nrm[m]); ``[M, 3]`` vs ``[N, 3]``.
 
-    ``form="fused"``: one elementwise expression reduced over N, so XLA fuses it without
-    materialising the ``[M, N]`` kernel matrix in the forward pass (the coordinate sums nest
-    inside the sum over N). ``"matmul"``: the squared distances and the normals' dot products
-    as matrix products (``|a|^2 + |b|^2 - 2 a.b`` of points centred on the moved model's
-    mean, so the cancellation error stays ~1e-9 m^2 near the object), then one reduction.
+    ``form`` is ``PriorConfig.overlap_form``. ``"fused"``: one elementwise expression reduced
+    over N, so XLA fuses it without materialising the ``[M, N]`` kernel matrix in the forward
+    pass (the coordinate sums nest inside the sum over N). ``"matmul"``: the squared
+    distances and the normals' dot products as matrix products (``|a|^2 + |b|^2 - 2 a.b`` of
+    points centred on the moved model's mean, so the cancellation error stays ~1e-9 m^2 near
+    the object), then one reduction.
     """
     if form == "matmul":
         centre = jnp.mean(world_pts, axis=0)
