@@ -8,8 +8,9 @@
 #                         (PriorConfig.overlap_form), one unpinned process each, configs
 #                         CONFIGS (1x1), extra args BENCH_ARGS, limit BENCH_LIMIT s (330); no
 #                         compilation cache, so setup_s is the prior's whole compile
-#   WG > 0 (default 0)    eval_pool "accel": the default scene at nbpe run's accelerator sizes
-#                         (H 1024, 500 points, A 4096, 300 prior steps) on the GPU, WG workers
+#   WG > 0 (default 0)    eval_pool "accel": settings SETG (default: the default scene) at nbpe
+#                         run's accelerator sizes (H 1024, 500 points, A 4096, 300 prior
+#                         steps) on the GPU, WG workers
 #                         sharing it, seeds FIRSTG..+SEEDSG-1 (or the list LISTG, "2,3,6"),
 #                         extra evaluate args AG; unpinned unless ACCEL_PIN=1 (a pinned worker
 #                         compiles on one CPU)
@@ -63,7 +64,7 @@ if [ "$WG" -gt 0 ]; then
   pin=--no-pin; [ "${ACCEL_PIN:-0}" = 1 ] && pin=
   seeds="--first-seed ${FIRSTG:-0} --seeds ${SEEDSG:-20}"
   [ -n "${LISTG:-}" ] && seeds="--seed-list $LISTG"
-  run_pool accel default "$seeds" "$WG" 0 "$pin" "$GPU_ENV" \
+  run_pool accel "${SETG:-default}" "$seeds" "$WG" 0 "$pin" "$GPU_ENV" \
     "--hypotheses 1024 --points 500 --candidates 4096 --prior-steps 300 ${AG:-}" &
   PIDS="$PIDS $!"
 fi
