@@ -77,7 +77,7 @@ def pytest_collection_modifyitems(config, items):
 def optimised():
     """XLA's optimisations on for one test that runs long rather than compiles long (the
     prior at the CPU defaults: 41.8 -> 33.6 s for its two tests), restored after it. Measure
-    before using it: the MJX contact rollout, for one, is faster without (38 against 43 s)."""
+    before using it: an MJX contact rollout, for one, was faster without (38 against 43 s)."""
     import jax
 
     if "jax_disable_most_optimizations" not in jax.config.values:

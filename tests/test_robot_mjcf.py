@@ -240,35 +240,43 @@ def test_rigid_variant_of_the_new_robot():
                                robot.hand_posture(p_soft, robot.GRASP, 1.0), rtol=1e-5)
 
 
-def test_plan_with_a_robot_without_poke(tmp_path):
+def test_candidates_of_a_robot_without_poke(tmp_path):
     """A robot without poke equalities plans with the primitives it offers (the configuration
     ``nbpe run --robot`` builds for it: ``robot_file.robot_overrides``, tested above); asking
-    it for a poke is refused. The plan, not a whole run: the run's other stages are the new
-    robot's, run by ``test_run_with_the_new_robot``."""
+    it for a poke is refused. The candidates, not a whole plan: the scorer and the run's other
+    stages are the new robot's, run by ``test_run_with_the_new_robot``."""
+    from nbpe import actions, episode
+    from nbpe import scene as scene_mod
+    from nbpe.occupancy import GridSpec
+
     text = ROBOT.read_text()
     start, end = text.index("<equality>"), text.index("</equality>") + len("</equality>")
     no_poke = tmp_path / "no_poke.xml"
     no_poke.write_text(text[:start] + text[end:])
-    from nbpe import episode
-    from nbpe import scene as scene_mod
-    from nbpe.pipeline import Pipeline
-
     offered = robot_file.robot_overrides(no_poke)
     assert offered["primitives"] == ("spring", "grasp")
-    for primitives, refused in ((offered["primitives"], False), (None, True)):
-        extra = {} if primitives is None else {"primitives": primitives}
-        cfg = episode.auto_config(robot=str(no_poke), **SIZES, **extra)
-        pipe = Pipeline.from_scene(scene_mod.default_scene(), cfg, seed=3)
-        state0 = pipe.observe(pipe.capture(pipe.world.new_data(), key=jax.random.PRNGKey(0)),
-                              key=jax.random.PRNGKey(1))
-        if refused:
-            with pytest.raises(ValueError, match="does not offer"):
-                pipe.plan(state0, key=jax.random.PRNGKey(2))
-            continue
-        plan = pipe.plan(state0, key=jax.random.PRNGKey(2))
-        prims = np.asarray(plan.candidates.primitive)
-        assert set(prims.tolist()) == {robot.SPRING, robot.GRASP}
-        assert np.any(np.asarray(plan.candidates.valid))
+    model = robot.load_robot_model(robot_xml=no_poke,
+                                   base_pose=scene_mod.default_scene().robot_base)
+    geom = robot.RobotGeometry.from_mjmodel(model)
+    params = robot.SynergyParams.from_mjmodel(model)
+    assert geom.description.primitives == ("spring", "grasp")
+    # A mug-sized blob on the table where the default scene's object stands: a certain core,
+    # an uncertain shell around it.
+    spec = GridSpec.from_bounds((-0.1, -0.1, 0.0), (0.1, 0.1, 0.14), 0.02)
+    c = np.asarray(spec.cell_centers())
+    r = np.hypot(c[:, 0], c[:, 1])
+    post = np.where((r < 0.04) & (c[:, 2] < 0.1), 0.9,
+                    np.where((r < 0.07) & (c[:, 2] < 0.12), 0.4, 0.02)).astype(np.float32)
+    measured = np.zeros(spec.num_cells, np.float32)
+    kw = dict(key=jax.random.key(2), n=SIZES["n_candidates"], posterior=post,
+              measured_log_odds=measured, spec=spec)
+    cfg = episode.auto_config(**SIZES, **offered).action_config()
+    acts = actions.sample_candidates(geom, params, config=cfg, **kw)
+    assert set(np.asarray(acts.primitive).tolist()) == {robot.SPRING, robot.GRASP}
+    assert np.any(np.asarray(acts.valid))
+    with pytest.raises(ValueError, match="does not offer"):
+        actions.sample_candidates(geom, params, **kw, config=episode.auto_config(
+            robot=str(no_poke), **SIZES).action_config())
 
 
 RIGID = ROBOT.with_name("arm6_rigid_gripper.xml")
