@@ -282,13 +282,20 @@ def test_candidates_of_a_robot_without_poke(tmp_path):
 RIGID = ROBOT.with_name("arm6_rigid_gripper.xml")
 
 
-def test_position_controlled_gripper(tmp_path):
+def test_position_controlled_gripper():
     """A rigid gripper with a position actuator per finger: described as hand kind
-    ``"position"`` (grasp and poke, no spring), its fingers reach the planned postures in
-    MuJoCo, the fast model counts it rigid, and ``nbpe run --robot`` runs with it."""
+    ``"position"`` (grasp and poke, no spring, the primitives ``nbpe run --robot`` plans with),
+    its fingers reach the planned postures in MuJoCo, the fast model counts it rigid, and the
+    executor drives it: a poke and a grasp onto a box stop on the wrench (a rigid hand's joints
+    do not deflect), a grasp in free space completes with the fingers closing as planned. The
+    whole loop with a robot of the user's own runs in ``test_run_with_the_new_robot``."""
+    from nbpe import actions
+    from nbpe.scene import Scene
+
     desc = robot.describe_file(RIGID)
     assert desc.hand_kind == "position" and desc.primitives == ("grasp", "poke")
     assert desc.hand_actuators == desc.hand_joints == ("finger_a", "finger_b")
+    assert robot_file.robot_overrides(RIGID)["primitives"] == ("grasp", "poke")
     model = robot.load_robot_model(robot_xml=RIGID, fixed_arm=True)
     params = robot.SynergyParams.from_mjmodel(model)
     idx = robot.robot_index(model)
@@ -308,12 +315,40 @@ def test_position_controlled_gripper(tmp_path):
     t = 3
     action = robot.sweep(geom, params, _one_action(geom, t, robot.GRASP))
     assert bool(np.all(np.asarray(action.rigid))) and not np.any(np.asarray(action.compliance))
-    out = tmp_path / "run"
-    assert cli.main(["run", "--robot", str(RIGID), "--out", str(out), "--no-figures",
-                     "--quiet", *RUN_FLAGS]) == 0
-    metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["config"]["primitives"] == ["grasp", "poke"]
-    assert metrics["steps"] and np.all(np.isfinite(metrics["entropy"]))
+    # The executor: the 6 cm box at the origin, the robot at the scene's base.
+    cfg = execute.ExecConfig()
+    world = execute.build_execution_model(Scene(object="box"), robot_xml=RIGID, config=cfg)
+    geom, params = robot.RobotGeometry.from_mjmodel(world), robot.SynergyParams.from_mjmodel(world)
+    rest = mujoco.MjData(world)
+    for _ in range(200):  # let the box settle on the table
+        mujoco.mj_step(world, rest)
+    scenarios = ((robot.POKE, (0.0, 0.0, 0.06)), (robot.GRASP, (0.0, 0.0, 0.0)),
+                 (robot.GRASP, (0.15, 0.0, 0.1)))  # onto the box top, around it, beside it
+    acts = actions.build_actions(
+        geom, params, jnp.asarray([s[0] for s in scenarios]),
+        jnp.asarray([s[1] for s in scenarios], jnp.float32),
+        jnp.tile(jnp.float32([0, 0, -1]), (3, 1)),
+        jnp.float32([-np.pi, np.pi / 2, np.pi / 2]),
+        config=actions.ActionConfig(n_waypoints=8, standoff=0.04, through=0.03,
+                                    primitives=desc.primitives))
+    assert bool(jnp.all(acts.valid))
+    results = []
+    for i in range(len(scenarios)):
+        data = mujoco.MjData(world)
+        data.qpos[:] = rest.qpos
+        mujoco.mj_forward(world, data)
+        results.append(execute.execute_action(world, data, geom, params,
+                                              jax.tree.map(lambda x, i=i: x[i], acts), config=cfg))
+    for r in results[:2]:
+        assert r.reason == "wrench" and r.contact[:r.stop_time + 1].any()
+        assert np.nanmax(r.joint_offset) < cfg.q_thres
+        assert r.displacement_pos < 0.005
+    free = results[2]
+    assert free.reason == "completed" and not free.contact.any()
+    planned = np.asarray([robot.hand_posture(params, robot.GRASP, float(s))
+                          for s in np.asarray(acts.sigma[2])])
+    assert np.all(np.diff(free.q_hand, axis=0) >= -1e-3)  # the fingers close as planned ...
+    assert np.all(free.q_hand[-1] > planned[-2]) and np.all(free.q_hand[-1] <= planned[-1] + 0.01)
     with pytest.raises(ValueError, match="MJX rollouts support synergy hands only"):
         from nbpe import scene as scene_mod
 
