@@ -11,6 +11,33 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 # runs a test starts in a subprocess compile the same way.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
+
+def _legacy_cpu_emitters() -> None:
+    """XLA's CPU code generation without its fusion emitters, for the suite on jaxlib 0.10.
+
+    A tiny ``nbpe run`` compiled its 291 programs in 17.1 s instead of 34.9 s with them off
+    (65.1 against 35.5 s with the optimisations on), its results equal to 1e-5; but at the CPU
+    defaults a planning step then ran 11.2 s against 7.3 s, so ``nbpe run`` keeps XLA's default
+    and only the compile-bound suite switches. An ``XLA_FLAGS`` entry (it must be there before
+    the backend starts, for the suite's processes and the ones it starts), so only where the
+    tests run on the CPU and on the jaxlib it was measured on: a later jaxlib may not know the
+    flag, and an unknown ``XLA_FLAGS`` entry aborts the process (jaxlib 0.11 does so on a GPU
+    machine). ``XLA_FLAGS`` naming the flag already is left as it is."""
+    from importlib import metadata
+
+    if os.environ.get("JAX_PLATFORMS") != "cpu":
+        return
+    try:
+        major_minor = tuple(int(x) for x in metadata.version("jaxlib").split(".")[:2])
+    except (metadata.PackageNotFoundError, ValueError):
+        return
+    flags = os.environ.get("XLA_FLAGS", "")
+    if major_minor == (0, 10) and "xla_cpu_use_fusion_emitters" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_cpu_use_fusion_emitters=false".strip()
+
+
+_legacy_cpu_emitters()
+
 from nbpe.compile_cache import compile_cache_environ, enable_compile_cache  # noqa: E402
 
 # No persistent compilation cache unless NBPE_JAX_CACHE names a folder: on this suite jaxlib
