@@ -267,15 +267,16 @@ def execute_action(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeomet
     stopping rule too: a stop there is reported as a stop at waypoint 0, and the arrays keep
     the action's own ``T`` waypoints.
     """
-    check_action(action_one, len(model_addresses(model, config).idx.arm_qpos))
-    lead = _lead_in(model, data, params, action_one, config) if config.lead_in > 0 else 0
-    if refuse_blocked and _start_penetrates(model, data, params, action_one, lead, config):
+    lay = model_addresses(model, config)  # once: the helpers below take it
+    check_action(action_one, len(lay.idx.arm_qpos))
+    lead = _lead_in(model, data, params, action_one, lay, config) if config.lead_in > 0 else 0
+    if refuse_blocked and _start_penetrates(model, data, params, action_one, lead, lay, config):
         raise StartBlocked("the robot's start of this action penetrates an object (every "
                            f"lead-in start up to {config.lead_in} segments tried)")
     if lead == 0:
-        return _execute(model, data, geom, params, action_one, config, key)
+        return _execute(model, data, geom, params, action_one, lay, config, key)
     return _without_lead_in(_execute(model, data, geom, params, _extended(action_one, lead),
-                                     config, key), lead)
+                                     lay, config, key), lead)
 
 
 def _extended(action_one: Actions, lead: int) -> Actions:
@@ -297,10 +298,10 @@ def _extended(action_one: Actions, lead: int) -> Actions:
 
 
 def _start_penetrates(model: mujoco.MjModel, data: mujoco.MjData, params: SynergyParams,
-                      action_one: Actions, lead: int, config: ExecConfig) -> bool:
+                      action_one: Actions, lead: int, lay: ModelAddresses,
+                      config: ExecConfig) -> bool:
     """Whether placing the robot at the start of ``action_one`` extended by ``lead`` segments
     penetrates an object (checked on a scratch copy of ``data``)."""
-    lay = model_addresses(model, config)
     scratch = mujoco.MjData(model)
     mujoco.mj_copyData(scratch, model, data)
     _place(model, scratch, lay, _start_plan(params, action_one, lead, lay, config))
@@ -323,10 +324,9 @@ def _start_plan(params: SynergyParams, action_one: Actions, lead: int, lay: Mode
 
 
 def _lead_in(model: mujoco.MjModel, data: mujoco.MjData, params: SynergyParams,
-             action_one: Actions, config: ExecConfig) -> int:
+             action_one: Actions, lay: ModelAddresses, config: ExecConfig) -> int:
     """Segments to start before waypoint 0: 0 if placing the robot there is contact-free,
     else the fewest (up to ``config.lead_in``) whose start is; ``config.lead_in`` if none."""
-    lay = model_addresses(model, config)
     scratch = mujoco.MjData(model)
     for lead in range(config.lead_in + 1):
         mujoco.mj_copyData(scratch, model, data)
@@ -360,10 +360,10 @@ def _without_lead_in(r: ExecutionResult, lead: int) -> ExecutionResult:
 
 
 def _execute(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeometry,
-             params: SynergyParams, action_one: Actions, config: ExecConfig,
-             key: Array | None) -> ExecutionResult:
-    """:func:`execute_action` of ``action_one`` as it is (no lead-in)."""
-    lay = model_addresses(model, config)
+             params: SynergyParams, action_one: Actions, lay: ModelAddresses,
+             config: ExecConfig, key: Array | None) -> ExecutionResult:
+    """:func:`execute_action` of ``action_one`` as it is (no lead-in); ``lay`` is
+    ``model_addresses(model, config)``."""
     n_arm, n_hand = len(lay.idx.arm_qpos), len(lay.idx.hand_qpos)
     t_n = check_action(action_one, n_arm)
     if config.noisy and key is None:
