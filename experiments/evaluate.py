@@ -166,6 +166,10 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--oversample", type=int, default=None, metavar="N",
                     help="draw and build N x A candidates and score the first A valid "
                          "(ActionConfig.oversample; default: nbpe run's)")
+    ap.add_argument("--contrast-fraction", type=float, default=None, metavar="F",
+                    help="draw this fraction of the aimed targets from where the belief's "
+                         "heaviest mode and the rest disagree (ActionConfig.contrast_fraction; "
+                         "default: nbpe run's)")
     ap.add_argument("--prior-overlap", choices=("matmul", "fused"), default=None,
                     help="how the prior's exact eq. 1 overlap is computed "
                          "(PriorConfig.overlap_form; default: nbpe run's)")
@@ -259,7 +263,8 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
                  "sphere_margin", "free_space_margin", "free_space_test", "planner", "refine",
                  "spread_stop", "physics_check", "check_stops", "check_unchecked", "check_sigma",
                  "check_neighbours", "physics_planning", "sdf_planning", "push_check",
-                 "relocalise", "estimator", "sweep_directions", "oversample", "prior_overlap",
+                 "relocalise", "estimator", "sweep_directions", "oversample",
+                 "contrast_fraction", "prior_overlap",
                  "gentle", "turn_search", "rest", "rest_hypotheses"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)
@@ -332,11 +337,12 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
         if n < 0:
             raise SystemExit(f"--sdf-planning must be >= 0, got {n}")
         switches["sdf_planning"] = sdf.SdfPlanning(candidates=n) if n else None
-    if {"sweep_directions", "oversample"} & set(opts):
+    if {"sweep_directions", "oversample", "contrast_fraction"} & set(opts):
         acts = episode.EpisodeConfig().actions
-        for name in ("sweep_directions", "oversample"):
+        for name, kind in (("sweep_directions", int), ("oversample", int),
+                           ("contrast_fraction", float)):
             if name in opts:
-                acts = dataclasses.replace(acts, **{name: int(opts.pop(name))})
+                acts = dataclasses.replace(acts, **{name: kind(opts.pop(name))})
         switches["actions"] = acts
     if "prior_overlap" in opts:
         switches["prior"] = dataclasses.replace(episode.EpisodeConfig().prior,
@@ -379,6 +385,33 @@ def _true_mass(poses: np.ndarray, log_w: np.ndarray, true_pose: np.ndarray, *,
     rot = np.degrees(2.0 * np.arccos(np.clip(np.abs(q @ qt), 0.0, 1.0)))
     near = (pos < max_pos) & (rot < max_rot_deg)
     return float(np.sum(np.where(near, w, 0.0)))
+
+
+# Rotation-error bins (deg) of :func:`weight_by_error`: at the truth, the mode's width, another
+# turn or handle angle, and the object turned over.
+ERROR_BINS_DEG = (5.0, 15.0, 45.0, 135.0)
+
+
+def weight_by_error(poses: np.ndarray, log_w: np.ndarray, true_pose: np.ndarray,
+                    symmetry: Any) -> dict[str, Any]:
+    """Where a belief's weight lies against the true pose, modulo the object's symmetries: the
+    weight in each rotation-error bin (``ERROR_BINS_DEG``: 0-5, 5-15, 15-45, 45-135, 135-180
+    deg) and the weight more than 1 cm off at the centroid. Why: a weighted pose spread that
+    stays wide says that some weight is far from the mode, not whether it sits at another
+    handle angle, upside down or just beside the truth."""
+    import jax.numpy as jnp
+
+    from nbpe import se3
+
+    w = np.exp(np.asarray(log_w, np.float64))
+    pos, rot = se3.pose_error_sym(jnp.asarray(true_pose, jnp.float32)[None],
+                                  jnp.asarray(poses, jnp.float32), symmetry)
+    rot = np.degrees(np.asarray(rot, np.float64))
+    edges = (0.0, *ERROR_BINS_DEG, np.inf)
+    return {"rotation_bins_deg": list(ERROR_BINS_DEG),
+            "by_rotation": [float(np.sum(w[(rot >= lo) & (rot < hi)]))
+                            for lo, hi in zip(edges[:-1], edges[1:], strict=True)],
+            "position_over_1cm": float(np.sum(w[np.asarray(pos) > 0.01]))}
 
 
 def tilt_error_deg(estimate: np.ndarray, true_pose: np.ndarray) -> float:
@@ -431,6 +464,9 @@ def evaluation_record(result: Any) -> dict[str, Any]:
     k_tight = actions_to_success(rec["position_error"], rec["rotation_error_deg"],
                                  max_pos=TIGHT_POSITION, max_rot_deg=TIGHT_ROTATION_DEG)
     final = result.snapshots[-1]
+    from nbpe import objects
+
+    symmetry = objects.symmetries(result.scene.load_objects()[0])
     crit = cfg.spread_stop
     spread_met = crit is not None and final.position_spread < crit.position \
         and final.rotation_spread_deg < crit.rotation_deg
@@ -478,6 +514,9 @@ def evaluation_record(result: Any) -> dict[str, Any]:
         "true_mass": mass,
         "true_mass_initial": mass[0],
         "true_mass_final": mass[-1],
+        "weight_by_error_initial": weight_by_error(result.snapshots[0].poses,
+                                                   result.snapshots[0].log_w, true, symmetry),
+        "weight_by_error_final": weight_by_error(final.poses, final.log_w, true, symmetry),
         "entropy_initial": rec["entropy"][0],
         "ess_initial": result.snapshots[0].ess,
         "success": float(result.solved() and len(result.steps) <= cfg.max_actions),
