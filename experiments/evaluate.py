@@ -166,10 +166,6 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--oversample", type=int, default=None, metavar="N",
                     help="draw and build N x A candidates and score the first A valid "
                          "(ActionConfig.oversample; default: nbpe run's)")
-    ap.add_argument("--contrast-fraction", type=float, default=None, metavar="F",
-                    help="draw this fraction of the aimed targets from where the belief's "
-                         "heaviest mode and the rest disagree (ActionConfig.contrast_fraction; "
-                         "default: nbpe run's)")
     ap.add_argument("--prior-overlap", choices=("matmul", "fused"), default=None,
                     help="how the prior's exact eq. 1 overlap is computed "
                          "(PriorConfig.overlap_form; default: nbpe run's)")
@@ -263,8 +259,7 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
                  "sphere_margin", "free_space_margin", "free_space_test", "planner", "refine",
                  "spread_stop", "physics_check", "check_stops", "check_unchecked", "check_sigma",
                  "check_neighbours", "physics_planning", "sdf_planning", "push_check",
-                 "relocalise", "estimator", "sweep_directions", "oversample",
-                 "contrast_fraction", "prior_overlap",
+                 "relocalise", "estimator", "sweep_directions", "oversample", "prior_overlap",
                  "gentle", "turn_search", "rest", "rest_hypotheses"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)
@@ -337,12 +332,11 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
         if n < 0:
             raise SystemExit(f"--sdf-planning must be >= 0, got {n}")
         switches["sdf_planning"] = sdf.SdfPlanning(candidates=n) if n else None
-    if {"sweep_directions", "oversample", "contrast_fraction"} & set(opts):
+    if {"sweep_directions", "oversample"} & set(opts):
         acts = episode.EpisodeConfig().actions
-        for name, kind in (("sweep_directions", int), ("oversample", int),
-                           ("contrast_fraction", float)):
+        for name in ("sweep_directions", "oversample"):
             if name in opts:
-                acts = dataclasses.replace(acts, **{name: kind(opts.pop(name))})
+                acts = dataclasses.replace(acts, **{name: int(opts.pop(name))})
         switches["actions"] = acts
     if "prior_overlap" in opts:
         switches["prior"] = dataclasses.replace(episode.EpisodeConfig().prior,

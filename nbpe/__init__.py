@@ -56,8 +56,8 @@ _EXPORTS: dict[str, str] = {
         "nbpe.belief": (
             "Belief", "BeliefCollapsed", "OccupancyEvidence", "PoseSpread", "SpreadCriterion",
             "best_pose", "cell_table", "check_belief", "densest_pose", "effective_sample_size",
-            "entropy", "make_belief", "mass_within", "mean_pose", "mode_contrast",
-            "mode_mean_pose", "occupancy_log_ratio", "occupancy_posterior", "pose_spread", "prune",
+            "entropy", "make_belief", "mass_within", "mean_pose", "mode_mean_pose",
+            "occupancy_log_ratio", "occupancy_posterior", "pose_spread", "prune",
             "reweight_by_occupancy",
         ),
         "nbpe.checked_evidence": (

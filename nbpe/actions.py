@@ -59,13 +59,6 @@ class ActionConfig:
         the occupancy posterior (where hypotheses disagree); the rest are uniform over cells
         with posterior >= ``region_threshold`` (all cells if there are none).
       region_threshold: posterior level of the "occupied-ish" region for uniform targets.
-      contrast_fraction: of the aimed targets, the fraction drawn with probability
-        proportional to the mode contrast (``nbpe.belief.mode_contrast``: where the belief's
-        heaviest mode and its other hypotheses disagree) instead of p (1 - p), when the
-        sampler is given one. Why: p (1 - p) is largest along the surface that near-duplicate
-        particles share, so its targets rarely reach the small feature that tells two distant
-        modes apart (the knob cylinder's knob against the cylinder upside down). 0: p (1 - p)
-        only.
       min_elevation: smallest angle (rad) of the direction from target to pre-action pose above
         the horizontal.
       ik_iters_first: IK iterations for the pre-action pose (from ``robot.ready_posture``).
@@ -111,7 +104,6 @@ class ActionConfig:
     primitives: tuple[str, ...] = PRIMITIVES
     aim_fraction: float = 0.75
     region_threshold: float = 0.5
-    contrast_fraction: float = 0.0
     min_elevation: float = 0.2
     ik_iters_first: int = 40
     ik_iters: int = 5
@@ -137,9 +129,6 @@ class ActionConfig:
         if not 0 <= self.aim_fraction <= 1:
             raise ValueError(f"ActionConfig.aim_fraction must lie in [0, 1], got "
                              f"{self.aim_fraction}")
-        if not 0 <= self.contrast_fraction <= 1:
-            raise ValueError(f"ActionConfig.contrast_fraction must lie in [0, 1], got "
-                             f"{self.contrast_fraction}")
         if not 0 <= self.min_elevation < math.pi / 2:
             raise ValueError(f"ActionConfig.min_elevation must lie in [0, pi/2), got "
                              f"{self.min_elevation}")
@@ -344,7 +333,6 @@ def _path_config(config: ActionConfig) -> ActionConfig:
     d = ActionConfig()
     return dataclasses.replace(config, primitives=d.primitives, aim_fraction=d.aim_fraction,
                                region_threshold=d.region_threshold,
-                               contrast_fraction=d.contrast_fraction,
                                min_elevation=d.min_elevation,
                                sweep_directions=d.sweep_directions, oversample=d.oversample)
 
@@ -405,9 +393,8 @@ def _sample_cells(key: Array, weights: Array, n: int) -> Array:
 
 
 def _sample_targets(key: Array, posterior: Array, spec: GridSpec, n: int,
-                    config: ActionConfig, contrast: Array | None = None) -> Array:
-    """``[n, 3]`` world target points inside sampled cells (aimed, by the disagreement or by
-    the mode ``contrast [G]``, or uniform)."""
+                    config: ActionConfig) -> Array:
+    """``[n, 3]`` world target points inside sampled cells (aimed or uniform)."""
     k_aim, k_uni, k_mix, k_jit = jax.random.split(key, 4)
     p = jnp.clip(posterior, 0.0, 1.0)
     disagreement = p * (1.0 - p)
@@ -416,12 +403,6 @@ def _sample_targets(key: Array, posterior: Array, spec: GridSpec, n: int,
     region = (p >= config.region_threshold).astype(jnp.float32)
     region = jnp.where(jnp.sum(region) > 0, region, 1.0)
     aimed = _sample_cells(k_aim, disagreement, n)
-    if contrast is not None and config.contrast_fraction > 0:
-        k_aim, k_con, k_which = jax.random.split(k_aim, 3)
-        # No contrast (one mode holds all the weight): those targets follow p (1 - p).
-        contrast = jnp.where(jnp.sum(contrast) > 0, contrast, disagreement)
-        by_contrast = jax.random.uniform(k_which, (n,)) < config.contrast_fraction
-        aimed = jnp.where(by_contrast, _sample_cells(k_con, contrast, n), aimed)
     uniform = _sample_cells(k_uni, region, n)
     cells = jnp.where(jax.random.uniform(k_mix, (n,)) < config.aim_fraction, aimed, uniform)
     corner = spec.cell_center(spec.unravel(cells)) - 0.5 * spec.cell
@@ -518,14 +499,14 @@ def _pick_sweeps(key, geom, tools, local, posterior, primitive, target, *, spec,
 
 
 @partial(jax.jit, static_argnames=("n", "spec", "config"))
-def _sample_parameters(key, geom, tools, local, posterior, contrast, *, n, spec, config):
+def _sample_parameters(key, geom, tools, local, posterior, *, n, spec, config):
     """``primitive [n]``, ``aim [n, 3]`` (the hand-frame point carried through the target),
     ``target [n, 3]``, ``approach [n, 3]``, ``roll [n]``; ``tools``, ``local``:
-    :func:`_hand_points`; ``contrast``: ``[G]`` or None."""
+    :func:`_hand_points`."""
     k_t, k_a, k_r = jax.random.split(key, 3)
     enabled = jnp.asarray([primitive_id(p) for p in config.primitives], jnp.int32)
     primitive = enabled[jnp.arange(n) % enabled.shape[0]]
-    target = _sample_targets(k_t, posterior, spec, n, config, contrast)
+    target = _sample_targets(k_t, posterior, spec, n, config)
     if config.sweep_directions == 1:
         approach = _sample_approach(k_a, n, config.min_elevation)
         roll = jax.random.uniform(k_r, (n,), minval=-math.pi, maxval=math.pi)
@@ -537,8 +518,7 @@ def _sample_parameters(key, geom, tools, local, posterior, contrast, *, n, spec,
 
 def sample_candidates(geom: RobotGeometry, params: SynergyParams, *, key: Array, n: int,
                       posterior: Array, measured_log_odds: Array, spec: GridSpec,
-                      config: ActionConfig = ActionConfig(), contrast: Array | None = None
-                      ) -> Actions:
+                      config: ActionConfig = ActionConfig()) -> Actions:
     """``n`` candidate actions around the belief's occupancy posterior (static ``A = n``).
 
     Primitives cycle through ``config.primitives``; targets are cells drawn ∝ p (1 - p) of
@@ -552,9 +532,6 @@ def sample_candidates(geom: RobotGeometry, params: SynergyParams, *, key: Array,
       posterior: ``[G]`` occupancy posterior p(m_j = 1 | z) (eq. 4).
       measured_log_odds: ``[G]`` log-odds of the camera measurements alone.
       spec: the grid.
-      config: the primitives and the sampler (:class:`ActionConfig`).
-      contrast: optional ``[G]`` mode contrast (``nbpe.belief.mode_contrast``), from which
-        ``config.contrast_fraction`` of the aimed targets are drawn.
     Returns: :class:`nbpe.types.Actions`; ``valid`` = IK within 1 mm / 1 deg at every waypoint,
       joints within limits, and at the pre-action pose no sphere below the table (and no arm
       link point) and no sphere in a cell seen occupied.
@@ -568,16 +545,12 @@ def sample_candidates(geom: RobotGeometry, params: SynergyParams, *, key: Array,
                          "nbpe_primitives decide)")
     posterior = _check_grid("posterior", posterior, spec)
     measured_log_odds = _check_grid("measured_log_odds", measured_log_odds, spec)
-    if contrast is not None:
-        contrast = _check_grid("contrast", contrast, spec)
-        if config.contrast_fraction == 0:
-            contrast = None  # not read: the program without it
     # Two jitted stages (sampling, then the paths) rather than one: build_actions with the
     # same sizes reuses the compiled paths.
     drawn = n * config.oversample
     tools, local = _hand_points(geom, params, grasp_depth=config.grasp_depth)
     primitive, aim, target, approach, roll = _sample_parameters(
-        key, geom, tools, local, posterior, contrast, n=drawn, spec=spec, config=config)
+        key, geom, tools, local, posterior, n=drawn, spec=spec, config=config)
     cands = _build(geom, params, primitive, aim, target, approach, roll, measured_log_odds,
                    config=_path_config(config), spec=spec)
     return cands if drawn == n else _first_valid(cands, n=n)

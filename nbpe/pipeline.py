@@ -517,13 +517,10 @@ class Pipeline:
         """``[A, ...]`` candidate actions aimed where the belief's hypotheses disagree."""
         w = self.world
         post = belief_mod.occupancy_posterior(belief, log_odds)
-        acfg = self.config.action_config()
-        contrast = (belief_mod.mode_contrast(belief, log_odds, w.symmetries[0])
-                    if acfg.contrast_fraction > 0 else None)
         return actions_mod.sample_candidates(
             w.geom, w.params, key=key, n=self.config.n_candidates if n is None else n,
-            posterior=post, measured_log_odds=log_odds, spec=w.spec, config=acfg,
-            contrast=contrast)
+            posterior=post, measured_log_odds=log_odds, spec=w.spec,
+            config=self.config.action_config())
 
     def score(self, belief: Belief, log_odds: Array, candidates: Actions) -> gain.GainResult:
         """Eqs. 8-19 for every candidate (one compiled, chunked call)."""

@@ -122,6 +122,36 @@ def test_true_mass_counts_weight_within_the_bounds() -> None:
     assert got == pytest.approx(0.1 + 0.2 + 0.25)
 
 
+def test_weight_by_error_bins_the_weight_by_its_rotation_error_modulo_symmetries() -> None:
+    from scipy.spatial.transform import Rotation
+
+    from nbpe import se3
+
+    ev = _load()
+
+    def pose(deg: float, axis: str = "z", shift: float = 0.0) -> list[float]:
+        x, y, z, w = Rotation.from_euler(axis, deg, degrees=True).as_quat()
+        return [shift, 0.0, 0.0, w, x, y, z]
+
+    poses = np.array([pose(2), pose(10), pose(30), pose(90, "x"), pose(170, "y"),
+                      pose(0, shift=0.02), pose(180)], np.float64)
+    w = np.array([0.3, 0.1, 0.05, 0.15, 0.2, 0.12, 0.08])
+    truth = np.array(pose(0))
+    none = se3.Symmetry(quats=np.array([[1.0, 0, 0, 0]]), axis=None, center=(0.0, 0.0, 0.0))
+    got = ev.weight_by_error(poses, np.log(w), truth, none)
+    # 0-5, 5-15, 15-45, 45-135, 135-180 deg; the shifted identity counts at 0 deg and > 1 cm.
+    assert got["by_rotation"] == pytest.approx([0.3 + 0.12, 0.1, 0.05, 0.15, 0.2 + 0.08])
+    assert got["position_over_1cm"] == pytest.approx(0.12)
+    assert sum(got["by_rotation"]) == pytest.approx(1.0)
+    # A half turn about z as a symmetry: the 180 deg hypothesis is the truth again, and the
+    # 170 deg turn about y stays far (10 deg from no copy of the truth).
+    half = se3.Symmetry(quats=np.array([[1.0, 0, 0, 0], [0.0, 0, 0, 1]]), axis=None,
+                        center=(0.0, 0.0, 0.0))
+    got = ev.weight_by_error(poses, np.log(w), truth, half)
+    assert got["by_rotation"][0] == pytest.approx(0.3 + 0.12 + 0.08)
+    assert got["by_rotation"][4] == pytest.approx(0.2)
+
+
 @pytest.mark.parametrize("argv", [["--seeds", "0"], ["--first-seed", "-1"],
                                   ["--hypotheses", "0"], ["--entropy-threshold", "-1"],
                                   ["--contact-window", "-1"], ["--collision-scale", "1.5"],

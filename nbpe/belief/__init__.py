@@ -10,8 +10,7 @@ belief whose weights all vanish comes back with ``log_w`` all ``-inf``, and
 
 Modules: ``particles`` (the belief, its weights, entropy, ESS, pruning), ``evidence`` (the
 occupancy grid's evidence, eqs. 2-3), ``cells`` (occupancy posterior and cell tables,
-eqs. 4-7), ``spread`` (pose spread modulo symmetries, :class:`SpreadCriterion`, the heaviest
-mode and its contrast with the rest).
+eqs. 4-7), ``spread`` (pose spread modulo symmetries, :class:`SpreadCriterion`).
 """
 
 from nbpe.belief.cells import CellTable, cell_table, hypotheses_of, normals_of, occupancy_posterior
@@ -33,7 +32,6 @@ from nbpe.belief.spread import (
     SpreadCriterion,
     densest_pose,
     mass_within,
-    mode_contrast,
     mode_mean_pose,
     pose_spread,
 )
@@ -42,7 +40,6 @@ __all__ = [
     "Belief", "BeliefCollapsed", "CellTable", "OccupancyEvidence", "PoseSpread",
     "SpreadCriterion", "best_pose", "cell_table", "check_belief", "densest_pose",
     "effective_sample_size", "entropy", "hypotheses_of", "log_normalize", "make_belief",
-    "mass_within", "mean_pose", "mode_contrast", "mode_mean_pose", "normals_of",
-    "occupancy_log_ratio", "occupancy_posterior", "pose_spread", "prune",
-    "reweight_by_occupancy",
+    "mass_within", "mean_pose", "mode_mean_pose", "normals_of", "occupancy_log_ratio",
+    "occupancy_posterior", "pose_spread", "prune", "reweight_by_occupancy",
 ]

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nbpe import se3
-from nbpe.belief.particles import Belief, _check_grid, _weights
+from nbpe.belief.particles import Belief, _weights
 from nbpe.types import pytree_dataclass
 
 Array = jax.Array
@@ -250,52 +250,3 @@ def mode_mean_pose(belief: Belief, symmetry: se3.Symmetry, *, position: float = 
     particle. ``[7]``.
     """
     return _mode_mean(*_ball_args("mode_mean_pose", belief, symmetry, position, rotation_deg))
-
-
-@jax.jit
-def _mode_contrast(log_odds: Array, cells: Array, *args: Array) -> Array:
-    i, _, close, w, _, _ = _heaviest_ball(*args)
-    g = log_odds.shape[0]
-    near = close[i]
-    w_far = jnp.sum(jnp.where(near, 0.0, w))
-    idx = jnp.where((cells >= 0) & (cells < g), cells, g).reshape(-1)
-
-    def covered(part):  # [G]: the part's weight (renormalised) on hypotheses covering a cell
-        wp = jnp.where(part, w, 0.0)
-        wp = wp / jnp.maximum(jnp.sum(wp), 1e-30)
-        wv = jnp.broadcast_to(wp[:, None], cells.shape).reshape(-1)
-        return jnp.clip(jnp.zeros((g,), jnp.float32).at[idx].add(wv, mode="drop"), 0.0, 1.0)
-
-    m_near, m_far = covered(near), covered(~near)
-    unknown = 1.0 - jax.nn.sigmoid(log_odds)  # eq. 4: p = p_j + (1 - p_j) m
-    # A belief with no weight outside the mode has nothing to contrast: zero everywhere.
-    return jnp.where(w_far > 0, w_far * unknown * (m_near * (1.0 - m_far)
-                                                   + m_far * (1.0 - m_near)), 0.0)
-
-
-def mode_contrast(belief: Belief, log_odds: Array, symmetry: se3.Symmetry, *,
-                  position: float = 0.01, rotation_deg: float = 15.0) -> Array:
-    """Where the belief's heaviest mode and the rest of it disagree about occupancy. ``[G]``.
-
-    The mode is the hypotheses within ``position`` (m, at the centroid) and ``rotation_deg``
-    of the hypothesis whose such ball holds the most weight, modulo ``symmetry`` (as
-    :func:`mode_mean_pose`); the rest is every other live hypothesis. With ``m_mode`` and
-    ``m_rest`` each part's weight (renormalised within it) on the hypotheses whose footprint
-    covers cell ``j`` (eq. 5's sum), ``p_j`` the measured occupancy and ``w_rest`` the rest's
-    weight, cell ``j`` scores ``w_rest (1 - p_j) (m_mode (1 - m_rest) + m_rest (1 -
-    m_mode))``: the probability that the two parts disagree about the object there (eq. 4:
-    the hypotheses decide a cell's occupancy only where the camera did not), scaled by how much
-    weight the rest holds (0 everywhere when it holds none).
-
-    Why: the disagreement ``p (1 - p)`` of the whole belief is largest along the surface its
-    near-duplicate particles share (a millimetre apart, they disagree about every boundary
-    cell), so targets drawn from it rarely reach the small feature that tells two distant
-    modes apart (the knob cylinder: the knob at its place on the hidden side against the
-    cylinder upside down, the knob 2 cm lower). This grid is near zero where every mode has
-    the same surface and large exactly there.
-    """
-    if not isinstance(belief, Belief):
-        raise ValueError(f"mode_contrast: belief must be a Belief, got {type(belief).__name__}")
-    _check_grid(belief, log_odds, "mode_contrast")
-    args = _ball_args("mode_contrast", belief, symmetry, position, rotation_deg)
-    return _mode_contrast(jnp.asarray(log_odds, jnp.float32), belief.cells, *args)

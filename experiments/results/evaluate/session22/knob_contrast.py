@@ -4,6 +4,10 @@ heaviest mode, and the best expected gains of the valid candidates when a fracti
 aimed targets is drawn from ``nbpe.belief.mode_contrast`` (0: the default sampler).
 
     python experiments/results/evaluate/session22/knob_contrast.py [SETTING] [SEED ...] > LOG
+
+Ran at 459446f (``git show 459446f:nbpe/belief/spread.py`` for ``mode_contrast``); the option
+was removed after the evaluation in ``compare_contrast.log`` (it did not help), so this script
+needs that commit's library.
 """
 
 import dataclasses
