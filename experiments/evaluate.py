@@ -62,6 +62,9 @@ SETTINGS: dict[str, dict[str, Any]] = {
     "knob_visible": dict(own="knob_cylinder", occlusion="none"),
     "thin_plate": dict(own="thin_plate", occlusion="half"),
     "tall_bottle": dict(own="tall_bottle", occlusion="full"),
+    "notched_box_hidden": dict(own="notched_box", occlusion="full"),
+    "d_puck_hidden": dict(own="d_puck", occlusion="full"),
+    "l_bracket": dict(own="l_bracket", occlusion="half"),
 }
 
 # Tight success (the mission's bounds) beside the loose one of ``EpisodeConfig``.

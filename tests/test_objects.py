@@ -1,6 +1,7 @@
 """Object models: built-in assets, user-mesh validation, surface sampling, scaled model."""
 
 import logging
+import pathlib
 
 import jax
 import numpy as np
@@ -322,6 +323,23 @@ def test_a_small_knob_breaks_the_cylinders_symmetries(tmp_path):
     body.export(tmp_path / "plain.stl")
     plain = objects.symmetries(load_object(tmp_path / "plain.stl"))
     assert plain.axis is not None and plain.order == 2
+
+
+EVAL_MESHES = pathlib.Path(__file__).resolve().parents[1] / "assets" / "objects" / "eval"
+
+
+@pytest.mark.parametrize(("name", "order"), [("notched_box", 1), ("d_puck", 2),
+                                             ("l_bracket", 1), ("knob_cylinder", 1)])
+def test_evaluation_objects_keep_only_the_symmetries_their_feature_leaves(name, order):
+    """The evaluation's own objects (experiments/eval_objects.py): each small feature breaks
+    the body's symmetries. The notch leaves the box none of its four; the flat leaves the disc
+    no axis, only its upside-down flip about the flat's direction (+x)."""
+    sym = objects.symmetries(load_object(EVAL_MESHES / f"{name}.stl"))
+    assert sym.axis is None and sym.order == order
+    if order == 2:
+        flip = _matrices(sym)[1]
+        np.testing.assert_allclose(flip @ [1.0, 0, 0], [1.0, 0, 0], atol=1e-6)
+        np.testing.assert_allclose(flip @ [0, 0, 1.0], [0, 0, -1.0], atol=1e-6)
 
 
 def test_symmetries_rejects_bad_tolerance():
