@@ -21,8 +21,10 @@
 #                         FIRST2, SEEDS2, W2, A2 after them); names N1, N2
 # Every pool runs the loop's defaults plus its args; no trial starts after DEADLINE s (380); a
 # later call with the same /tmp/r resumes (finished trials are kept). The pools share the
-# persistent compilation cache /tmp/jaxcache. Session 19 ran this script's first form (git
-# show 09a6f94:experiments/results/evaluate/session19/device_eval.sh).
+# persistent compilation cache /tmp/jaxcache. A user mesh needs its convex decomposition in
+# the coacd stand-in (session22/add_coacd_standin.py, then build_site.sh again), or it runs
+# as its convex hull (WARNING_convex_hull_physics.txt in the results). Session 19 ran this
+# script's first form (git show 09a6f94:experiments/results/evaluate/session19/device_eval.sh).
 set -u -o pipefail
 export PYTHONUNBUFFERED=1 XLA_FLAGS= NBPE_JAX_CACHE=${NBPE_JAX_CACHE:-/tmp/jaxcache}
 T0=$(date +%s)
@@ -57,7 +59,13 @@ run_pool() {  # name settings seeds workers cpu-offset pin-flag platform args
     --settings "$settings" $seeds --workers "$w" \
     --cpu-offset "$off" $pin --deadline "${DEADLINE:-380}" --out "$R/$name" -- --no-progress $args \
     >> "$R/$name.log" 2>&1
-  echo "[$name] rc=$? at $(( $(date +%s) - T0 )) s" | tee -a "$R/$name.log"
+  local rc=$?
+  echo "[$name] rc=$rc at $(( $(date +%s) - T0 )) s" | tee -a "$R/$name.log"
+  # Cut off by the timeout (a trial begun just before DEADLINE ran on): the pool did not merge
+  # its workers' logs (session 22, call 3), so merge them here.
+  [ "$rc" = 0 ] || python3 -c "import pathlib, sys; sys.path.insert(0, 'experiments'); \
+import eval_pool; [print('[$name] merged', s, eval_pool.merge(pathlib.Path('$R/$name'), s)) \
+for s in '$settings'.split(',')]" 2>&1 | tee -a "$R/$name.log"
 }
 WG=${WG:-0}; W1=${W1:-7}; W2=${W2:-4}
 if [ "$WG" -gt 0 ]; then
@@ -82,5 +90,10 @@ fi
 wait $PIDS
 kill "$MON" 2>/dev/null
 for f in "$R"/*/*/trials.jsonl; do [ -f "$f" ] && echo "$f $(wc -l < "$f")"; done
+# A mesh the coacd stand-in has no decomposition for ran as its convex hull (session 22: the
+# notched box and the L bracket), which the belief does not model: say so where it is seen.
+grep -h "convex decomposition failed" "$R"/*.log "$R"/*/worker*.log 2>/dev/null | sort | uniq -c \
+  | tee "$R/WARNING_convex_hull_physics.txt"
+[ -s "$R/WARNING_convex_hull_physics.txt" ] || rm -f "$R/WARNING_convex_hull_physics.txt"
 tail -n 5 "$R"/*.log
 pkill -P "$WATCH" 2>/dev/null; kill "$WATCH" 2>/dev/null; pack
