@@ -467,7 +467,9 @@ def evaluation_record(result: Any) -> dict[str, Any]:
     crit = cfg.spread_stop
     spread_met = crit is not None and final.position_spread < crit.position \
         and final.rotation_spread_deg < crit.rotation_deg
-    confident = final.entropy < CONFIDENT_NATS or spread_met
+    # A belief is not confident where its model does not explain the view (nbpe.view_fit).
+    fit = getattr(result, "view_fit", None)
+    confident = (final.entropy < CONFIDENT_NATS or spread_met) and (fit is None or fit.explained)
     expected = float(np.sum(rec["expected_gain"])) if result.steps else 0.0
     outside = [float(np.sum(s.predicted_stop_distribution[max(0, s.stop_time - 1):
                                                           s.stop_time + 2])) < 1e-3
@@ -514,6 +516,7 @@ def evaluation_record(result: Any) -> dict[str, Any]:
         "weight_by_error_initial": weight_by_error(result.snapshots[0].poses,
                                                    result.snapshots[0].log_w, true, symmetry),
         "weight_by_error_final": weight_by_error(final.poses, final.log_w, true, symmetry),
+        "view_fit": None if fit is None else fit.as_dict(),
         "entropy_initial": rec["entropy"][0],
         "ess_initial": result.snapshots[0].ess,
         "success": float(result.solved() and len(result.steps) <= cfg.max_actions),

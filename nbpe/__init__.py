@@ -121,6 +121,7 @@ _EXPORTS: dict[str, str] = {
         "nbpe.turn_search": ("TurnSearch", "TurnSearchResult", "search_turn", "turned_poses"),
         "nbpe.types": ("Actions", "DepthView", "SurfaceModel", "Sweep"),
         "nbpe.validation": ("StopValidation", "stop_agreement", "validate_stop_model"),
+        "nbpe.view_fit": ("ViewFit", "ViewFitCheck", "measure_view_fit"),
     }.items()
     for name in names
 }

@@ -208,20 +208,40 @@ def plan_id(fingerprint: str, step: int, arrays: dict[str, np.ndarray]) -> str:
     return h.hexdigest()[:16]
 
 
-def known_reason(config: Any, entropy: float, spread: Any) -> str | None:
+def known_reason(config: Any, entropy: float, spread: Any, fit: Any = None) -> str | None:
     """Why ``nbpe run`` would stop before this step (``nbpe.episode.known``: entropy below
-    the threshold, or the pose spread below ``spread_stop``), or None."""
-    if entropy < config.entropy_threshold:
-        return f"entropy below {config.entropy_threshold} nats"
+    the threshold, or the pose spread below ``spread_stop``), or None; None too where ``fit``
+    (``nbpe.view_fit.ViewFit`` at the estimate) says the model does not explain the view."""
+    why = None
     crit = config.spread_stop
-    if crit is not None and float(spread.position) < crit.position \
+    if entropy < config.entropy_threshold:
+        why = f"entropy below {config.entropy_threshold} nats"
+    elif crit is not None and float(spread.position) < crit.position \
             and float(spread.rotation_deg) < crit.rotation_deg:
-        return f"pose spread below {crit.position * 1000:g} mm and {crit.rotation_deg:g} deg"
-    return None
+        why = f"pose spread below {crit.position * 1000:g} mm and {crit.rotation_deg:g} deg"
+    return None if fit is not None and not fit.explained else why
+
+
+def _view_fit(pipe: Any, loop: Any, saved: SavedState) -> Any:
+    """``nbpe.view_fit.ViewFit`` of the saved view at the belief's estimate, as ``nbpe run``
+    checks it before a stop rule stops it; None when ``EpisodeConfig.view_fit`` is off or the
+    state holds no view."""
+    from nbpe import episode
+    from nbpe import view_fit as view_fit_mod
+
+    arrays = state_mod.load_view(saved)
+    if pipe.config.view_fit is None or arrays is None:
+        return None
+    sym = pipe.world.symmetries[0]
+    est = episode.estimate(loop.belief, sym, pipe.config.estimator)
+    pts = np.asarray(arrays["points"])[np.asarray(arrays["valid"], bool)]
+    return view_fit_mod.measure_view_fit(pts, est, pipe.world.shapes[0], sym.center,
+                                         check=pipe.config.view_fit)
 
 
 def plan_document(pipe: Any, plan: Any, *, world_from_table: Any, step: int, pid: str,
-                  entropy: float, known: str | None = None) -> dict[str, Any]:
+                  entropy: float, known: str | None = None, view_fit: Any = None
+                  ) -> dict[str, Any]:
     """The JSON a robot driver executes: per waypoint the wrist pose (world and table frame),
     the synergy value and the arm's IK joints; the primitive, the stop rule's thresholds, the
     predicted stop distribution (index ``T``: the action completes) and the expected gain."""
@@ -241,6 +261,7 @@ def plan_document(pipe: Any, plan: Any, *, world_from_table: Any, step: int, pid
         "step": int(step), "primitive": plan.primitive, "n_waypoints": t_n,
         "expected_gain_nats": plan.expected_gain, "belief_entropy_nats": float(entropy),
         "converged": known is not None, "converged_because": known,
+        "view_fit": None if view_fit is None else view_fit.as_dict(),
         "actions_left": max(int(pipe.config.max_actions) - int(step), 0),
         "valid": bool(np.asarray(a.valid)), "n_valid_candidates": int(plan.n_valid),
         "robot": {"mjcf": robot_file, "arm_joints": list(desc.arm_joints),
@@ -301,8 +322,12 @@ def plan_step(folder: str | pathlib.Path, *, out: str | pathlib.Path | None = No
     pid = plan_id(saved.meta["fingerprint"], k, arrays)
     entropy = float(belief_mod.entropy(loop.belief))
     spread = belief_mod.pose_spread(loop.belief, pipe.world.symmetries[0])
+    # The view is measured only where a stop rule would stop, as nbpe run does.
+    fit = (_view_fit(pipe, loop, saved) if known_reason(pipe.config, entropy, spread)
+           else None)
     doc = plan_document(pipe, plan, world_from_table=saved.world_from_table, step=k, pid=pid,
-                        entropy=entropy, known=known_reason(pipe.config, entropy, spread))
+                        entropy=entropy, known=known_reason(pipe.config, entropy, spread, fit),
+                        view_fit=fit)
     state_mod.save_plan(saved, doc, arrays)
     if out is not None:
         from nbpe import io as nbpe_io
@@ -599,6 +624,12 @@ def cli_plan(args: Any) -> int:
           f"{doc['expected_gain_nats']:.3f} nats, most likely stop at waypoint "
           f"{doc['predicted_stop']['most_likely_waypoint']} of {doc['n_waypoints']}")
     print(f"nbpe: plan {doc['plan_id']} written to {where}")
+    fit = doc.get("view_fit")
+    if fit is not None and not fit["explained"]:
+        print(f"nbpe: the model does not explain the view at the estimate "
+              f"({100 * fit['far_fraction']:.1f} % of the object's {fit['n_points']} view points "
+              "farther than the tolerance from it): the pose is not taken as known; is the mesh "
+              "the object's?")
     if doc["converged"] or doc["actions_left"] == 0:
         why = doc["converged_because"] or "the configured number of actions is spent"
         print(f"nbpe: {why}; nbpe run would stop here (executing this plan is optional)")

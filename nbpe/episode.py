@@ -36,6 +36,7 @@ from nbpe import resting as resting_mod
 from nbpe import scene as scene_mod
 from nbpe import sdf as sdf_mod
 from nbpe import turn_search as turn_search_mod
+from nbpe import view_fit as view_fit_mod
 from nbpe.pipeline import PLANNERS, Outcome, Pipeline, realised_gain
 from nbpe.progress import Stages
 
@@ -167,6 +168,12 @@ class EpisodeConfig:
         ``RestConfig(hypotheses=True)`` so are the prior's hypotheses before they are
         weighed. On by default, the estimate alone (why:
         ``experiments/results/evaluate/README.md``, session 15). ``None``: neither.
+      view_fit: a stop rule stops the loop only while the object model explains the view at
+        the estimate (``nbpe.view_fit``: at most a small fraction of the object's view points
+        far from the model's surface there); otherwise the loop goes on, and the result's
+        ``view_fit`` says that the model does not explain the view. Why: a mesh that is not
+        the object (session 22: an L bracket's convex hull simulated, the L modelled) made the
+        belief confident in a wrong pose in 5 of 10 seeds. ``None``: the stop rules alone.
       physics_check: after each action, replay it in the executor's physics at the belief's
         heaviest hypotheses and weigh each by whether physics' stop there agrees with the
         observed one (``nbpe.physics_check.PhysicsCheck``); the update's fast-model evidence is
@@ -238,6 +245,7 @@ class EpisodeConfig:
     estimator: Literal["best", "densest", "mode_mean"] = "mode_mean"
     turn_search: turn_search_mod.TurnSearch | None = turn_search_mod.TurnSearch()
     rest: resting_mod.RestConfig | None = resting_mod.RestConfig()
+    view_fit: view_fit_mod.ViewFitCheck | None = view_fit_mod.ViewFitCheck()
 
     def __post_init__(self) -> None:
         for name in ("n_hypotheses", "n_points", "n_candidates", "n_waypoints", "prior_steps",
@@ -494,6 +502,9 @@ class EpisodeResult:
     turn_search: turn_search_mod.TurnSearchResult | None = None
     # EpisodeConfig.rest's settling of the final estimate (None: off or not run).
     settled: resting_mod.SettledPose | None = None
+    # How well the model explains the last view at the reported estimate (EpisodeConfig.
+    # view_fit; None: off).
+    view_fit: view_fit_mod.ViewFit | None = None
 
     @property
     def final(self) -> BeliefSnapshot:
@@ -507,10 +518,14 @@ class EpisodeResult:
 
     def summary(self) -> str:
         f0, f = self.snapshots[0], self.final
-        return (f"{len(self.steps)} action(s), entropy {f0.entropy:.2f} -> {f.entropy:.2f} "
+        text = (f"{len(self.steps)} action(s), entropy {f0.entropy:.2f} -> {f.entropy:.2f} "
                 f"nats, pose error {f.position_error * 100:.2f} cm / "
                 f"{f.rotation_error_deg:.1f} deg ({'solved' if self.solved() else 'not solved'}"
                 f"; {self.termination})")
+        if self.view_fit is not None and not self.view_fit.explained:
+            text += (f"; the model does not explain the view at the estimate "
+                     f"({self.view_fit.summary()}): is the mesh the object's?")
+        return text
 
 
 def _object_pose(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
@@ -631,8 +646,24 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
     # The actions and outcomes since the belief was last built (the turn search's evidence).
     executed: list[tuple[Any, Outcome]] = []
     termination = f"max_actions ({config.max_actions}) reached"
-    for k in range(config.max_actions):
+
+    def fit_of(pose: np.ndarray) -> view_fit_mod.ViewFit | None:
+        if config.view_fit is None:
+            return None
+        pts = np.asarray(view.points)[np.asarray(view.valid)]
+        return view_fit_mod.measure_view_fit(pts, pose, world.shapes[0], symmetry.center,
+                                     check=config.view_fit)
+
+    def stop_now() -> str | None:
+        """A stop rule's reason, while the model explains the view at the estimate."""
         why = known(config, snapshots[-1])
+        if why is None:
+            return None
+        fit = fit_of(snapshots[-1].estimate)
+        return why if fit is None or fit.explained else None
+
+    for k in range(config.max_actions):
+        why = stop_now()
         if why is not None:
             termination = why
             break
@@ -730,7 +761,7 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
             break
         snapshots.append(snap)
     else:
-        termination = known(config, snapshots[-1]) or termination
+        termination = stop_now() or termination
 
     searched = settled = None
     alive = bool(np.any(np.isfinite(np.asarray(state.belief.log_w))))
@@ -767,6 +798,7 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
         snapshots=snapshots, steps=steps, termination=termination,
         timings=dict(stages.timings), integration_stats=stats.as_dict(),
         turn_search=searched, settled=settled,
+        view_fit=fit_of(snapshots[-1].estimate) if alive else None,
     )
 
 

@@ -1,5 +1,6 @@
 """End to end on a tiny configuration: the loop runs, learns, and writes a valid run folder."""
 
+import dataclasses
 import json
 import math
 
@@ -53,10 +54,40 @@ def test_run_folder_and_schema(result, tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     report.validate_metrics(metrics)
     assert metrics["seed"] == 0 and len(metrics["entropy"]) == len(result.steps) + 1
+    # The model explains the view at the estimate (the scene's object is the model's).
+    fit = metrics["view_fit"]
+    assert fit == result.view_fit.as_dict() and fit["n_points"] > 100 and fit["explained"]
+    assert fit["far_fraction"] <= episode.EpisodeConfig().view_fit.max_far_fraction
     md = (out / "report.md").read_text()
     for name in ("belief_prior.png", "progress.png", "occupancy_prior.png"):
         assert (out / name).stat().st_size > 1000 and name in md
     assert not list(out.glob(".*.tmp"))
+
+
+def test_a_stop_rule_stops_only_while_the_model_explains_the_view(monkeypatch):
+    """With an entropy threshold every belief is under, the loop stops before its first action;
+    where the model does not explain the view (``nbpe.view_fit``, faked here) it goes on, and
+    the result says so."""
+    from nbpe import view_fit
+
+    cfg = episode.auto_config(backend="cpu", **{**TINY, "max_actions": 1,
+                                                "entropy_threshold": 1e3})
+    stopped = episode.run_episode(default_scene(), cfg, seed=0, progress=False)
+    assert not stopped.steps and stopped.termination.startswith("entropy below")
+    assert stopped.view_fit.explained and "does not explain" not in stopped.summary()
+
+    def unexplained(points, pose, obj, center, *, check):
+        return view_fit.ViewFit(n_points=500, far_fraction=0.5, median=0.01, p95=0.03,
+                                explained=False)
+
+    monkeypatch.setattr(view_fit, "measure_view_fit", unexplained)
+    went_on = episode.run_episode(default_scene(), cfg, seed=0, progress=False)
+    assert len(went_on.steps) == 1 and went_on.termination.startswith("max_actions")
+    assert "the model does not explain the view" in went_on.summary()
+    # Without the guard the stop rule stops the loop whatever the view says.
+    off = episode.run_episode(default_scene(), dataclasses.replace(cfg, view_fit=None), seed=0,
+                              progress=False)
+    assert not off.steps and off.view_fit is None
 
 
 def test_schema_validator_rejects_broken_metrics(result):

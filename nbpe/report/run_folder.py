@@ -48,6 +48,11 @@ METRICS_SCHEMA: dict[str, tuple[type | tuple[type, ...], str]] = {
              "settled (bool), tilt_deg (from the nearest stable face), gap_m (the upright "
              "estimate's lowest point above the table), why (null, or why it was not settled); "
              "null when off"),
+    "view_fit": ((dict, type(None)), "EpisodeConfig.view_fit at the reported estimate: "
+                 "n_points (the view's points taken as the object's), far_fraction (of them "
+                 "farther than the tolerance from the model's surface), median and p95 (m), "
+                 "explained (bool: false means the model does not explain the view, and no stop "
+                 "rule stopped the loop on it); null when off"),
     "timings": (dict, "seconds per stage"),
     "integration": (dict, "depth-cloud integration counts (rays, non-finite, outside grid)"),
     "versions": (dict, "library versions, device, machine"),
@@ -73,7 +78,7 @@ STEP_SCHEMA: dict[str, tuple[type | tuple[type, ...], str]] = {
     "object_rotation_deg": (float, "degrees, object turned by this action"),
     "timings": (dict, "seconds: candidates, scoring, execution, update"),
 }
-_SCHEMA_VERSION = 3  # 3: "rest"
+_SCHEMA_VERSION = 4  # 3: "rest"; 4: "view_fit"
 
 
 def validate_metrics(metrics: dict) -> None:
@@ -139,6 +144,7 @@ def metrics_of(result) -> dict:
         "rest": None if result.settled is None else {
             "settled": bool(result.settled.settled), "tilt_deg": float(result.settled.tilt_deg),
             "gap_m": float(result.settled.gap), "why": result.settled.why},
+        "view_fit": None if result.view_fit is None else result.view_fit.as_dict(),
         "timings": {k: float(v) for k, v in result.timings.items()},
         "integration": {k: int(v) for k, v in result.integration_stats.items()},
         "versions": episode.versions(),
