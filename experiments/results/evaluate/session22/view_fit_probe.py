@@ -3,7 +3,10 @@ models and for the L bracket simulated as its convex hull: the numbers behind
 ``ViewFitCheck.max_far_fraction``. CPU defaults, one seed per setting, the view and prior of
 ``nbpe run``; the estimate is the heaviest hypothesis, as a stop rule's snapshot would report.
 
-    python experiments/results/evaluate/session22/view_fit_probe.py > view_fit_probe.log
+    python experiments/results/evaluate/session22/view_fit_probe.py [SETTING:SEED[:hull] ...]
+
+writes one line per case (default: ``CASES``, ``view_fit_probe.log``; the cases named in
+``view_fit_probe_more.log`` were run by name).
 """
 
 import pathlib
@@ -23,7 +26,8 @@ CASES = (("default", False, 0), ("knob_hidden", False, 0), ("d_puck_hidden", Fal
 
 def main() -> None:
     real = objects._convex_parts
-    for setting, hull, seed in CASES:
+    named = [(a.split(":")[0], a.endswith(":hull"), int(a.split(":")[1])) for a in sys.argv[1:]]
+    for setting, hull, seed in named or CASES:
         objects._convex_parts = (lambda mesh, where: (mesh.convex_hull,)) if hull else real
         objects._load_file.cache_clear()  # the hull and the mesh cases load the same file
         scene = evaluate.scene_of(setting)
