@@ -59,12 +59,13 @@ def test_run_folder_and_schema(result, tmp_path):
     assert fit == result.view_fit.as_dict() and fit["n_points"] > 100 and fit["explained"]
     assert fit["far_fraction"] <= episode.EpisodeConfig().view_fit.max_far_fraction
     md = (out / "report.md").read_text()
+    assert "the model explains the view" in md
     for name in ("belief_prior.png", "progress.png", "occupancy_prior.png"):
         assert (out / name).stat().st_size > 1000 and name in md
     assert not list(out.glob(".*.tmp"))
 
 
-def test_a_stop_rule_stops_only_while_the_model_explains_the_view(monkeypatch):
+def test_a_stop_rule_stops_only_while_the_model_explains_the_view(monkeypatch, tmp_path):
     """With an entropy threshold every belief is under, the loop stops before its first action;
     where the model does not explain the view (``nbpe.view_fit``, faked here) it goes on, and
     the result says so."""
@@ -84,6 +85,9 @@ def test_a_stop_rule_stops_only_while_the_model_explains_the_view(monkeypatch):
     went_on = episode.run_episode(default_scene(), cfg, seed=0, progress=False)
     assert len(went_on.steps) == 1 and went_on.termination.startswith("max_actions")
     assert "the model does not explain the view" in went_on.summary()
+    out = report.write_run(tmp_path / "run", went_on, figures=False)
+    assert "**the model does not explain the view**" in (out / "report.md").read_text()
+    report.validate_metrics(json.loads((out / "metrics.json").read_text()))
     # Without the guard the stop rule stops the loop whatever the view says.
     off = episode.run_episode(default_scene(), dataclasses.replace(cfg, view_fit=None), seed=0,
                               progress=False)

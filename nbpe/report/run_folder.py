@@ -252,6 +252,20 @@ def _turn_search_lines(ts: dict | None) -> list[str]:
             "grid agree with best."]
 
 
+def _view_fit_lines(fit: dict | None) -> list[str]:
+    """The report's line on how well the model explains the view (none when it was off)."""
+    if fit is None or fit["n_points"] == 0:
+        return []
+    share = (f"{100 * fit['far_fraction']:.1f} % of the object's {fit['n_points']} view points "
+             f"lie over the tolerance from the model at the estimate (median distance "
+             f"{1000 * fit['median']:.1f} mm)")
+    if fit["explained"]:
+        return [f"- the model explains the view: {share}."]
+    return [f"- **the model does not explain the view**: {share}, so no stop rule took the pose "
+            "as known. Is the mesh the object's (its scale, its shape), and is the object "
+            "alone in the view?"]
+
+
 def _report_md(m: dict, figs: list[tuple[str, str]]) -> str:
     cfg, sc = m["config"], m["scene"]
     ent = m["entropy"]
@@ -276,6 +290,7 @@ def _report_md(m: dict, figs: list[tuple[str, str]]) -> str:
         f"- the loop ended because: {m['termination']}",
         *_rest_lines(m.get("rest")),
         *_turn_search_lines(m["turn_search"]),
+        *_view_fit_lines(m.get("view_fit")),
         f"- the hand moved the object by {m['mean_object_displacement'] * 1000:.1f} mm per "
         "action on average (the belief assumes it stays put).",
         "", "## Actions", "",
