@@ -384,6 +384,18 @@ def _true_mass(poses: np.ndarray, log_w: np.ndarray, true_pose: np.ndarray, *,
     return float(np.sum(np.where(near, w, 0.0)))
 
 
+def is_confident(final: Any, config: Any, fit: Any) -> bool:
+    """Whether the loop's belief ``final`` (a snapshot) claims to know the pose: its entropy
+    below ``CONFIDENT_NATS`` or its pose spread below ``config.spread_stop``, and the model
+    explaining the view at its estimate (``fit``: ``nbpe.view_fit.ViewFit``, or None when the
+    check was off)."""
+    crit = config.spread_stop
+    spread_met = crit is not None and final.position_spread < crit.position \
+        and final.rotation_spread_deg < crit.rotation_deg
+    return bool((final.entropy < CONFIDENT_NATS or spread_met)
+                and (fit is None or fit.explained))
+
+
 # Rotation-error bins (deg) of :func:`weight_by_error`: at the truth, the mode's width, another
 # turn or handle angle, and the object turned over.
 ERROR_BINS_DEG = (5.0, 15.0, 45.0, 135.0)
@@ -464,12 +476,8 @@ def evaluation_record(result: Any) -> dict[str, Any]:
     from nbpe import objects
 
     symmetry = objects.symmetries(result.scene.load_objects()[0])
-    crit = cfg.spread_stop
-    spread_met = crit is not None and final.position_spread < crit.position \
-        and final.rotation_spread_deg < crit.rotation_deg
-    # A belief is not confident where its model does not explain the view (nbpe.view_fit).
-    fit = getattr(result, "view_fit", None)
-    confident = (final.entropy < CONFIDENT_NATS or spread_met) and (fit is None or fit.explained)
+    fit = result.view_fit
+    confident = is_confident(final, cfg, fit)
     expected = float(np.sum(rec["expected_gain"])) if result.steps else 0.0
     outside = [float(np.sum(s.predicted_stop_distribution[max(0, s.stop_time - 1):
                                                           s.stop_time + 2])) < 1e-3

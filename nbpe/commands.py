@@ -323,11 +323,11 @@ def plan_step(folder: str | pathlib.Path, *, out: str | pathlib.Path | None = No
     entropy = float(belief_mod.entropy(loop.belief))
     spread = belief_mod.pose_spread(loop.belief, pipe.world.symmetries[0])
     # The view is measured only where a stop rule would stop, as nbpe run does.
-    fit = (_view_fit(pipe, loop, saved) if known_reason(pipe.config, entropy, spread)
-           else None)
+    why = known_reason(pipe.config, entropy, spread)
+    fit = _view_fit(pipe, loop, saved) if why else None
     doc = plan_document(pipe, plan, world_from_table=saved.world_from_table, step=k, pid=pid,
-                        entropy=entropy, known=known_reason(pipe.config, entropy, spread, fit),
-                        view_fit=fit)
+                        entropy=entropy, known=None if fit is not None and not fit.explained
+                        else why, view_fit=fit)
     state_mod.save_plan(saved, doc, arrays)
     if out is not None:
         from nbpe import io as nbpe_io

@@ -99,7 +99,9 @@ def measure_view_fit(points: np.ndarray, pose: np.ndarray, obj: ObjectModel,
       :class:`ViewFit`. Exact point-to-triangle distances (trimesh), float64, not jitted: run
       once when a stop rule fires and at the end.
     """
-    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    pts = np.asarray(points, np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"measure_view_fit: points must be [N, 3], got {pts.shape}")
     pose = np.asarray(pose, np.float64)
     if pose.shape != (7,) or not np.all(np.isfinite(pose)):
         raise ValueError(f"measure_view_fit: pose must be a finite [7], got {pose.shape}")

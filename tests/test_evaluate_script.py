@@ -122,6 +122,28 @@ def test_true_mass_counts_weight_within_the_bounds() -> None:
     assert got == pytest.approx(0.1 + 0.2 + 0.25)
 
 
+def test_a_belief_is_confident_only_where_its_model_explains_the_view() -> None:
+    from types import SimpleNamespace
+
+    from nbpe import episode
+    from nbpe.view_fit import ViewFit
+
+    ev = _load()
+    cfg = episode.EpisodeConfig()
+    sure = SimpleNamespace(entropy=0.1, position_spread=1.0, rotation_spread_deg=90.0)
+    tight = SimpleNamespace(entropy=3.0, position_spread=0.001, rotation_spread_deg=1.0)
+    unsure = SimpleNamespace(entropy=3.0, position_spread=0.001, rotation_spread_deg=30.0)
+
+    def fit(explained: bool) -> ViewFit:
+        return ViewFit(n_points=500, far_fraction=0.0 if explained else 0.2, median=0.001,
+                       p95=0.003, explained=explained)
+
+    assert ev.is_confident(sure, cfg, None) and ev.is_confident(tight, cfg, fit(True))
+    assert not ev.is_confident(unsure, cfg, None)
+    assert not ev.is_confident(sure, cfg, fit(False))
+    assert not ev.is_confident(tight, cfg, fit(False))
+
+
 def test_weight_by_error_bins_the_weight_by_its_rotation_error_modulo_symmetries() -> None:
     from scipy.spatial.transform import Rotation
 

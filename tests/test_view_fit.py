@@ -99,6 +99,8 @@ def test_bad_settings_are_rejected(kw):
         vf.ViewFitCheck(**kw)
 
 
-def test_bad_pose_is_rejected():
+def test_bad_pose_and_points_are_rejected():
     with pytest.raises(ValueError, match="pose"):
         vf.measure_view_fit(np.zeros((3, 3)), np.zeros(6), _box(), CENTER)
+    with pytest.raises(ValueError, match="points"):
+        vf.measure_view_fit(np.zeros(9), _pose([0, 0, 0], 0.0), _box(), CENTER)
