@@ -146,6 +146,11 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                          "run's, agree)")
     ap.add_argument("--check-sigma", type=float, default=None,
                     help="PhysicsCheck.sigma, waypoints (default: nbpe run's)")
+    ap.add_argument("--check-signature", type=_signature, default=None, metavar="DEG[,EPS]",
+                    help="compare where the hand was pushed at the stop (the F/T wrench's and "
+                         "joints' direction) with the replays', width DEG and floor EPS, in "
+                         "the physics check and the turn search (PhysicsCheck / TurnSearch."
+                         "signature_sigma_deg, signature_eps; 0: off; default: nbpe run's)")
     ap.add_argument("--check-neighbours", type=_neighbours, default=None, metavar="MM,DEG",
                     help="replay a hypothesis whose replay disagrees with the robot in kind "
                          "at its neighbours shifted by MM and turned by DEG "
@@ -239,6 +244,26 @@ def _physics_planning(text: str) -> str:
     return text
 
 
+def _signature(text: str) -> str:
+    """``--check-signature DEG[,EPS]``: validated, kept as text (it travels with the sizes)."""
+    parts = text.split(",")
+    try:
+        vals = [float(p) for p in parts]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected DEG or DEG,EPS, got {text!r}") from None
+    if len(vals) not in (1, 2) or not vals[0] >= 0 or (len(vals) == 2 and not 0 < vals[1] < 1):
+        raise argparse.ArgumentTypeError(f"expected DEG >= 0 and 0 < EPS < 1, got {text!r}")
+    return text
+
+
+def _signature_values(text: Any, check: Any) -> tuple[float, float]:
+    """``(sigma_deg, eps)`` of a ``--check-signature`` value (a bare DEG keeps ``check``'s
+    floor; logs made before the floor could be given hold a number)."""
+    parts = str(text).split(",")
+    eps = float(parts[1]) if len(parts) > 1 else float(getattr(check, "signature_eps", 0.2))
+    return float(parts[0]), eps
+
+
 def _neighbours(text: str) -> str:
     """``MM,DEG`` (two finite numbers >= 0); kept as text, the log's parameter."""
     try:
@@ -261,7 +286,8 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
     for name in ("measurement", "contact_window", "finger_stop", "collision_scale",
                  "sphere_margin", "free_space_margin", "free_space_test", "planner", "refine",
                  "spread_stop", "physics_check", "check_stops", "check_unchecked", "check_sigma",
-                 "check_neighbours", "physics_planning", "sdf_planning", "push_check",
+                 "check_signature", "check_neighbours", "physics_planning", "sdf_planning",
+                 "push_check",
                  "relocalise", "estimator", "sweep_directions", "oversample", "prior_overlap",
                  "gentle", "turn_search", "rest", "rest_hypotheses"):
         if getattr(args, name, None) is not None:
@@ -300,8 +326,17 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
         when = {True: "all", False: "no"}.get(when, when)  # logs made with the boolean flag
         switches["refine"] = None if when == "no" else refine.RefineConfig(
             after_updates=when != "prior", check_evidence=when == "checks")
+    signature = opts.pop("check_signature", None)
+    if signature is not None:
+        base = episode.EpisodeConfig()
+        deg, eps = _signature_values(signature, base.physics_check)
+        if base.turn_search is not None and opts.get("turn_search", True):
+            opts.pop("turn_search", None)
+            switches["turn_search"] = dataclasses.replace(
+                base.turn_search, signature_sigma_deg=deg, signature_eps=eps)
+        opts["check_signature"] = signature  # for the physics check below
     if {"physics_check", "check_stops", "check_unchecked", "check_sigma",
-            "check_neighbours"} & set(opts):
+            "check_neighbours", "check_signature"} & set(opts):
         from nbpe import physics_check
 
         check = episode.EpisodeConfig().physics_check or physics_check.PhysicsCheck()
@@ -311,6 +346,9 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
             check = dataclasses.replace(check, unchecked=opts.pop("check_unchecked"))
         if "check_sigma" in opts:
             check = dataclasses.replace(check, sigma=float(opts.pop("check_sigma")))
+        if "check_signature" in opts:
+            deg, eps = _signature_values(opts.pop("check_signature"), check)
+            check = dataclasses.replace(check, signature_sigma_deg=deg, signature_eps=eps)
         if "check_neighbours" in opts:
             mm, deg = (float(p) for p in opts.pop("check_neighbours").split(","))
             check = dataclasses.replace(check, neighbour_position=float(mm) / 1000.0,

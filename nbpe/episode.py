@@ -779,7 +779,7 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
             searched = pipe.search_turn(
                 state, view, reported, [a for a, _ in executed],
                 [(o.stop_time, o.stop_progress) for _, o in executed],
-                key=turn_search_key(seed))
+                key=turn_search_key(seed), signatures=[o.signature for _, o in executed])
         if searched.skipped is None:
             snapshots[-1] = snapshot(
                 state.belief, _object_pose(world.model, data), symmetry,

@@ -52,6 +52,25 @@ evidence can tell them apart (``experiments/results/evaluate/README.md``, sessio
 free-space
 evidence of the swept cells (eqs. 8-9) is applied before, by :func:`nbpe.gain.update_belief`.
 
+**Where the hand was pushed** (``signature_sigma_deg > 0``). A stop says when the hand met
+the object, not where on the hand or which way it was pushed; hypotheses that put a feature
+in different places are often met at the same waypoint (the knob cylinder upside down: the
+knob 2 cm lower, the same stop). What the sensors read at the reading the rule tripped at says
+more: the wrist wrench's offset from its contact-free reference (a force's direction is the
+contact's normal, the torque its lever arm) and the hand joints' deflection
+(``ExecutionResult.signature``, each part scaled by its threshold). Where both the robot and a
+replay stopped, the replay's signature is compared to the observed one by the angle ``theta``
+between the two vectors, times::
+
+    p(z | h) = eps_z + (1 - eps_z) exp(-theta^2 / 2 sigma_z^2)
+
+(``sigma_z = signature_sigma_deg``, ``eps_z = signature_eps``): the direction, not the size,
+since the reading at the trip is an impact's and its size depends on the step it fell on. The
+floor is the share of replays near the truth whose contact begins on another part of the hand
+(measured on the knob: ``experiments/results/evaluate/session23/signature_probe.log``). The
+hypotheses not replayed get this factor's mean over the replayed ones' weights, its expected
+value where it is unknown: an exact agreement's would lift them over every replayed one.
+
 On a real robot the replay is the robot's MuJoCo model, not the robot: the check is as good as
 the model of the arm, hand and object (friction, mass); ``eps`` is the knob for that.
 """
@@ -77,7 +96,8 @@ from nbpe.validation import make_c_rollout
 
 __all__ = ["UNCHECKED", "PhysicsCheck", "PhysicsCheckResult", "PhysicsPlanning", "PushCheck",
            "check_outcome", "check_outcome_table", "expected_check_gain", "physics_gains",
-           "predicted_push", "push_refused", "replay_config", "stop_log_likelihood"]
+           "predicted_push", "push_refused", "replay_config", "signature_log_likelihood",
+           "stop_log_likelihood"]
 
 
 UNCHECKED = ("kinematic", "agree")
@@ -108,6 +128,9 @@ class PhysicsCheck:
       unchecked: the likelihood of the hypotheses not replayed: ``"agree"`` (default: that of
         an exact agreement, no evidence) or ``"kinematic"`` (the same likelihood at their
         kinematic stop, ``nbpe.kinematic_stop``; the waypoint, also with ``sub_waypoint``).
+      signature_sigma_deg: width (deg) of the agreement of the observed and a replay's stop
+        signature (where the hand was pushed; module docstring); ``0``: not compared.
+      signature_eps: its floor, in (0, 1).
     """
 
     top_k: int = 32
@@ -119,8 +142,11 @@ class PhysicsCheck:
     neighbour_position: float = 0.0
     neighbour_rotation_deg: float = 0.0
     unchecked: str = "agree"
+    signature_sigma_deg: float = 0.0
+    signature_eps: float = 0.2
 
     def __post_init__(self) -> None:
+        _check_signature_settings(self.signature_sigma_deg, self.signature_eps, "PhysicsCheck")
         if self.unchecked not in UNCHECKED:
             raise ValueError(f"PhysicsCheck.unchecked must be one of {UNCHECKED}, got "
                              f"{self.unchecked!r}")
@@ -283,6 +309,35 @@ def stop_log_likelihood(observed_stop: float, physics_stop: Any, n_waypoints: in
     return np.where(stopped, np.log(eps + (1.0 - eps) * close), np.log(eps))
 
 
+def _check_signature_settings(sigma_deg: float, eps: float, owner: str) -> None:
+    if not (np.isfinite(sigma_deg) and 0.0 <= sigma_deg <= 180.0):
+        raise ValueError(f"{owner}.signature_sigma_deg must lie in [0, 180] deg, got "
+                         f"{sigma_deg}")
+    if not 0.0 < eps < 1.0:
+        raise ValueError(f"{owner}.signature_eps must lie in (0, 1), got {eps}")
+
+
+def signature_log_likelihood(observed: Any, replayed: Any, *, sigma_deg: float,
+                             eps: float) -> np.ndarray:
+    """``[K]`` log p(observed signature | a replay's) (module docstring): ``observed [D]``
+    and ``replayed [K, D]`` stop signatures (``ExecutionResult.signature``), compared by the
+    angle between them; ``0`` where either is all zero or not finite (nothing read: a replay
+    that did not stop is scored by the stop alone), and everywhere for ``sigma_deg = 0``."""
+    z = np.asarray(observed, np.float64).reshape(-1)
+    r = np.asarray(replayed, np.float64)
+    if r.ndim != 2 or r.shape[1] != z.shape[0]:
+        raise ValueError(f"replayed signatures must be [K, {z.shape[0]}], got {r.shape}")
+    nz = float(np.linalg.norm(z)) if np.all(np.isfinite(z)) else 0.0
+    nr = np.where(np.all(np.isfinite(r), axis=1), np.linalg.norm(np.nan_to_num(r), axis=1), 0.0)
+    ok = (nr > 1e-9) & (nz > 1e-9)
+    if sigma_deg <= 0 or not np.any(ok):
+        return np.zeros(r.shape[0])
+    cos = np.nan_to_num(r) @ z / np.where(ok, nr * nz, 1.0)
+    theta = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    ll = np.log(eps + (1.0 - eps) * np.exp(-0.5 * (theta / sigma_deg) ** 2))
+    return np.where(ok, ll, 0.0)
+
+
 def replay_config(exec_config: ExecConfig) -> ExecConfig:
     """The executor's settings without measurement noise: a replay is physics' answer at a
     hypothesis, not a second noisy measurement."""
@@ -330,7 +385,8 @@ def check_outcome(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
                   params: SynergyParams, action_one: Actions, observed_stop: int, *,
                   config: PhysicsCheck = PhysicsCheck(),
                   exec_config: ExecConfig = ExecConfig(),
-                  observed_progress: float | None = None) -> tuple[Belief, PhysicsCheckResult]:
+                  observed_progress: float | None = None,
+                  observed_signature: Any = None) -> tuple[Belief, PhysicsCheckResult]:
     """Replay ``action_one`` at the top hypotheses of ``belief`` and reweight by the observed
     stop (module docstring).
 
@@ -345,6 +401,9 @@ def check_outcome(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
         noise is not replayed).
       observed_progress: the observed stop in fractional waypoints (``stop_progress``), read
         with ``config.sub_waypoint``; ``None``: ``observed_stop``.
+      observed_signature: ``[6 + NJ]`` what the sensors read at the stop
+        (``ExecutionResult.signature``), compared with ``config.signature_sigma_deg > 0``;
+        ``None``: not measured (the stop alone).
     Returns:
       ``(belief with reweighted, normalised log_w, PhysicsCheckResult)``. Poses are unchanged.
     """
@@ -372,8 +431,28 @@ def check_outcome(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
                              f"(stop - 1, stop] for observed_stop {observed_stop}")
         observed = int(observed_stop) if observed_progress is None else float(observed_progress)
         replayed = np.asarray(replays.stop_progress, np.float64)
+    use_signature = (config.signature_sigma_deg > 0 and observed_signature is not None
+                     and int(observed_stop) < t_n)
+
+    def signature_ll(rep: Any) -> np.ndarray:
+        if not use_signature:
+            return 0.0
+        if rep.signature is None:
+            raise ValueError("check_outcome: the replays recorded no stop signature")
+        ll = signature_log_likelihood(observed_signature, rep.signature,
+                                      sigma_deg=config.signature_sigma_deg,
+                                      eps=config.signature_eps)
+        return np.where(np.asarray(rep.stop_time) < t_n, ll, 0.0)  # stopped replays only
+
     ll_checked = stop_log_likelihood(observed, replayed, t_n, eps=config.eps,
                                      sigma=config.sigma, window=config.window)
+    sig_checked = np.broadcast_to(signature_ll(replays), ll_checked.shape)
+    ll_checked = ll_checked + sig_checked
+    # The unchecked hypotheses' signature is unknown: they get its expected likelihood under
+    # the checked ones' weights (neither confirmed nor refuted), not an exact agreement's,
+    # which would lift them over every checked one the signature disagrees with a little.
+    w_c = w[chosen] / w[chosen].sum()
+    sig_unchecked = float(np.log(np.sum(w_c * np.exp(sig_checked))))
     n_nb = 0
     if config.neighbours:
         # The knife edges: replays that stopped where the robot completed, or the reverse.
@@ -390,10 +469,11 @@ def check_outcome(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
             at = (again.stop_progress if config.sub_waypoint else again.stop_time)
             ll_near = stop_log_likelihood(observed, np.asarray(at, np.float64), t_n,
                                           eps=config.eps, sigma=config.sigma,
-                                          window=config.window).reshape(edge.size, j)
+                                          window=config.window)
+            ll_near = (ll_near + signature_ll(again)).reshape(edge.size, j)
             both = np.concatenate([ll_checked[edge, None], ll_near], axis=1)
             ll_checked[edge] = np.logaddexp.reduce(both, axis=1) - np.log(j + 1)
-    log_lik = np.zeros(log_w.shape)  # unchecked: as an exact agreement
+    log_lik = np.full(log_w.shape, sig_unchecked)  # unchecked: the stop as an exact agreement
     log_lik[chosen] = ll_checked
     kin = np.zeros(0, np.int64)
     kin_stop = np.zeros(0, np.int64)
@@ -406,8 +486,9 @@ def check_outcome(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
         kin_stop = kinematic_stops(model, params, action_one,
                                    np.asarray(belief.poses, np.float64)[kin], exec_config=quiet)
         kin_s = time.perf_counter() - t0
-        log_lik[kin] = stop_log_likelihood(int(observed_stop), kin_stop, t_n, eps=config.eps,
-                                           sigma=config.sigma, window=config.window)
+        log_lik[kin] = sig_unchecked + stop_log_likelihood(
+            int(observed_stop), kin_stop, t_n, eps=config.eps, sigma=config.sigma,
+            window=config.window)
     idx = np.concatenate([chosen, kin])
     dist = np.bincount(np.concatenate([stops, kin_stop]).astype(np.int64),
                        weights=w[idx], minlength=t_n + 1).astype(np.float64)

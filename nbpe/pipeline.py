@@ -232,6 +232,10 @@ class Outcome:
       stop_progress: the stop in fractional waypoints, at the control step the rule tripped
         (``nbpe.execute.ExecutionResult.stop_progress``, in ``(stop_time - 1, stop_time]``;
         ``T`` when completed); ``None``: not measured (read as ``stop_time``).
+      signature: ``[6 + NJ]`` what the wrist's F/T sensor and the hand's joints read at the
+        stop, each scaled by its threshold (``nbpe.execute.ExecutionResult.signature``): where
+        the hand was pushed, compared with physics' replays by the check
+        (``PhysicsCheck.signature_sigma_deg``); ``None``: not measured.
     """
 
     stop_time: int
@@ -239,13 +243,15 @@ class Outcome:
     q_arm: np.ndarray
     q_hand: np.ndarray
     stop_progress: float | None = None
+    signature: np.ndarray | None = None
 
     @classmethod
     def from_execution(cls, result: execute.ExecutionResult) -> Outcome:
         """The outcome the executor measured (the C engine as a stand-in robot)."""
         return cls(stop_time=int(result.stop_time), reason=str(result.reason),
                    q_arm=np.asarray(result.q_arm), q_hand=np.asarray(result.q_hand),
-                   stop_progress=float(result.stop_progress))
+                   stop_progress=float(result.stop_progress),
+                   signature=np.asarray(result.signature, np.float64))
 
     def check(self, action: Actions, n_hand: int) -> None:
         """Raise ``ValueError`` if this outcome cannot belong to ``action``."""
@@ -264,6 +270,11 @@ class Outcome:
             raise ValueError(f"outcome stop_progress {self.stop_progress} must lie in "
                              f"(stop_time - 1, stop_time] = ({int(self.stop_time) - 1}, "
                              f"{int(self.stop_time)}]")
+        if self.signature is not None and (
+                np.shape(self.signature) != (6 + n_hand,)
+                or not np.all(np.isfinite(self.signature))):
+            raise ValueError(f"outcome signature must be a finite [6 + NJ] = [{6 + n_hand}] "
+                             f"vector, got shape {np.shape(self.signature)}")
         for name, arr, width in (("q_arm", self.q_arm, int(np.shape(action.q_arm)[1])),
                                  ("q_hand", self.q_hand, n_hand)):
             if np.shape(arr) != (t_n, width):
@@ -450,13 +461,15 @@ class Pipeline:
 
     def search_turn(self, state: LoopState, view: sensing.DepthView | None, estimate: Any,
                     actions: list[Actions], stops: list[tuple[int, float | None]], *,
-                    key: Array) -> turn_search_mod.TurnSearchResult:
+                    key: Array, signatures: list[Any] | None = None
+                    ) -> turn_search_mod.TurnSearchResult:
         """The reported ``estimate [7]`` refined by ``nbpe.turn_search.search_turn`` with
         ``EpisodeConfig.turn_search``: turned about the vertical (no further than the
         belief's rotation spread allows), each turn scored by the view's eq. 1 (``view``,
         subsample ``key``; ``None``: no view term), the current grid and physics' replays of
         the executed ``actions`` against their observed ``stops`` (``(stop_time,
-        stop_progress)`` each; those since the belief was last built)."""
+        stop_progress)`` each; those since the belief was last built) and, where measured,
+        their stop ``signatures`` (``Outcome.signature``)."""
         cfg = self.config
         if cfg.turn_search is None:
             raise ValueError("Pipeline.search_turn needs EpisodeConfig.turn_search (it is None)")
@@ -469,7 +482,8 @@ class Pipeline:
         return turn_search_mod.search_turn(
             estimate, model=w.model, geom=w.geom, params=w.params, actions=actions,
             stops=stops, symmetry=w.symmetries[0], evidence=ev,
-            spread_deg=float(spread.rotation_deg), config=search, exec_config=cfg.execute)
+            spread_deg=float(spread.rotation_deg), config=search, exec_config=cfg.execute,
+            signatures=signatures)
 
     def settle(self, estimate: Any) -> resting_mod.SettledPose:
         """The reported ``estimate [7]`` settled on the table top (``GainConfig.table_z``) by
@@ -713,7 +727,7 @@ class Pipeline:
             b, checked = physics_check.check_outcome(
                 b, w.model, w.geom, w.params, plan.action, int(outcome.stop_time),
                 config=self.config.physics_check, exec_config=self.config.execute,
-                observed_progress=outcome.stop_progress)
+                observed_progress=outcome.stop_progress, observed_signature=outcome.signature)
         checks = state.checks
         if checked is not None and self.config.refine is not None \
                 and self.config.refine.check_evidence:

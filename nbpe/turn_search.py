@@ -87,6 +87,10 @@ class TurnSearch:
         whose footprint changes cell by cell as the pose turns (steps of 0.2-0.5 nats per
         degree, as large as the replays' signal; session 11 in
         ``experiments/results/evaluate/README.md``).
+      signature_sigma_deg, signature_eps: the agreement of the observed and the replayed
+        stop signatures (where the hand was pushed; ``PhysicsCheck.signature_sigma_deg`` and
+        ``signature_eps``), added to each action's stop term where both stopped; ``0``: not
+        compared.
     """
 
     range_deg: float = 12.0
@@ -97,8 +101,12 @@ class TurnSearch:
     spread_factor: float | None = 1.5
     view: bool = True
     grid: bool = False
+    signature_sigma_deg: float = 0.0
+    signature_eps: float = 0.2
 
     def __post_init__(self) -> None:
+        physics_check._check_signature_settings(self.signature_sigma_deg, self.signature_eps,
+                                                "TurnSearch")
         if not (np.isfinite(self.range_deg) and 0.0 < self.range_deg <= 90.0):
             raise ValueError(f"TurnSearch.range_deg must lie in (0, 90], got {self.range_deg}")
         if not (np.isfinite(self.step_deg) and 0.0 < self.step_deg <= self.range_deg):
@@ -212,7 +220,8 @@ def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeome
                 evidence: refine.Evidence | None = None,
                 spread_deg: float | None = None,
                 config: TurnSearch = TurnSearch(),
-                exec_config: ExecConfig = ExecConfig()) -> TurnSearchResult:
+                exec_config: ExecConfig = ExecConfig(),
+                signatures: Sequence[Any] | None = None) -> TurnSearchResult:
     """Refine ``estimate [7]`` by the turn search (module docstring).
 
     Args:
@@ -228,6 +237,8 @@ def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeome
       spread_deg: the belief's rotation spread (deg), which bounds the turns searched
         (``TurnSearch.spread_factor``); ``None``: the whole range.
       exec_config: the executor's settings (replayed without measurement noise).
+      signatures: each action's observed stop signature (``[6 + NJ]``, or ``None`` where not
+        measured), compared with ``config.signature_sigma_deg > 0``; ``None``: none.
     Returns:
       :class:`TurnSearchResult`; with no action, or a body of revolution about the vertical,
       the estimate itself (``skipped`` says why).
@@ -238,6 +249,11 @@ def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeome
         raise ValueError(f"search_turn: estimate must be a finite [7] pose, got {est.shape}")
     if len(actions) != len(stops):
         raise ValueError(f"search_turn: {len(actions)} actions but {len(stops)} stops")
+    if signatures is None:
+        signatures = [None] * len(actions)
+    if len(signatures) != len(actions):
+        raise ValueError(f"search_turn: {len(actions)} actions but {len(signatures)} "
+                         f"signatures")
     offsets = config.offsets_deg
     n = offsets.size
     up = -np.asarray(model.opt.gravity, np.float64)
@@ -273,6 +289,11 @@ def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeome
         observed = float(stop_time) if progress is None else float(progress)
         check[inside] += physics_check.stop_log_likelihood(
             observed, replayed[k, inside], t_n, eps=config.eps, sigma=config.sigma)
+        if config.signature_sigma_deg > 0 and signatures[k] is not None and stop_time < t_n:
+            ll = physics_check.signature_log_likelihood(
+                signatures[k], rep.signature, sigma_deg=config.signature_sigma_deg,
+                eps=config.signature_eps)
+            check[inside] += np.where(np.asarray(rep.stop_time) < t_n, ll, 0.0)
     view, grid = np.zeros(n), np.zeros(n)
     if evidence is not None:
         x = jnp.asarray(poses, jnp.float32)

@@ -76,7 +76,8 @@ def make_c_rollout(model: mujoco.MjModel, geom: RobotGeometry, params: SynergyPa
             disp_angle_at_stop=np.asarray([r.displacement_angle_at_stop for r in rows],
                                           np.float32),
             finite=np.asarray([np.all(np.isfinite(r.object_after)) for r in rows]),
-            stop_progress=np.asarray([r.stop_progress for r in rows], np.float32))
+            stop_progress=np.asarray([r.stop_progress for r in rows], np.float32),
+            signature=np.stack([r.signature for r in rows]).astype(np.float32))
         wall = time.perf_counter() - t0
         stats.update(wall_s=wall, lanes=len(rows), physics_steps=steps,
                      steps_per_s=steps / wall if wall > 0 else float("nan"), chunk=1,

@@ -234,6 +234,33 @@ def test_finger_contact_stops_on_joint_offset(world):
     assert r.displacement_pos_at_stop < 2e-3
 
 
+def _wrench_and_joints(sig):
+    """Eq. 11 and eq. 10 over their thresholds, from a stop signature."""
+    return (np.linalg.norm(sig[:3]) + np.linalg.norm(sig[3:6]), np.linalg.norm(sig[6:]))
+
+
+def test_signature_is_the_reading_the_rule_tripped_at(world, results):
+    """The stop signature is eq. 11's wrench offset and eq. 10's joint offset as vectors over
+    their thresholds: at a wrench stop its wrench part is over 1 (the rule tripped on it),
+    at a joint-offset stop its joints part; a completed action's last reading is under both
+    (and, contact-free, zero). The C rollout carries it pair by pair."""
+    hand = world["geom"].n_hand
+    r = results[0]
+    assert r.signature.shape == (6 + hand,) and np.all(np.isfinite(r.signature))
+    w, q = _wrench_and_joints(r.signature)
+    assert r.reason == "wrench" and w > 1.0 and q <= 1.0
+    fingers = _run(world, 1, config=dataclasses.replace(CFG, wrench_threshold=1e3))
+    w, q = _wrench_and_joints(fingers.signature)
+    assert fingers.reason == "joint_offset" and q > 1.0 and w < 1.0
+    w, q = _wrench_and_joints(results[2].signature)
+    assert results[2].reason == "completed" and w < 1e-3 and q < 1e-3
+    c_roll = validation.make_c_rollout(world["model"], world["geom"], world["params"], CFG)
+    pose = np.asarray(world["rest"].qpos[:7], np.float32)
+    res = c_roll(world["acts"], np.arange(3), np.tile(pose, (3, 1)))
+    assert res.signature.shape == (3, 6 + hand)
+    np.testing.assert_array_equal(res.signature[2] == 0.0, results[2].signature == 0.0)
+
+
 def test_far_action_completes_without_disturbing(results):
     r = results[2]
     assert r.reason == "completed" and r.stop_time == T and not r.stopped

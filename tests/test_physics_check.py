@@ -21,6 +21,7 @@ from nbpe.physics_check import (
     physics_gains,
     predicted_push,
     push_refused,
+    signature_log_likelihood,
     stop_log_likelihood,
 )
 from nbpe.scene import default_scene
@@ -50,6 +51,30 @@ def test_stop_log_likelihood_brute_force(sigma):
         assert np.all(got <= 0.0)
 
 
+def test_signature_log_likelihood_is_the_floored_gaussian_of_the_angle():
+    """Against angles computed by hand: the direction counts, not the size; nothing read (a
+    zero or non-finite signature) and sigma 0 give no evidence."""
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=9)
+    eps, sigma = 0.2, 5.0
+    ortho = rng.normal(size=9)
+    ortho -= (ortho @ z) / (z @ z) * z
+    turned = np.cos(np.radians(3.0)) * z / np.linalg.norm(z) + \
+        np.sin(np.radians(3.0)) * ortho / np.linalg.norm(ortho)
+    rep = np.stack([4.0 * z, -z, ortho, turned, np.zeros(9), np.full(9, np.nan)])
+    got = signature_log_likelihood(z, rep, sigma_deg=sigma, eps=eps)
+    theta = np.array([0.0, 180.0, 90.0, 3.0])
+    want = np.log(eps + (1 - eps) * np.exp(-0.5 * (theta / sigma) ** 2))
+    np.testing.assert_allclose(got[:4], want, rtol=1e-6, atol=1e-9)
+    np.testing.assert_array_equal(got[4:], [0.0, 0.0])
+    assert np.all(got <= 0.0)
+    np.testing.assert_array_equal(signature_log_likelihood(z, rep, sigma_deg=0.0, eps=eps), 0.0)
+    np.testing.assert_array_equal(
+        signature_log_likelihood(np.zeros(9), rep, sigma_deg=sigma, eps=eps), 0.0)
+    with pytest.raises(ValueError, match="signatures"):
+        signature_log_likelihood(z, rep[:, :8], sigma_deg=sigma, eps=eps)
+
+
 def test_choose_takes_the_heaviest_until_the_mass():
     w = np.array([0.05, 0.5, 0.3, 0.15, 0.0])
     np.testing.assert_array_equal(_choose(w, 10, 0.79), [1, 2])
@@ -62,7 +87,10 @@ def test_choose_takes_the_heaviest_until_the_mass():
                                  dict(eps=0.0), dict(eps=0.5), dict(neighbour_position=-0.001),
                                  dict(neighbour_position=0.1),
                                  dict(neighbour_rotation_deg=-1.0),
-                                 dict(neighbour_rotation_deg=120.0)])
+                                 dict(neighbour_rotation_deg=120.0),
+                                 dict(signature_sigma_deg=-1.0),
+                                 dict(signature_sigma_deg=float("nan")),
+                                 dict(signature_eps=0.0), dict(signature_eps=1.0)])
 def test_config_refuses_bad_values(bad):
     with pytest.raises(ValueError):
         PhysicsCheck(**bad)
@@ -127,6 +155,50 @@ def test_sub_waypoint_check_compares_the_physics_steps(tiny_step):
     with pytest.raises(ValueError, match="observed_progress"):
         check_outcome(b, w.model, w.geom, w.params, plan.action, int(ex.stop_time),
                       config=cfg, observed_progress=ex.stop_time + 0.5)
+
+
+def test_signature_check_adds_the_replays_angle_to_the_stop(tiny_step):
+    """With ``signature_sigma_deg`` each checked hypothesis that stopped gets the stop's
+    likelihood plus its replay's signature term against the observed signature; a replay
+    that completed gets the stop's alone; without an observed signature, the stop's alone;
+    the unchecked ones the signature term's weighted mean over the checked."""
+    pipe, state, plan, _ = tiny_step
+    w = pipe.world
+    t_n = int(np.shape(plan.action.q_arm)[0])
+    replay = validation.make_c_rollout(w.model, w.geom, w.params, pipe.config.execute)
+    true = np.asarray(state.belief.poses, np.float64)[0]
+    valid = np.flatnonzero(np.asarray(plan.scores.valid))[:16]
+    at_true = replay(plan.candidates, valid, np.tile(true, (valid.size, 1)))
+    stops = np.flatnonzero(np.asarray(at_true.stop_time) < t_n)
+    assert stops.size, "one of the tiny step's candidates must stop at the true pose"
+    k = int(stops[0])
+    action = jax.tree.map(lambda x: x[valid[k]], plan.candidates)
+    observed = np.asarray(at_true.signature[k], np.float64)
+    assert observed.shape == (6 + w.geom.n_hand,) and np.linalg.norm(observed) > 0
+    cfg = PhysicsCheck(top_k=6, mass=1.0, signature_sigma_deg=5.0, signature_eps=0.3)
+    plain = dataclasses.replace(cfg, signature_sigma_deg=0.0)
+    args = (state.belief, w.model, w.geom, w.params, action, int(at_true.stop_time[k]))
+    _, res = check_outcome(*args, config=cfg, exec_config=pipe.config.execute,
+                           observed_signature=observed)
+    _, base = check_outcome(*args, config=plain, exec_config=pipe.config.execute,
+                            observed_signature=observed)
+    _, none = check_outcome(*args, config=cfg, exec_config=pipe.config.execute)
+    np.testing.assert_array_equal(res.checked, base.checked)
+    np.testing.assert_allclose(none.log_lik, base.log_lik)
+    one = jax.tree.map(lambda x: np.asarray(x)[None], action)
+    got = replay(one, np.zeros(res.checked.size, np.int64),
+                 np.asarray(state.belief.poses, np.float64)[res.checked])
+    sig = signature_log_likelihood(observed, got.signature, sigma_deg=5.0, eps=0.3)
+    sig = np.where(np.asarray(got.stop_time) < t_n, sig, 0.0)
+    np.testing.assert_allclose(res.log_lik[res.checked], base.log_lik[res.checked] + sig,
+                               rtol=1e-5, atol=1e-6)
+    assert np.any(sig < 0) or np.all(got.stop_time == t_n), "nothing was compared"
+    # The hypotheses not replayed get the signature term's mean under the replayed weights.
+    w = np.exp(np.asarray(belief.log_normalize(state.belief.log_w), np.float64))[res.checked]
+    rest = np.setdiff1d(np.arange(res.log_lik.size), res.checked)
+    assert rest.size
+    np.testing.assert_allclose(res.log_lik[rest], np.log(np.sum(w / w.sum() * np.exp(sig))),
+                               rtol=1e-6)
 
 
 def test_fractional_stops_likelihood_is_the_gaussian_of_their_distance():

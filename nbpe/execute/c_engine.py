@@ -58,6 +58,12 @@ class ExecutionResult:
         (so ``stop_time - 1 < stop_progress <= stop_time``), ``0`` for a stop at waypoint 0,
         ``T`` when completed. Finer than the waypoint: a waypoint is ~5 mm of path, a physics
         step ``1 / substeps`` of it.
+      signature: ``[6 + NJ]`` what the sensors read at the reading the rule tripped at (the
+        last reading when completed), each part scaled by its threshold: the wrist wrench's
+        offset from the reference ``(f - f_ref, (tau - tau_ref) / lam) / wrench_threshold``
+        and the hand joints' ``(q - q_ref) / (sigma_q q_thres)`` (eqs. 11 and 10 as vectors:
+        a stop's part has a norm near 1). It says where the hand was pushed, not only when:
+        which finger deflected and which way the wrist was pushed.
       objects_before, objects_after: ``[K, 7]`` every object's pose (scenes with several
         objects: ``nbpe.scene.object_body`` order), before and at the end; row 0 is "the
         object" of the fields above.
@@ -89,6 +95,7 @@ class ExecutionResult:
     displacements_angle_at_stop: np.ndarray
     substeps: int
     stop_progress: float
+    signature: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
 
     @property
     def stopped(self) -> bool:
@@ -400,6 +407,11 @@ def _execute(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeometry,
         return (float(stop_rule.wrench_offset_norm(f, tau, f_ref, tau_ref, config.lam)),
                 float(stop_rule.joint_offset_norm(qh - q_ref, sigma_q)))
 
+    def signature(f, tau, qh, f_ref, tau_ref, q_ref) -> np.ndarray:  # ExecutionResult's
+        wrench = np.concatenate([f - f_ref, (tau - tau_ref) / config.lam])
+        return np.concatenate([wrench / config.wrench_threshold,
+                               (qh - q_ref) / (sigma_q * config.q_thres)])
+
     def rule(stop: int, reason: int, t: int, w: float, dq: float) -> tuple[int, int]:
         stop, reason, _ = stop_rule.first_stop(stop, reason, t, w, dq, config.wrench_threshold,
                                                config.q_thres, n_waypoints=t_n)
@@ -424,6 +436,7 @@ def _execute(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeometry,
     else:
         ref_f0, ref_t0, ref_q0 = ref["f0"], ref["tau0"], ref["q0"]
     w_off[0], q_off[0] = offsets(f, tau, qh, ref_f0, ref_t0, ref_q0)
+    sig = signature(f, tau, qh, ref_f0, ref_t0, ref_q0)
     contact[0] = robot_object_contact(data, lay)
     q_arm_m[0], q_hand_m[0] = data.qpos[arm_q], data.qpos[hand]
     stop, reason = rule(t_n, stop_rule.COMPLETED, 0, w_off[0], q_off[0])
@@ -444,6 +457,7 @@ def _execute(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeometry,
             else:
                 fr, tr, qr = ref["f"][t - 1, k], ref["tau"][t - 1, k], ref["q"][t - 1, k]
             w, dq = offsets(f, tau, qh, fr, tr, qr)
+            sig = signature(f, tau, qh, fr, tr, qr)
             w_max, q_max = max(w_max, w), max(q_max, dq)
             stop, reason = rule(stop, reason, t, w, dq)
             if stop < t_n:
@@ -492,7 +506,7 @@ def _execute(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeometry,
         objects_before=all_before, objects_after=all_after,
         displacements_pos=d_all[:, 0], displacements_angle=d_all[:, 1],
         displacements_pos_at_stop=s_all[:, 0], displacements_angle_at_stop=s_all[:, 1],
-        substeps=n_sub, stop_progress=progress)
+        substeps=n_sub, stop_progress=progress, signature=sig)
 
 
 def executed_sweep(geom: RobotGeometry, params: SynergyParams, action_one: Actions,

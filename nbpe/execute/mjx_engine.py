@@ -77,6 +77,9 @@ class MjxRolloutResult:
       finite: ``[N]`` bool, the state (and the pair's twin reference) stayed finite throughout.
       stop_progress: ``[N]`` float32, the stop in fractional waypoints (the physics step the
         rule tripped at; ``nbpe.execute.ExecutionResult.stop_progress``).
+      signature: ``[N, 6 + NJ]`` float32 what the sensors read at the stop
+        (``nbpe.execute.ExecutionResult.signature``); recorded by the C engine's rollout
+        (``nbpe.validation.make_c_rollout``), ``None`` from MJX.
     """
 
     stop_time: Array
@@ -90,6 +93,7 @@ class MjxRolloutResult:
     disp_angle_at_stop: Array
     finite: Array
     stop_progress: Array
+    signature: Array | None = None
 
 
 @pytree_dataclass
