@@ -146,11 +146,13 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                          "run's, agree)")
     ap.add_argument("--check-sigma", type=float, default=None,
                     help="PhysicsCheck.sigma, waypoints (default: nbpe run's)")
-    ap.add_argument("--check-signature", type=_signature, default=None, metavar="DEG[,EPS]",
+    ap.add_argument("--check-signature", type=_signature, default=None,
+                    metavar="DEG[,EPS[,TURN]]",
                     help="compare where the hand was pushed at the stop (the F/T wrench's and "
-                         "joints' direction) with the replays', width DEG and floor EPS, in "
-                         "the physics check and the turn search (PhysicsCheck / TurnSearch."
-                         "signature_sigma_deg, signature_eps; 0: off; default: nbpe run's)")
+                         "joints' direction) with the replays', width DEG and floor EPS, each "
+                         "hypothesis' term the mean over it turned by +-TURN deg, in the "
+                         "physics check and the turn search (PhysicsCheck / TurnSearch."
+                         "signature_sigma_deg, _eps, _turn_deg; 0: off; default: nbpe run's)")
     ap.add_argument("--check-neighbours", type=_neighbours, default=None, metavar="MM,DEG",
                     help="replay a hypothesis whose replay disagrees with the robot in kind "
                          "at its neighbours shifted by MM and turned by DEG "
@@ -245,23 +247,29 @@ def _physics_planning(text: str) -> str:
 
 
 def _signature(text: str) -> str:
-    """``--check-signature DEG[,EPS]``: validated, kept as text (it travels with the sizes)."""
-    parts = text.split(",")
+    """``--check-signature DEG[,EPS[,TURN]]``: validated, kept as text (it travels with the
+    sizes)."""
     try:
-        vals = [float(p) for p in parts]
+        vals = [float(p) for p in text.split(",")]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected DEG or DEG,EPS, got {text!r}") from None
-    if len(vals) not in (1, 2) or not vals[0] >= 0 or (len(vals) == 2 and not 0 < vals[1] < 1):
-        raise argparse.ArgumentTypeError(f"expected DEG >= 0 and 0 < EPS < 1, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected DEG[,EPS[,TURN]], got {text!r}") from None
+    if not 1 <= len(vals) <= 3 or not vals[0] >= 0 or (len(vals) >= 2 and not 0 < vals[1] < 1) \
+            or (len(vals) == 3 and not 0 <= vals[2] <= 30):
+        raise argparse.ArgumentTypeError(f"expected DEG >= 0, 0 < EPS < 1 and 0 <= TURN <= 30, "
+                                         f"got {text!r}")
     return text
 
 
-def _signature_values(text: Any, check: Any) -> tuple[float, float]:
-    """``(sigma_deg, eps)`` of a ``--check-signature`` value (a bare DEG keeps ``check``'s
-    floor; logs made before the floor could be given hold a number)."""
-    parts = str(text).split(",")
-    eps = float(parts[1]) if len(parts) > 1 else float(getattr(check, "signature_eps", 0.2))
-    return float(parts[0]), eps
+def _signature_values(text: Any, check: Any) -> dict[str, float]:
+    """The ``signature_*`` fields of a ``--check-signature`` value; what it leaves out is
+    ``check``'s (logs made before the floor could be given hold a number)."""
+    parts = [float(p) for p in str(text).split(",")]
+    out = {"signature_sigma_deg": parts[0],
+           "signature_eps": float(getattr(check, "signature_eps", 0.2)),
+           "signature_turn_deg": float(getattr(check, "signature_turn_deg", 0.0))}
+    for name, v in zip(("signature_eps", "signature_turn_deg"), parts[1:], strict=False):
+        out[name] = v
+    return out
 
 
 def _neighbours(text: str) -> str:
@@ -329,11 +337,10 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
     signature = opts.pop("check_signature", None)
     if signature is not None:
         base = episode.EpisodeConfig()
-        deg, eps = _signature_values(signature, base.physics_check)
         if base.turn_search is not None and opts.get("turn_search", True):
             opts.pop("turn_search", None)
             switches["turn_search"] = dataclasses.replace(
-                base.turn_search, signature_sigma_deg=deg, signature_eps=eps)
+                base.turn_search, **_signature_values(signature, base.turn_search))
         opts["check_signature"] = signature  # for the physics check below
     if {"physics_check", "check_stops", "check_unchecked", "check_sigma",
             "check_neighbours", "check_signature"} & set(opts):
@@ -347,8 +354,8 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
         if "check_sigma" in opts:
             check = dataclasses.replace(check, sigma=float(opts.pop("check_sigma")))
         if "check_signature" in opts:
-            deg, eps = _signature_values(opts.pop("check_signature"), check)
-            check = dataclasses.replace(check, signature_sigma_deg=deg, signature_eps=eps)
+            check = dataclasses.replace(check,
+                                        **_signature_values(opts.pop("check_signature"), check))
         if "check_neighbours" in opts:
             mm, deg = (float(p) for p in opts.pop("check_neighbours").split(","))
             check = dataclasses.replace(check, neighbour_position=float(mm) / 1000.0,

@@ -70,6 +70,11 @@ floor is the share of replays near the truth whose contact begins on another par
 (measured on the knob: ``experiments/results/evaluate/session23/signature_probe.log``). The
 hypotheses not replayed get this factor's mean over the replayed ones' weights, its expected
 value where it is unknown: an exact agreement's would lift them over every replayed one.
+Where the first contact falls is a knife edge too: replays 1-2 mm and degrees from the truth
+split between two parts of the hand (the knob's grasp: half of them 23 deg from the observed
+direction), so with ``signature_turn_deg`` each replayed hypothesis is also replayed turned
+both ways about the vertical and its factor is the mean over those of the three that stopped:
+the share of the poses it stands for whose contact agrees (three times the replays).
 
 On a real robot the replay is the robot's MuJoCo model, not the robot: the check is as good as
 the model of the arm, hand and object (friction, mass); ``eps`` is the knob for that.
@@ -131,6 +136,9 @@ class PhysicsCheck:
       signature_sigma_deg: width (deg) of the agreement of the observed and a replay's stop
         signature (where the hand was pushed; module docstring); ``0``: not compared.
       signature_eps: its floor, in (0, 1).
+      signature_turn_deg: each replayed hypothesis is also replayed turned by
+        ``+-signature_turn_deg`` about the vertical, and its signature term is the mean of
+        the three (module docstring); ``0``: its own replay alone.
     """
 
     top_k: int = 32
@@ -144,9 +152,13 @@ class PhysicsCheck:
     unchecked: str = "agree"
     signature_sigma_deg: float = 0.0
     signature_eps: float = 0.2
+    signature_turn_deg: float = 0.0
 
     def __post_init__(self) -> None:
         _check_signature_settings(self.signature_sigma_deg, self.signature_eps, "PhysicsCheck")
+        if not (np.isfinite(self.signature_turn_deg) and 0.0 <= self.signature_turn_deg <= 30.0):
+            raise ValueError("PhysicsCheck.signature_turn_deg must lie in [0, 30], got "
+                             f"{self.signature_turn_deg}")
         if self.unchecked not in UNCHECKED:
             raise ValueError(f"PhysicsCheck.unchecked must be one of {UNCHECKED}, got "
                              f"{self.unchecked!r}")
@@ -447,6 +459,24 @@ def check_outcome(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
     ll_checked = stop_log_likelihood(observed, replayed, t_n, eps=config.eps,
                                      sigma=config.sigma, window=config.window)
     sig_checked = np.broadcast_to(signature_ll(replays), ll_checked.shape)
+    n_turned = 0
+    if use_signature and config.signature_turn_deg > 0:
+        # A particle stands for the poses around it, whose first contact may fall on another
+        # part of the hand: its signature term is the mean over it and two turned copies.
+        near = _neighbour_poses(np.asarray(belief.poses, np.float64)[chosen],
+                                -np.asarray(model.opt.gravity, np.float64), position=0.0,
+                                rotation_deg=config.signature_turn_deg)
+        turned = rollout(one, np.zeros(near.shape[0] * 2, np.int64), near.reshape(-1, 7))
+        wall += float(rollout.stats["wall_s"])
+        n_turned = near.shape[0] * 2
+        sig_near = np.broadcast_to(signature_ll(turned), (n_turned,)).reshape(-1, 2)
+        # The mean over the copies that stopped (a copy that ran through read nothing); a
+        # hypothesis whose own replay ran through keeps the stop's likelihood alone.
+        both = np.concatenate([sig_checked[:, None], sig_near], axis=1)
+        read = np.concatenate([stops[:, None], np.asarray(turned.stop_time).reshape(-1, 2)],
+                              axis=1) < t_n
+        mean = np.sum(np.where(read, np.exp(both), 0.0), axis=1) / np.maximum(read.sum(1), 1)
+        sig_checked = np.where(read[:, 0], np.log(np.maximum(mean, 1e-300)), 0.0)
     ll_checked = ll_checked + sig_checked
     # The unchecked hypotheses' signature is unknown: they get its expected likelihood under
     # the checked ones' weights (neither confirmed nor refuted), not an exact agreement's,
@@ -499,7 +529,7 @@ def check_outcome(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
     result = PhysicsCheckResult(
         checked=chosen, physics_stop=stops, agree=agree, log_lik=log_lik,
         checked_mass=float(w[chosen].sum()), agreeing_mass=float(w[chosen][agree].sum()),
-        wall_s=wall, neighbour_replays=n_nb, kinematic=kin, kinematic_stop=kin_stop,
+        wall_s=wall, neighbour_replays=n_nb + n_turned, kinematic=kin, kinematic_stop=kin_stop,
         kinematic_s=kin_s, stop_distribution=dist)
     return replace(belief, log_w=jnp.asarray(new, jnp.float32)), result
 

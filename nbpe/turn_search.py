@@ -91,6 +91,9 @@ class TurnSearch:
         stop signatures (where the hand was pushed; ``PhysicsCheck.signature_sigma_deg`` and
         ``signature_eps``), added to each action's stop term where both stopped; ``0``: not
         compared.
+      signature_turn_deg: the signature term at each turn is the mean of the agreements at
+        the turns within this of it that stopped (``PhysicsCheck.signature_turn_deg``: the
+        poses a turn stands for); ``0``: its own.
     """
 
     range_deg: float = 12.0
@@ -103,8 +106,12 @@ class TurnSearch:
     grid: bool = False
     signature_sigma_deg: float = 0.0
     signature_eps: float = 0.2
+    signature_turn_deg: float = 0.0
 
     def __post_init__(self) -> None:
+        if not (np.isfinite(self.signature_turn_deg) and 0.0 <= self.signature_turn_deg <= 30.0):
+            raise ValueError("TurnSearch.signature_turn_deg must lie in [0, 30], got "
+                             f"{self.signature_turn_deg}")
         physics_check._check_signature_settings(self.signature_sigma_deg, self.signature_eps,
                                                 "TurnSearch")
         if not (np.isfinite(self.range_deg) and 0.0 < self.range_deg <= 90.0):
@@ -214,6 +221,18 @@ def _kept_run(score: np.ndarray, keep_nats: float) -> tuple[int, int]:
     return lo, hi
 
 
+def _turn_mean(log_p: np.ndarray, read: np.ndarray, half: int) -> np.ndarray:
+    """``[M]`` the log of the mean of ``exp(log_p)`` over the turns within ``half`` grid
+    steps of each (consecutive turns) that ``read`` a signature; ``0`` where the turn itself
+    read none."""
+    p = np.where(read, np.exp(log_p), 0.0)
+    n = read.astype(np.float64)
+    if half > 0:
+        kernel = np.ones(2 * half + 1)
+        p, n = np.convolve(p, kernel, "same"), np.convolve(n, kernel, "same")
+    return np.where(read, np.log(np.maximum(p / np.maximum(n, 1.0), 1e-300)), 0.0)
+
+
 def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeometry,
                 params: SynergyParams, actions: Sequence[Actions],
                 stops: Sequence[tuple[int, float | None]], symmetry: se3.Symmetry,
@@ -293,7 +312,8 @@ def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeome
             ll = physics_check.signature_log_likelihood(
                 signatures[k], rep.signature, sigma_deg=config.signature_sigma_deg,
                 eps=config.signature_eps)
-            check[inside] += np.where(np.asarray(rep.stop_time) < t_n, ll, 0.0)
+            check[inside] += _turn_mean(ll, np.asarray(rep.stop_time) < t_n,
+                                        int(round(config.signature_turn_deg / config.step_deg)))
     view, grid = np.zeros(n), np.zeros(n)
     if evidence is not None:
         x = jnp.asarray(poses, jnp.float32)

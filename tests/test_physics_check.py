@@ -90,7 +90,8 @@ def test_choose_takes_the_heaviest_until_the_mass():
                                  dict(neighbour_rotation_deg=120.0),
                                  dict(signature_sigma_deg=-1.0),
                                  dict(signature_sigma_deg=float("nan")),
-                                 dict(signature_eps=0.0), dict(signature_eps=1.0)])
+                                 dict(signature_eps=0.0), dict(signature_eps=1.0),
+                                 dict(signature_turn_deg=-1.0), dict(signature_turn_deg=45.0)])
 def test_config_refuses_bad_values(bad):
     with pytest.raises(ValueError):
         PhysicsCheck(**bad)
@@ -199,6 +200,43 @@ def test_signature_check_adds_the_replays_angle_to_the_stop(tiny_step):
     assert rest.size
     np.testing.assert_allclose(res.log_lik[rest], np.log(np.sum(w / w.sum() * np.exp(sig))),
                                rtol=1e-6)
+
+
+def test_signature_turned_copies_average_the_agreement(tiny_step):
+    """With ``signature_turn_deg`` a checked hypothesis' signature term is the mean of the
+    agreements of its own replay and of its two copies turned about the vertical, over
+    those that stopped (brute force over the replays)."""
+    pipe, state, plan, _ = tiny_step
+    w = pipe.world
+    t_n = int(np.shape(plan.action.q_arm)[0])
+    replay = validation.make_c_rollout(w.model, w.geom, w.params, pipe.config.execute)
+    true = np.asarray(state.belief.poses, np.float64)[0]
+    valid = np.flatnonzero(np.asarray(plan.scores.valid))[:16]
+    at_true = replay(plan.candidates, valid, np.tile(true, (valid.size, 1)))
+    k = int(np.flatnonzero(np.asarray(at_true.stop_time) < t_n)[0])
+    action = jax.tree.map(lambda x: x[valid[k]], plan.candidates)
+    observed = np.asarray(at_true.signature[k], np.float64)
+    cfg = PhysicsCheck(top_k=4, mass=1.0, signature_sigma_deg=5.0, signature_eps=0.3,
+                       signature_turn_deg=3.0)
+    _, res = check_outcome(state.belief, w.model, w.geom, w.params, action,
+                           int(at_true.stop_time[k]), config=cfg,
+                           exec_config=pipe.config.execute, observed_signature=observed)
+    _, base = check_outcome(state.belief, w.model, w.geom, w.params, action,
+                            int(at_true.stop_time[k]),
+                            config=dataclasses.replace(cfg, signature_sigma_deg=0.0),
+                            exec_config=pipe.config.execute)
+    assert res.neighbour_replays == 2 * res.checked.size
+    poses = np.asarray(state.belief.poses, np.float64)[res.checked]
+    near = _neighbour_poses(poses, -np.asarray(w.model.opt.gravity), position=0.0,
+                            rotation_deg=3.0)
+    one = jax.tree.map(lambda x: np.asarray(x)[None], action)
+    for i, idx in enumerate(res.checked):
+        copies = np.concatenate([poses[i:i + 1], near[i]])
+        got = replay(one, np.zeros(3, np.int64), copies)
+        ll = signature_log_likelihood(observed, got.signature, sigma_deg=5.0, eps=0.3)
+        read = np.asarray(got.stop_time) < t_n
+        want = np.log(np.mean(np.exp(ll[read]))) if read[0] else 0.0
+        assert res.log_lik[idx] == pytest.approx(base.log_lik[idx] + want, abs=1e-5)
 
 
 def test_fractional_stops_likelihood_is_the_gaussian_of_their_distance():

@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from nbpe import episode, physics_check, pipeline, refine, report, se3, validation
 from nbpe.scene import default_scene
-from nbpe.turn_search import TurnSearch, _kept_run, search_turn, turned_poses
+from nbpe.turn_search import TurnSearch, _kept_run, _turn_mean, search_turn, turned_poses
 
 XDIST_GROUP = GROUP  # one compiled tiny loop for the group (tests/_tiny.py)
 
@@ -66,6 +66,52 @@ def test_kept_run_is_the_contiguous_run_around_the_best(seed):
     assert hi == score.size - 1 or not inside[hi + 1]
 
 
+@pytest.mark.parametrize("half", [0, 1, 2])
+def test_turn_mean_is_the_mean_over_the_neighbouring_turns_that_read(half):
+    rng = np.random.default_rng(half)
+    log_p = np.log(rng.uniform(0.05, 1.0, 9))
+    read = rng.uniform(size=9) < 0.7
+    got = _turn_mean(log_p, read, half)
+    for i in range(9):
+        near = [j for j in range(max(0, i - half), min(9, i + half + 1)) if read[j]]
+        want = np.log(np.mean(np.exp(log_p[near]))) if read[i] else 0.0
+        assert got[i] == pytest.approx(want)
+
+
+def test_search_adds_the_signature_terms_of_the_stopped_turns(tiny_step):
+    """With ``signature_sigma_deg`` each turn's physics term is the stop's likelihood plus the
+    signature's, averaged over the turns within ``signature_turn_deg`` that stopped."""
+    pipe, state, view, plan, _ = tiny_step
+    w = pipe.world
+    t_n = int(np.shape(plan.action.q_arm)[0])
+    true = np.asarray(default_scene().object_pose, np.float64)
+    quiet = physics_check.replay_config(pipe.config.execute)
+    rollout = validation.make_c_rollout(w.model, w.geom, w.params, quiet)
+    valid = np.flatnonzero(np.asarray(plan.scores.valid))[:16]
+    at_true = rollout(plan.candidates, valid, np.tile(true, (valid.size, 1)))
+    k = int(np.flatnonzero(np.asarray(at_true.stop_time) < t_n)[0])
+    action = jax.tree.map(lambda x: x[valid[k]], plan.candidates)
+    observed = (int(at_true.stop_time[k]), float(at_true.stop_progress[k]))
+    sig = np.asarray(at_true.signature[k], np.float64)
+    search = dataclasses.replace(SMALL_SEARCH, signature_sigma_deg=5.0, signature_eps=0.3,
+                                 signature_turn_deg=SMALL_SEARCH.step_deg, spread_factor=None)
+    res = search_turn(true, model=w.model, geom=w.geom, params=w.params, actions=[action],
+                      stops=[observed], symmetry=w.symmetries[0], config=search,
+                      exec_config=pipe.config.execute, signatures=[sig])
+    poses = turned_poses(true, w.symmetries[0].center, [0, 0, 1], res.offsets_deg)
+    one = jax.tree.map(lambda x: np.asarray(x)[None], action)
+    rep = rollout(one, np.zeros(len(poses), np.int64), poses)
+    stop = physics_check.stop_log_likelihood(observed[1], rep.stop_progress, t_n,
+                                             eps=search.eps, sigma=search.sigma)
+    ll = physics_check.signature_log_likelihood(sig, rep.signature, sigma_deg=5.0, eps=0.3)
+    np.testing.assert_allclose(res.check, stop + _turn_mean(ll, rep.stop_time < t_n, 1),
+                               atol=1e-9)
+    with pytest.raises(ValueError, match="signatures"):
+        search_turn(true, model=w.model, geom=w.geom, params=w.params, actions=[action],
+                    stops=[observed], symmetry=w.symmetries[0], config=search,
+                    signatures=[sig, sig])
+
+
 def test_offsets_are_symmetric_and_include_zero():
     np.testing.assert_allclose(TurnSearch(range_deg=5.0, step_deg=2.0).offsets_deg,
                                [-4.0, -2.0, 0.0, 2.0, 4.0])
@@ -75,7 +121,9 @@ def test_offsets_are_symmetric_and_include_zero():
 @pytest.mark.parametrize("bad", [dict(range_deg=0.0), dict(range_deg=120.0), dict(step_deg=0.0),
                                  dict(range_deg=2.0, step_deg=3.0), dict(sigma=0.0),
                                  dict(eps=0.0), dict(eps=0.5), dict(keep_nats=-1.0),
-                                 dict(spread_factor=0.0), dict(spread_factor=float("nan"))])
+                                 dict(spread_factor=0.0), dict(spread_factor=float("nan")),
+                                 dict(signature_sigma_deg=-1.0), dict(signature_eps=1.0),
+                                 dict(signature_turn_deg=-0.5)])
 def test_config_refuses_bad_values(bad):
     with pytest.raises(ValueError):
         TurnSearch(**bad)
