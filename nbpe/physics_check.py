@@ -460,23 +460,25 @@ def check_outcome(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
                                      sigma=config.sigma, window=config.window)
     sig_checked = np.broadcast_to(signature_ll(replays), ll_checked.shape)
     n_turned = 0
-    if use_signature and config.signature_turn_deg > 0:
+    stopped = np.flatnonzero(stops < t_n)
+    if use_signature and config.signature_turn_deg > 0 and stopped.size:
         # A particle stands for the poses around it, whose first contact may fall on another
-        # part of the hand: its signature term is the mean over it and two turned copies.
-        near = _neighbour_poses(np.asarray(belief.poses, np.float64)[chosen],
+        # part of the hand: its signature term is the mean over it and two turned copies,
+        # over those that stopped (a copy that ran through read nothing). A hypothesis whose
+        # own replay ran through keeps the stop's likelihood alone: its copies are not run.
+        near = _neighbour_poses(np.asarray(belief.poses, np.float64)[chosen[stopped]],
                                 -np.asarray(model.opt.gravity, np.float64), position=0.0,
                                 rotation_deg=config.signature_turn_deg)
-        turned = rollout(one, np.zeros(near.shape[0] * 2, np.int64), near.reshape(-1, 7))
-        wall += float(rollout.stats["wall_s"])
         n_turned = near.shape[0] * 2
+        turned = rollout(one, np.zeros(n_turned, np.int64), near.reshape(-1, 7))
+        wall += float(rollout.stats["wall_s"])
         sig_near = np.broadcast_to(signature_ll(turned), (n_turned,)).reshape(-1, 2)
-        # The mean over the copies that stopped (a copy that ran through read nothing); a
-        # hypothesis whose own replay ran through keeps the stop's likelihood alone.
-        both = np.concatenate([sig_checked[:, None], sig_near], axis=1)
-        read = np.concatenate([stops[:, None], np.asarray(turned.stop_time).reshape(-1, 2)],
-                              axis=1) < t_n
-        mean = np.sum(np.where(read, np.exp(both), 0.0), axis=1) / np.maximum(read.sum(1), 1)
-        sig_checked = np.where(read[:, 0], np.log(np.maximum(mean, 1e-300)), 0.0)
+        both = np.concatenate([sig_checked[stopped, None], sig_near], axis=1)
+        read = np.concatenate([np.ones((stopped.size, 1), bool),
+                               np.asarray(turned.stop_time).reshape(-1, 2) < t_n], axis=1)
+        mean = np.sum(np.where(read, np.exp(both), 0.0), axis=1) / read.sum(1)
+        sig_checked = sig_checked.copy()
+        sig_checked[stopped] = np.log(np.maximum(mean, 1e-300))
     ll_checked = ll_checked + sig_checked
     # The unchecked hypotheses' signature is unknown: they get its expected likelihood under
     # the checked ones' weights (neither confirmed nor refuted), not an exact agreement's,

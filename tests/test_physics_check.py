@@ -225,7 +225,7 @@ def test_signature_turned_copies_average_the_agreement(tiny_step):
                             int(at_true.stop_time[k]),
                             config=dataclasses.replace(cfg, signature_sigma_deg=0.0),
                             exec_config=pipe.config.execute)
-    assert res.neighbour_replays == 2 * res.checked.size
+    assert res.neighbour_replays == 2 * int(np.sum(res.physics_stop < t_n))
     poses = np.asarray(state.belief.poses, np.float64)[res.checked]
     near = _neighbour_poses(poses, -np.asarray(w.model.opt.gravity), position=0.0,
                             rotation_deg=3.0)
