@@ -292,6 +292,12 @@ def plan_document(pipe: Any, plan: Any, *, world_from_table: Any, step: int, pid
                              "up to the stop (null after it)",
                     "q_hand": "optional [T][NJ] measured hand joints (default: the nominal "
                               "synergy posture)",
+                    "signature": "optional [6 + NJ] at the reading the rule tripped at: the "
+                                 "wrist's force and torque / lambda_m offsets from the "
+                                 "contact-free reference over wrench_threshold_N, then the hand "
+                                 "joints' offsets over joint_sigma_rad * "
+                                 "joint_offset_threshold (compared with physics' replays; "
+                                 "default: not measured)",
                     "cloud": "optional path of a new cloud (same frame and camera as the "
                              "first)"},
     }
@@ -351,6 +357,8 @@ def outcome_document(plan_doc: dict[str, Any], outcome: Any) -> dict[str, Any]:
            "q_hand": rows(outcome.q_hand)}
     if outcome.stop_progress is not None:
         doc["stop_progress"] = float(outcome.stop_progress)
+    if outcome.signature is not None:
+        doc["signature"] = np.asarray(outcome.signature, np.float64).tolist()
     return doc
 
 
@@ -406,8 +414,17 @@ def _outcome_from_document(doc: dict[str, Any], arrays: dict[str, np.ndarray], p
         if not stop - 1 < progress <= stop:
             raise StateError(f"{where}: stop_progress {progress} must lie in (stop_time - 1, "
                              f"stop_time] = ({stop - 1}, {stop}]")
+    signature = doc.get("signature")
+    if signature is not None:
+        try:
+            signature = np.asarray(signature, np.float64)
+        except (TypeError, ValueError):
+            raise StateError(f"{where}: signature is not numbers") from None
+        if signature.shape != (6 + n_hand,) or not np.all(np.isfinite(signature)):
+            raise StateError(f"{where}: signature must be {6 + n_hand} finite numbers (6 + NJ), "
+                             f"got shape {signature.shape}")
     return Outcome(stop_time=stop, reason=str(doc["reason"]), q_arm=q_arm, q_hand=q_hand,
-                   stop_progress=progress)
+                   stop_progress=progress, signature=signature)
 
 
 def _actions(arrays: dict[str, np.ndarray]) -> Any:
@@ -469,6 +486,8 @@ def update_step(folder: str | pathlib.Path, outcome: str | pathlib.Path | dict[s
     record = {"step": saved.step, "plan_id": pending["id"], "primitive": doc["primitive"],
               "expected_gain_nats": doc["expected_gain_nats"], "stop_time": out.stop_time,
               "stop_progress": out.stop_progress, "reason": out.reason,
+              "signature": None if out.signature is None else
+              np.asarray(out.signature, np.float64).tolist(),
               "n_waypoints": doc["n_waypoints"],
               "plan_npz": pending["npz"], "plan_npz_sha256": pending["npz_sha256"],
               "realised_gain_nats": realised_gain(new.belief.log_w, loop.belief.log_w),
@@ -500,6 +519,8 @@ def _search_turn(pipe: Any, state: Any, saved: SavedState, records: list[dict[st
 
     actions = [_actions(state_mod.load_executed_plan(saved, r)) for r in records]
     stops = [(int(r["stop_time"]), r.get("stop_progress")) for r in records]
+    signatures = [None if r.get("signature") is None else np.asarray(r["signature"], np.float64)
+                  for r in records]
     arrays = state_mod.load_view(saved)
     view = None if arrays is None else DepthView(
         **{k: jnp.asarray(v) for k, v in arrays.items()})
@@ -507,7 +528,7 @@ def _search_turn(pipe: Any, state: Any, saved: SavedState, records: list[dict[st
     if pipe.config.rest is not None:  # the search starts from the settled pose, as in run_episode
         est = pipe.settle(est).pose
     return pipe.search_turn(state, view, est, actions, stops,
-                            key=episode.turn_search_key(saved.seed))
+                            key=episode.turn_search_key(saved.seed), signatures=signatures)
 
 
 def _fold_view(pipe: Any, state: Any, view: Any, saved: SavedState) -> Any:

@@ -176,8 +176,10 @@ class EpisodeConfig:
         belief confident in a wrong pose in 5 of 10 seeds. ``None``: the stop rules alone.
       physics_check: after each action, replay it in the executor's physics at the belief's
         heaviest hypotheses and weigh each by whether physics' stop there agrees with the
-        observed one (``nbpe.physics_check.PhysicsCheck``); the update's fast-model evidence is
-        then the swept free space alone. ``None``: the configured ``measurement`` alone.
+        observed one, and where the hand was pushed at the stop (the wrench's and joints'
+        direction, ``Outcome.signature``) with the observed direction
+        (``nbpe.physics_check.PhysicsCheck``); the update's fast-model evidence is then the
+        swept free space alone. ``None``: the configured ``measurement`` alone.
       physics_planning: replay the planner's best candidates in the executor's physics at the
         heaviest hypotheses and execute the one whose stops the check will find most
         informative (``nbpe.physics_check.PhysicsPlanning``; with the information-gain

@@ -134,7 +134,9 @@ class PhysicsCheck:
         an exact agreement, no evidence) or ``"kinematic"`` (the same likelihood at their
         kinematic stop, ``nbpe.kinematic_stop``; the waypoint, also with ``sub_waypoint``).
       signature_sigma_deg: width (deg) of the agreement of the observed and a replay's stop
-        signature (where the hand was pushed; module docstring); ``0``: not compared.
+        signature (where the hand was pushed; module docstring); ``0``: not compared. On by
+        default (why: ``experiments/results/evaluate/README.md``, session 23: the knob
+        cylinder's flip, which the stops alone left open).
       signature_eps: its floor, in (0, 1).
       signature_turn_deg: each replayed hypothesis is also replayed turned by
         ``+-signature_turn_deg`` about the vertical, and its signature term is the mean of
@@ -150,9 +152,9 @@ class PhysicsCheck:
     neighbour_position: float = 0.0
     neighbour_rotation_deg: float = 0.0
     unchecked: str = "agree"
-    signature_sigma_deg: float = 0.0
-    signature_eps: float = 0.2
-    signature_turn_deg: float = 0.0
+    signature_sigma_deg: float = 5.0
+    signature_eps: float = 0.3
+    signature_turn_deg: float = 2.0
 
     def __post_init__(self) -> None:
         _check_signature_settings(self.signature_sigma_deg, self.signature_eps, "PhysicsCheck")

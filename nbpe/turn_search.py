@@ -104,9 +104,9 @@ class TurnSearch:
     spread_factor: float | None = 1.5
     view: bool = True
     grid: bool = False
-    signature_sigma_deg: float = 0.0
-    signature_eps: float = 0.2
-    signature_turn_deg: float = 0.0
+    signature_sigma_deg: float = 5.0
+    signature_eps: float = 0.3
+    signature_turn_deg: float = 2.0
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.signature_turn_deg) and 0.0 <= self.signature_turn_deg <= 30.0):

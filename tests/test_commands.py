@@ -152,6 +152,15 @@ def test_plan_document_and_a_stale_outcome(sim, tmp_path, capsys):
         assert cli.main(["update", str(folder), str(tmp_path / "o.json")]) == 2
         assert "stop_progress" in capsys.readouterr().err
         assert (folder / state.STATE_FILE).read_bytes() == before
+    # ... and a signature that is not 6 + NJ finite numbers.
+    bad.pop("stop_progress")
+    for signature in ([0.0] * 5, [float("nan")] * (6 + 19), "left"):
+        bad.update(signature=signature)
+        (tmp_path / "o.json").write_text(json.dumps(bad))
+        capsys.readouterr()
+        assert cli.main(["update", str(folder), str(tmp_path / "o.json")]) == 2
+        assert "signature" in capsys.readouterr().err
+        assert (folder / state.STATE_FILE).read_bytes() == before
 
 
 def test_interrupted_update_leaves_the_state(sim, tmp_path):
