@@ -94,7 +94,7 @@ _EXPORTS: dict[str, str] = {
         "nbpe.physics_check": (
             "PhysicsCheck", "PhysicsCheckResult", "PhysicsPlanning", "PushCheck", "check_outcome",
             "check_outcome_table", "expected_check_gain", "physics_gains", "predicted_push",
-            "push_refused", "replay_config", "stop_log_likelihood",
+            "push_refused", "replay_config", "signature_log_likelihood", "stop_log_likelihood",
         ),
         "nbpe.prior": (
             "PriorConfig", "PriorSample", "overlap_score", "prior_log_weights", "sample_prior",

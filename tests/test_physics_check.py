@@ -176,7 +176,8 @@ def test_signature_check_adds_the_replays_angle_to_the_stop(tiny_step):
     action = jax.tree.map(lambda x: x[valid[k]], plan.candidates)
     observed = np.asarray(at_true.signature[k], np.float64)
     assert observed.shape == (6 + w.geom.n_hand,) and np.linalg.norm(observed) > 0
-    cfg = PhysicsCheck(top_k=6, mass=1.0, signature_sigma_deg=5.0, signature_eps=0.3)
+    cfg = PhysicsCheck(top_k=6, mass=1.0, signature_sigma_deg=5.0, signature_eps=0.3,
+                       signature_turn_deg=0.0)  # each replay's own term
     plain = dataclasses.replace(cfg, signature_sigma_deg=0.0)
     args = (state.belief, w.model, w.geom, w.params, action, int(at_true.stop_time[k]))
     _, res = check_outcome(*args, config=cfg, exec_config=pipe.config.execute,
