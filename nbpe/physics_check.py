@@ -352,11 +352,15 @@ def signature_log_likelihood(observed: Any, replayed: Any, *, sigma_deg: float,
     return np.where(ok, ll, 0.0)
 
 
-def replay_config(exec_config: ExecConfig) -> ExecConfig:
+def replay_config(exec_config: ExecConfig, *, stops_only: bool = False) -> ExecConfig:
     """The executor's settings without measurement noise: a replay is physics' answer at a
-    hypothesis, not a second noisy measurement."""
-    return dataclasses.replace(exec_config, ft_noise_force=0.0, ft_noise_torque=0.0,
-                               joint_noise=0.0)
+    hypothesis, not a second noisy measurement. ``stops_only``: a replay read for its stop
+    and its signature alone (the check, the turn search, the planner's replays), so nothing
+    after the stop is simulated (no hold, no retract: about a third of a replay's steps; the
+    stop and the signature are those of the full replay, its displacements are not)."""
+    quiet = dataclasses.replace(exec_config, ft_noise_force=0.0, ft_noise_torque=0.0,
+                                joint_noise=0.0)
+    return dataclasses.replace(quiet, hold_steps=0, retract=False) if stops_only else quiet
 
 
 def _choose(w: np.ndarray, top_k: int, mass: float) -> np.ndarray:
@@ -429,7 +433,7 @@ def check_outcome(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
         raise ValueError("check_outcome: every hypothesis has zero weight")
     w = np.exp(np.asarray(log_normalize(belief.log_w), np.float64))
     chosen = _choose(w, config.top_k, config.mass)
-    quiet = replay_config(exec_config)
+    quiet = replay_config(exec_config, stops_only=True)
     # The validation's C rollout: the executor itself, one fresh MjData per hypothesis.
     rollout = make_c_rollout(model, geom, params, quiet)
     one = jax.tree.map(lambda x: np.asarray(x)[None], action_one)
@@ -582,7 +586,7 @@ def physics_gains(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
     t_n = int(np.shape(actions.q_arm)[1])
     n = int(np.shape(actions.q_arm)[0])
     w = np.exp(np.asarray(log_normalize(belief.log_w), np.float64))
-    quiet = replay_config(exec_config)
+    quiet = replay_config(exec_config, stops_only=True)
     acts = jax.tree.map(np.asarray, actions)
     if planning.stops == "kinematic":
         chosen = np.flatnonzero(w > 0)

@@ -293,7 +293,8 @@ def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeome
         if abs(float(axis @ up)) > np.cos(np.radians(1.0)):
             return unchanged("the object is a body of revolution about the vertical")
     poses = turned_poses(est, symmetry.center, up, offsets)
-    rollout = make_c_rollout(model, geom, params, physics_check.replay_config(exec_config))
+    quiet = physics_check.replay_config(exec_config, stops_only=True)
+    rollout = make_c_rollout(model, geom, params, quiet)
     reach = config.reach_deg(spread_deg)
     inside = np.abs(offsets) <= reach + 1e-9
     check = np.where(inside, 0.0, -np.inf)

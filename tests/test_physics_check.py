@@ -21,6 +21,7 @@ from nbpe.physics_check import (
     physics_gains,
     predicted_push,
     push_refused,
+    replay_config,
     signature_log_likelihood,
     stop_log_likelihood,
 )
@@ -128,6 +129,29 @@ def test_replay_at_the_true_pose_reproduces_the_stop(tiny_step):
     np.testing.assert_array_equal(res.checked, [0])
     assert int(res.physics_stop[0]) == int(ex.stop_time)
     assert bool(res.agree[0])
+
+
+def test_a_stops_only_replay_reads_the_full_replays_stop_and_signature(tiny_step):
+    """``replay_config(stops_only=True)`` simulates nothing after the stop: the same stop,
+    stop progress and signature as the full replay, in fewer physics steps."""
+    pipe, state, plan, _ = tiny_step
+    w = pipe.world
+    poses = np.asarray(state.belief.poses, np.float64)[:6]
+    valid = np.flatnonzero(np.asarray(plan.scores.valid))[:3]
+    pairs = np.repeat(valid, len(poses))
+    out = {}
+    for only in (False, True):
+        roll = validation.make_c_rollout(w.model, w.geom, w.params,
+                                         replay_config(pipe.config.execute, stops_only=only))
+        out[only] = (roll(plan.candidates, pairs, np.tile(poses, (valid.size, 1))),
+                     roll.stats["physics_steps"])
+    (full, n_full), (short, n_short) = out[False], out[True]
+    t_n = int(np.shape(plan.action.q_arm)[0])
+    assert np.any(full.stop_time < t_n), "some pair must stop"
+    np.testing.assert_array_equal(short.stop_time, full.stop_time)
+    np.testing.assert_array_equal(short.stop_progress, full.stop_progress)
+    np.testing.assert_array_equal(short.signature, full.signature)
+    assert n_short < n_full
 
 
 def test_sub_waypoint_check_compares_the_physics_steps(tiny_step):
