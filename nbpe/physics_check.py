@@ -269,12 +269,14 @@ class PhysicsCheckResult:
     Attributes:
       checked: ``[K]`` indices of the replayed hypotheses (heaviest first).
       physics_stop: ``[K]`` physics' stop waypoint at each (``T``: completed).
-      agree: ``[K]`` whether the observed stop agrees with it.
+      agree: ``[K]`` whether the observed stop (and, where compared, the signature) agrees
+        with it: its likelihood above one half.
       log_lik: ``[H]`` the log-likelihood applied to every hypothesis.
       checked_mass: weight the checked hypotheses held before the check.
       agreeing_mass: weight of the agreeing ones before the check.
       wall_s: seconds spent replaying.
-      neighbour_replays: replays at neighbours of hypotheses that disagreed in kind.
+      neighbour_replays: replays at neighbours of hypotheses that disagreed in kind, and at
+        the turned copies of the signature's mean (``signature_turn_deg``).
       kinematic: ``[M]`` indices of the hypotheses scored at their kinematic stop
         (``PhysicsCheck.unchecked = "kinematic"``; empty otherwise).
       kinematic_stop: ``[M]`` their kinematic stop waypoints (``T``: no contact).
