@@ -27,8 +27,9 @@ RUNS = (
      "session23/vm/sig5/knob_hidden/trials.jsonl"),
     ("knob, CPU sizes", "v2 (call 1, device CPUs)",
      "session23/device1/r/knob_cpu/knob_hidden/trials.jsonl"),
-    ("knob, CPU sizes", "v3 (call 2, device CPUs)",
-     "session23/device2/r/knob_cpu/knob_hidden/trials.jsonl"),
+    ("knob, CPU sizes", "v3 (call 2, device CPUs: 0-11; VM: 12-19)",
+     "session23/device2/r/knob_cpu/knob_hidden/trials.jsonl,"
+     "session23/vm/knob_12_19/knob_hidden/trials.jsonl"),
     ("default scene, CPU sizes", "no signature (session 20, VM)",
      "session20/vm_default/default_0_19/trials.jsonl"),
     ("default scene, CPU sizes", "v2 (call 1, device CPUs)",
@@ -39,6 +40,10 @@ RUNS = (
      "session23/vm/v3_default_15_19/default/trials.jsonl"),
     ("other objects, seed 0", "v3 (call 3, device CPUs)",
      "session23/device3/r/objects_cpu/*/trials.jsonl"),
+    ("bottle, box, bowl, drill hidden", "v3 (VM)",
+     "session23/vm/hidden_1_2/*/trials.jsonl,session23/vm/hidden_3_9/*/trials.jsonl"),
+    ("D puck, notched box, L bracket, thin plate, tall bottle", "v3 (VM)",
+     "session23/vm/own_1_4/*/trials.jsonl"),
 )
 
 
@@ -50,7 +55,9 @@ def load(patterns):
                 if line.strip():
                     r = json.loads(line)
                     r["_setting"] = f.parent.name
-                    rows[(f.parent.name if "objects" in pat else "", r["params"]["seed"])] = r
+                    rows[(f.parent.name, r["params"]["seed"])] = r
+    if not rows:
+        return []
     return [rows[k] for k in sorted(rows)]
 
 
@@ -61,6 +68,8 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     for setting, name, pat in RUNS:
         rows = load(pat)
+        if not rows:
+            continue
         seeds = sorted({r["params"]["seed"] for r in rows})
         n = len(rows)
         prior = int(sum(r["success_tight_prior"] for r in rows))
@@ -78,7 +87,8 @@ def main() -> None:
     print("Per seed, within 5 mm / 5 deg at the end (1) or not (0):")
     for setting, name, pat in RUNS:
         rows = load(pat)
-        marks = " ".join(f"{r['_setting'] if 'objects' in pat else r['params']['seed']}:"
+        several = len({r["_setting"] for r in rows}) > 1
+        marks = " ".join(f"{r['_setting'] + ' ' if several else ''}{r['params']['seed']}:"
                          f"{int(r['success_tight'])}" for r in rows)
         print(f"- {setting}, {name}: {marks}")
     objs = load("session23/device3/r/objects_cpu/*/trials.jsonl")
