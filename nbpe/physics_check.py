@@ -157,10 +157,7 @@ class PhysicsCheck:
     signature_turn_deg: float = 2.0
 
     def __post_init__(self) -> None:
-        _check_signature_settings(self.signature_sigma_deg, self.signature_eps, "PhysicsCheck")
-        if not (np.isfinite(self.signature_turn_deg) and 0.0 <= self.signature_turn_deg <= 30.0):
-            raise ValueError("PhysicsCheck.signature_turn_deg must lie in [0, 30], got "
-                             f"{self.signature_turn_deg}")
+        _check_signature_settings(self, "PhysicsCheck")
         if self.unchecked not in UNCHECKED:
             raise ValueError(f"PhysicsCheck.unchecked must be one of {UNCHECKED}, got "
                              f"{self.unchecked!r}")
@@ -325,12 +322,17 @@ def stop_log_likelihood(observed_stop: float, physics_stop: Any, n_waypoints: in
     return np.where(stopped, np.log(eps + (1.0 - eps) * close), np.log(eps))
 
 
-def _check_signature_settings(sigma_deg: float, eps: float, owner: str) -> None:
-    if not (np.isfinite(sigma_deg) and 0.0 <= sigma_deg <= 180.0):
-        raise ValueError(f"{owner}.signature_sigma_deg must lie in [0, 180] deg, got "
-                         f"{sigma_deg}")
+def _check_signature_settings(config: Any, owner: str) -> None:
+    """The ``signature_*`` fields shared by :class:`PhysicsCheck` and
+    ``nbpe.turn_search.TurnSearch``."""
+    sigma, eps, turn = (config.signature_sigma_deg, config.signature_eps,
+                        config.signature_turn_deg)
+    if not (np.isfinite(sigma) and 0.0 <= sigma <= 180.0):
+        raise ValueError(f"{owner}.signature_sigma_deg must lie in [0, 180] deg, got {sigma}")
     if not 0.0 < eps < 1.0:
         raise ValueError(f"{owner}.signature_eps must lie in (0, 1), got {eps}")
+    if not (np.isfinite(turn) and 0.0 <= turn <= 30.0):
+        raise ValueError(f"{owner}.signature_turn_deg must lie in [0, 30] deg, got {turn}")
 
 
 def signature_log_likelihood(observed: Any, replayed: Any, *, sigma_deg: float,

@@ -109,11 +109,7 @@ class TurnSearch:
     signature_turn_deg: float = 2.0
 
     def __post_init__(self) -> None:
-        if not (np.isfinite(self.signature_turn_deg) and 0.0 <= self.signature_turn_deg <= 30.0):
-            raise ValueError("TurnSearch.signature_turn_deg must lie in [0, 30], got "
-                             f"{self.signature_turn_deg}")
-        physics_check._check_signature_settings(self.signature_sigma_deg, self.signature_eps,
-                                                "TurnSearch")
+        physics_check._check_signature_settings(self, "TurnSearch")
         if not (np.isfinite(self.range_deg) and 0.0 < self.range_deg <= 90.0):
             raise ValueError(f"TurnSearch.range_deg must lie in (0, 90], got {self.range_deg}")
         if not (np.isfinite(self.step_deg) and 0.0 < self.step_deg <= self.range_deg):

@@ -182,12 +182,9 @@ def test_sub_waypoint_check_compares_the_physics_steps(tiny_step):
                       config=cfg, observed_progress=ex.stop_time + 0.5)
 
 
-def test_signature_check_adds_the_replays_angle_to_the_stop(tiny_step):
-    """With ``signature_sigma_deg`` each checked hypothesis that stopped gets the stop's
-    likelihood plus its replay's signature term against the observed signature; a replay
-    that completed gets the stop's alone; without an observed signature, the stop's alone;
-    the unchecked ones the signature term's weighted mean over the checked."""
-    pipe, state, plan, _ = tiny_step
+def _stopping_candidate(pipe, state, plan):
+    """``(rollout, action, stop, signature)``: the first of the tiny step's valid candidates
+    that stops at the true pose (hypothesis 0), its stop there and the signature read."""
     w = pipe.world
     t_n = int(np.shape(plan.action.q_arm)[0])
     replay = validation.make_c_rollout(w.model, w.geom, w.params, pipe.config.execute)
@@ -197,13 +194,24 @@ def test_signature_check_adds_the_replays_angle_to_the_stop(tiny_step):
     stops = np.flatnonzero(np.asarray(at_true.stop_time) < t_n)
     assert stops.size, "one of the tiny step's candidates must stop at the true pose"
     k = int(stops[0])
-    action = jax.tree.map(lambda x: x[valid[k]], plan.candidates)
-    observed = np.asarray(at_true.signature[k], np.float64)
+    return (replay, jax.tree.map(lambda x: x[valid[k]], plan.candidates),
+            int(at_true.stop_time[k]), np.asarray(at_true.signature[k], np.float64))
+
+
+def test_signature_check_adds_the_replays_angle_to_the_stop(tiny_step):
+    """With ``signature_sigma_deg`` each checked hypothesis that stopped gets the stop's
+    likelihood plus its replay's signature term against the observed signature; a replay
+    that completed gets the stop's alone; without an observed signature, the stop's alone;
+    the unchecked ones the signature term's weighted mean over the checked."""
+    pipe, state, plan, _ = tiny_step
+    w = pipe.world
+    t_n = int(np.shape(plan.action.q_arm)[0])
+    replay, action, stop, observed = _stopping_candidate(pipe, state, plan)
     assert observed.shape == (6 + w.geom.n_hand,) and np.linalg.norm(observed) > 0
     cfg = PhysicsCheck(top_k=6, mass=1.0, signature_sigma_deg=5.0, signature_eps=0.3,
                        signature_turn_deg=0.0)  # each replay's own term
     plain = dataclasses.replace(cfg, signature_sigma_deg=0.0)
-    args = (state.belief, w.model, w.geom, w.params, action, int(at_true.stop_time[k]))
+    args = (state.belief, w.model, w.geom, w.params, action, stop)
     _, res = check_outcome(*args, config=cfg, exec_config=pipe.config.execute,
                            observed_signature=observed)
     _, base = check_outcome(*args, config=plain, exec_config=pipe.config.execute,
@@ -234,20 +242,12 @@ def test_signature_turned_copies_average_the_agreement(tiny_step):
     pipe, state, plan, _ = tiny_step
     w = pipe.world
     t_n = int(np.shape(plan.action.q_arm)[0])
-    replay = validation.make_c_rollout(w.model, w.geom, w.params, pipe.config.execute)
-    true = np.asarray(state.belief.poses, np.float64)[0]
-    valid = np.flatnonzero(np.asarray(plan.scores.valid))[:16]
-    at_true = replay(plan.candidates, valid, np.tile(true, (valid.size, 1)))
-    k = int(np.flatnonzero(np.asarray(at_true.stop_time) < t_n)[0])
-    action = jax.tree.map(lambda x: x[valid[k]], plan.candidates)
-    observed = np.asarray(at_true.signature[k], np.float64)
+    replay, action, stop, observed = _stopping_candidate(pipe, state, plan)
     cfg = PhysicsCheck(top_k=4, mass=1.0, signature_sigma_deg=5.0, signature_eps=0.3,
                        signature_turn_deg=3.0)
-    _, res = check_outcome(state.belief, w.model, w.geom, w.params, action,
-                           int(at_true.stop_time[k]), config=cfg,
+    _, res = check_outcome(state.belief, w.model, w.geom, w.params, action, stop, config=cfg,
                            exec_config=pipe.config.execute, observed_signature=observed)
-    _, base = check_outcome(state.belief, w.model, w.geom, w.params, action,
-                            int(at_true.stop_time[k]),
+    _, base = check_outcome(state.belief, w.model, w.geom, w.params, action, stop,
                             config=dataclasses.replace(cfg, signature_sigma_deg=0.0),
                             exec_config=pipe.config.execute)
     assert res.neighbour_replays == 2 * int(np.sum(res.physics_stop < t_n))

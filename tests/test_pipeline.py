@@ -102,6 +102,7 @@ def test_outcome_is_checked_against_the_plan(pipe):
     good = pipeline.Outcome(stop_time=t_n, reason="completed", q_arm=np.asarray(plan.action.q_arm),
                             q_hand=np.zeros((t_n, nj)))
     pipe.update(state, plan, good)  # accepted
+    pipe.update(state, plan, dataclasses.replace(good, signature=np.zeros(6 + nj)))
     bad = [
         dataclasses.replace(good, stop_time=t_n + 1),
         dataclasses.replace(good, reason="wrench"),  # stop_time T means completed
@@ -109,6 +110,8 @@ def test_outcome_is_checked_against_the_plan(pipe):
         dataclasses.replace(good, reason="bumped"),
         dataclasses.replace(good, q_arm=np.zeros((t_n - 1, 7))),
         dataclasses.replace(good, q_hand=np.full((t_n, nj), np.nan)),
+        dataclasses.replace(good, signature=np.zeros(5)),  # not 6 + NJ
+        dataclasses.replace(good, signature=np.full(6 + nj, np.nan)),
     ]
     for outcome in bad:
         with pytest.raises(ValueError, match="outcome"):

@@ -436,7 +436,7 @@ def _execute(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeometry,
     else:
         ref_f0, ref_t0, ref_q0 = ref["f0"], ref["tau0"], ref["q0"]
     w_off[0], q_off[0] = offsets(f, tau, qh, ref_f0, ref_t0, ref_q0)
-    sig = signature(f, tau, qh, ref_f0, ref_t0, ref_q0)
+    tripped = (f, tau, qh, ref_f0, ref_t0, ref_q0)  # the signature's reading (the last one)
     contact[0] = robot_object_contact(data, lay)
     q_arm_m[0], q_hand_m[0] = data.qpos[arm_q], data.qpos[hand]
     stop, reason = rule(t_n, stop_rule.COMPLETED, 0, w_off[0], q_off[0])
@@ -457,7 +457,7 @@ def _execute(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeometry,
             else:
                 fr, tr, qr = ref["f"][t - 1, k], ref["tau"][t - 1, k], ref["q"][t - 1, k]
             w, dq = offsets(f, tau, qh, fr, tr, qr)
-            sig = signature(f, tau, qh, fr, tr, qr)
+            tripped = (f, tau, qh, fr, tr, qr)
             w_max, q_max = max(w_max, w), max(q_max, dq)
             stop, reason = rule(stop, reason, t, w, dq)
             if stop < t_n:
@@ -506,7 +506,7 @@ def _execute(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeometry,
         objects_before=all_before, objects_after=all_after,
         displacements_pos=d_all[:, 0], displacements_angle=d_all[:, 1],
         displacements_pos_at_stop=s_all[:, 0], displacements_angle_at_stop=s_all[:, 1],
-        substeps=n_sub, stop_progress=progress, signature=sig)
+        substeps=n_sub, stop_progress=progress, signature=signature(*tripped))
 
 
 def executed_sweep(geom: RobotGeometry, params: SynergyParams, action_one: Actions,
