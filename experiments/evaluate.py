@@ -159,11 +159,12 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                          "(PhysicsCheck.neighbour_position / neighbour_rotation_deg; 0,0: "
                          "none; default: nbpe run's)")
     ap.add_argument("--physics-planning", type=_physics_planning, default=None,
-                    metavar="N,K",
+                    metavar="N,K[,stops]",
                     help="re-rank the fast model's N best candidates by physics replays at the "
-                         "K heaviest hypotheses, or (N,kinematic) by their kinematic stops at "
-                         "every hypothesis (EpisodeConfig.physics_planning; 0: off; "
-                         "default: nbpe run's)")
+                         "K heaviest hypotheses (their stops and, with the check's signature "
+                         "on, where the hand is pushed; N,K,stops: the stops alone), or "
+                         "(N,kinematic) by their kinematic stops at every hypothesis "
+                         "(EpisodeConfig.physics_planning; 0: off; default: nbpe run's)")
     ap.add_argument("--sdf-planning", type=int, default=None, metavar="N",
                     help="score the fast model's N best candidates again with the cell-free "
                          "stop (the object's signed distance at the hand's and the wrist's "
@@ -235,14 +236,16 @@ def mode_of(args: argparse.Namespace) -> str:
 
 
 def _physics_planning(text: str) -> str:
-    """``N,K`` (two positive integers), ``N,kinematic`` or ``0``; kept as text, the log's
-    parameter."""
+    """``N,K`` (two positive integers), ``N,K,stops``, ``N,kinematic`` or ``0``; kept as
+    text, the log's parameter."""
     parts = text.split(",")
+    if len(parts) == 3 and parts[2] == "stops" and parts[1] != "kinematic":
+        parts = parts[:2]
     if text != "0" and (len(parts) != 2 or not all(
             p.isdigit() and int(p) > 0 for p in (parts[:1] if parts[-1] == "kinematic"
                                                   else parts))):
-        raise argparse.ArgumentTypeError(f"expected N,K (positive integers), N,kinematic or 0, "
-                                         f"got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected N,K (positive integers), N,K,stops, "
+                                         f"N,kinematic or 0, got {text!r}")
     return text
 
 
@@ -369,10 +372,10 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
         from nbpe import physics_check
 
         n_k = opts.pop("physics_planning")
-        n, k = (n_k.split(",") + [""])[:2]
+        n, k, only = (n_k.split(",") + ["", ""])[:3]
         switches["physics_planning"] = None if n_k == "0" else (
             physics_check.PhysicsPlanning(int(n), stops="kinematic") if k == "kinematic"
-            else physics_check.PhysicsPlanning(int(n), int(k)))
+            else physics_check.PhysicsPlanning(int(n), int(k), signature=only != "stops"))
     if "sdf_planning" in opts:
         from nbpe import sdf
 

@@ -209,11 +209,19 @@ class PhysicsPlanning:
       top_k: heaviest hypotheses each is replayed at (``K``; the check's ``mass`` applies;
         ``stops="physics"`` only).
       stops: ``"physics"`` (replays) or ``"kinematic"`` (kinematic stops at every hypothesis).
+      signature: with ``stops="physics"`` and the check's signature on
+        (``PhysicsCheck.signature_sigma_deg > 0``), count the information of where the hand
+        is pushed as well as of when it stops (:func:`expected_check_gain`): a touch whose
+        stop is the same at two modes but whose contact normal is not (the knob cylinder
+        upside down) is worth what the check will learn from it. Each stopped replay's
+        turned copies are replayed as the check replays them (up to three times the
+        replays). ``False``: the stop alone.
     """
 
     candidates: int = 8
     top_k: int = 16
     stops: str = "physics"
+    signature: bool = True
 
     def __post_init__(self) -> None:
         if self.stops not in ("physics", "kinematic"):
@@ -223,6 +231,8 @@ class PhysicsPlanning:
             v = getattr(self, name)
             if not isinstance(v, int | np.integer) or v < 1:
                 raise ValueError(f"PhysicsPlanning.{name} must be a positive integer, got {v!r}")
+        if not isinstance(self.signature, bool):
+            raise ValueError(f"PhysicsPlanning.signature must be a bool, got {self.signature!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -557,12 +567,29 @@ def check_outcome_table(n_waypoints: int, config: PhysicsCheck = PhysicsCheck())
     return table / table.sum(axis=0, keepdims=True)
 
 
-def expected_check_gain(physics_stop: Any, weights: Any, table: np.ndarray) -> np.ndarray:
-    """``[N]`` the expected information (nats) of ``N`` actions' observed stops about the
+def expected_check_gain(physics_stop: Any, weights: Any, table: np.ndarray, *,
+                        signature: Any = None, read: Any = None, sigma_deg: float = 0.0,
+                        eps: float = 0.3) -> np.ndarray:
+    """``[N]`` the expected information (nats) of ``N`` actions' observed outcomes about the
     replayed hypotheses: the mutual information ``H(sum_k w_k q(. | p_nk)) - sum_k w_k
-    H(q(. | p_nk))`` with ``q = table`` (:func:`check_outcome_table`), ``p_nk =
+    H(q(. | p_nk))`` of the stop, with ``q = table`` (:func:`check_outcome_table`), ``p_nk =
     physics_stop [N, K]`` and ``w = weights [K]`` normalised. Zero when physics stops alike
-    at every hypothesis; never negative."""
+    at every hypothesis; never negative.
+
+    With ``signature [N, K, C, D]`` (each replay's stop signature and those of its ``C - 1``
+    turned copies; ``read [N, K, C]``: which of them stopped and so read one) and
+    ``sigma_deg > 0``, the outcome is the stop *and* the signature, weighed as the check
+    weighs them (:func:`signature_log_likelihood`; a hypothesis' factor the mean over its
+    copies that stopped). The signature's part is a sample: were hypothesis ``k`` the truth,
+    the robot would read one of its copies' signatures ``z_kc``, so::
+
+        I = sum_k w_k mean_c sum_s q(s | p_k) log(L_k(s, z_kc) / sum_j w_j L_j(s, z_kc))
+
+    with ``L_j(s, z) = q(s | p_j) g_j(z)`` and ``g_j(z)`` the signature factor of ``j``
+    (``1`` where ``s = T``, nothing read, or ``j`` did not stop). Its copies keep a knife edge
+    (the contact starting on one part of the hand or another) from looking informative. Not
+    below the stop's information where each hypothesis has one copy (``g <= 1 = g_k(z_k)``).
+    """
     stops = np.asarray(physics_stop, np.int64)
     w = np.asarray(weights, np.float64)
     w = w / w.sum()
@@ -572,7 +599,41 @@ def expected_check_gain(physics_stop: Any, weights: Any, table: np.ndarray) -> n
     def entropy(x: np.ndarray) -> np.ndarray:
         return -np.sum(np.where(x > 0, x * np.log(np.where(x > 0, x, 1.0)), 0.0), axis=0)
 
-    return np.maximum(entropy(mix) - np.einsum("nk,k->n", entropy(q), w), 0.0)
+    if signature is None or sigma_deg <= 0:
+        return np.maximum(entropy(mix) - np.einsum("nk,k->n", entropy(q), w), 0.0)
+    sig = np.asarray(signature, np.float64)
+    n, k = stops.shape
+    if sig.ndim != 4 or sig.shape[:2] != (n, k):
+        raise ValueError(f"signature must be [N, K, C, D] = [{n}, {k}, C, D], got {sig.shape}")
+    c = sig.shape[2]
+    ok = np.ones(sig.shape[:3], bool) if read is None else np.asarray(read, bool)
+    t_n = table.shape[0] - 1
+    ok = ok & (stops < t_n)[..., None]
+    # g[n, k, c, j]: hypothesis j's factor (mean over its copies that read) for the signature
+    # z_kc of hypothesis k's copy c.
+    flat = sig.reshape(n, k * c, -1)
+    g = np.ones((n, k, c, k))
+    for a in range(n):
+        pair = np.stack([np.exp(signature_log_likelihood(z, flat[a], sigma_deg=sigma_deg,
+                                                         eps=eps)) for z in flat[a]])
+        pair = pair.reshape(k, c, k, c)  # [k, c, j, c']
+        mask = ok[a][None, None]  # the copies of j that read
+        mean = np.sum(np.where(mask, pair, 0.0), axis=3) / np.maximum(mask.sum(3), 1)
+        g[a] = np.where((ok[a][:, :, None] & ok[a].any(1)[None, None, :]), mean, 1.0)
+    has = ok.any(2)  # [N, K] hypotheses whose outcome carries a signature
+    weight_c = np.where(has[..., None], ok / np.maximum(ok.sum(2, keepdims=True), 1),
+                        np.eye(1, c, 0)[0])  # [N, K, C]: each stopped copy, or the first
+    info = np.zeros(n)
+    for s in range(t_n + 1):
+        qs = q[s]  # [N, K]
+        gs = g if s < t_n else np.ones_like(g)
+        num = qs[:, :, None] * np.take_along_axis(
+            gs, np.broadcast_to(np.arange(k)[None, :, None, None], (n, k, c, 1)), 3)[..., 0]
+        den = np.einsum("nkcj,nj,j->nkc", gs, qs, w)
+        term = np.where(num > 0, np.log(np.where(num > 0, num, 1.0))
+                        - np.log(np.where(den > 0, den, 1.0)), 0.0)
+        info += np.einsum("nk,nkc,nkc,k->n", qs, weight_c, term, w)
+    return np.maximum(info, 0.0)
 
 
 def physics_gains(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
@@ -586,12 +647,17 @@ def physics_gains(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
     weight) and return ``(gain [N], stop [N, K], checked [K])``: the check's expected
     information per action (:func:`expected_check_gain`, times the replayed hypotheses'
     weight, since the unchecked ones learn nothing from the stop), the stops, and the
-    hypotheses' indices."""
+    hypotheses' indices.
+
+    With ``planning.signature`` (replays only) and the check's ``signature_sigma_deg > 0``
+    the information is that of the stop and the signature, each stopped replay's turned
+    copies (``config.signature_turn_deg``) replayed too, as the check will replay them."""
     t_n = int(np.shape(actions.q_arm)[1])
     n = int(np.shape(actions.q_arm)[0])
     w = np.exp(np.asarray(log_normalize(belief.log_w), np.float64))
     quiet = replay_config(exec_config, stops_only=True)
     acts = jax.tree.map(np.asarray, actions)
+    signature = read = None
     if planning.stops == "kinematic":
         chosen = np.flatnonzero(w > 0)
         poses = np.asarray(belief.poses, np.float64)[chosen]
@@ -603,12 +669,39 @@ def physics_gains(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,
         chosen = _choose(w, planning.top_k, config.mass)
         rollout = make_c_rollout(model, geom, params, quiet)
         poses = np.asarray(belief.poses, np.float64)[chosen]
-        stops = np.asarray(rollout(acts, np.repeat(np.arange(n), chosen.size),
-                                   np.tile(poses, (n, 1))).stop_time, np.int64)
-        stops = stops.reshape(n, chosen.size)
+        first = rollout(acts, np.repeat(np.arange(n), chosen.size), np.tile(poses, (n, 1)))
+        stops = np.asarray(first.stop_time, np.int64).reshape(n, chosen.size)
+        if planning.signature and config.signature_sigma_deg > 0:
+            signature, read = _planning_signatures(model, rollout, acts, poses, first, stops,
+                                                   config)
     table = check_outcome_table(t_n, config)
-    gains = expected_check_gain(stops, w[chosen], table) * float(w[chosen].sum())
+    gains = expected_check_gain(stops, w[chosen], table, signature=signature, read=read,
+                                sigma_deg=config.signature_sigma_deg,
+                                eps=config.signature_eps) * float(w[chosen].sum())
     return gains, stops, chosen
+
+
+def _planning_signatures(model, rollout, acts, poses, first, stops, config):
+    """``(signature [N, K, C, D], read [N, K, C])`` of the planner's replays ``first`` (``N``
+    actions at ``K`` poses) and, with ``config.signature_turn_deg``, of the stopped ones'
+    copies turned both ways (``C = 3``; else ``C = 1``)."""
+    n, k = stops.shape
+    t_n = int(np.shape(acts.q_arm)[1])
+    own = np.asarray(first.signature, np.float64).reshape(n, k, 1, -1)
+    read = (stops < t_n)[..., None]
+    if config.signature_turn_deg <= 0 or not read.any():
+        return own, read
+    where = np.argwhere(stops < t_n)  # [M, 2]: (action, hypothesis)
+    near = _neighbour_poses(poses[where[:, 1]], -np.asarray(model.opt.gravity, np.float64),
+                            position=0.0, rotation_deg=config.signature_turn_deg)  # [M, 2, 7]
+    turned = rollout(acts, np.repeat(where[:, 0], 2), near.reshape(-1, 7))
+    sig = np.zeros((n, k, 3, own.shape[-1]))
+    ok = np.zeros((n, k, 3), bool)
+    sig[:, :, :1], ok[:, :, :1] = own, read
+    sig[where[:, 0], where[:, 1], 1:] = np.asarray(turned.signature,
+                                                   np.float64).reshape(-1, 2, own.shape[-1])
+    ok[where[:, 0], where[:, 1], 1:] = np.asarray(turned.stop_time).reshape(-1, 2) < t_n
+    return sig, ok
 
 
 def predicted_push(belief: Belief, model: mujoco.MjModel, geom: RobotGeometry,

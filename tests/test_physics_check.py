@@ -435,8 +435,90 @@ def test_expected_check_gain_is_the_brute_force_mutual_information():
     assert expected_check_gain(np.array([[0, t_n]]), np.ones(2), table)[0] < far
 
 
+def _signature_gain_brute_force(stops, w, table, sig, read, sigma_deg, eps):
+    """The expected information of the stop and the signature by loops over outcomes,
+    hypotheses and copies (expected_check_gain's docstring)."""
+    t_n = table.shape[0] - 1
+    wn = w / w.sum()
+    n, k, c, _ = sig.shape
+    out = np.zeros(n)
+
+    def factor(a, z, j):  # hypothesis j's signature factor for a reading z
+        if stops[a, j] == t_n:
+            return 1.0
+        vals = []
+        for cc in range(c):
+            if read[a, j, cc]:
+                r = sig[a, j, cc]
+                cos = z @ r / (np.linalg.norm(z) * np.linalg.norm(r))
+                th = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+                vals.append(eps + (1 - eps) * np.exp(-0.5 * (th / sigma_deg) ** 2))
+        return float(np.mean(vals))
+
+    for a in range(n):
+        for kk in range(k):
+            copies = [cc for cc in range(c) if stops[a, kk] < t_n and read[a, kk, cc]]
+            for cc in copies or [None]:
+                share = 1.0 / max(len(copies), 1)
+                for s in range(t_n + 1):
+                    use = cc is not None and s < t_n
+                    lik = [table[s, stops[a, j]] * (factor(a, sig[a, kk, cc], j) if use else 1.0)
+                           for j in range(k)]
+                    den = sum(wn[j] * lik[j] for j in range(k))
+                    if lik[kk] > 0:
+                        out[a] += wn[kk] * share * table[s, stops[a, kk]] * np.log(lik[kk] / den)
+    return out
+
+
+@pytest.mark.parametrize("copies", [1, 3])
+def test_expected_check_gain_with_signatures_is_the_brute_force_sum(copies):
+    rng = np.random.default_rng(1)
+    t_n, n, k, d = 5, 4, 4, 3
+    table = check_outcome_table(t_n, PhysicsCheck(sigma=1.0, eps=0.05))
+    stops = rng.integers(0, t_n + 1, size=(n, k))
+    stops[0] = 2  # the same stop everywhere: only the signature tells them apart
+    stops[1, :2] = t_n  # some ran through
+    sig = rng.normal(size=(n, k, copies, d))
+    read = rng.random((n, k, copies)) < 0.7
+    read[:, :, 0] = True
+    w = rng.random(k) + 0.1
+    got = expected_check_gain(stops, w, table, signature=sig, read=read, sigma_deg=20.0,
+                              eps=0.3)
+    want = _signature_gain_brute_force(stops, w, table, sig, read, 20.0, 0.3)
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+    assert got[0] > 0.05 and np.all(got >= 0.0)
+
+
+def test_signatures_add_information_to_the_stop():
+    rng = np.random.default_rng(2)
+    t_n = 6
+    table = check_outcome_table(t_n, PhysicsCheck())
+    stops = rng.integers(0, t_n + 1, size=(6, 5))
+    stops[0] = 3
+    w = rng.random(5) + 0.1
+    alone = expected_check_gain(stops, w, table)
+    # One copy each: the signature never lowers the information (g <= 1 = g_k(z_k)).
+    sig = rng.normal(size=(6, 5, 1, 4))
+    both = expected_check_gain(stops, w, table, signature=sig, sigma_deg=5.0, eps=0.3)
+    assert np.all(both >= alone - 1e-12) and both[0] > alone[0] + 0.1
+    # Signatures alike everywhere, or the signature off: the stop's information exactly.
+    same = np.broadcast_to(sig[:, :1], sig.shape)
+    np.testing.assert_allclose(expected_check_gain(stops, w, table, signature=same,
+                                                   sigma_deg=5.0, eps=0.3), alone, atol=1e-12)
+    np.testing.assert_allclose(expected_check_gain(stops, w, table, signature=sig,
+                                                   sigma_deg=0.0), alone, atol=1e-12)
+    # Two equally weighted modes (the same stop) told apart by the direction alone, with a
+    # floor near 0: log 2 wherever the robot stops and so reads a signature.
+    two = np.array([[[[1.0, 0.0]]], [[[0.0, 1.0]]]]).transpose(1, 0, 2, 3)  # [1, 2, 1, 2]
+    sharp = expected_check_gain(np.array([[2, 2]]), np.ones(2), table, signature=two,
+                                sigma_deg=5.0, eps=1e-6)[0]
+    assert sharp == pytest.approx((1.0 - table[t_n, 2]) * np.log(2), rel=1e-5)
+    with pytest.raises(ValueError, match="signature must be"):
+        expected_check_gain(stops, w, table, signature=sig[:, :2], sigma_deg=5.0)
+
+
 def test_physics_planning_refuses_bad_values():
-    for bad in (dict(candidates=0), dict(top_k=0), dict(candidates=1.5)):
+    for bad in (dict(candidates=0), dict(top_k=0), dict(candidates=1.5), dict(signature=1)):
         with pytest.raises(ValueError, match="PhysicsPlanning"):
             PhysicsPlanning(**bad)
 
@@ -457,6 +539,44 @@ def test_physics_gains_replay_each_candidate_like_the_check(tiny_step):
                            config=PhysicsCheck(top_k=3), exec_config=pipe.config.execute)
     np.testing.assert_array_equal(res.checked, checked)
     np.testing.assert_array_equal(res.physics_stop, stops[1])
+
+
+def test_physics_gains_count_the_signatures_the_check_will_compare(tiny_step):
+    """With ``PhysicsPlanning.signature`` the gain is the stop's and the signature's
+    information over the replays' own signatures (no turn) or with their turned copies; it is
+    never below the stop's alone with one copy each, and ``signature=False`` or the check's
+    signature off gives the stop's."""
+    pipe, state, plan, _ = tiny_step
+    w = pipe.world
+    t_n = int(np.shape(plan.action.q_arm)[0])
+    replay, action, _, _ = _stopping_candidate(pipe, state, plan)
+    acts = jax.tree.map(lambda a, b: np.stack([np.asarray(a), np.asarray(b)[0]]), action,
+                        plan.candidates)
+    cfg = PhysicsCheck(top_k=4, mass=1.0, signature_turn_deg=0.0)
+    kw = dict(config=cfg, exec_config=pipe.config.execute)
+    args = (state.belief, w.model, w.geom, w.params, acts)
+    both, stops, checked = physics_gains(*args, planning=PhysicsPlanning(2, 4), **kw)
+    alone, stops2, _ = physics_gains(*args, planning=PhysicsPlanning(2, 4, signature=False),
+                                     **kw)
+    np.testing.assert_array_equal(stops, stops2)
+    assert np.any(stops < t_n) and np.all(both >= alone - 1e-12)
+    off = dataclasses.replace(cfg, signature_sigma_deg=0.0)
+    np.testing.assert_allclose(physics_gains(*args, planning=PhysicsPlanning(2, 4), config=off,
+                                             exec_config=pipe.config.execute)[0], alone)
+    # The same number from the replays done here.
+    wts = np.exp(np.asarray(belief.log_normalize(state.belief.log_w), np.float64))[checked]
+    poses = np.asarray(state.belief.poses, np.float64)[checked]
+    got = replay(acts, np.repeat([0, 1], checked.size), np.tile(poses, (2, 1)))
+    sig = np.asarray(got.signature, np.float64).reshape(2, checked.size, 1, -1)
+    want = expected_check_gain(stops, wts, check_outcome_table(t_n, cfg), signature=sig,
+                               read=(stops < t_n)[..., None], sigma_deg=cfg.signature_sigma_deg,
+                               eps=cfg.signature_eps) * wts.sum()
+    np.testing.assert_allclose(both, want, rtol=1e-6)
+    turned = dataclasses.replace(cfg, signature_turn_deg=2.0)
+    with_copies, stops3, _ = physics_gains(*args, planning=PhysicsPlanning(2, 4), config=turned,
+                                           exec_config=pipe.config.execute)
+    np.testing.assert_array_equal(stops3, stops)
+    assert np.all(np.isfinite(with_copies)) and np.all(with_copies >= 0.0)
 
 
 def test_plan_with_physics_planning_executes_the_most_informative_replayed(tiny_step):
