@@ -61,12 +61,14 @@ def load(patterns):
     return [rows[k] for k in sorted(rows)]
 
 
-def main() -> None:
+def table(runs) -> None:
+    """Print the summary table and the per-seed marks of ``runs`` ((setting, run name,
+    comma-separated globs under experiments/results/evaluate), ...)."""
     print("| setting | run | seeds | within 5 mm / 5 deg, prior -> end | upside down | "
           "confident (wrong) | push per action mean / largest (mm) | wall per episode, "
           "median (s) |")
     print("|---|---|---|---|---|---|---|---|")
-    for setting, name, pat in RUNS:
+    for setting, name, pat in runs:
         rows = load(pat)
         if not rows:
             continue
@@ -85,12 +87,16 @@ def main() -> None:
               f"{conf} ({wrong}) | {disp.mean():.2f} / {disp.max():.2f} | {wall:.0f} |")
     print()
     print("Per seed, within 5 mm / 5 deg at the end (1) or not (0):")
-    for setting, name, pat in RUNS:
+    for setting, name, pat in runs:
         rows = load(pat)
         several = len({r["_setting"] for r in rows}) > 1
         marks = " ".join(f"{r['_setting'] + ' ' if several else ''}{r['params']['seed']}:"
                          f"{int(r['success_tight'])}" for r in rows)
         print(f"- {setting}, {name}: {marks}")
+
+
+def main() -> None:
+    table(RUNS)
     objs = load("session23/device3/r/objects_cpu/*/trials.jsonl")
     print()
     print("Other objects (v3, seed 0), final error: " + ", ".join(

@@ -1,0 +1,42 @@
+"""Session 24's runs beside the runs they are compared with: the signature check (v3, the
+default since session 23) on the seeds session 23 left, and the planner's physics re-ranking
+that counts where the hand will be pushed (``--physics-planning 8,16``,
+``PhysicsPlanning.signature``) against the loop's defaults on the same seeds.
+
+    python experiments/results/evaluate/session24/summarise.py > summary.log
+"""
+
+import importlib.util
+import pathlib
+
+HERE = pathlib.Path(__file__).resolve().parent
+_spec = importlib.util.spec_from_file_location("summarise23",
+                                               HERE.parent / "session23" / "summarise.py")
+s23 = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(s23)
+
+V3_KNOB_CPU = ("session23/device2/r/knob_cpu/knob_hidden/trials.jsonl,"
+               "session23/vm/knob_12_19/knob_hidden/trials.jsonl")
+RUNS = (
+    ("knob, accelerator sizes", "no signature (session 22, H200)",
+     "session22/knob_accel/accel/knob_hidden/trials.jsonl"),
+    ("knob, accelerator sizes", "v3 (session 23 call 2: 0-14; session 24 call 1: 15-19; H100)",
+     "session23/device2/r/accel/knob_hidden/trials.jsonl,"
+     "session24/device1/r/accel/knob_hidden/trials.jsonl"),
+    ("knob, CPU sizes", "v3, the defaults (session 23: device CPUs 0-11, VM 12-19)",
+     V3_KNOB_CPU),
+    ("knob, CPU sizes", "v3 + physics planning with the signature (8,16; VM)",
+     "session24/vm/knob_ppsig/knob_hidden/trials.jsonl"),
+    ("knob, CPU sizes", "v3 + physics planning, the stop alone (8,16,stops; VM)",
+     "session24/vm/knob_ppstop/knob_hidden/trials.jsonl"),
+    ("default scene, CPU sizes", "no signature (session 20, VM)",
+     "session20/vm_default/default_20_39/trials.jsonl"),
+    ("default scene, CPU sizes", "v3 (session 24 call 1, device CPUs)",
+     "session24/device1/r/default_cpu/default/trials.jsonl"),
+    ("default scene, CPU sizes", "v3 + physics planning with the signature (VM)",
+     "session24/vm/default_ppsig/default/trials.jsonl"),
+)
+
+
+if __name__ == "__main__":
+    s23.table(RUNS)
