@@ -177,7 +177,10 @@ def test_weight_by_error_bins_the_weight_by_its_rotation_error_modulo_symmetries
 @pytest.mark.parametrize("argv", [["--seeds", "0"], ["--first-seed", "-1"],
                                   ["--hypotheses", "0"], ["--entropy-threshold", "-1"],
                                   ["--contact-window", "-1"], ["--collision-scale", "1.5"],
-                                  ["--finger-stop", "never"], ["--prior-overlap", "loop"]])
+                                  ["--finger-stop", "never"], ["--prior-overlap", "loop"],
+                                  ["--physics-planning", "8"], ["--physics-planning", "8,0"],
+                                  ["--physics-planning", "8,kinematic,stops"],
+                                  ["--physics-planning", "8,16,both"]])
 def test_bad_flags_are_rejected(argv: list[str]) -> None:
     ev = _load()
     with pytest.raises(SystemExit):
@@ -201,6 +204,21 @@ def test_prior_overlap_flag_reaches_the_prior_and_keeps_its_sizes() -> None:
     cfg = ev.config_of(sizes, 0.3).prior_config()
     assert (cfg.overlap_form, cfg.n_steps) == ("fused", 7)
     assert ev.config_of(ev.sizes_of(ev._parse([])), 0.3).prior_config().overlap_form == "matmul"
+
+
+@pytest.mark.parametrize("text, want", [
+    ("8,16", dict(candidates=8, top_k=16, stops="physics", signature=True)),
+    ("4,2,stops", dict(candidates=4, top_k=2, stops="physics", signature=False)),
+    ("32,kinematic", dict(candidates=32, stops="kinematic")),
+    ("0", None)])
+def test_physics_planning_flag_reaches_the_episode_config(text, want) -> None:
+    ev = _load()
+    got = ev.config_of(ev.sizes_of(ev._parse(["--physics-planning", text])), 0.3)
+    if want is None:
+        assert got.physics_planning is None
+    else:
+        for name, value in want.items():
+            assert getattr(got.physics_planning, name) == value, name
 
 
 def _record(seed: int, tight: dict | None) -> dict:
