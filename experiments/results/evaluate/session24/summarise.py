@@ -23,18 +23,27 @@ RUNS = (
     ("knob, accelerator sizes", "v3 (session 23 call 2: 0-14; session 24 call 1: 15-19; H100)",
      "session23/device2/r/accel/knob_hidden/trials.jsonl,"
      "session24/device1/r/accel/knob_hidden/trials.jsonl"),
+    ("knob, accelerator sizes", "v3 + physics planning with the signature (call 2, H200)",
+     "session24/device2/r/accel/knob_hidden/trials.jsonl"),
     ("knob, CPU sizes", "v3, the defaults (session 23: device CPUs 0-11, VM 12-19)",
      V3_KNOB_CPU),
     ("knob, CPU sizes", "v3 + physics planning with the signature (8,16; VM)",
-     "session24/vm/knob_ppsig/knob_hidden/trials.jsonl"),
+     "session24/vm/knob_ppsig/knob_hidden/trials.jsonl,"
+     "session24/vm/knob_ppsig_rest/knob_hidden/trials.jsonl"),
     ("knob, CPU sizes", "v3 + physics planning, the stop alone (8,16,stops; VM)",
      "session24/vm/knob_ppstop/knob_hidden/trials.jsonl"),
+    ("default scene, accelerator sizes", "no signature (sessions 20-21, H200)",
+     "session20/call*/accel/default/trials.jsonl,session21/call1/accel/default/trials.jsonl"),
+    ("default scene, accelerator sizes", "v3 (calls 3-4, H100)",
+     "session24/device3/r/accel/default/trials.jsonl"),
     ("default scene, CPU sizes", "no signature (session 20, VM)",
      "session20/vm_default/default_20_39/trials.jsonl"),
     ("default scene, CPU sizes", "v3 (session 24 call 1, device CPUs)",
      "session24/device1/r/default_cpu/default/trials.jsonl"),
-    ("default scene, CPU sizes", "v3 + physics planning with the signature (VM)",
-     "session24/vm/default_ppsig/default/trials.jsonl"),
+    ("default scene, CPU sizes", "v3 (VM)", "session24/vm/default_30_39/default/trials.jsonl"),
+    ("bottle, box, bowl, drill hidden", "no signature (session 20, VM)",
+     "session20/vm_hidden_10_19/*/trials.jsonl"),
+    ("bottle, box, bowl, drill hidden", "v3 (VM)", "session24/vm/hidden_10_19/*/trials.jsonl"),
 )
 
 
