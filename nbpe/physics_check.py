@@ -626,10 +626,9 @@ def expected_check_gain(physics_stop: Any, weights: Any, table: np.ndarray, *,
     info = np.zeros(n)
     for s in range(t_n + 1):
         qs = q[s]  # [N, K]
-        gs = g if s < t_n else np.ones_like(g)
-        num = qs[:, :, None] * np.take_along_axis(
-            gs, np.broadcast_to(np.arange(k)[None, :, None, None], (n, k, c, 1)), 3)[..., 0]
-        den = np.einsum("nkcj,nj,j->nkc", gs, qs, w)
+        gs = g if s < t_n else np.ones_like(g)  # completed: nothing read
+        num = qs[:, :, None] * np.einsum("nkck->nkc", gs)  # L_k(s, z_kc)
+        den = np.einsum("nkcj,nj,j->nkc", gs, qs, w)  # sum_j w_j L_j(s, z_kc)
         term = np.where(num > 0, np.log(np.where(num > 0, num, 1.0))
                         - np.log(np.where(den > 0, den, 1.0)), 0.0)
         info += np.einsum("nk,nkc,nkc,k->n", qs, weight_c, term, w)
