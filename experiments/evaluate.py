@@ -190,6 +190,10 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                     help="refine the reported pose by the turn about the vertical that physics' "
                          "replays of the executed actions agree with best "
                          "(EpisodeConfig.turn_search; default: nbpe run's)")
+    ap.add_argument("--turn-modes", type=_positive_int, default=None, metavar="M",
+                    help="the turn search also searches up to M - 1 other modes of the belief "
+                         "and reports the one whose best turn scores highest "
+                         "(TurnSearch.modes; 1: the estimate's alone; default: nbpe run's)")
     ap.add_argument("--rest", action=argparse.BooleanOptionalAction, default=None,
                     help="settle the reported pose on the table, on its nearest stable face, "
                          "before the turn search (the estimate alone, unless with "
@@ -233,6 +237,17 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
 
 def mode_of(args: argparse.Namespace) -> str:
     return "quick" if args.quick else "full"
+
+
+def _positive_int(text: str) -> int:
+    """A positive integer (``--turn-modes``)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
 
 
 def _physics_planning(text: str) -> str:
@@ -300,7 +315,7 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
                  "check_signature", "check_neighbours", "physics_planning", "sdf_planning",
                  "push_check",
                  "relocalise", "estimator", "sweep_directions", "oversample", "prior_overlap",
-                 "gentle", "turn_search", "rest", "rest_hypotheses"):
+                 "gentle", "turn_search", "turn_modes", "rest", "rest_hypotheses"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)
     return sizes
@@ -400,6 +415,11 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
         from nbpe import turn_search
 
         switches["turn_search"] = turn_search.TurnSearch() if opts.pop("turn_search") else None
+    if "turn_modes" in opts:
+        modes = int(opts.pop("turn_modes"))
+        search = switches.get("turn_search", episode.EpisodeConfig().turn_search)
+        if search is not None:
+            switches["turn_search"] = dataclasses.replace(search, modes=modes)
     if "rest" in opts or "rest_hypotheses" in opts:
         from nbpe import resting
 

@@ -469,7 +469,9 @@ class Pipeline:
         subsample ``key``; ``None``: no view term), the current grid and physics' replays of
         the executed ``actions`` against their observed ``stops`` (``(stop_time,
         stop_progress)`` each; those since the belief was last built) and, where measured,
-        their stop ``signatures`` (``Outcome.signature``)."""
+        their stop ``signatures`` (``Outcome.signature``). With ``TurnSearch.modes > 1`` the
+        belief's other modes are searched too (``nbpe.turn_search.other_modes``) and the best
+        reported (``choose_mode``)."""
         cfg = self.config
         if cfg.turn_search is None:
             raise ValueError("Pipeline.search_turn needs EpisodeConfig.turn_search (it is None)")
@@ -479,11 +481,21 @@ class Pipeline:
             w.surfaces[0], view, key=key, config=cfg.prior_config())
         ev = refine_mod.evidence(view_ev, state.log_odds, w.collisions[0], w.spec, cfg.sensor)
         spread = belief_mod.pose_spread(state.belief, w.symmetries[0])
-        return turn_search_mod.search_turn(
-            estimate, model=w.model, geom=w.geom, params=w.params, actions=actions,
-            stops=stops, symmetry=w.symmetries[0], evidence=ev,
-            spread_deg=float(spread.rotation_deg), config=search, exec_config=cfg.execute,
-            signatures=signatures)
+
+        def search_from(pose: Any) -> turn_search_mod.TurnSearchResult:
+            return turn_search_mod.search_turn(
+                pose, model=w.model, geom=w.geom, params=w.params, actions=actions,
+                stops=stops, symmetry=w.symmetries[0], evidence=ev,
+                spread_deg=float(spread.rotation_deg), config=search, exec_config=cfg.execute,
+                signatures=signatures)
+
+        first = search_from(estimate)
+        if search.modes <= 1 or first.skipped is not None:
+            return first
+        others = turn_search_mod.other_modes(state.belief.poses, state.belief.log_w, estimate,
+                                             w.symmetries[0], config=search)
+        return turn_search_mod.choose_mode([first] + [search_from(p) for p in others],
+                                           config=search)
 
     def settle(self, estimate: Any) -> resting_mod.SettledPose:
         """The reported ``estimate [7]`` settled on the table top (``GainConfig.table_z``) by

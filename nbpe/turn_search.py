@@ -30,6 +30,16 @@ refined estimate is the turn by the posterior mean of the offsets over the conti
 the grid around the best score within ``keep_nats`` of it (a 1-D quadrature of the mode; the
 run keeps a second, separate mode out of the mean).
 
+**Other modes** (``TurnSearch.modes > 1``). A belief over a nearly symmetric object whose
+feature the camera does not see keeps separate modes (the knob cylinder upside down: the same
+view, the knob 2 cm lower) that five touches seldom settle, and the estimator reports the
+heavier. The belief weighed each touch by replays at its heaviest hypotheses of the time
+only (the rest got the check's mean term), and at particles a few degrees apart, where the
+first contact's place is a knife edge. So the heaviest hypothesis of each other mode holding
+``mode_mass`` of the weight (:func:`other_modes`) is searched too, on the same evidence, and
+reported instead where its best turn scores more than ``switch_nats`` above the estimate's
+(:func:`choose_mode`): every executed action replayed at the same turns around each mode.
+
 A body of revolution about the vertical is unchanged by the turn: the search is skipped
 (:func:`search_turn` returns the estimate with ``skipped`` set). Cost: ``N x K`` replays in
 MuJoCo's C engine (``N = 2 range / step + 1`` turns, ``K`` executed actions), about a second
@@ -57,7 +67,8 @@ from nbpe.robot import RobotGeometry, SynergyParams
 from nbpe.types import Actions
 from nbpe.validation import make_c_rollout
 
-__all__ = ["TurnSearch", "TurnSearchResult", "search_turn", "turned_poses"]
+__all__ = ["TurnSearch", "TurnSearchResult", "choose_mode", "other_modes", "search_turn",
+           "turned_poses"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,6 +105,16 @@ class TurnSearch:
       signature_turn_deg: the signature term at each turn is the mean of the agreements at
         the turns within this of it that stopped (``PhysicsCheck.signature_turn_deg``: the
         poses a turn stands for); ``0``: its own.
+      modes: the estimate's mode and up to ``modes - 1`` others of the belief are searched,
+        and the one whose best turn scores highest is reported (:func:`other_modes`,
+        :func:`choose_mode`; module docstring); ``1``: the estimate's alone.
+      mode_mass: a mode is searched when it holds at least this share of the weight.
+      mode_separation_deg: hypotheses more than this (deg, modulo the symmetries) or
+        ``mode_separation`` (m, at the centroid) from every mode found so far begin a new one.
+      mode_separation: see ``mode_separation_deg``.
+      switch_nats: another mode is reported only where its best score beats the estimate's
+        by more than this (the estimate's mode holds the belief's weight, which the score
+        does not count).
     """
 
     range_deg: float = 12.0
@@ -107,9 +128,28 @@ class TurnSearch:
     signature_sigma_deg: float = 5.0
     signature_eps: float = 0.3
     signature_turn_deg: float = 2.0
+    modes: int = 1
+    mode_mass: float = 0.05
+    mode_separation_deg: float = 30.0
+    mode_separation: float = 0.01
+    switch_nats: float = 2.0
 
     def __post_init__(self) -> None:
         physics_check._check_signature_settings(self, "TurnSearch")
+        if isinstance(self.modes, bool) or not isinstance(self.modes, int | np.integer) or \
+                self.modes < 1:
+            raise ValueError(f"TurnSearch.modes must be a positive integer, got {self.modes!r}")
+        if not 0.0 < self.mode_mass <= 1.0:
+            raise ValueError(f"TurnSearch.mode_mass must lie in (0, 1], got {self.mode_mass}")
+        if not (np.isfinite(self.mode_separation_deg) and 0.0 < self.mode_separation_deg
+                <= 180.0):
+            raise ValueError("TurnSearch.mode_separation_deg must lie in (0, 180], got "
+                             f"{self.mode_separation_deg}")
+        if not (np.isfinite(self.mode_separation) and self.mode_separation > 0):
+            raise ValueError("TurnSearch.mode_separation must be positive (m), got "
+                             f"{self.mode_separation}")
+        if not (np.isfinite(self.switch_nats) and self.switch_nats >= 0):
+            raise ValueError(f"TurnSearch.switch_nats must be >= 0, got {self.switch_nats}")
         if not (np.isfinite(self.range_deg) and 0.0 < self.range_deg <= 90.0):
             raise ValueError(f"TurnSearch.range_deg must lie in (0, 90], got {self.range_deg}")
         if not (np.isfinite(self.step_deg) and 0.0 < self.step_deg <= self.range_deg):
@@ -162,6 +202,12 @@ class TurnSearchResult:
       replays: replays run.
       wall_s: seconds spent.
       skipped: why the search did not run (``None``: it ran).
+      best_score: the best turn's score, ``max(log_lik)`` with the maxima the view and grid
+        terms are reported less added back: comparable between searches from other poses on
+        the same evidence (:func:`choose_mode`); NaN where skipped.
+      start: ``[7]`` the pose searched from (the estimate, or another mode's hypothesis).
+      mode: which pose was reported: 0 the estimate's mode, ``i`` the ``i``-th other mode.
+      mode_scores: each searched mode's ``best_score`` (the estimate's first).
     """
 
     pose: np.ndarray
@@ -177,6 +223,10 @@ class TurnSearchResult:
     replays: int
     wall_s: float
     skipped: str | None = None
+    best_score: float = float("nan")
+    start: np.ndarray | None = None
+    mode: int = 0
+    mode_scores: tuple[float, ...] = ()
 
     def summary(self) -> dict[str, Any]:
         """The JSON-ready record of the search that ``metrics.json``, the state folder's
@@ -185,7 +235,8 @@ class TurnSearchResult:
         return {"offset_deg": float(self.offset_deg),
                 "kept_deg": [float(self.offsets_deg[i]) for i in self.kept],
                 "replays": int(self.replays), "wall_s": float(self.wall_s),
-                "reach_deg": float(self.reach_deg), "skipped": self.skipped}
+                "reach_deg": float(self.reach_deg), "skipped": self.skipped,
+                "mode": int(self.mode), "mode_scores": [float(x) for x in self.mode_scores]}
 
 
 def turned_poses(pose: np.ndarray, center: np.ndarray, up: np.ndarray,
@@ -280,7 +331,8 @@ def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeome
                                 check=np.zeros(n),
                                 view=np.zeros(n), grid=np.zeros(n),
                                 stops=np.zeros((len(actions), n)), kept=(n // 2, n // 2),
-                                replays=0, wall_s=time.perf_counter() - t0, skipped=why)
+                                replays=0, wall_s=time.perf_counter() - t0, skipped=why,
+                                start=est)
 
     if not actions:
         return unchanged("no action was executed")
@@ -312,15 +364,18 @@ def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeome
             check[inside] += _turn_mean(ll, np.asarray(rep.stop_time) < t_n,
                                         int(round(config.signature_turn_deg / config.step_deg)))
     view, grid = np.zeros(n), np.zeros(n)
+    top = 0.0  # the view and grid terms' maxima, which they are reported less
     if evidence is not None:
         x = jnp.asarray(poses, jnp.float32)
         x = se3.make_pose(se3.position(x), se3.quat_normalize(se3.quaternion(x)))
         if evidence.view is not None:
             view = np.asarray(refine.view_log_score(x, evidence.view), np.float64)
+            top += config.view * float(np.max(view))
             view = view - np.max(view)
         # The grid term is computed (and reported) even where the score leaves it out.
         grid = np.asarray(refine.footprint_log_ratio(
             x, evidence.collision_points, evidence.cell_log_ratio, evidence.spec), np.float64)
+        top += config.grid * float(np.max(grid))
         grid = grid - np.max(grid)
     score = check + config.view * view + config.grid * grid
     lo, hi = _kept_run(score, config.keep_nats)
@@ -331,4 +386,70 @@ def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeome
                             reach_deg=reach, check=check, view=view, grid=grid,
                             stops=replayed, kept=(lo, hi),
                             replays=int(inside.sum()) * len(actions),
-                            wall_s=time.perf_counter() - t0)
+                            wall_s=time.perf_counter() - t0,
+                            best_score=float(np.max(score)) + top, start=est)
+
+
+def other_modes(poses: Any, log_w: Any, estimate: Any, symmetry: se3.Symmetry, *,
+                config: TurnSearch = TurnSearch()) -> np.ndarray:
+    """``[M, 7]`` the heaviest hypothesis of each of the belief's other modes, heaviest mode
+    first, at most ``config.modes - 1`` (``M = 0`` for ``modes = 1``).
+
+    Greedy, heaviest hypothesis first: one further than ``config.mode_separation_deg`` (or
+    ``mode_separation`` m at the centroid, modulo ``symmetry``) from ``estimate [7]`` and from
+    every mode found so far begins a new mode; every hypothesis counts towards the first mode
+    within those bounds (the estimate's first). A mode is kept when it holds
+    ``config.mode_mass`` of the weight of ``poses [H, 7]``, ``log_w [H]``."""
+    if config.modes <= 1:
+        return np.zeros((0, 7))
+    p = np.asarray(poses, np.float64)
+    lw = np.asarray(log_w, np.float64)
+    if p.ndim != 2 or p.shape[1] != 7 or lw.shape != (p.shape[0],):
+        raise ValueError(f"other_modes: poses must be [H, 7] and log_w [H], got {p.shape} and "
+                         f"{lw.shape}")
+    ok = np.isfinite(lw)
+    if not ok.any():
+        return np.zeros((0, 7))
+    w = np.where(ok, np.exp(lw - lw[ok].max()), 0.0)
+    w = w / w.sum()
+    sep = np.radians(config.mode_separation_deg)
+
+    def near(centre: np.ndarray) -> np.ndarray:
+        pos, rot = se3.pose_error_sym(jnp.asarray(centre[None], jnp.float32),
+                                      jnp.asarray(p, jnp.float32), symmetry)
+        return (np.asarray(pos) <= config.mode_separation) & (np.asarray(rot) <= sep)
+
+    free = (w > 0) & ~near(np.asarray(estimate, np.float64))
+    found, mass = [], []
+    for i in np.argsort(-w, kind="stable"):
+        if not free[i]:
+            continue
+        member = free & near(p[i])
+        member[i] = True
+        found.append(p[i])
+        mass.append(float(w[member].sum()))
+        free &= ~member
+    keep = [j for j in np.argsort(-np.asarray(mass), kind="stable")
+            if mass[j] >= config.mode_mass][:config.modes - 1]
+    return np.asarray([found[j] for j in keep]).reshape(-1, 7)
+
+
+def choose_mode(results: Sequence[TurnSearchResult], *,
+                config: TurnSearch = TurnSearch()) -> TurnSearchResult:
+    """The search to report of ``results`` (the estimate's first, then other modes'): the
+    estimate's, unless another's ``best_score`` beats it by more than ``config.switch_nats``;
+    then the best of those. The result carries ``mode`` and every search's ``mode_scores``,
+    and its ``replays`` and ``wall_s`` are the sums over all."""
+    if not results:
+        raise ValueError("choose_mode: no search to choose from")
+    scores = tuple(float(r.best_score) for r in results)
+    base = scores[0]
+    pick = 0
+    if results[0].skipped is None and np.isfinite(base):
+        better = [i for i in range(1, len(results))
+                  if results[i].skipped is None and scores[i] > base + config.switch_nats]
+        if better:
+            pick = max(better, key=lambda i: scores[i])
+    return dataclasses.replace(results[pick], mode=pick, mode_scores=scores,
+                               replays=sum(r.replays for r in results),
+                               wall_s=sum(r.wall_s for r in results))

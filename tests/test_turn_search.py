@@ -13,7 +13,16 @@ from scipy.spatial.transform import Rotation
 
 from nbpe import episode, physics_check, pipeline, refine, report, se3, validation
 from nbpe.scene import default_scene
-from nbpe.turn_search import TurnSearch, _kept_run, _turn_mean, search_turn, turned_poses
+from nbpe.turn_search import (
+    TurnSearch,
+    TurnSearchResult,
+    _kept_run,
+    _turn_mean,
+    choose_mode,
+    other_modes,
+    search_turn,
+    turned_poses,
+)
 
 XDIST_GROUP = GROUP  # one compiled tiny loop for the group (tests/_tiny.py)
 
@@ -123,10 +132,79 @@ def test_offsets_are_symmetric_and_include_zero():
                                  dict(eps=0.0), dict(eps=0.5), dict(keep_nats=-1.0),
                                  dict(spread_factor=0.0), dict(spread_factor=float("nan")),
                                  dict(signature_sigma_deg=-1.0), dict(signature_eps=1.0),
-                                 dict(signature_turn_deg=-0.5)])
+                                 dict(signature_turn_deg=-0.5), dict(modes=0), dict(modes=1.5),
+                                 dict(mode_mass=0.0), dict(mode_separation_deg=0.0),
+                                 dict(mode_separation=-0.01), dict(switch_nats=-1.0)])
 def test_config_refuses_bad_values(bad):
     with pytest.raises(ValueError):
         TurnSearch(**bad)
+
+
+def _posed(rotvec_deg, shift=(0.0, 0.0, 0.0)):
+    q = Rotation.from_rotvec(np.radians(rotvec_deg)).as_quat()[[3, 0, 1, 2]]
+    return np.concatenate([shift, q])
+
+
+NO_SYMMETRY = se3.Symmetry(quats=np.array([[1.0, 0.0, 0.0, 0.0]]), axis=None,
+                           center=(0.0, 0.0, 0.05))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_other_modes_are_the_heaviest_hypotheses_of_the_separate_modes(seed):
+    """Three modes: the estimate's (upright), upside down (the heavier other one) and turned
+    90 deg; each mode's particles a few degrees apart, shuffled."""
+    rng = np.random.default_rng(seed)
+    up = [_posed(rng.normal(size=3) * 2.0) for _ in range(6)]
+    flip = [_posed([180.0, 0, 0] + rng.normal(size=3) * 2.0) for _ in range(5)]
+    turn = [_posed([0, 0, 90.0] + rng.normal(size=3) * 2.0) for _ in range(4)]
+    poses = np.stack(up + flip + turn)
+    w = np.concatenate([np.full(6, 0.1), [0.03, 0.09, 0.04, 0.05, 0.04],
+                        [0.05, 0.03, 0.035, 0.035]])
+    order = rng.permutation(len(w))
+    poses, w = poses[order], w[order]
+    log_w = np.log(w)
+    est = up[0]
+    got = other_modes(poses, log_w, est, NO_SYMMETRY, config=TurnSearch(modes=3))
+    heaviest_flip = flip[1]
+    assert got.shape == (2, 7)
+    np.testing.assert_allclose(got[0], heaviest_flip)  # 0.25 of the weight
+    np.testing.assert_allclose(got[1], turn[0])  # 0.15
+    # Fewer modes asked, or the turned mode under the mass bound: only the flip.
+    np.testing.assert_allclose(other_modes(poses, log_w, est, NO_SYMMETRY,
+                                           config=TurnSearch(modes=2)), [heaviest_flip])
+    np.testing.assert_allclose(other_modes(poses, log_w, est, NO_SYMMETRY,
+                                           config=TurnSearch(modes=3, mode_mass=0.2)),
+                               [heaviest_flip])
+    assert other_modes(poses, log_w, est, NO_SYMMETRY, config=TurnSearch()).shape == (0, 7)
+    # A symmetry that maps the flip onto the upright pose leaves the turned mode alone.
+    half = se3.Symmetry(quats=np.array([[1.0, 0, 0, 0], [0.0, 1.0, 0, 0]]), axis=None,
+                        center=(0.0, 0.0, 0.0))
+    alone = other_modes(poses, log_w, est, half, config=TurnSearch(modes=3))
+    assert alone.shape == (1, 7)
+    assert np.degrees(float(se3.rotation_error_sym(alone[0, 3:], turn[0][3:], half))) < 10.0
+
+
+def _result(score, skipped=None, replays=5, wall=1.0):
+    n = 3
+    return TurnSearchResult(
+        pose=np.full(7, score), offset_deg=0.0, offsets_deg=np.zeros(n), log_lik=np.zeros(n),
+        reach_deg=1.0, check=np.zeros(n), view=np.zeros(n), grid=np.zeros(n),
+        stops=np.zeros((1, n)), kept=(1, 1), replays=replays, wall_s=wall, skipped=skipped,
+        best_score=score)
+
+
+def test_choose_mode_switches_only_past_the_margin():
+    cfg = TurnSearch(modes=3, switch_nats=2.0)
+    got = choose_mode([_result(-10.0), _result(-9.0), _result(-8.5)], config=cfg)
+    assert got.mode == 0 and got.pose[0] == -10.0 and got.replays == 15 and got.wall_s == 3.0
+    assert got.mode_scores == (-10.0, -9.0, -8.5)
+    got = choose_mode([_result(-10.0), _result(-7.5), _result(-5.0)], config=cfg)
+    assert got.mode == 2 and got.pose[0] == -5.0
+    # A skipped search is never chosen, nor does a skipped estimate's search switch.
+    assert choose_mode([_result(-10.0), _result(0.0, skipped="x")], config=cfg).mode == 0
+    assert choose_mode([_result(float("nan"), skipped="x"), _result(0.0)], config=cfg).mode == 0
+    with pytest.raises(ValueError):
+        choose_mode([], config=cfg)
 
 
 @pytest.fixture(scope="module")
@@ -259,7 +337,7 @@ def test_nothing_to_search_returns_the_estimate(tiny_step):
     assert res.skipped == "no action was executed" and res.replays == 0
     assert json.loads(json.dumps(res.summary())) == {
         "offset_deg": 0.0, "kept_deg": [0.0, 0.0], "replays": 0, "wall_s": res.wall_s,
-        "reach_deg": 0.0, "skipped": "no action was executed"}
+        "reach_deg": 0.0, "skipped": "no action was executed", "mode": 0, "mode_scores": []}
     np.testing.assert_array_equal(res.pose, true)
     # A body of revolution about the vertical: any turn is the same pose.
     upright = se3.Symmetry(quats=np.array([[1.0, 0, 0, 0]]), axis=np.array([0.0, 0.0, 1.0]),
@@ -292,3 +370,45 @@ def test_episode_reports_the_refined_estimate(tmp_path):
     np.testing.assert_allclose(m["estimated_pose"], res.turn_search.pose, atol=1e-6)
     assert (out / "turn_search.png").stat().st_size > 1000
     assert "turned by" in (out / "report.md").read_text()
+
+
+def test_search_scores_compare_across_starts_and_modes_are_searched(tiny_step):
+    """``best_score`` is the best turn's whole score (view and grid maxima added back): the
+    same start gives the same number, and the search from the truth beats one from the
+    truth upside down; with ``modes`` the pipeline searches the belief's other modes and
+    reports which it chose."""
+    pipe, state, view, plan, outcome = tiny_step
+    w = pipe.world
+    true = np.asarray(default_scene().object_pose, np.float64)
+    key = jax.random.PRNGKey(3)
+    args = (state, view)
+    rest = ([plan.action], [(outcome.stop_time, outcome.stop_progress)])
+    res = pipe.search_turn(*args, true, *rest, key=key)
+    np.testing.assert_allclose(res.start, true)
+    ev = refine.evidence(refine.view_evidence(w.surfaces[0], view, key=key,
+                                              config=pipe.config.prior_config()),
+                         state.log_odds, w.collisions[0], w.spec, pipe.config.sensor)
+    poses = turned_poses(true, w.symmetries[0].center, [0, 0, 1], res.offsets_deg)
+    x = np.asarray(poses, np.float32)
+    whole = (res.check + np.asarray(refine.view_log_score(x, ev.view), np.float64)
+             + np.asarray(refine.footprint_log_ratio(x, ev.collision_points, ev.cell_log_ratio,
+                                                     ev.spec), np.float64))
+    assert res.best_score == pytest.approx(float(np.max(whole)), abs=1e-3)
+    flipped = true.copy()
+    flipped[3:] = (Rotation.from_quat(true[[4, 5, 6, 3]]) * Rotation.from_rotvec(
+        [np.pi, 0, 0])).as_quat()[[3, 0, 1, 2]]
+    flipped[2] += 0.1
+    assert pipe.search_turn(*args, flipped, *rest, key=key).best_score < res.best_score
+    many = dataclasses.replace(pipe.config.turn_search, modes=3, mode_mass=1e-3)
+    pipe3 = pipeline.Pipeline(dataclasses.replace(
+        pipe.world, config=dataclasses.replace(pipe.config, turn_search=many)))
+    got = pipe3.search_turn(*args, true, *rest, key=key)
+    others = other_modes(state.belief.poses, state.belief.log_w, true, w.symmetries[0],
+                         config=many)
+    assert len(got.mode_scores) == 1 + others.shape[0]
+    assert got.mode_scores[0] == pytest.approx(res.best_score, abs=1e-6)
+    assert got.replays == res.replays * len(got.mode_scores)
+    if got.mode == 0:
+        np.testing.assert_allclose(got.pose, res.pose)
+    else:
+        assert got.mode_scores[got.mode] > got.mode_scores[0] + many.switch_nats
