@@ -118,7 +118,10 @@ _EXPORTS: dict[str, str] = {
             "capture", "capture_objects", "load_cloud", "render_depth", "segment_view",
         ),
         "nbpe.stop_rule": ("first_stop", "joint_offset_norm", "wrench_offset_norm"),
-        "nbpe.turn_search": ("TurnSearch", "TurnSearchResult", "search_turn", "turned_poses"),
+        "nbpe.turn_search": (
+            "TurnSearch", "TurnSearchResult", "choose_mode", "other_modes", "search_turn",
+            "turned_poses",
+        ),
         "nbpe.types": ("Actions", "DepthView", "SurfaceModel", "Sweep"),
         "nbpe.validation": ("StopValidation", "stop_agreement", "validate_stop_model"),
         "nbpe.view_fit": ("ViewFit", "ViewFitCheck", "measure_view_fit"),
