@@ -32,6 +32,8 @@ RUNS = (
      "session24/vm/knob_ppsig_rest/knob_hidden/trials.jsonl"),
     ("knob, CPU sizes", "v3 + physics planning, the stop alone (8,16 before ac05a37; VM)",
      "session24/vm/knob_ppstop_s0/knob_hidden/trials.jsonl"),
+    ("knob, CPU sizes", "v3 + the turn search over 3 modes (--turn-modes 3; VM)",
+     "session24/vm/knob_modes3/knob_hidden/trials.jsonl"),
     ("default scene, accelerator sizes", "no signature (sessions 20-21, H200)",
      "session20/call*/accel/default/trials.jsonl,session21/call1/accel/default/trials.jsonl"),
     ("default scene, accelerator sizes", "v3 (calls 3-4, H100)",
