@@ -630,6 +630,12 @@ def evaluation_record(result: Any) -> dict[str, Any]:
             "offsets_deg": result.turn_search.offsets_deg.tolist(),
             "check": result.turn_search.check.tolist(),
             "view": result.turn_search.view.tolist(), "grid": result.turn_search.grid.tolist()},
+        # TurnSearch.modes > 1: whether another mode explained the touches about as well
+        # (EpisodeResult.ambiguous; None where no other mode was searched).
+        "ambiguous": None if result.turn_search is None or result.config.turn_search.modes <= 1
+        else bool(result.ambiguous()),
+        "ambiguous_nats": None if result.config.turn_search is None
+        else result.config.turn_search.switch_nats,
         # Both estimators' errors per snapshot (whichever the episode reports): the tight
         # success of each, from one run.
         "errors_by_estimator": {name: [list(s.errors[name]) if name in s.errors else None
@@ -699,6 +705,22 @@ def _motion_line(records: Sequence[Mapping[str, Any]]) -> str:
             f" detections without one {false}/{len(pairs) - len(big)}")
 
 
+def _ambiguity_line(records: Sequence[Mapping[str, Any]]) -> list[str]:
+    """The summary's line on the turn search over several modes (``--turn-modes``): the seeds
+    where another mode scored within ``ambiguous_nats`` of the reported one, and how many of
+    them ended outside 5 mm / 5 deg; nothing where no seed searched other modes."""
+    marked = [r for r in records if r.get("ambiguous") is not None]
+    if not marked:
+        return []
+    amb = [r for r in marked if r["ambiguous"]]
+    wrong = [r for r in marked if not r["success_tight"]]
+    return [f"- another mode within {marked[0].get('ambiguous_nats')} nats of the reported one "
+            f"at the end (the turn search over the belief's modes): **{len(amb)}/{len(marked)}** "
+            f"seeds, {sum(not r['success_tight'] for r in amb)} of them not within 5 mm / 5 "
+            f"deg; {sum(bool(r['ambiguous']) for r in wrong)} of the {len(wrong)} seeds not "
+            f"within 5 mm / 5 deg flagged"]
+
+
 def summary_text(records: Sequence[Mapping[str, Any]], env: Mapping[str, Any]) -> str:
     """``summary.md``: the checks, the aggregate table and one row per seed."""
     from nbpe.trials import format_table, mean_ci95, summarize
@@ -739,6 +761,7 @@ def summary_text(records: Sequence[Mapping[str, Any]], env: Mapping[str, Any]) -
         f"{sum(outside_checked)}/{len(outside_checked)} by the physics check's stops "
         f"(replayed or kinematic)",
         _motion_line(records),
+        *_ambiguity_line(records),
         f"- mean object displacement per action: **{disp[0] * 1000:.2f} mm** "
         f"[95% interval {disp[1] * 1000:.2f}, {disp[2] * 1000:.2f}]; largest single "
         f"displacement {max(r['displacement_max'] for r in records) * 1000:.1f} mm",

@@ -527,7 +527,19 @@ class EpisodeResult:
         if self.view_fit is not None and not self.view_fit.explained:
             text += (f"; the model does not explain the view at the estimate "
                      f"({self.view_fit.summary()}): is the mesh the object's?")
+        if self.ambiguous():
+            text += (f"; another mode of the belief explains the touches within "
+                     f"{self.turn_search.mode_margin:.1f} nats of the estimate's: the pose may "
+                     f"be that one (TurnSearch.modes)")
         return text
+
+    def ambiguous(self) -> bool:
+        """Whether the turn search over the belief's modes (``TurnSearch.modes > 1``) found
+        another mode whose best turn scores within ``TurnSearch.switch_nats`` of the
+        reported one: the executed actions do not tell the two apart."""
+        search = self.config.turn_search
+        return (search is not None and self.turn_search is not None
+                and self.turn_search.mode_margin < search.switch_nats)
 
 
 def _object_pose(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:

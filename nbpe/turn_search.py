@@ -228,15 +228,29 @@ class TurnSearchResult:
     mode: int = 0
     mode_scores: tuple[float, ...] = ()
 
+    @property
+    def mode_margin(self) -> float:
+        """How much better (nats) the reported mode's best turn scored than the best other
+        mode searched (``mode_scores``): small where the executed actions cannot tell the
+        modes apart (the knob cylinder upside down, ``experiments/results/evaluate/
+        README.md``, session 24); ``inf`` where no other mode was searched."""
+        others = [x for i, x in enumerate(self.mode_scores) if i != self.mode]
+        if not others:
+            return float("inf")
+        return float(self.mode_scores[self.mode] - max(others))
+
     def summary(self) -> dict[str, Any]:
         """The JSON-ready record of the search that ``metrics.json``, the state folder's
         history and the evaluation logs keep: ``offset_deg``, ``kept_deg`` (the first and
-        last turn averaged), ``replays``, ``wall_s``, ``reach_deg`` and ``skipped``."""
+        last turn averaged), ``replays``, ``wall_s``, ``reach_deg``, ``skipped``, ``mode``,
+        ``mode_scores`` and ``mode_margin`` (``None`` where no other mode was searched)."""
+        margin = self.mode_margin
         return {"offset_deg": float(self.offset_deg),
                 "kept_deg": [float(self.offsets_deg[i]) for i in self.kept],
                 "replays": int(self.replays), "wall_s": float(self.wall_s),
                 "reach_deg": float(self.reach_deg), "skipped": self.skipped,
-                "mode": int(self.mode), "mode_scores": [float(x) for x in self.mode_scores]}
+                "mode": int(self.mode), "mode_scores": [float(x) for x in self.mode_scores],
+                "mode_margin": margin if np.isfinite(margin) else None}
 
 
 def turned_poses(pose: np.ndarray, center: np.ndarray, up: np.ndarray,

@@ -221,6 +221,16 @@ def test_physics_planning_flag_reaches_the_episode_config(text, want) -> None:
             assert getattr(got.physics_planning, name) == value, name
 
 
+def test_ambiguity_line_counts_the_seeds_another_mode_explains() -> None:
+    ev = _load()
+    recs = [dict(ambiguous=a, ambiguous_nats=2.0, success_tight=s)
+            for a, s in ((True, 0.0), (True, 1.0), (False, 1.0), (False, 0.0))]
+    (line,) = ev._ambiguity_line(recs)
+    assert "**2/4** seeds, 1 of them not within" in line
+    assert "1 of the 2 seeds not within 5 mm / 5 deg flagged" in line
+    assert ev._ambiguity_line([dict(ambiguous=None, success_tight=1.0)]) == []
+
+
 def _record(seed: int, tight: dict | None) -> dict:
     rec = dict(params={"seed": seed}, displacement=[0.001, 0.006], motion_detected=[False, True],
                expected_gain=[0.5, 0.5], realised_gain=[0.25, 0.0], stop_outside=[False, True],

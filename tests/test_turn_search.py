@@ -4,6 +4,7 @@ and resample-move's view + grid term, and its wiring into the episode."""
 
 import dataclasses
 import json
+from types import SimpleNamespace
 
 import jax
 import numpy as np
@@ -197,9 +198,18 @@ def test_choose_mode_switches_only_past_the_margin():
     cfg = TurnSearch(modes=3, switch_nats=2.0)
     got = choose_mode([_result(-10.0), _result(-9.0), _result(-8.5)], config=cfg)
     assert got.mode == 0 and got.pose[0] == -10.0 and got.replays == 15 and got.wall_s == 3.0
-    assert got.mode_scores == (-10.0, -9.0, -8.5)
+    assert got.mode_scores == (-10.0, -9.0, -8.5) and got.mode_margin == pytest.approx(-1.5)
+    assert choose_mode([_result(-10.0)], config=cfg).mode_margin == float("inf")
     got = choose_mode([_result(-10.0), _result(-7.5), _result(-5.0)], config=cfg)
-    assert got.mode == 2 and got.pose[0] == -5.0
+    assert got.mode == 2 and got.pose[0] == -5.0 and got.mode_margin == pytest.approx(2.5)
+    assert got.summary()["mode_margin"] == pytest.approx(2.5)
+    # The episode calls it ambiguous where the margin is under switch_nats.
+    for scores, want in (((-10.0, -9.0), True), ((-10.0, -12.5), False), ((-10.0,), False)):
+        fake = SimpleNamespace(config=SimpleNamespace(turn_search=cfg),
+                               turn_search=choose_mode([_result(x) for x in scores], config=cfg))
+        assert episode.EpisodeResult.ambiguous(fake) is want
+    assert not episode.EpisodeResult.ambiguous(SimpleNamespace(config=SimpleNamespace(
+        turn_search=None), turn_search=None))
     # A skipped search is never chosen, nor does a skipped estimate's search switch.
     assert choose_mode([_result(-10.0), _result(0.0, skipped="x")], config=cfg).mode == 0
     assert choose_mode([_result(float("nan"), skipped="x"), _result(0.0)], config=cfg).mode == 0
