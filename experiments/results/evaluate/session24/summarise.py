@@ -34,6 +34,12 @@ RUNS = (
      "session24/vm/knob_ppstop_s0/knob_hidden/trials.jsonl"),
     ("knob, CPU sizes", "v3 + the turn search over 3 modes (--turn-modes 3; VM)",
      "session24/vm/knob_modes3/knob_hidden/trials.jsonl"),
+    ("default scene, CPU sizes", "v3, the defaults (session 23: device CPUs, VM)",
+     "session23/device2/r/default_cpu/default/trials.jsonl,"
+     "session23/device3/r/default_cpu/default/trials.jsonl,"
+     "session23/vm/v3_default_15_19/default/trials.jsonl"),
+    ("default scene, CPU sizes", "v3 + the turn search over 3 modes (--turn-modes 3; VM)",
+     "session24/vm/default_modes3/default/trials.jsonl"),
     ("default scene, accelerator sizes", "no signature (sessions 20-21, H200)",
      "session20/call*/accel/default/trials.jsonl,session21/call1/accel/default/trials.jsonl"),
     ("default scene, accelerator sizes", "v3 (calls 3-4, H100)",
@@ -49,5 +55,36 @@ RUNS = (
 )
 
 
+def margins(pattern: str) -> None:
+    """Per seed of a ``--turn-modes`` run: how far the estimate's mode's best turn scored
+    above the best other mode's (nats; ``TurnSearchResult.mode_scores``), beside whether the
+    seed ended within 5 mm / 5 deg."""
+    rows = s23.load(pattern)
+    print("| seed | solved | final rotation error (deg) | mode reported | margin of the estimate's "
+          "mode over the best other (nats) |")
+    print("|---|---|---|---|---|")
+    for r in rows:
+        sc = r["turn_search"]["mode_scores"]
+        margin = sc[0] - max(sc[1:]) if len(sc) > 1 else float("inf")
+        print(f"| {r['params']['seed']} | {int(r['success_tight'])} | "
+              f"{r['rotation_error_deg_final']:.1f} | {r['turn_search']['mode']} | "
+              f"{margin:+.1f} |")
+    solved = [r for r in rows if r["success_tight"]]
+    failed = [r for r in rows if not r["success_tight"]]
+    for name, group in (("solved", solved), ("failed", failed)):
+        m = [r["turn_search"]["mode_scores"][0] - max(r["turn_search"]["mode_scores"][1:])
+             for r in group if len(r["turn_search"]["mode_scores"]) > 1]
+        print(f"\n{name}: {len(group)} seeds, margin under 2 nats in "
+              f"{sum(x < 2.0 for x in m)} of {len(m)} with another mode")
+
+
 if __name__ == "__main__":
     s23.table(RUNS)
+    print()
+    print("The turn search over three modes (knob, CPU sizes):")
+    print()
+    margins("session24/vm/knob_modes3/knob_hidden/trials.jsonl")
+    print()
+    print("The turn search over three modes (default scene, CPU sizes):")
+    print()
+    margins("session24/vm/default_modes3/default/trials.jsonl")
