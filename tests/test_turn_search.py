@@ -347,7 +347,8 @@ def test_nothing_to_search_returns_the_estimate(tiny_step):
     assert res.skipped == "no action was executed" and res.replays == 0
     assert json.loads(json.dumps(res.summary())) == {
         "offset_deg": 0.0, "kept_deg": [0.0, 0.0], "replays": 0, "wall_s": res.wall_s,
-        "reach_deg": 0.0, "skipped": "no action was executed", "mode": 0, "mode_scores": []}
+        "reach_deg": 0.0, "skipped": "no action was executed", "mode": 0, "mode_scores": [],
+        "mode_margin": None}
     np.testing.assert_array_equal(res.pose, true)
     # A body of revolution about the vertical: any turn is the same pose.
     upright = se3.Symmetry(quats=np.array([[1.0, 0, 0, 0]]), axis=np.array([0.0, 0.0, 1.0]),
