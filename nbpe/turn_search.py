@@ -436,6 +436,8 @@ def other_modes(poses: Any, log_w: Any, estimate: Any, symmetry: se3.Symmetry, *
     free = (w > 0) & ~near(np.asarray(estimate, np.float64))
     found, mass = [], []
     for i in np.argsort(-w, kind="stable"):
+        if float(w[free].sum()) < config.mode_mass:
+            break  # no mode left to find could hold mode_mass
         if not free[i]:
             continue
         member = free & near(p[i])
