@@ -355,15 +355,27 @@ def signature_log_likelihood(observed: Any, replayed: Any, *, sigma_deg: float,
     r = np.asarray(replayed, np.float64)
     if r.ndim != 2 or r.shape[1] != z.shape[0]:
         raise ValueError(f"replayed signatures must be [K, {z.shape[0]}], got {r.shape}")
-    nz = float(np.linalg.norm(z)) if np.all(np.isfinite(z)) else 0.0
-    nr = np.where(np.all(np.isfinite(r), axis=1), np.linalg.norm(np.nan_to_num(r), axis=1), 0.0)
-    ok = (nr > 1e-9) & (nz > 1e-9)
-    if sigma_deg <= 0 or not np.any(ok):
+    if sigma_deg <= 0:
         return np.zeros(r.shape[0])
-    cos = np.nan_to_num(r) @ z / np.where(ok, nr * nz, 1.0)
+    return _pairwise_signature_log_lik(z[None], r, sigma_deg, eps)[0]
+
+
+def _pairwise_signature_log_lik(z: np.ndarray, r: np.ndarray, sigma_deg: float,
+                                eps: float) -> np.ndarray:
+    """``[..., M, P]`` :func:`signature_log_likelihood` of each of ``z [..., M, D]`` against
+    each of ``r [..., P, D]`` (``0`` where either read nothing), in one product."""
+    def unit(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        norm = np.where(np.all(np.isfinite(x), axis=-1),
+                        np.linalg.norm(np.nan_to_num(x), axis=-1), 0.0)
+        read = norm > 1e-9
+        return np.nan_to_num(x) / np.where(read, norm, 1.0)[..., None], read
+
+    uz, read_z = unit(np.asarray(z, np.float64))
+    ur, read_r = unit(np.asarray(r, np.float64))
+    cos = np.einsum("...md,...pd->...mp", uz, ur)
     theta = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
     ll = np.log(eps + (1.0 - eps) * np.exp(-0.5 * (theta / sigma_deg) ** 2))
-    return np.where(ok, ll, 0.0)
+    return np.where(read_z[..., :, None] & read_r[..., None, :], ll, 0.0)
 
 
 def replay_config(exec_config: ExecConfig, *, stops_only: bool = False) -> ExecConfig:
@@ -610,28 +622,27 @@ def expected_check_gain(physics_stop: Any, weights: Any, table: np.ndarray, *,
     t_n = table.shape[0] - 1
     ok = ok & (stops < t_n)[..., None]
     # g[n, k, c, j]: hypothesis j's factor (mean over its copies that read) for the signature
-    # z_kc of hypothesis k's copy c.
+    # z_kc of hypothesis k's copy c; 1 where z_kc was not read or j read nothing.
     flat = sig.reshape(n, k * c, -1)
-    g = np.ones((n, k, c, k))
-    for a in range(n):
-        pair = np.stack([np.exp(signature_log_likelihood(z, flat[a], sigma_deg=sigma_deg,
-                                                         eps=eps)) for z in flat[a]])
-        pair = pair.reshape(k, c, k, c)  # [k, c, j, c']
-        mask = ok[a][None, None]  # the copies of j that read
-        mean = np.sum(np.where(mask, pair, 0.0), axis=3) / np.maximum(mask.sum(3), 1)
-        g[a] = np.where((ok[a][:, :, None] & ok[a].any(1)[None, None, :]), mean, 1.0)
+    pair = np.exp(_pairwise_signature_log_lik(flat, flat, sigma_deg, eps))
+    pair = pair.reshape(n, k, c, k, c)  # [n, k, c, j, c']
+    mask = ok[:, None, None]  # [n, 1, 1, j, c']: the copies of j that read
+    mean = np.sum(np.where(mask, pair, 0.0), axis=4) / np.maximum(mask.sum(4), 1)
+    g = np.where(ok[..., None] & ok.any(2)[:, None, None, :], mean, 1.0)
     has = ok.any(2)  # [N, K] hypotheses whose outcome carries a signature
     weight_c = np.where(has[..., None], ok / np.maximum(ok.sum(2, keepdims=True), 1),
                         np.eye(1, c, 0)[0])  # [N, K, C]: each stopped copy, or the first
-    info = np.zeros(n)
-    for s in range(t_n + 1):
-        qs = q[s]  # [N, K]
-        gs = g if s < t_n else np.ones_like(g)  # completed: nothing read
-        num = qs[:, :, None] * np.einsum("nkck->nkc", gs)  # L_k(s, z_kc)
-        den = np.einsum("nkcj,nj,j->nkc", gs, qs, w)  # sum_j w_j L_j(s, z_kc)
-        term = np.where(num > 0, np.log(np.where(num > 0, num, 1.0))
-                        - np.log(np.where(den > 0, den, 1.0)), 0.0)
-        info += np.einsum("nk,nkc,nkc,k->n", qs, weight_c, term, w)
+    # Over the observed stop s: L_k(s, z_kc) and sum_j w_j L_j(s, z_kc), the signature read
+    # at a stop (s < T) only.
+    own = np.einsum("nkck->nkc", g)
+    num = np.concatenate([q[:t_n, :, :, None] * own[None],
+                          np.broadcast_to(q[t_n, :, :, None], (1, n, k, c))])
+    den = np.concatenate([np.einsum("nkcj,snj,j->snkc", g, q[:t_n], w),
+                          np.broadcast_to(np.einsum("nj,j->n", q[t_n], w)[None, :, None, None],
+                                          (1, n, k, c))])
+    term = np.where(num > 0, np.log(np.where(num > 0, num, 1.0))
+                    - np.log(np.where(den > 0, den, 1.0)), 0.0)
+    info = np.einsum("snk,nkc,snkc,k->n", q, weight_c, term, w)
     return np.maximum(info, 0.0)
 
 
