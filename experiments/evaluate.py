@@ -165,6 +165,10 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                          "on, where the hand is pushed; N,K,stops: the stops alone), or "
                          "(N,kinematic) by their kinematic stops at every hypothesis "
                          "(EpisodeConfig.physics_planning; 0: off; default: nbpe run's)")
+    ap.add_argument("--mode-planning", type=_nonnegative_float, default=None, metavar="W",
+                    help="add W x each candidate's expected information about the belief's "
+                         "mode to its score (EpisodeConfig.mode_planning = "
+                         "gain.ModePlanning(weight=W); 0: off; default: nbpe run's)")
     ap.add_argument("--sdf-planning", type=int, default=None, metavar="N",
                     help="score the fast model's N best candidates again with the cell-free "
                          "stop (the object's signed distance at the hand's and the wrist's "
@@ -250,6 +254,17 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _nonnegative_float(text: str) -> float:
+    """A finite number >= 0 (``--mode-planning``)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
+    return value
+
+
 def _physics_planning(text: str) -> str:
     """``N,K`` (two positive integers), ``N,K,stops``, ``N,kinematic`` or ``0``; kept as
     text, the log's parameter."""
@@ -313,7 +328,7 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
                  "sphere_margin", "free_space_margin", "free_space_test", "planner", "refine",
                  "spread_stop", "physics_check", "check_stops", "check_unchecked", "check_sigma",
                  "check_signature", "check_neighbours", "physics_planning", "sdf_planning",
-                 "push_check",
+                 "mode_planning", "push_check",
                  "relocalise", "estimator", "sweep_directions", "oversample", "prior_overlap",
                  "gentle", "turn_search", "turn_modes", "rest", "rest_hypotheses"):
         if getattr(args, name, None) is not None:
@@ -391,6 +406,11 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
         switches["physics_planning"] = None if n_k == "0" else (
             physics_check.PhysicsPlanning(int(n), stops="kinematic") if k == "kinematic"
             else physics_check.PhysicsPlanning(int(n), int(k), signature=only != "stops"))
+    if "mode_planning" in opts:
+        from nbpe import gain
+
+        weight = float(opts.pop("mode_planning"))
+        switches["mode_planning"] = gain.ModePlanning(weight=weight) if weight > 0 else None
     if "sdf_planning" in opts:
         from nbpe import sdf
 
@@ -586,6 +606,13 @@ def evaluation_record(result: Any) -> dict[str, Any]:
         "push_refused": [s.push_refused for s in result.steps],
         "physics_expected_gain": [None if math.isnan(s.physics_expected_gain)
                                   else s.physics_expected_gain for s in result.steps],
+        # --mode-planning: each chosen action's expected and realised information about the
+        # belief's mode (nats) and the modes' weights before it (None: off).
+        "mode_gain_expected": [None if math.isnan(s.mode_gain_expected)
+                               else s.mode_gain_expected for s in result.steps],
+        "mode_gain_realised": [None if math.isnan(s.mode_gain_realised)
+                               else s.mode_gain_realised for s in result.steps],
+        "mode_mass": [s.mode_mass for s in result.steps],
         "true_mass": mass,
         "true_mass_initial": mass[0],
         "true_mass_final": mass[-1],

@@ -27,7 +27,9 @@ The public API, by stage (each module's docstring has the details):
   ``execute``, ``update``), :class:`World`, :class:`LoopState`, :class:`Plan`,
   :class:`Outcome`; resample-move: :class:`RefineConfig`, :func:`resample_move` (under the
   physics check's replays: :class:`CheckedHistory`, :func:`accumulated_with_checks`); when the
-  pose is known: :func:`pose_spread`, :class:`SpreadCriterion`
+  pose is known: :func:`pose_spread`, :class:`SpreadCriterion`; the belief's separate modes:
+  :func:`mode_labels` (:class:`ModeSplit`, :class:`Modes`), told apart by the planner with
+  :class:`ModePlanning`
 - the loop: :class:`EpisodeConfig`, :func:`run_episode`, :func:`write_run`
 - the reported pose settled on the table on its nearest stable face: :class:`RestConfig`,
   :func:`settle_pose`, :func:`resting_downs` (:class:`SettledPose`)
@@ -54,9 +56,10 @@ _EXPORTS: dict[str, str] = {
     for module, names in {
         "nbpe.actions": ("PRIMITIVES", "ActionConfig", "sample_candidates"),
         "nbpe.belief": (
-            "Belief", "BeliefCollapsed", "OccupancyEvidence", "PoseSpread", "SpreadCriterion",
-            "best_pose", "cell_table", "check_belief", "densest_pose", "effective_sample_size",
-            "entropy", "make_belief", "mass_within", "mean_pose", "mode_mean_pose",
+            "Belief", "BeliefCollapsed", "ModeSplit", "Modes", "OccupancyEvidence", "PoseSpread",
+            "SpreadCriterion", "best_pose", "cell_table", "check_belief", "densest_pose",
+            "effective_sample_size", "entropy", "make_belief", "mass_within", "mean_pose",
+            "mode_labels", "mode_mean_pose",
             "occupancy_log_ratio", "occupancy_posterior", "pose_spread", "prune",
             "reweight_by_occupancy",
         ),
@@ -70,8 +73,8 @@ _EXPORTS: dict[str, str] = {
             "execute_action", "make_mjx_rollout",
         ),
         "nbpe.gain": (
-            "GainConfig", "GainResult", "make_scorer", "outcome_posteriors", "swept_cells",
-            "update_belief",
+            "GainConfig", "GainResult", "ModePlanning", "make_scorer", "outcome_posteriors",
+            "swept_cells", "update_belief",
         ),
         "nbpe.gentle": ("GentleConfig", "PushResistance", "push_resistance", "wrench_threshold"),
         "nbpe.joint": ("JointGain", "joint_gain", "joint_gain_contact"),

@@ -184,6 +184,9 @@ class EpisodeConfig:
         heaviest hypotheses and execute the one whose stops the check will find most
         informative (``nbpe.physics_check.PhysicsPlanning``; with the information-gain
         planner). ``None``: eq. 19's argmax of the fast model.
+      mode_planning: add each candidate's expected information about the belief's mode to
+        its score (``nbpe.gain.ModePlanning``: the belief split into modes before each plan,
+        ``GainConfig.mode_weight``); ``None``: eq. 19's score.
       sdf_planning: score the fast model's best candidates again with each hypothesis' stop
         from the object's signed distance field, in a sphere model that covers the hand and
         the arm's links nearest the wrist (``nbpe.sdf.SdfPlanning``; with the
@@ -241,6 +244,7 @@ class EpisodeConfig:
     spread_stop: belief_mod.SpreadCriterion | None = belief_mod.SpreadCriterion()
     physics_check: physics_check_mod.PhysicsCheck | None = physics_check_mod.PhysicsCheck()
     physics_planning: physics_check_mod.PhysicsPlanning | None = None
+    mode_planning: gain.ModePlanning | None = None
     sdf_planning: sdf_mod.SdfPlanning | None = None
     max_blocked_starts: int = 16
     push_check: physics_check_mod.PushCheck | None = physics_check_mod.PushCheck()
@@ -328,7 +332,9 @@ class EpisodeConfig:
                                    q_thres=self.execute.q_thres,
                                    contact_window=self.contact_window, max_radius=max_radius,
                                    radius_classes=classes, contact_margin=self.sphere_margin,
-                                   outcome_model=self._outcome_model())
+                                   outcome_model=self._outcome_model(),
+                                   mode_weight=0.0 if self.mode_planning is None
+                                   else float(self.mode_planning.weight))
 
     def execution_model(self, scene: scene_mod.Scene) -> mujoco.MjModel:
         """The physics model the executor runs (the hand made rigid for ``hand="rigid"``)."""
@@ -378,7 +384,7 @@ _OWNED: dict[str, tuple[str, ...]] = {
     "prior": ("n_chains", "n_steps"),
     "actions": ("n_waypoints", "primitives"),
     "gain": ("measurement", "contact_window", "sensor", "q_thres", "radius_classes",
-             "contact_margin"),
+             "contact_margin", "mode_weight"),
     "execute": (),
 }
 
@@ -454,6 +460,12 @@ class StepRecord:
     blocked_starts: int = 0
     # Candidates the push check refused before this one (EpisodeConfig.push_check).
     push_refused: int = 0
+    # EpisodeConfig.mode_planning: the chosen action's expected information about the
+    # belief's mode, the Bayes update's realised one (nats) and the modes' weights before the
+    # update (NaN / None without it).
+    mode_gain_expected: float = float("nan")
+    mode_gain_realised: float = float("nan")
+    mode_mass: list[float] | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -722,6 +734,8 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
         except belief_mod.BeliefCollapsed:
             collapsed = True
         gained = 0.0 if collapsed else realised_gain(state.belief.log_w, old_log_w)
+        mode_gained = float("nan") if plan.modes is None else 0.0 if collapsed else \
+            belief_mod.mode_gain(plan.modes.mass_of(state.belief.log_w), plan.modes.mass)
         if config.refine is not None and config.refine.after_updates and not collapsed:
             t0 = time.perf_counter()
             state = pipe.move(state, key=jax.random.fold_in(jax.random.fold_in(k_plan, k), 1))
@@ -768,7 +782,9 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
             checked_stop_distribution=None if checked is None or not checked.stop_distribution.size
             else checked.stop_distribution.tolist(),
             physics_expected_gain=plan.physics_gain, blocked_starts=blocked,
-            push_refused=plan.push_refused,
+            push_refused=plan.push_refused, mode_gain_expected=plan.mode_gain,
+            mode_gain_realised=mode_gained,
+            mode_mass=None if plan.modes is None else plan.modes.mass.tolist(),
         ))
         if collapsed:
             termination = "belief collapsed (every hypothesis contradicted by the measurement)"

@@ -178,6 +178,8 @@ class Plan:
         ``"checked"`` (``[K]`` the hypotheses replayed); ``None`` otherwise.
       push_refused: candidates the push check refused before this one
         (``EpisodeConfig.push_check``).
+      modes: with ``EpisodeConfig.mode_planning``, the belief's modes the candidates were
+        scored against (``nbpe.belief.Modes``); ``None`` otherwise.
     """
 
     candidates: Actions
@@ -188,6 +190,7 @@ class Plan:
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
     physics: dict[str, np.ndarray] | None = None
     push_refused: int = 0
+    modes: belief_mod.Modes | None = None
 
     @property
     def physics_gain(self) -> float:
@@ -207,6 +210,12 @@ class Plan:
     def expected_gain(self) -> float:
         """Eq. 18 of the chosen action (nats)."""
         return float(self.scores.gain[self.index])
+
+    @property
+    def mode_gain(self) -> float:
+        """The chosen action's expected information about the belief's mode (nats); NaN
+        without ``EpisodeConfig.mode_planning``."""
+        return float("nan") if self.modes is None else float(self.scores.mode_gain[self.index])
 
     @property
     def predicted_stop(self) -> Array:
@@ -294,8 +303,8 @@ def realised_gain(new_log_w: Any, old_log_w: Any) -> float:
     return float(np.sum(w[keep] * (new[keep] - old[keep])))
 
 
-_ROW_FIELDS = ("gain", "score", "kl", "p_stop", "p_outcome", "survival", "stop_time", "impact",
-               "expected_stop", "truncated", "valid")
+_ROW_FIELDS = ("gain", "mode_gain", "score", "kl", "p_stop", "p_outcome", "survival",
+               "stop_time", "impact", "expected_stop", "truncated", "valid")
 """The per-candidate fields of a ``GainResult`` (leading axis ``A``)."""
 
 
@@ -548,25 +557,43 @@ class Pipeline:
             posterior=post, measured_log_odds=log_odds, spec=w.spec,
             config=self.config.action_config())
 
-    def score(self, belief: Belief, log_odds: Array, candidates: Actions) -> gain.GainResult:
-        """Eqs. 8-19 for every candidate (one compiled, chunked call)."""
-        return self.scorer(belief, log_odds, candidates)
+    def modes(self, belief: Belief) -> belief_mod.Modes | None:
+        """The belief's modes the planner tells apart (``EpisodeConfig.mode_planning``);
+        ``None`` without it."""
+        planning = self.config.mode_planning
+        if planning is None:
+            return None
+        return belief_mod.mode_labels(belief.poses, belief.log_w, self.world.symmetries[0],
+                                      planning.split)
+
+    def score(self, belief: Belief, log_odds: Array, candidates: Actions, *,
+              modes: belief_mod.Modes | None = None) -> gain.GainResult:
+        """Eqs. 8-19 for every candidate (one compiled, chunked call); with ``modes`` also
+        each candidate's information about the mode (``GainResult.mode_gain``)."""
+        return self.scorer(belief, log_odds, candidates, modes=self._one_hot(modes))
+
+    def _one_hot(self, modes: belief_mod.Modes | None) -> np.ndarray | None:
+        if modes is None:
+            return None
+        return modes.one_hot(self.config.mode_planning.split.max_modes)
 
     def plan(self, state: LoopState, *, key: Array, choice_key: Array | None = None) -> Plan:
         """Sample candidates (``key``), score them and choose one by the configured planner
         (``choice_key``: the random planner's draw)."""
         t0 = time.perf_counter()
         cands = self.candidates(state.belief, state.log_odds, key=key)
+        modes = self.modes(state.belief)
         jax.block_until_ready(cands)
         t1 = time.perf_counter()
-        res = self.score(state.belief, state.log_odds, cands)
+        res = self.score(state.belief, state.log_odds, cands, modes=modes)
         index = choose(res, cands, self.config.planner,
                        key=choice_key if choice_key is not None else key)
         jax.block_until_ready(res)
         timings = {"candidates_s": t1 - t0, "scoring_s": time.perf_counter() - t1}
         if self.config.sdf_planning is not None and self.config.planner == "information_gain":
             t2 = time.perf_counter()
-            res, index = self._sdf_rescored(state.belief, state.log_odds, cands, res, index)
+            res, index = self._sdf_rescored(state.belief, state.log_odds, cands, res, index,
+                                            modes)
             timings["sdf_planning_s"] = time.perf_counter() - t2
         physics = None
         planning = self.config.physics_planning
@@ -577,7 +604,7 @@ class Pipeline:
         plan = Plan(candidates=cands, scores=res, index=index,
                     action=jax.tree.map(lambda x: x[index], cands),
                     n_valid=int(np.sum(np.asarray(res.valid))), timings=timings,
-                    physics=physics)
+                    physics=physics, modes=modes)
         if self.config.push_check is not None and plan.n_valid > 0:
             t3 = time.perf_counter()
             plan = self._push_checked(state.belief, plan, self.config.push_check)
@@ -611,7 +638,8 @@ class Pipeline:
             jnp.float32(self.config.sdf_planning.margin)))
 
     def _sdf_rescored(self, belief: Belief, log_odds: Array, cands: Actions,
-                      res: gain.GainResult, index: int) -> tuple[gain.GainResult, int]:
+                      res: gain.GainResult, index: int,
+                      modes: belief_mod.Modes | None = None) -> tuple[gain.GainResult, int]:
         """``res`` with the fields' best ``sdf_planning.candidates`` valid candidates scored
         again under the cell-free stop (their rows replaced), and the best of those; ``res``
         and ``index`` as they are when no candidate is valid."""
@@ -622,7 +650,7 @@ class Pipeline:
         padded = np.resize(order, k)  # a static size: the first ones repeated
         top = jax.tree.map(lambda x: np.asarray(x)[padded], cands)
         again = self.scorer(belief, log_odds, top, valid=np.asarray(res.valid)[padded],
-                            stop=self.sdf_stops(belief, top))
+                            stop=self.sdf_stops(belief, top), modes=self._one_hot(modes))
         n = order.size
         rows = {f: np.asarray(getattr(res, f)).copy() for f in _ROW_FIELDS
                 if getattr(res, f) is not None}

@@ -180,7 +180,8 @@ def test_weight_by_error_bins_the_weight_by_its_rotation_error_modulo_symmetries
                                   ["--finger-stop", "never"], ["--prior-overlap", "loop"],
                                   ["--physics-planning", "8"], ["--physics-planning", "8,0"],
                                   ["--physics-planning", "8,kinematic,stops"],
-                                  ["--physics-planning", "8,16,both"]])
+                                  ["--physics-planning", "8,16,both"],
+                                  ["--mode-planning", "-1"], ["--mode-planning", "nan"]])
 def test_bad_flags_are_rejected(argv: list[str]) -> None:
     ev = _load()
     with pytest.raises(SystemExit):
@@ -219,6 +220,17 @@ def test_physics_planning_flag_reaches_the_episode_config(text, want) -> None:
     else:
         for name, value in want.items():
             assert getattr(got.physics_planning, name) == value, name
+
+
+@pytest.mark.parametrize("text, weight", [("2", 2.0), ("0.5", 0.5), ("0", None)])
+def test_mode_planning_flag_reaches_the_episode_config(text, weight) -> None:
+    ev = _load()
+    got = ev.config_of(ev.sizes_of(ev._parse(["--mode-planning", text])), 0.3)
+    if weight is None:
+        assert got.mode_planning is None and got.gain_config().mode_weight == 0.0
+    else:
+        assert got.mode_planning.weight == weight
+        assert got.gain_config().mode_weight == weight
 
 
 def test_ambiguity_line_counts_the_seeds_another_mode_explains() -> None:

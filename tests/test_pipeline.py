@@ -85,6 +85,38 @@ def test_second_planning_step_does_not_retrace(config):
     assert not compiled, compiled
 
 
+def test_mode_planning_scores_the_modes_without_retracing(config):
+    """EpisodeConfig.mode_planning: each plan carries the belief's modes, every candidate's
+    score is its gain plus the weighted mode gain (at most the gain), the chosen action's mode
+    gains are recorded, and a second step compiles nothing new."""
+    planning = gain.ModePlanning(weight=1.5, split=belief.ModeSplit(max_modes=4))
+    cfg = dataclasses.replace(config, gentle=None, mode_planning=planning)
+    assert cfg.gain_config().mode_weight == 1.5
+    pipe = pipeline.Pipeline.from_scene(default_scene(), cfg, seed=0)
+    k_view, k_prior, k_plan, k_choose = episode.episode_keys(2)
+    data = pipe.world.new_data()
+    state = pipe.observe(pipe.capture(data, key=k_view), key=k_prior)
+
+    def step(state, k):
+        plan = pipe.plan(state, key=jax.random.fold_in(k_plan, k),
+                         choice_key=jax.random.fold_in(k_choose, k))
+        assert plan.modes is not None and plan.modes.labels.shape == (cfg.n_hypotheses,)
+        res = plan.scores
+        g, m, valid = (np.asarray(res.gain), np.asarray(res.mode_gain), np.asarray(res.valid))
+        assert np.all(m >= 0) and np.all(m <= g + 1e-5)
+        np.testing.assert_allclose(np.asarray(res.score)[valid], (g + 1.5 * m)[valid],
+                                   rtol=1e-5, atol=1e-7)
+        assert plan.mode_gain == pytest.approx(float(m[plan.index]))
+        return pipe.update(state, plan, pipeline.Outcome.from_execution(pipe.execute(plan, data)))
+
+    state = step(state, 0)
+    with compile_messages() as compiled:
+        step(state, 1)
+    assert not compiled, compiled
+    with pytest.raises(ValueError, match="mode_weight"):
+        dataclasses.replace(config, gain=gain.GainConfig(mode_weight=1.0))
+
+
 def test_log_compiles_sees_a_new_compilation():
     """The no-retrace test's instrument works: a fresh jit is reported."""
     with compile_messages() as compiled:

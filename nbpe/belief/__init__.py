@@ -10,11 +10,13 @@ belief whose weights all vanish comes back with ``log_w`` all ``-inf``, and
 
 Modules: ``particles`` (the belief, its weights, entropy, ESS, pruning), ``evidence`` (the
 occupancy grid's evidence, eqs. 2-3), ``cells`` (occupancy posterior and cell tables,
-eqs. 4-7), ``spread`` (pose spread modulo symmetries, :class:`SpreadCriterion`).
+eqs. 4-7), ``spread`` (pose spread modulo symmetries, :class:`SpreadCriterion`), ``modes``
+(the belief's separate modes, :func:`mode_labels`).
 """
 
 from nbpe.belief.cells import CellTable, cell_table, hypotheses_of, normals_of, occupancy_posterior
 from nbpe.belief.evidence import OccupancyEvidence, occupancy_log_ratio, reweight_by_occupancy
+from nbpe.belief.modes import Modes, ModeSplit, mode_gain, mode_labels
 from nbpe.belief.particles import (
     Belief,
     BeliefCollapsed,
@@ -37,9 +39,9 @@ from nbpe.belief.spread import (
 )
 
 __all__ = [
-    "Belief", "BeliefCollapsed", "CellTable", "OccupancyEvidence", "PoseSpread",
-    "SpreadCriterion", "best_pose", "cell_table", "check_belief", "densest_pose",
+    "Belief", "BeliefCollapsed", "CellTable", "ModeSplit", "Modes", "OccupancyEvidence",
+    "PoseSpread", "SpreadCriterion", "best_pose", "cell_table", "check_belief", "densest_pose",
     "effective_sample_size", "entropy", "hypotheses_of", "log_normalize", "make_belief",
-    "mass_within", "mean_pose", "mode_mean_pose", "normals_of", "occupancy_log_ratio",
-    "occupancy_posterior", "pose_spread", "prune", "reweight_by_occupancy",
+    "mass_within", "mean_pose", "mode_gain", "mode_labels", "mode_mean_pose", "normals_of",
+    "occupancy_log_ratio", "occupancy_posterior", "pose_spread", "prune", "reweight_by_occupancy",
 ]

@@ -7,7 +7,7 @@ spheres, ``L`` compliant links, ``NJ`` hand joints, ``G`` grid cells, ``NF = 1 +
 Modules, in the order of the computation:
 
 - :mod:`~nbpe.gain.config`: :class:`GainConfig` (static, hashable), :class:`GainResult`,
-  :func:`radius_classes_for`;
+  :class:`ModePlanning`, :func:`radius_classes_for`;
 - :mod:`~nbpe.gain.raster`: the robot's first-occupancy fields on the grid (eqs. 6-7);
 - :mod:`~nbpe.gain.stop`: the stop model (eqs. 10-15);
 - :mod:`~nbpe.gain.stop_kernel`: the deflection stop as one Pallas kernel on NVIDIA GPUs;
@@ -23,7 +23,7 @@ Modules, in the order of the computation:
 - :mod:`~nbpe.gain.checks`: input validation.
 """
 
-from nbpe.gain.config import GainConfig, GainResult, radius_classes_for
+from nbpe.gain.config import GainConfig, GainResult, ModePlanning, radius_classes_for
 from nbpe.gain.outcome import OutcomeModel, default_outcome_model
 from nbpe.gain.scorer import bytes_per_action, make_scorer
 from nbpe.gain.update import (
@@ -36,7 +36,8 @@ from nbpe.gain.update import (
 )
 
 __all__ = [
-    "GainConfig", "GainResult", "OutcomeModel", "bytes_per_action", "default_outcome_model",
+    "GainConfig", "GainResult", "ModePlanning", "OutcomeModel", "bytes_per_action",
+    "default_outcome_model",
     "executed_stop_fields", "executed_stop_log_likelihood",
     "first_occupancy", "make_scorer", "outcome_posteriors",
     "radius_classes_for", "swept_cells", "update_belief",

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nbpe.belief.modes import ModeSplit
 from nbpe.gain.outcome import OutcomeModel
 from nbpe.occupancy import SensorModel
 from nbpe.stop_rule import Q_THRES
@@ -69,6 +70,11 @@ class GainConfig:
         are fastest there), 32 on accelerators.
       impact_weight: weight (nats per unit probability) of the expected rigid-contact stop in the
         impact-aware score ``gain - impact_weight * impact``; 0 = the paper's criterion.
+      mode_weight: weight of the expected information about the belief's mode (the scorer's
+        ``modes=``; ``GainResult.mode_gain``) added to the score, ``gain + mode_weight *
+        mode_gain - impact_weight * impact``: ``gain`` already holds it once (``I(pose; y) =
+        I(mode; y) + I(pose; y | mode)``), so a weight > 0 prefers the touches that tell the
+        modes apart over those that refine one. 0: the paper's criterion.
       max_start_contact: an action is valid only if its probability of stopping at waypoint 0,
         ``p_stop[0]`` (the hand placed at its pre-action pose already in contact), is at most
         this. A real hand reaches that pose through what the belief says may be the object,
@@ -121,6 +127,7 @@ class GainConfig:
     q_thres: float = Q_THRES
     chunk_size: int | None = None
     impact_weight: float = 0.0
+    mode_weight: float = 0.0
     max_start_contact: float | None = 0.01
     sensor: SensorModel = SensorModel()
     max_radius: float = 0.02
@@ -158,6 +165,9 @@ class GainConfig:
                                             or self.chunk_size < 1):
             raise ValueError(f"GainConfig.chunk_size must be a positive int or None, got "
                              f"{self.chunk_size!r}")
+        if not (np.isfinite(self.mode_weight) and self.mode_weight >= 0):
+            raise ValueError(f"GainConfig.mode_weight must be finite and >= 0, got "
+                             f"{self.mode_weight}")
         if not (np.isfinite(self.impact_weight) and self.impact_weight >= 0):
             raise ValueError(f"GainConfig.impact_weight must be finite and >= 0, got "
                              f"{self.impact_weight}")
@@ -206,13 +216,45 @@ class GainConfig:
 _DEFAULT_CONFIG = GainConfig()  # the default of every function's ``config`` (immutable)
 
 
+@dataclasses.dataclass(frozen=True)
+class ModePlanning:
+    """Planning that tells the belief's modes apart (``nbpe.EpisodeConfig.mode_planning``).
+
+    Before each plan the belief is split into modes (``nbpe.belief.mode_labels`` with
+    ``split``) and every candidate's expected information about the mode, ``I(mode; y) =
+    sum_tau p(tau) KL(W'(tau) || W)`` over the modes' weights ``W``, is added to eq. 19's
+    score with ``weight`` (``GainConfig.mode_weight``). Eq. 18's gain counts a touch that
+    separates an upside-down mode of 40 % of the weight no more than one that halves the
+    spread of a single mode, though only the first decides whether the pose is right.
+
+    Attributes:
+      weight: nats of score per nat of mode information, > 0.
+      split: how the belief is split (``nbpe.belief.ModeSplit``).
+    """
+
+    weight: float = 1.0
+    split: ModeSplit = ModeSplit()
+
+    def __post_init__(self) -> None:
+        if isinstance(self.weight, bool) or not isinstance(self.weight, int | float) or not (
+                np.isfinite(self.weight) and self.weight > 0):
+            raise ValueError(f"ModePlanning.weight must be a positive finite number, got "
+                             f"{self.weight!r}")
+        if not isinstance(self.split, ModeSplit):
+            raise ValueError(f"ModePlanning.split must be an nbpe.belief.ModeSplit, got "
+                             f"{type(self.split).__name__}")
+
+
 @pytree_dataclass
 class GainResult:
     """Scores of ``A`` candidate actions (produced by the scorer of :func:`make_scorer`).
 
     Attributes:
       gain: ``[A]`` expected information gain (nats, eq. 18), >= 0.
-      score: ``[A]`` ``gain - impact_weight * impact``; ``-inf`` for invalid actions.
+      mode_gain: ``[A]`` expected information about the belief's mode (nats, ``<= gain``; 0
+        when the scorer had no ``modes``).
+      score: ``[A]`` ``gain + mode_weight * mode_gain - impact_weight * impact``; ``-inf``
+        for invalid actions.
       kl: ``[A, T + 1]`` KL divergence of the posterior from the prior for each outcome ``tau``
         (``tau = T``: the action never stopped), >= 0.
       p_stop: ``[A, T + 1]`` eq. 14: probability of stopping at ``tau`` (``tau = T``: never).
@@ -231,6 +273,7 @@ class GainResult:
     """
 
     gain: Array
+    mode_gain: Array
     score: Array
     kl: Array
     p_stop: Array

@@ -71,6 +71,7 @@ class _Context(NamedTuple):
     log_w: Array  # [H] normalised prior log-weights
     llr: Array  # [H, P] log(p'_j / p_j) of each point's cell (0 outside the grid)
     q_weights: Array  # [NJ] diag(M) of eq. 10
+    modes: Array | None = None  # [H, M] each hypothesis' mode, one-hot (None: one mode)
 
 
 class _Evaluation(NamedTuple):
@@ -214,8 +215,20 @@ def _outcome_posterior(log_w: Array, loglik: Array) -> tuple[Array, Array]:
     return d, log_w[:, None] + d
 
 
-def _outcome_terms(log_w: Array, ev: _Evaluation, config: GainConfig) -> dict[str, Array]:
-    """Eqs. 14-18 for one action from its evaluation."""
+def _mode_kl(log_w: Array, log_post: Array, modes: Array) -> Array:
+    """``[T + 1]`` KL of the modes' weights after each outcome from before, ``sum_m W'_m(tau)
+    log(W'_m(tau) / W_m)`` with ``W_m = sum_{i in m} w_i``: what the outcome says about which
+    mode holds the pose (``modes [H, M]`` one-hot)."""
+    before = jnp.exp(log_w) @ modes                      # [M]
+    after = jnp.exp(log_post).T @ modes                  # [T + 1, M]
+    ratio = jnp.where(after > 0, after / jnp.where(before > 0, before, 1.0), 1.0)
+    return jnp.maximum(jnp.sum(after * jnp.log(ratio), axis=1), 0.0)
+
+
+def _outcome_terms(log_w: Array, ev: _Evaluation, config: GainConfig,
+                   modes: Array | None = None) -> dict[str, Array]:
+    """Eqs. 14-18 for one action from its evaluation; with ``modes [H, M]`` (one-hot) also
+    the expected information about the mode (``mode_gain``, ``I(mode; outcome) <= gain``)."""
     t_n = ev.loglik.shape[1] - 1
     d, log_post = _outcome_posterior(log_w, ev.loglik)
     # Pruned hypotheses have w' = exp(-inf) = 0 exactly and finite d: they add 0, never NaN.
@@ -229,8 +242,11 @@ def _outcome_terms(log_w: Array, ev: _Evaluation, config: GainConfig) -> dict[st
         p_outcome = jnp.sum(w[:, None] * jnp.exp(ev.contact), axis=0)
     else:
         p_outcome = p_stop
+    mode_gain = (jnp.zeros((), jnp.float32) if modes is None
+                 else jnp.sum(p_outcome * _mode_kl(log_w, log_post, modes)))
     return dict(
-        gain=jnp.sum(p_outcome * kl), kl=kl, kl_raw=kl_raw, p_stop=p_stop, p_outcome=p_outcome,
+        gain=jnp.sum(p_outcome * kl), mode_gain=mode_gain, kl=kl, kl_raw=kl_raw,
+        p_stop=p_stop, p_outcome=p_outcome,
         survival=survival, impact=jnp.sum(jnp.where(ev.rigid_stop, w, 0.0)),
         expected_stop=jnp.sum(taus * p_stop),
     )
@@ -238,9 +254,9 @@ def _outcome_terms(log_w: Array, ev: _Evaluation, config: GainConfig) -> dict[st
 
 def _context(belief: Belief, log_odds: Array, q_weights: Array, spec: GridSpec,
              config: GainConfig, region: tuple[int, int, int] | None = None,
-             origin: Array | None = None) -> _Context:
+             origin: Array | None = None, modes: Array | None = None) -> _Context:
     """Shared per-call arrays; the fields cover ``region`` cells from grid cell ``origin``
-    (default: the whole grid)."""
+    (default: the whole grid); ``modes [H, M]``: the hypotheses' modes, one-hot."""
     g = spec.num_cells
     origin = jnp.zeros(3, jnp.int32) if origin is None else jnp.asarray(origin, jnp.int32)
     cells = jnp.asarray(belief.cells, jnp.int32)
@@ -255,4 +271,5 @@ def _context(belief: Belief, log_odds: Array, q_weights: Array, spec: GridSpec,
         log_w=_normalize(belief.log_w),
         llr=jnp.where(ok, llr_grid[jnp.clip(cells, 0, g - 1)], 0.0),
         q_weights=jnp.asarray(q_weights, jnp.float32),
+        modes=None if modes is None else jnp.asarray(modes, jnp.float32),
     )

@@ -79,7 +79,8 @@ def _score_chunk(ctx: _Context, sweeps: Sweep, spec: GridSpec, config: GainConfi
                          primitive=primitive)
     if rigid is not None:
         ev = ev._replace(rigid_stop=rigid)
-    out = jax.vmap(_outcome_terms, in_axes=(None, 0, None))(ctx.log_w, ev, config)
+    out = jax.vmap(_outcome_terms, in_axes=(None, 0, None, None))(ctx.log_w, ev, config,
+                                                                   ctx.modes)
     del out["kl_raw"]
     grown = sweeps if config.contact_margin == 0 else _grown(sweeps, config.contact_margin)
     out["truncated"] = jax.vmap(_truncated, in_axes=(0, None))(grown, config)
@@ -150,7 +151,7 @@ def _pad(x: Array, n: int) -> Array:
                                              "region"))
 def _score(belief: Belief, log_odds: Array, actions: Any, valid: Array,
            sweep_args: tuple[Any, ...], q_weights: Array, origin: Array,
-           stop: Array | None = None, *, spec: GridSpec,
+           stop: Array | None = None, modes: Array | None = None, *, spec: GridSpec,
            config: GainConfig, sweep_fn: Callable[..., Sweep], chunk: int, mesh: Mesh | None,
            region: tuple[int, int, int] | None) -> GainResult:
     """The compiled scorer. Everything that is data (belief, grid, actions, the sweep model's
@@ -163,7 +164,7 @@ def _score(belief: Belief, log_odds: Array, actions: Any, valid: Array,
     a_pad = -(-a // (chunk * n_dev)) * chunk * n_dev
     padded = jax.tree.map(lambda x: _pad(jnp.asarray(x), a_pad), actions)
     stop = None if stop is None else _pad(jnp.asarray(stop, jnp.int32), a_pad)
-    ctx = _context(belief, log_odds, q_weights, spec, config, region, origin)
+    ctx = _context(belief, log_odds, q_weights, spec, config, region, origin, modes)
     fn = functools.partial(_map_actions, sweep_fn=sweep_fn, spec=spec, config=config,
                            chunk=chunk, region=region)
     if mesh is not None:  # actions split over the devices, the rest replicated
@@ -172,9 +173,11 @@ def _score(belief: Belief, log_odds: Array, actions: Any, valid: Array,
     out = jax.tree.map(lambda x: x[:a], fn(ctx, sweep_args, padded, stop))
     if config.max_start_contact is not None:  # not placed into the object at the start
         valid = valid & (out["p_stop"][:, 0] <= config.max_start_contact)
-    score = jnp.where(valid, out["gain"] - config.impact_weight * out["impact"], -jnp.inf)
+    score = jnp.where(valid, out["gain"] + config.mode_weight * out["mode_gain"]
+                      - config.impact_weight * out["impact"], -jnp.inf)
     return GainResult(
-        gain=out["gain"], score=score, kl=out["kl"], p_stop=out["p_stop"],
+        gain=out["gain"], mode_gain=out["mode_gain"], score=score, kl=out["kl"],
+        p_stop=out["p_stop"],
         p_outcome=out["p_outcome"], survival=out["survival"],
         stop_time=out.get("stop_time"), impact=out["impact"],
         expected_stop=out["expected_stop"], truncated=out["truncated"], valid=valid,
@@ -183,7 +186,8 @@ def _score(belief: Belief, log_odds: Array, actions: Any, valid: Array,
 
 
 class _Scorer:
-    """``scorer(belief, log_odds, actions, valid=None) -> GainResult`` (see
+    """``scorer(belief, log_odds, actions, valid=None, *, stop=None, modes=None) ->
+    GainResult`` (see
     :func:`make_scorer`). It validates its inputs, picks the fields' region and calls the shared
     compiled :func:`_score`. Its only state is the largest region so far: the region only grows,
     so a belief that shrinks between calls keeps the compiled shape."""
@@ -197,7 +201,8 @@ class _Scorer:
         self.region: tuple[int, int, int] | None = None
 
     def __call__(self, belief: Belief, log_odds: Array, actions: Any,
-                 valid: Array | None = None, *, stop: Array | None = None) -> GainResult:
+                 valid: Array | None = None, *, stop: Array | None = None,
+                 modes: Any = None) -> GainResult:
         spec, config = self.spec, self.config
         _check_belief(belief, spec)
         _check_log_odds(log_odds, spec)
@@ -209,13 +214,21 @@ class _Scorer:
         h = int(jnp.shape(belief.log_w)[0])
         if stop is not None and jnp.shape(stop) != (a, h):
             raise ValueError(f"stop must be [A, H] = [{a}, {h}], got {jnp.shape(stop)}")
+        if modes is not None:
+            modes = np.asarray(modes, np.float32)
+            if modes.ndim != 2 or modes.shape[0] != h or not np.all(
+                    (modes == 0) | (modes == 1)) or not np.all(modes.sum(axis=1) == 1):
+                raise ValueError(f"modes must be [H, M] = [{h}, M], one 1 per row (the "
+                                 f"hypotheses' modes one-hot, nbpe.belief.Modes.one_hot), got "
+                                 f"shape {modes.shape}")
         region, origin = None, np.zeros(3, np.int32)
         if config.region == "belief" and not _is_traced(belief.cells):
             region, origin = _belief_region(belief.cells, spec, at_least=self.region)
             self.region = region
         return _score(belief, log_odds, actions, jnp.asarray(valid, bool), self.sweep_args,
                       self.q_weights, jnp.asarray(origin),
-                      None if stop is None else jnp.asarray(stop, jnp.int32), spec=spec,
+                      None if stop is None else jnp.asarray(stop, jnp.int32),
+                      None if modes is None else jnp.asarray(modes), spec=spec,
                       config=config,
                       sweep_fn=self.sweep_fn, chunk=self.chunk, mesh=self.mesh, region=region)
 
@@ -242,7 +255,8 @@ def make_scorer(spec: GridSpec, config: GainConfig = _DEFAULT_CONFIG, *,
       mesh: a 1-D ``jax.sharding.Mesh`` with axis ``"a"`` to shard it over.
 
     Returns:
-      ``scorer(belief, log_odds, actions, valid=None, *, stop=None) -> GainResult`` where
+      ``scorer(belief, log_odds, actions, valid=None, *, stop=None, modes=None) ->
+      GainResult`` where
       ``belief`` is an
       :class:`nbpe.belief.Belief` (``H`` hypotheses of ``P`` points), ``log_odds [G]`` the
       measured grid, ``actions`` any PyTree with leading axis ``A`` (if it is an
@@ -251,6 +265,9 @@ def make_scorer(spec: GridSpec, config: GainConfig = _DEFAULT_CONFIG, *,
       ``stop [A, H]`` int32, each hypothesis' predicted stop from another stop model (e.g.
       ``nbpe.sdf.first_touch``; every stop a rigid contact, the table's still applied) to
       score with instead of the fields' (eqs. 10-13); the free space still comes from them.
+      ``modes [H, M]`` float, each hypothesis' mode one-hot (``nbpe.belief.Modes.one_hot``):
+      ``GainResult.mode_gain`` is then each action's expected information about the mode,
+      added to the score with ``GainConfig.mode_weight`` (zero without ``modes``).
       The compiled program is shared by every scorer with equal ``(spec, config, sweep_fn,
       devices)`` and the same shapes (and fields' region size), across scorers and episodes.
     """
