@@ -165,10 +165,13 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                          "on, where the hand is pushed; N,K,stops: the stops alone), or "
                          "(N,kinematic) by their kinematic stops at every hypothesis "
                          "(EpisodeConfig.physics_planning; 0: off; default: nbpe run's)")
-    ap.add_argument("--mode-planning", type=_nonnegative_float, default=None, metavar="W",
+    ap.add_argument("--mode-planning", type=_mode_planning, default=None,
+                    metavar="W[,DEG[,M]]",
                     help="add W x each candidate's expected information about the belief's "
-                         "mode to its score (EpisodeConfig.mode_planning = "
-                         "gain.ModePlanning(weight=W); 0: off; default: nbpe run's)")
+                         "mode to its score, the modes DEG deg apart (default 30), at most M "
+                         "(default 8) (EpisodeConfig.mode_planning = gain.ModePlanning(weight=W, "
+                         "split=belief.ModeSplit(DEG, max_modes=M)); 0: off; default: nbpe "
+                         "run's)")
     ap.add_argument("--sdf-planning", type=int, default=None, metavar="N",
                     help="score the fast model's N best candidates again with the cell-free "
                          "stop (the object's signed distance at the hand's and the wrist's "
@@ -254,15 +257,21 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _nonnegative_float(text: str) -> float:
-    """A finite number >= 0 (``--mode-planning``)."""
+def _mode_planning(text: str) -> str:
+    """``W[,DEG[,M]]``: a weight >= 0, a separation in (0, 180] deg, a positive count; kept as
+    text, the log's parameter."""
+    parts = text.split(",")
     try:
-        value = float(text)
+        w = float(parts[0])
+        deg = float(parts[1]) if len(parts) > 1 else 30.0
+        m = int(parts[2]) if len(parts) > 2 else 8
     except ValueError:
-        value = -1.0
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
-    return value
+        w = -1.0
+    if len(parts) > 3 or not (math.isfinite(w) and w >= 0) or w > 0 and not (
+            0 < deg <= 180 and m >= 1):
+        raise argparse.ArgumentTypeError(f"expected W[,DEG[,M]] (W >= 0, 0 < DEG <= 180, "
+                                         f"M >= 1), got {text!r}")
+    return text
 
 
 def _physics_planning(text: str) -> str:
@@ -409,8 +418,12 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
     if "mode_planning" in opts:
         from nbpe import gain
 
-        weight = float(opts.pop("mode_planning"))
-        switches["mode_planning"] = gain.ModePlanning(weight=weight) if weight > 0 else None
+        parts = str(opts.pop("mode_planning")).split(",")
+        weight = float(parts[0])
+        split = belief.ModeSplit(float(parts[1]) if len(parts) > 1 else 30.0,
+                                 max_modes=int(parts[2]) if len(parts) > 2 else 8)
+        switches["mode_planning"] = gain.ModePlanning(weight=weight, split=split) \
+            if weight > 0 else None
     if "sdf_planning" in opts:
         from nbpe import sdf
 

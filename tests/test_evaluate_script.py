@@ -181,7 +181,9 @@ def test_weight_by_error_bins_the_weight_by_its_rotation_error_modulo_symmetries
                                   ["--physics-planning", "8"], ["--physics-planning", "8,0"],
                                   ["--physics-planning", "8,kinematic,stops"],
                                   ["--physics-planning", "8,16,both"],
-                                  ["--mode-planning", "-1"], ["--mode-planning", "nan"]])
+                                  ["--mode-planning", "-1"], ["--mode-planning", "nan"],
+                                  ["--mode-planning", "1,0"], ["--mode-planning", "1,30,0"],
+                                  ["--mode-planning", "1,30,4,2"]])
 def test_bad_flags_are_rejected(argv: list[str]) -> None:
     ev = _load()
     with pytest.raises(SystemExit):
@@ -222,15 +224,18 @@ def test_physics_planning_flag_reaches_the_episode_config(text, want) -> None:
             assert getattr(got.physics_planning, name) == value, name
 
 
-@pytest.mark.parametrize("text, weight", [("2", 2.0), ("0.5", 0.5), ("0", None)])
-def test_mode_planning_flag_reaches_the_episode_config(text, weight) -> None:
+@pytest.mark.parametrize("text, want", [("2", (2.0, 30.0, 8)), ("0.5,90,4", (0.5, 90.0, 4)),
+                                        ("0", None)])
+def test_mode_planning_flag_reaches_the_episode_config(text, want) -> None:
     ev = _load()
     got = ev.config_of(ev.sizes_of(ev._parse(["--mode-planning", text])), 0.3)
-    if weight is None:
+    if want is None:
         assert got.mode_planning is None and got.gain_config().mode_weight == 0.0
     else:
-        assert got.mode_planning.weight == weight
-        assert got.gain_config().mode_weight == weight
+        planning = got.mode_planning
+        assert (planning.weight, planning.split.separation_deg,
+                planning.split.max_modes) == want
+        assert got.gain_config().mode_weight == want[0]
 
 
 def test_ambiguity_line_counts_the_seeds_another_mode_explains() -> None:
