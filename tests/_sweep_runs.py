@@ -2,10 +2,11 @@
 
 :func:`run_until_first_trial` kills a real process after its first trial (its own test is in
 ``tests/test_experiments.py``). The scripts' resume tests start from the log such a kill
-leaves, made in this process (:func:`log_of_first_trial`: a complete run whose log is
-cut back to its first line; ``nbpe.trials`` appends a trial's line whole or not at all, which
-``tests/test_trials.py`` checks), and test each script's own resume path from it, without a
-second interpreter's start-up and compile.
+leaves, made in this process (:func:`first_trial_only`: a run of the sweep's first trial
+alone, whose log holds that trial's one line, as a kill during the second trial leaves it;
+``nbpe.trials`` appends a trial's line whole or not at all, which ``tests/test_trials.py``
+checks), and test each script's own resume path from it, without a second interpreter's
+start-up and compile, nor a run of the second trial that the resume then repeats.
 
 The tests wait on events (a trial line in the log, the process's exit), never on a fixed time;
 the limits only catch a hang, so they are generous: a cold compile cache on a loaded 2-core
@@ -86,14 +87,16 @@ def run_to_end(cmd: Sequence[str], *, cwd: os.PathLike, env: Mapping[str, str],
                     f"NBPE_TEST_WAIT_S); output:\n{out[-3000:]}")
 
 
-def log_of_first_trial(main, argv: Sequence[str], log: pathlib.Path) -> list[str]:
-    """Run ``main(argv)`` in this process to its end, then cut its trial ``log`` back to the
-    first line: the log a process killed during its second trial leaves. Returns that line
-    (in a list); fails the test if the run logged fewer than two trials."""
-    assert main(list(argv)) == 0
+def first_trial_only(main, argv: Sequence[str], log: pathlib.Path,
+                     only_first: Sequence[str]) -> list[str]:
+    """Run ``main(argv + only_first)`` in this process to its end, ``only_first`` the script's
+    flags that keep the sweep's first trial alone (its condition, e.g. ``--hands soft``): the
+    log a process killed during its second trial leaves (the trial's one line: the scripts'
+    setting stamp and trial ids name neither the other conditions nor the sweep's length).
+    Returns that line (in a list); fails the test unless the run logged exactly one trial."""
+    assert main([*argv, *only_first]) == 0
     lines = log_lines(log)
-    if len(lines) < 2:
-        pytest.fail(f"{log} holds {len(lines)} trial(s) after a complete run; the resume "
-                    "test needs two")
-    log.write_text(lines[0] + "\n")
-    return lines[:1]
+    if len(lines) != 1:
+        pytest.fail(f"{log} holds {len(lines)} trial(s) after a run of the first trial alone "
+                    f"({' '.join(only_first)}); the resume test needs exactly one")
+    return lines

@@ -17,7 +17,7 @@ import types
 import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from _sweep_runs import log_lines, log_of_first_trial  # noqa: E402
+from _sweep_runs import first_trial_only, log_lines  # noqa: E402
 from _tiny import GROUP, TINY_SCRIPT  # noqa: E402
 
 from nbpe.compile_cache import compile_cache_environ
@@ -93,13 +93,18 @@ def test_actions_to_threshold_and_record() -> None:
 
 
 def test_quick_sweep_resumes_after_kill(tmp_path: pathlib.Path) -> None:
-    """From the log a run killed during its second trial leaves (``_sweep_runs``), the rerun
-    keeps the first trial's line and appends the other."""
+    """From the log a run killed during its second trial leaves (its first trial's line:
+    ``_sweep_runs``), the rerun keeps the first trial's line and appends the other."""
     out = tmp_path / "sweep"
     cmd = [sys.executable, str(EXP / "ablate_compliance.py"), "--quick", "--seeds", "1",
            *TINY_FLAGS, "--out", str(out), "--no-progress"]
     log = out / "trials.jsonl"
-    first = log_of_first_trial(_load().main, cmd[2:] + ["--no-figures"], log)
+    # That log, made by running the grid's first trial (the soft hand) alone: the line a
+    # complete run logs first (its setting stamp names no hand list, its trial id only its own
+    # hand), without the rigid episode a complete run would add and the resume runs again.
+    first = first_trial_only(_load().main, cmd[2:] + ["--no-figures"], log,
+                             ["--hands", "soft"])
+    assert json.loads(first[0])["params"]["hand"] == "soft"
     assert _load().main(cmd[2:]) == 0
     final = log_lines(log)
     assert len(final) == 2 and final[0] == first[0]  # kept byte for byte, not rerun

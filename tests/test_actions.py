@@ -16,6 +16,8 @@ from nbpe import actions, robot, se3
 from nbpe.occupancy import GridSpec
 
 BASE = (0.0, -0.55, 0.0, 1.0, 0.0, 0.0, 0.0)
+# One xdist group with tests/test_determinism.py (its file alone sorts last; conftest.py).
+XDIST_GROUP = "actions"
 # One small static configuration for every sampling test, so the sampler compiles once.
 CFG = actions.ActionConfig(n_waypoints=8, ik_iters_first=40, ik_iters=5)
 N = 48

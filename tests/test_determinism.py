@@ -16,6 +16,9 @@ import sys
 import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+# One xdist group with tests/test_actions.py (conftest.py): a file of one test sorts
+# last under --dist loadgroup, where its ~16 s subprocess ran alone at the end.
+XDIST_GROUP = "actions"
 
 # Candidate actions on the real robot around a mug-sized occupancy blob, for the seeds given
 # on the command line; saved to the .npz named first. Small static sizes so it compiles fast.

@@ -23,6 +23,9 @@ from nbpe.execute import c_engine, mjx_engine
 from nbpe.execute import model as exec_model
 from nbpe.scene import Scene
 
+# One xdist group with tests/test_mjx_sharding.py (its file alone sorts last; conftest.py).
+XDIST_GROUP = "engines"
+
 T = 6
 CFG = execute.ExecConfig(substeps=50, settle_steps=40, hold_steps=20)
 ACFG = actions.ActionConfig(n_waypoints=T, standoff=0.03, through=0.02)

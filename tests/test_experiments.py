@@ -18,8 +18,8 @@ from nbpe.compile_cache import compile_cache_environ
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from _sweep_runs import (  # noqa: E402
+    first_trial_only,
     log_lines,
-    log_of_first_trial,
     run_to_end,
     run_until_first_trial,
 )
@@ -41,14 +41,17 @@ def _env(tmp_path: pathlib.Path) -> dict[str, str]:
 
 
 def test_planner_sweep_resumes_after_kill(tmp_path: pathlib.Path) -> None:
-    """From the log a run killed during its second trial leaves (``_sweep_runs``), the rerun
-    keeps the first trial's line and appends the other."""
+    """From the log a run killed during its second trial leaves (its first trial's line:
+    ``_sweep_runs``), the rerun keeps the first trial's line and appends the other."""
     out = tmp_path / "sweep"
     # --tiny's one action per trial at the suite's tiny sizes, compiled once in the group.
     cmd = [sys.executable, str(EXP / "ablate_planners.py"), "--tiny", *TINY_SCRIPT, "--seeds", "1",
            "--out", str(out), "--no-progress"]
     log = out / "trials.jsonl"
-    first = log_of_first_trial(_load("ablate_planners").main, cmd[2:] + ["--no-figures"], log)
+    # That log from the --tiny grid's first condition run alone (the resume runs the other).
+    first = first_trial_only(_load("ablate_planners").main, cmd[2:] + ["--no-figures"], log,
+                             ["--conditions", "information_gain/free_space"])
+    assert json.loads(first[0])["params"]["planner"] == "information_gain"
     assert _load("ablate_planners").main(cmd[2:]) == 0
     final = log_lines(log)
     assert len(final) == 2

@@ -21,6 +21,9 @@ from nbpe.gain import stop as stop_model
 from nbpe.occupancy import GridSpec, SensorModel, integrate_swept, swept_log_odds
 from nbpe.types import Actions, Sweep, replace
 
+# One xdist group with tests/test_gain_sharding.py (its file alone sorts last; conftest.py).
+XDIST_GROUP = "gain"
+
 # float32 scorer vs float64 reference: log-sum-exps over tens of nats lose ~1e-6 relative, so
 # KLs and gains (O(1) nats) agree to ~1e-5; 1e-4 leaves a margin without hiding model errors.
 GAIN_TOL = 1e-4

@@ -12,6 +12,10 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from _forced_devices import run_with_devices, use_test_cache  # noqa: E402
 
+# One xdist group with tests/test_gain.py (conftest.py): a file of one test sorts
+# last under --dist loadgroup, where its ~5 s subprocess ran alone at the end.
+XDIST_GROUP = "gain"
+
 N_DEVICES = 4
 
 

@@ -16,6 +16,10 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from _forced_devices import run_with_devices, use_test_cache  # noqa: E402
 
+# One xdist group with tests/test_execute.py (conftest.py): a file of one test sorts
+# last under --dist loadgroup, where its ~60 s subprocess ran alone at the end.
+XDIST_GROUP = "engines"
+
 N_DEVICES = 2
 # float32 round-off between one host device and two, named (the outcomes compare exactly)
 ROUNDOFF_RTOL = 1e-4

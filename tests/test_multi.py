@@ -350,14 +350,17 @@ def test_multi_object_sweep_resumes_after_kill(tmp_path):
            str(out), "--no-progress"]
 
     sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-    from _sweep_runs import log_lines, log_of_first_trial
+    from _sweep_runs import first_trial_only, log_lines
 
     def lines():
         return log_lines(log)
 
     multi_object = _multi_object_script()
-    # From the log a run killed during its second trial leaves (``_sweep_runs``).
-    first = log_of_first_trial(multi_object.main, cmd[2:] + ["--no-figures"], log)
+    # From the log a run killed during its second trial leaves (``_sweep_runs``): the --tiny
+    # grid's first condition run alone (the resume runs the other).
+    first = first_trial_only(multi_object.main, cmd[2:] + ["--no-figures"], log,
+                             ["--conditions", "joint_gain/free_space"])
+    assert json.loads(first[0])["params"]["measurement"] == "free_space"
     assert multi_object.main(cmd[2:]) == 0
     final = lines()
     assert len(final) == 2 and final[0] == first[0]
