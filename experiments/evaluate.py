@@ -165,6 +165,9 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                          "on, where the hand is pushed; N,K,stops: the stops alone), or "
                          "(N,kinematic) by their kinematic stops at every hypothesis "
                          "(EpisodeConfig.physics_planning; 0: off; default: nbpe run's)")
+    ap.add_argument("--view-free-space", action=argparse.BooleanOptionalAction, default=None,
+                    help="weigh the prior's hypotheses by the view's free space at its pixels "
+                         "(EpisodeConfig.view_free_space; default: nbpe run's)")
     ap.add_argument("--mode-planning", type=_mode_planning, default=None,
                     metavar="W[,DEG[,M]]",
                     help="add W x each candidate's expected information about the belief's "
@@ -337,7 +340,7 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
                  "sphere_margin", "free_space_margin", "free_space_test", "planner", "refine",
                  "spread_stop", "physics_check", "check_stops", "check_unchecked", "check_sigma",
                  "check_signature", "check_neighbours", "physics_planning", "sdf_planning",
-                 "mode_planning", "push_check",
+                 "mode_planning", "view_free_space", "push_check",
                  "relocalise", "estimator", "sweep_directions", "oversample", "prior_overlap",
                  "gentle", "turn_search", "turn_modes", "rest", "rest_hypotheses"):
         if getattr(args, name, None) is not None:
@@ -415,6 +418,9 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
         switches["physics_planning"] = None if n_k == "0" else (
             physics_check.PhysicsPlanning(int(n), stops="kinematic") if k == "kinematic"
             else physics_check.PhysicsPlanning(int(n), int(k), signature=only != "stops"))
+    if "view_free_space" in opts:
+        switches["view_free_space"] = belief.ViewFreeSpace() if opts.pop("view_free_space") \
+            else None
     if "mode_planning" in opts:
         from nbpe import gain
 

@@ -396,8 +396,24 @@ class Pipeline:
         scored = belief_mod.make_belief(sample.poses, prior.prior_log_weights(sample),
                                         self.world.collisions[index], self.world.spec)
         reweighted = belief_mod.reweight_by_occupancy(scored, log_odds, cfg.sensor)
+        if cfg.view_free_space is not None:
+            reweighted = self._reweight_by_view(reweighted, view, index)
         return PriorStages(sample=sample, scored=scored, reweighted=reweighted,
                            belief=belief_mod.prune(reweighted, threshold=cfg.prune_threshold))
+
+    def _reweight_by_view(self, b: Belief, view: sensing.DepthView, index: int) -> Belief:
+        """``b`` weighed by the view's free space at its pixels
+        (``EpisodeConfig.view_free_space``), the range image centred on ``b``'s mean
+        position."""
+        w = np.exp(np.asarray(b.log_w, np.float64))
+        w = np.where(np.isfinite(w), w, 0.0)
+        if w.sum() <= 0:
+            return b
+        centre = (w[:, None] * np.asarray(b.poses, np.float64)[:, :3]).sum(0) / w.sum()
+        image = belief_mod.range_image(view, jnp.asarray(centre, jnp.float32),
+                                       self.config.view_free_space)
+        return belief_mod.reweight_by_view(b, image, self.world.surfaces[index].points,
+                                           self.config.view_free_space)
 
     def prior_belief(self, view: sensing.DepthView, log_odds: Array, *, key: Array,
                      index: int = 0) -> Belief:

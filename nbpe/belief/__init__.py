@@ -11,7 +11,8 @@ belief whose weights all vanish comes back with ``log_w`` all ``-inf``, and
 Modules: ``particles`` (the belief, its weights, entropy, ESS, pruning), ``evidence`` (the
 occupancy grid's evidence, eqs. 2-3), ``cells`` (occupancy posterior and cell tables,
 eqs. 4-7), ``spread`` (pose spread modulo symmetries, :class:`SpreadCriterion`), ``modes``
-(the belief's separate modes, :func:`mode_labels`).
+(the belief's separate modes, :func:`mode_labels`), ``view_space`` (the depth view's free space
+at its pixels, :func:`reweight_by_view`).
 """
 
 from nbpe.belief.cells import CellTable, cell_table, hypotheses_of, normals_of, occupancy_posterior
@@ -37,11 +38,20 @@ from nbpe.belief.spread import (
     mode_mean_pose,
     pose_spread,
 )
+from nbpe.belief.view_space import (
+    RangeImage,
+    ViewFreeSpace,
+    points_in_front,
+    range_image,
+    reweight_by_view,
+)
 
 __all__ = [
     "Belief", "BeliefCollapsed", "CellTable", "ModeSplit", "Modes", "OccupancyEvidence",
-    "PoseSpread", "SpreadCriterion", "best_pose", "cell_table", "check_belief", "densest_pose",
-    "effective_sample_size", "entropy", "hypotheses_of", "log_normalize", "make_belief",
+    "PoseSpread", "RangeImage", "SpreadCriterion", "ViewFreeSpace", "best_pose", "cell_table",
+    "check_belief", "densest_pose", "effective_sample_size", "entropy", "hypotheses_of",
+    "log_normalize", "make_belief",
     "mass_within", "mean_pose", "mode_gain", "mode_labels", "mode_mean_pose", "normals_of",
-    "occupancy_log_ratio", "occupancy_posterior", "pose_spread", "prune", "reweight_by_occupancy",
+    "occupancy_log_ratio", "occupancy_posterior", "points_in_front", "pose_spread", "prune",
+    "range_image", "reweight_by_occupancy", "reweight_by_view",
 ]
