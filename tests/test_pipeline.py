@@ -117,6 +117,32 @@ def test_mode_planning_scores_the_modes_without_retracing(config):
         dataclasses.replace(config, gain=gain.GainConfig(mode_weight=1.0))
 
 
+def test_view_free_space_weighs_the_prior_by_the_points_in_front(config):
+    """EpisodeConfig.view_free_space: the prior's weights are the grid's (eqs. 2-3) minus
+    ``nats`` per model point in front of the view, and the true pose has none in front."""
+    cfg = dataclasses.replace(config, view_free_space=belief.ViewFreeSpace())
+    pipe = pipeline.Pipeline.from_scene(default_scene(), cfg, seed=0)
+    data = pipe.world.new_data()
+    k_view, k_prior, _, _ = episode.episode_keys(0)
+    view = pipe.capture(data, key=k_view)
+    log_odds, _ = pipe.integrate(view)
+    on = pipe.prior_stages(view, log_odds, key=k_prior)
+    off = pipeline.Pipeline(dataclasses.replace(pipe.world, config=config)).prior_stages(
+        view, log_odds, key=k_prior)
+    np.testing.assert_array_equal(np.asarray(on.scored.log_w), np.asarray(off.scored.log_w))
+    w = np.exp(np.asarray(off.reweighted.log_w, np.float64))
+    centre = (w[:, None] * np.asarray(off.reweighted.poses)[:, :3]).sum(0) / w.sum()
+    image = belief.range_image(view, centre.astype(np.float32), cfg.view_free_space)
+    surface = pipe.world.surfaces[0].points
+    count = np.asarray(belief.points_in_front(image, off.reweighted.poses, surface))
+    ok = np.isfinite(np.asarray(off.reweighted.log_w))
+    want = np.asarray(off.reweighted.log_w, np.float64)[ok] - count[ok]
+    got = np.asarray(on.reweighted.log_w, np.float64)[ok]
+    np.testing.assert_allclose(got - got.max(), want - want.max(), atol=1e-3)
+    true = episode._object_pose(pipe.world.model, data)[None].astype(np.float32)
+    assert int(belief.points_in_front(image, true, surface)[0]) == 0
+
+
 def test_log_compiles_sees_a_new_compilation():
     """The no-retrace test's instrument works: a fresh jit is reported."""
     with compile_messages() as compiled:
