@@ -186,8 +186,9 @@ class EpisodeConfig:
         planner). ``None``: eq. 19's argmax of the fast model.
       view_free_space: weigh the prior's hypotheses by the view's free space at its pixels:
         ``-nats`` per model point nearer to the camera than the surface it measured there
-        (``nbpe.belief.ViewFreeSpace``, ``reweight_by_view``); ``None``: the grid's free space
-        alone (eqs. 2-3).
+        (``nbpe.belief.ViewFreeSpace``, ``reweight_by_view``; why it is on:
+        ``experiments/results/evaluate/README.md``, session 25); ``None``: the grid's free
+        space alone (eqs. 2-3).
       mode_planning: add each candidate's expected information about the belief's mode to
         its score (``nbpe.gain.ModePlanning``: the belief split into modes before each plan,
         ``GainConfig.mode_weight``); ``None``: eq. 19's score.
@@ -247,7 +248,7 @@ class EpisodeConfig:
     look_again: motion_mod.MotionConfig | None = motion_mod.MotionConfig()
     spread_stop: belief_mod.SpreadCriterion | None = belief_mod.SpreadCriterion()
     physics_check: physics_check_mod.PhysicsCheck | None = physics_check_mod.PhysicsCheck()
-    view_free_space: belief_mod.ViewFreeSpace | None = None
+    view_free_space: belief_mod.ViewFreeSpace | None = belief_mod.ViewFreeSpace()
     physics_planning: physics_check_mod.PhysicsPlanning | None = None
     mode_planning: gain.ModePlanning | None = None
     sdf_planning: sdf_mod.SdfPlanning | None = None

@@ -14,7 +14,11 @@ from nbpe.turn_search import TurnSearch
 
 XDIST_GROUP = SMALL_GROUP  # compiled once with the README example (tests/_tiny.py)
 
-TINY = dict(**SMALL_SIZES, max_actions=2, entropy_threshold=0.05,
+# Without the view's free space at its pixels (EpisodeConfig.view_free_space): at these 32
+# hypotheses it leaves one standing (entropy 0.03 nats against 0.98, the estimate 14 deg off
+# either way), so the stop rule would end the loop before the touch whose updates this file
+# tests. tests/test_pipeline.py and tests/test_view_space.py test that evidence.
+TINY = dict(**SMALL_SIZES, max_actions=2, entropy_threshold=0.05, view_free_space=None,
             turn_search=TurnSearch(range_deg=4.0, step_deg=2.0))  # a small search
 
 
