@@ -32,7 +32,9 @@ def test_quick_run_writes_log_summary_and_figure_and_resumes(tmp_path: pathlib.P
     # --quick at the suite's tiny sizes (tests/_tiny.py), run by main in this process: the
     # worker group has compiled that loop once already, and a fresh interpreter would compile
     # it again (most of this test's time).
-    argv = ["--quick", *TINY_SCRIPT, "--out", str(out), "--no-progress"]
+    # Without the view's free space: at these sizes it leaves one hypothesis standing and the
+    # stop rule ends each episode before a touch, where this test reads the actions' records.
+    argv = ["--quick", *TINY_SCRIPT, "--out", str(out), "--no-progress", "--no-view-free-space"]
     ev = _load()
     monkeypatch.setitem(ev._STATE, "trials_run", 0)  # this run's first trial is the first
     assert ev.main(argv) == 0, capsys.readouterr().err[-3000:]

@@ -127,7 +127,8 @@ def test_view_free_space_weighs_the_prior_by_the_points_in_front(config):
     view = pipe.capture(data, key=k_view)
     log_odds, _ = pipe.integrate(view)
     on = pipe.prior_stages(view, log_odds, key=k_prior)
-    off = pipeline.Pipeline(dataclasses.replace(pipe.world, config=config)).prior_stages(
+    off = pipeline.Pipeline(dataclasses.replace(
+        pipe.world, config=dataclasses.replace(config, view_free_space=None))).prior_stages(
         view, log_odds, key=k_prior)
     np.testing.assert_array_equal(np.asarray(on.scored.log_w), np.asarray(off.scored.log_w))
     w = np.exp(np.asarray(off.reweighted.log_w, np.float64))
