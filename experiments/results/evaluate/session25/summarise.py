@@ -35,6 +35,8 @@ V3_HIDDEN = (",".join(f"session23/device3/r/objects_cpu/{o}_hidden/trials.jsonl"
                       for o in ("bottle", "box", "bowl", "drill")) + ","
              "session23/vm/hidden_1_2/*/trials.jsonl,session23/vm/hidden_3_9/*/trials.jsonl")
 VFS_HIDDEN = "session25/vm/hidden_vfs/*/trials.jsonl"
+VFS_HIDDEN_10_19 = "session25/vm/hidden_vfs_10_19/*/trials.jsonl"
+VFS_RANDOM = "session25/vm/random_vfs/default/trials.jsonl"
 RUNS = (
     ("knob, accelerator sizes", "the defaults (v3; sessions 23-24, H100)", V3_KNOB_ACCEL),
     ("knob, accelerator sizes", "+ mode planning, weight 2, 30 deg, 8 modes (call 1-2, H200)",
@@ -51,6 +53,10 @@ RUNS = (
     ("bottle, box, bowl, drill hidden", "the defaults (v3; session 23, VM)", V3_HIDDEN),
     ("bottle, box, bowl, drill hidden", "+ the view's free space at its pixels (VM)",
      VFS_HIDDEN),
+    ("bottle, box, bowl, drill hidden", "the view's free space, the default (VM)",
+     VFS_HIDDEN_10_19),
+    ("default scene, CPU sizes", "random actions, the view's free space the default (VM)",
+     VFS_RANDOM),
     ("default scene, CPU sizes", "+ mode planning, weight 2 (calls 1-2, device CPUs)",
      "session25/device1/default_mode2*/default/trials.jsonl"),
     ("default scene, accelerator sizes", "the defaults (v3; session 24 calls 3-4, H100)",
@@ -92,8 +98,22 @@ def mode_gains(name: str, pattern: str) -> None:
           f"{np.mean(heaviest):.2f} of the weight before the first action")
 
 
+def entropy_drops() -> None:
+    """Information-gain planning against random actions with the same budget (default scene):
+    the mean entropy drop from the prior to the end."""
+    for name, pat in (("information gain", VFS_DEFAULT_CPU), ("random", VFS_RANDOM)):
+        rows = s23.load(pat)
+        if rows:
+            drop = np.mean([r["entropy_initial"] - r["entropy_final"] for r in rows])
+            print(f"- {name} (the view's free space on): entropy drop {drop:.2f} nats over "
+                  f"{len(rows)} seeds")
+
+
 if __name__ == "__main__":
     s23.table(RUNS)
+    print()
+    print("Entropy drop, default scene, CPU sizes:")
+    entropy_drops()
     print()
     print("Against the defaults on the same seeds:")
     same_seeds("knob, accelerator sizes, mode planning 2", V3_KNOB_ACCEL, MODE2_KNOB_ACCEL)
