@@ -405,12 +405,9 @@ class Pipeline:
         """``b`` weighed by the view's free space at its pixels
         (``EpisodeConfig.view_free_space``), the range image centred on ``b``'s mean
         position."""
-        w = np.exp(np.asarray(b.log_w, np.float64))
-        w = np.where(np.isfinite(w), w, 0.0)
-        if w.sum() <= 0:
+        if not np.any(np.isfinite(np.asarray(b.log_w))):
             return b
-        centre = (w[:, None] * np.asarray(b.poses, np.float64)[:, :3]).sum(0) / w.sum()
-        image = belief_mod.range_image(view, jnp.asarray(centre, jnp.float32),
+        image = belief_mod.range_image(view, belief_mod.mean_pose(b)[:3],
                                        self.config.view_free_space)
         return belief_mod.reweight_by_view(b, image, self.world.surfaces[index].points,
                                            self.config.view_free_space)

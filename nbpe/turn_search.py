@@ -61,6 +61,7 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from nbpe import belief as belief_mod
 from nbpe import physics_check, refine, se3
 from nbpe.execute import ExecConfig
 from nbpe.robot import RobotGeometry, SynergyParams
@@ -412,8 +413,9 @@ def other_modes(poses: Any, log_w: Any, estimate: Any, symmetry: se3.Symmetry, *
     Greedy, heaviest hypothesis first: one further than ``config.mode_separation_deg`` (or
     ``mode_separation`` m at the centroid, modulo ``symmetry``) from ``estimate [7]`` and from
     every mode found so far begins a new mode; every hypothesis counts towards the first mode
-    within those bounds (the estimate's first). A mode is kept when it holds
-    ``config.mode_mass`` of the weight of ``poses [H, 7]``, ``log_w [H]``."""
+    within those bounds (the estimate's first): ``nbpe.belief.mode_labels`` with ``first =
+    estimate`` and no cap on the modes. A mode is kept when it holds ``config.mode_mass`` of
+    the weight of ``poses [H, 7]``, ``log_w [H]``."""
     if config.modes <= 1:
         return np.zeros((0, 7))
     p = np.asarray(poses, np.float64)
@@ -421,33 +423,16 @@ def other_modes(poses: Any, log_w: Any, estimate: Any, symmetry: se3.Symmetry, *
     if p.ndim != 2 or p.shape[1] != 7 or lw.shape != (p.shape[0],):
         raise ValueError(f"other_modes: poses must be [H, 7] and log_w [H], got {p.shape} and "
                          f"{lw.shape}")
-    ok = np.isfinite(lw)
-    if not ok.any():
+    if not np.isfinite(lw).any():
         return np.zeros((0, 7))
-    w = np.where(ok, np.exp(lw - lw[ok].max()), 0.0)
-    w = w / w.sum()
-    sep = np.radians(config.mode_separation_deg)
-
-    def near(centre: np.ndarray) -> np.ndarray:
-        pos, rot = se3.pose_error_sym(jnp.asarray(centre[None], jnp.float32),
-                                      jnp.asarray(p, jnp.float32), symmetry)
-        return (np.asarray(pos) <= config.mode_separation) & (np.asarray(rot) <= sep)
-
-    free = (w > 0) & ~near(np.asarray(estimate, np.float64))
-    found, mass = [], []
-    for i in np.argsort(-w, kind="stable"):
-        if float(w[free].sum()) < config.mode_mass:
-            break  # no mode left to find could hold mode_mass
-        if not free[i]:
-            continue
-        member = free & near(p[i])
-        member[i] = True
-        found.append(p[i])
-        mass.append(float(w[member].sum()))
-        free &= ~member
-    keep = [j for j in np.argsort(-np.asarray(mass), kind="stable")
-            if mass[j] >= config.mode_mass][:config.modes - 1]
-    return np.asarray([found[j] for j in keep]).reshape(-1, 7)
+    # Every mode found (no cap), mode 0 the estimate's: the belief's own split.
+    modes = belief_mod.mode_labels(p, lw, symmetry, belief_mod.ModeSplit(
+        config.mode_separation_deg, config.mode_separation, max_modes=p.shape[0] + 1),
+        first=estimate)
+    others = np.arange(1, modes.first.shape[0])
+    keep = [j for j in others[np.argsort(-modes.mass[1:], kind="stable")]
+            if modes.mass[j] >= config.mode_mass][:config.modes - 1]
+    return modes.first[keep].reshape(-1, 7)
 
 
 def choose_mode(results: Sequence[TurnSearchResult], *,

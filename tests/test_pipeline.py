@@ -131,9 +131,7 @@ def test_view_free_space_weighs_the_prior_by_the_points_in_front(config):
         pipe.world, config=dataclasses.replace(config, view_free_space=None))).prior_stages(
         view, log_odds, key=k_prior)
     np.testing.assert_array_equal(np.asarray(on.scored.log_w), np.asarray(off.scored.log_w))
-    w = np.exp(np.asarray(off.reweighted.log_w, np.float64))
-    centre = (w[:, None] * np.asarray(off.reweighted.poses)[:, :3]).sum(0) / w.sum()
-    image = belief.range_image(view, centre.astype(np.float32), cfg.view_free_space)
+    image = belief.range_image(view, belief.mean_pose(off.reweighted)[:3], cfg.view_free_space)
     surface = pipe.world.surfaces[0].points
     count = np.asarray(belief.points_in_front(image, off.reweighted.poses, surface))
     ok = np.isfinite(np.asarray(off.reweighted.log_w))

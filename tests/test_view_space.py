@@ -132,3 +132,8 @@ def test_config_is_checked():
             bm.ViewFreeSpace(**bad)
     with pytest.raises(ValueError, match="ViewFreeSpace"):
         bm.reweight_by_view(None, None, None, config="no")
+    image = bm.range_image(_wall_view(), np.asarray([1.0, 0.0, 0.0], np.float32), CONFIG)
+    with pytest.raises(ValueError, match="image must be"):
+        bm.reweight_by_view(None, None, _patch(), CONFIG)
+    with pytest.raises(ValueError, match="points must be"):
+        bm.reweight_by_view(None, image, _patch()[:, :2], CONFIG)

@@ -147,6 +147,12 @@ def reweight_by_view(belief: Belief, image: RangeImage, points: Array,
     if not isinstance(config, ViewFreeSpace):
         raise ValueError(f"reweight_by_view: config must be a ViewFreeSpace, got "
                          f"{type(config).__name__}")
+    if not isinstance(image, RangeImage):
+        raise ValueError(f"reweight_by_view: image must be a RangeImage (range_image), got "
+                         f"{type(image).__name__}")
+    if jnp.ndim(points) != 2 or jnp.shape(points)[1] != 3:
+        raise ValueError(f"reweight_by_view: points must be [P, 3] (object frame, m), got "
+                         f"shape {jnp.shape(points)}")
     count = points_in_front(image, jnp.asarray(belief.poses, jnp.float32),
                             jnp.asarray(points, jnp.float32), config)
     return replace(belief, log_w=log_normalize(
