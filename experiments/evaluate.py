@@ -204,6 +204,10 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                     help="the turn search also searches up to M - 1 other modes of the belief "
                          "and reports the one whose best turn scores highest "
                          "(TurnSearch.modes; 1: the estimate's alone; default: nbpe run's)")
+    ap.add_argument("--turn-edge", action=argparse.BooleanOptionalAction, default=None,
+                    help="while the turn search's best turn lies on the edge of the turns "
+                         "searched, search one step further (TurnSearch.follow_edge; "
+                         "default: nbpe run's)")
     ap.add_argument("--rest", action=argparse.BooleanOptionalAction, default=None,
                     help="settle the reported pose on the table, on its nearest stable face, "
                          "before the turn search (the estimate alone, unless with "
@@ -342,7 +346,7 @@ def sizes_of(args: argparse.Namespace) -> dict[str, int]:
                  "check_signature", "check_neighbours", "physics_planning", "sdf_planning",
                  "mode_planning", "view_free_space", "push_check",
                  "relocalise", "estimator", "sweep_directions", "oversample", "prior_overlap",
-                 "gentle", "turn_search", "turn_modes", "rest", "rest_hypotheses"):
+                 "gentle", "turn_search", "turn_modes", "turn_edge", "rest", "rest_hypotheses"):
         if getattr(args, name, None) is not None:
             sizes[name] = getattr(args, name)
     return sizes
@@ -459,6 +463,11 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
         search = switches.get("turn_search", episode.EpisodeConfig().turn_search)
         if search is not None:
             switches["turn_search"] = dataclasses.replace(search, modes=modes)
+    if "turn_edge" in opts:
+        edge = bool(opts.pop("turn_edge"))
+        search = switches.get("turn_search", episode.EpisodeConfig().turn_search)
+        if search is not None:
+            switches["turn_search"] = dataclasses.replace(search, follow_edge=edge)
     if "rest" in opts or "rest_hypotheses" in opts:
         from nbpe import resting
 

@@ -92,6 +92,10 @@ class TurnSearch:
         score, the grid), and where that has pinned the turn (a thin plate in view: a
         spread of 2-3 deg) a broad, lopsided score over the whole range would pull the mean
         off by a degree or two.
+      follow_edge: while the best turn lies on an edge of the turns searched, search one
+        step further on that side (up to ``range_deg``): the evidence then says the pose
+        lies beyond the belief's spread, which a collapsed belief (one particle left, its
+        spread a degree or two) understates.
       view: include the view's eq. 1 term.
       grid: include the grid's occupancy term (eqs. 2-3 with the swept free space). Off by
         default: the replays already say where the hand could pass at each turn, with the
@@ -124,6 +128,7 @@ class TurnSearch:
     eps: float = 0.05
     keep_nats: float = 3.0
     spread_factor: float | None = 1.5
+    follow_edge: bool = False
     view: bool = True
     grid: bool = False
     signature_sigma_deg: float = 5.0
@@ -160,6 +165,8 @@ class TurnSearch:
             raise ValueError(f"TurnSearch.sigma must be positive (waypoints), got {self.sigma}")
         if not 0.0 < self.eps < 0.5:
             raise ValueError(f"TurnSearch.eps must lie in (0, 0.5), got {self.eps}")
+        if not isinstance(self.follow_edge, bool | np.bool_):
+            raise ValueError(f"TurnSearch.follow_edge must be a bool, got {self.follow_edge!r}")
         if not (np.isfinite(self.keep_nats) and self.keep_nats >= 0):
             raise ValueError(f"TurnSearch.keep_nats must be >= 0, got {self.keep_nats}")
         if self.spread_factor is not None and not (np.isfinite(self.spread_factor)
@@ -192,7 +199,8 @@ class TurnSearchResult:
       offsets_deg: ``[N]`` the turns searched.
       log_lik: ``[N]`` the total score of each turn (NaN where skipped; ``-inf`` beyond the
         reach).
-      reach_deg: the largest turn searched (``TurnSearch.reach_deg``).
+      reach_deg: the largest turn searched (``TurnSearch.reach_deg``, or further with
+        ``TurnSearch.follow_edge``).
       check: ``[N]`` its physics term, ``sum_k log p(s_k | replay)``.
       view, grid: ``[N]`` the view and grid terms, each less its largest value, computed
         whenever ``evidence`` is given (the view's where it holds one) and included in
@@ -358,26 +366,42 @@ def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeome
     poses = turned_poses(est, symmetry.center, up, offsets)
     quiet = physics_check.replay_config(exec_config, stops_only=True)
     rollout = make_c_rollout(model, geom, params, quiet)
-    reach = config.reach_deg(spread_deg)
-    inside = np.abs(offsets) <= reach + 1e-9
-    check = np.where(inside, 0.0, -np.inf)
-    replayed = np.full((len(actions), n), np.nan)
-    for k, (action, (stop_time, progress)) in enumerate(zip(actions, stops, strict=True)):
-        t_n = int(np.shape(action.q_arm)[0])
+    t_ns = [int(np.shape(a.q_arm)[0]) for a in actions]
+    for k, (t_n, (stop_time, _)) in enumerate(zip(t_ns, stops, strict=True)):
         if not 0 <= int(stop_time) <= t_n:
             raise ValueError(f"search_turn: stop {stop_time} of action {k} outside [0, {t_n}]")
-        one = jax.tree.map(lambda x: np.asarray(x)[None], action)
-        rep = rollout(one, np.zeros(int(inside.sum()), np.int64), poses[inside])
-        replayed[k, inside] = np.asarray(rep.stop_progress, np.float64)
-        observed = float(stop_time) if progress is None else float(progress)
-        check[inside] += physics_check.stop_log_likelihood(
-            observed, replayed[k, inside], t_n, eps=config.eps, sigma=config.sigma)
-        if config.signature_sigma_deg > 0 and signatures[k] is not None and stop_time < t_n:
-            ll = physics_check.signature_log_likelihood(
-                signatures[k], rep.signature, sigma_deg=config.signature_sigma_deg,
-                eps=config.signature_eps)
-            check[inside] += _turn_mean(ll, np.asarray(rep.stop_time) < t_n,
-                                        int(round(config.signature_turn_deg / config.step_deg)))
+    half = int(round(config.signature_turn_deg / config.step_deg))
+    stop_ll = np.zeros((len(actions), n))     # each action's stop term per turn
+    sig_ll = np.zeros((len(actions), n))      # its signature term, where the turn stopped
+    sig_read = np.zeros((len(actions), n), bool)
+    replayed = np.full((len(actions), n), np.nan)
+    done = np.zeros(n, bool)
+
+    def replay(new: np.ndarray) -> None:
+        """Replay every action at the turns ``new`` (a mask of turns not yet replayed)."""
+        for k, (action, (stop_time, progress)) in enumerate(zip(actions, stops, strict=True)):
+            one = jax.tree.map(lambda x: np.asarray(x)[None], action)
+            rep = rollout(one, np.zeros(int(new.sum()), np.int64), poses[new])
+            replayed[k, new] = np.asarray(rep.stop_progress, np.float64)
+            observed = float(stop_time) if progress is None else float(progress)
+            stop_ll[k, new] = physics_check.stop_log_likelihood(
+                observed, replayed[k, new], t_ns[k], eps=config.eps, sigma=config.sigma)
+            if config.signature_sigma_deg > 0 and signatures[k] is not None \
+                    and stop_time < t_ns[k]:
+                sig_ll[k, new] = physics_check.signature_log_likelihood(
+                    signatures[k], rep.signature, sigma_deg=config.signature_sigma_deg,
+                    eps=config.signature_eps)
+                sig_read[k, new] = np.asarray(rep.stop_time) < t_ns[k]
+        done[new] = True
+
+    def physics_term() -> np.ndarray:
+        """``[N]`` the stop and signature terms summed over the actions (``-inf`` at turns
+        not replayed): the signature averaged over the replayed turns within ``half``."""
+        total = stop_ll.sum(axis=0)
+        for k in range(len(actions)):
+            total = total + _turn_mean(sig_ll[k], sig_read[k] & done, half)
+        return np.where(done, total, -np.inf)
+
     view, grid = np.zeros(n), np.zeros(n)
     top = 0.0  # the view and grid terms' maxima, which they are reported less
     if evidence is not None:
@@ -392,15 +416,34 @@ def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeome
             x, evidence.collision_points, evidence.cell_log_ratio, evidence.spec), np.float64)
         top += config.grid * float(np.max(grid))
         grid = grid - np.max(grid)
-    score = check + config.view * view + config.grid * grid
+    reach = config.reach_deg(spread_deg)
+    below, above = reach, reach  # the turns searched: -below <= d <= above
+    while True:
+        inside = (offsets >= -below - 1e-9) & (offsets <= above + 1e-9)
+        if (inside & ~done).any():
+            replay(inside & ~done)
+        check = physics_term()
+        score = check + config.view * view + config.grid * grid
+        if not config.follow_edge:
+            break
+        # The best turn on an edge of the turns searched: the evidence points past the
+        # belief's spread, so the search goes one step further on that side.
+        best = offsets[int(np.argmax(score))]
+        first, last = offsets[inside][[0, -1]]
+        if best <= first + 1e-9 and first > -config.range_deg + 1e-9:
+            below = min(config.range_deg, -first + config.step_deg)
+        elif best >= last - 1e-9 and last < config.range_deg - 1e-9:
+            above = min(config.range_deg, last + config.step_deg)
+        else:
+            break
     lo, hi = _kept_run(score, config.keep_nats)
     w = np.exp(score[lo:hi + 1] - score[lo:hi + 1].max())
     offset = float(np.sum(w * offsets[lo:hi + 1]) / np.sum(w))
     pose = turned_poses(est, symmetry.center, up, np.array([offset]))[0]
     return TurnSearchResult(pose=pose, offset_deg=offset, offsets_deg=offsets, log_lik=score,
-                            reach_deg=reach, check=check, view=view, grid=grid,
-                            stops=replayed, kept=(lo, hi),
-                            replays=int(inside.sum()) * len(actions),
+                            reach_deg=float(max(below, above)), check=check, view=view,
+                            grid=grid, stops=replayed, kept=(lo, hi),
+                            replays=int(done.sum()) * len(actions),
                             wall_s=time.perf_counter() - t0,
                             best_score=float(np.max(score)) + top, start=est)
 

@@ -423,3 +423,49 @@ def test_search_scores_compare_across_starts_and_modes_are_searched(tiny_step):
         np.testing.assert_allclose(got.pose, res.pose)
     else:
         assert got.mode_scores[got.mode] > got.mode_scores[0] + many.switch_nats
+
+
+def _edge_emulated(log_lik, offsets, reach, step, top):
+    """The turns the edge-following search ends with, read off the whole range's scores (a
+    loop over the same rule, one step at a time)."""
+    below = above = reach
+    while True:
+        inside = (offsets >= -below - 1e-9) & (offsets <= above + 1e-9)
+        best = offsets[int(np.argmax(np.where(inside, log_lik, -np.inf)))]
+        first, last = offsets[inside][[0, -1]]
+        if best == first and first > -top:
+            below = -first + step
+        elif best == last and last < top:
+            above = last + step
+        else:
+            return inside
+
+
+@pytest.mark.parametrize("turn", [5.0, -3.0, 0.0])
+def test_follow_edge_searches_on_while_the_best_turn_is_on_the_edge(tiny_step, turn):
+    pipe, state, view, plan, outcome = tiny_step
+    w = pipe.world
+    true = np.asarray(default_scene().object_pose, np.float64)
+    start = turned_poses(true, w.symmetries[0].center, [0, 0, 1], [turn])[0]
+    kw = dict(model=w.model, geom=w.geom, params=w.params, actions=[plan.action],
+              stops=[(outcome.stop_time, outcome.stop_progress)], symmetry=w.symmetries[0],
+              exec_config=pipe.config.execute, spread_deg=2.3)
+    base = TurnSearch(range_deg=8.0, step_deg=1.0, spread_factor=1.5, grid=True)
+    whole = search_turn(start, config=dataclasses.replace(base, spread_factor=None), **kw)
+    near = search_turn(start, config=base, **kw)
+    edge = search_turn(start, config=dataclasses.replace(base, follow_edge=True), **kw)
+    assert near.reach_deg == pytest.approx(3.45)  # turns up to 3 deg, not an offset's edge
+    inside = _edge_emulated(whole.log_lik, whole.offsets_deg, 3.45, 1.0, 8.0)
+    searched = np.isfinite(edge.log_lik)
+    np.testing.assert_array_equal(searched, inside)
+    assert edge.replays == int(inside.sum()) >= near.replays
+    np.testing.assert_allclose(edge.log_lik[inside], whole.log_lik[inside])
+    np.testing.assert_allclose(edge.stops[:, inside], whole.stops[:, inside])
+    assert edge.reach_deg == pytest.approx(max(3.45, np.abs(edge.offsets_deg[inside]).max()))
+    # It ends with the best turn inside the turns searched, or with the whole range.
+    best = edge.offsets_deg[int(np.argmax(edge.log_lik))]
+    lo, hi = edge.offsets_deg[inside][[0, -1]]
+    assert lo < best < hi or lo == -8.0 or hi == 8.0
+    # A superset of the near search's turns: its best score is at least the near search's.
+    assert np.nanmax(np.where(searched, edge.log_lik, np.nan)) >= np.nanmax(
+        np.where(np.isfinite(near.log_lik), near.log_lik, np.nan))
