@@ -212,13 +212,9 @@ def known_reason(config: Any, entropy: float, spread: Any, fit: Any = None) -> s
     """Why ``nbpe run`` would stop before this step (``nbpe.episode.known``: entropy below
     the threshold, or the pose spread below ``spread_stop``), or None; None too where ``fit``
     (``nbpe.view_fit.ViewFit`` at the estimate) says the model does not explain the view."""
-    why = None
-    crit = config.spread_stop
-    if entropy < config.entropy_threshold:
-        why = f"entropy below {config.entropy_threshold} nats"
-    elif crit is not None and float(spread.position) < crit.position \
-            and float(spread.rotation_deg) < crit.rotation_deg:
-        why = f"pose spread below {crit.position * 1000:g} mm and {crit.rotation_deg:g} deg"
+    from nbpe import episode
+
+    why = episode.known(config, entropy, float(spread.position), float(spread.rotation_deg))
     return None if fit is not None and not fit.explained else why
 
 

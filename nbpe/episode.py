@@ -620,14 +620,17 @@ def snapshot(b: belief_mod.Belief, true_pose: np.ndarray, symmetry: se3.Symmetry
     )
 
 
-def known(config: EpisodeConfig, snap: BeliefSnapshot) -> str | None:
-    """Why the loop may stop now (the pose is known), or ``None``: the weight entropy below
-    ``entropy_threshold`` or the pose spread below ``spread_stop``."""
-    if snap.entropy < config.entropy_threshold:
+def known(config: EpisodeConfig, entropy: float, position_spread: float,
+          rotation_spread_deg: float) -> str | None:
+    """Why the loop may stop now (the pose is known), or ``None``: the weight entropy (nats)
+    below ``entropy_threshold`` or the pose spread (``nbpe.belief.pose_spread``: position m,
+    rotation deg) below ``spread_stop``. ``nbpe run``, ``nbpe plan`` and the evaluation share
+    this one rule."""
+    if entropy < config.entropy_threshold:
         return f"entropy below {config.entropy_threshold} nats"
     crit = config.spread_stop
-    if crit is not None and snap.position_spread < crit.position \
-            and snap.rotation_spread_deg < crit.rotation_deg:
+    if crit is not None and crit.met(belief_mod.PoseSpread(position=position_spread,
+                                                           rotation_deg=rotation_spread_deg)):
         return (f"pose spread below {crit.position * 1000:g} mm and {crit.rotation_deg:g} "
                 "deg")
     return None
@@ -688,7 +691,8 @@ def run_episode(scene: scene_mod.Scene, config: EpisodeConfig | None = None, *, 
 
     def stop_now() -> str | None:
         """A stop rule's reason, while the model explains the view at the estimate."""
-        why = known(config, snapshots[-1])
+        snap = snapshots[-1]
+        why = known(config, snap.entropy, snap.position_spread, snap.rotation_spread_deg)
         if why is None:
             return None
         fit = fit_of(snapshots[-1].estimate)

@@ -234,3 +234,26 @@ def test_gain_config_gives_the_robot_small_stencils_that_cover_every_sphere(marg
         one = jax.tree.map(lambda x, a=a: x[a], acts)
         grown = gain.measurement._grown(sweep_fn(geom, params, one), gcfg.contact_margin)
         assert not bool(gain.raster._truncated(grown, gcfg))
+
+
+def test_known_is_the_one_stop_rule_of_run_plan_and_the_evaluation():
+    """``episode.known`` (the loop), ``commands.known_reason`` (``nbpe plan``) and
+    ``SpreadCriterion.met`` agree on each side of both thresholds."""
+    from nbpe import belief, commands
+
+    config = episode.EpisodeConfig(entropy_threshold=0.3,
+                                   spread_stop=belief.SpreadCriterion(0.002, 2.0))
+    for entropy in (0.29, 0.31):
+        for pos in (0.0019, 0.0021):
+            for rot in (1.9, 2.1):
+                why = episode.known(config, entropy, pos, rot)
+                spread = belief.PoseSpread(position=np.float32(pos), rotation_deg=np.float32(rot))
+                assert commands.known_reason(config, entropy, spread) == why
+                if entropy < 0.3:
+                    assert why == "entropy below 0.3 nats"
+                elif config.spread_stop.met(spread):
+                    assert why == "pose spread below 2 mm and 2 deg"
+                else:
+                    assert why is None
+    off = dataclasses.replace(config, spread_stop=None)
+    assert episode.known(off, 0.31, 0.0, 0.0) is None
