@@ -129,7 +129,8 @@ def report(dirs: list[pathlib.Path]) -> None:
 
     rows = {}
     for d in dirs:
-        for line in open(d / "turn_calls.jsonl"):
+        calls = d / "turn_calls.jsonl"  # none where every episode stopped before a touch
+        for line in open(calls) if calls.exists() else ():
             c = json.loads(line)
             rows[(c["setting"], c["seed"])] = c
     print(f"{'setting':<20} {'seed':>4} {'reach':>6} | error deg: {'spread':>7} {'edge':>7} "
