@@ -15,8 +15,10 @@ So, once the loop has ended, the reported estimate ``x`` (``EpisodeConfig.estima
 turned about the vertical through its centroid (the resting pose's free rotation; the
 position of the centroid is kept) by the offsets ``d_i`` of a grid of ``step_deg`` over
 ``+-range_deg``, those no further than ``spread_factor`` times the belief's rotation spread
-(the search refines within the belief's own uncertainty), and each turned pose ``x_i`` is
-scored by everything measured:
+(the search refines within the belief's own uncertainty) and, while the best turn is the
+outermost one on a side, a step further on that side (``follow_edge``: a belief collapsed to
+one particle understates its own error), and each turned pose ``x_i`` is scored by
+everything measured:
 
     log pi(x_i) = log p(view | x_i) + sum_k log p(s_k | physics' stop at x_i, action k)
 
@@ -92,10 +94,11 @@ class TurnSearch:
         score, the grid), and where that has pinned the turn (a thin plate in view: a
         spread of 2-3 deg) a broad, lopsided score over the whole range would pull the mean
         off by a degree or two.
-      follow_edge: while the best turn lies on an edge of the turns searched, search one
+      follow_edge: while the best turn is the outermost one searched on a side, search one
         step further on that side (up to ``range_deg``): the evidence then says the pose
         lies beyond the belief's spread, which a collapsed belief (one particle left, its
-        spread a degree or two) understates.
+        spread a degree or two) understates. The turns kept stay those searched, so a broad
+        score with its best inside the reach still cannot pull the mean past it.
       view: include the view's eq. 1 term.
       grid: include the grid's occupancy term (eqs. 2-3 with the swept free space). Off by
         default: the replays already say where the hand could pass at each turn, with the
@@ -128,7 +131,7 @@ class TurnSearch:
     eps: float = 0.05
     keep_nats: float = 3.0
     spread_factor: float | None = 1.5
-    follow_edge: bool = False
+    follow_edge: bool = True
     view: bool = True
     grid: bool = False
     signature_sigma_deg: float = 5.0

@@ -294,7 +294,8 @@ def test_turns_beyond_the_reach_are_neither_replayed_nor_kept(tiny_step):
               stops=[(outcome.stop_time, outcome.stop_progress)], symmetry=w.symmetries[0],
               exec_config=pipe.config.execute)
     whole = search_turn(true, config=SMALL_SEARCH, **kw)
-    near = search_turn(true, config=dataclasses.replace(SMALL_SEARCH, spread_factor=1.5),
+    near = search_turn(true, config=dataclasses.replace(SMALL_SEARCH, spread_factor=1.5,
+                                                        follow_edge=False),
                        spread_deg=1.0, **kw)
     assert near.reach_deg == 4.0 and whole.reach_deg == 6.0
     inside = np.abs(near.offsets_deg) <= near.reach_deg + 1e-9
@@ -450,7 +451,8 @@ def test_follow_edge_searches_on_while_the_best_turn_is_on_the_edge(tiny_step, t
     kw = dict(model=w.model, geom=w.geom, params=w.params, actions=[plan.action],
               stops=[(outcome.stop_time, outcome.stop_progress)], symmetry=w.symmetries[0],
               exec_config=pipe.config.execute, spread_deg=2.3)
-    base = TurnSearch(range_deg=8.0, step_deg=1.0, spread_factor=1.5, grid=True)
+    base = TurnSearch(range_deg=8.0, step_deg=1.0, spread_factor=1.5, grid=True,
+                      follow_edge=False)
     whole = search_turn(start, config=dataclasses.replace(base, spread_factor=None), **kw)
     near = search_turn(start, config=base, **kw)
     edge = search_turn(start, config=dataclasses.replace(base, follow_edge=True), **kw)
