@@ -33,6 +33,8 @@ RUNS = (
     ("drill hidden", "+ the turn search follows its best turn (VM)", EDGE_DRILL),
     ("L bracket", "session 25's defaults (VM)", VFS_OWN),
     ("L bracket", "+ the turn search follows its best turn (VM)", EDGE_OWN),
+    ("tall bottle, thin plate, D puck, notched box, L bracket, seeds 4-9",
+     "the defaults with the edge rule (VM)", "session26/vm/own_4_9/*/trials.jsonl"),
 )
 
 
