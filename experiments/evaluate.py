@@ -458,16 +458,12 @@ def config_of(sizes: Mapping[str, Any], entropy_threshold: float) -> Any:
         from nbpe import turn_search
 
         switches["turn_search"] = turn_search.TurnSearch() if opts.pop("turn_search") else None
-    if "turn_modes" in opts:
-        modes = int(opts.pop("turn_modes"))
+    search_fields = {field: kind(opts.pop(name)) for name, field, kind in (
+        ("turn_modes", "modes", int), ("turn_edge", "follow_edge", bool)) if name in opts}
+    if search_fields:
         search = switches.get("turn_search", episode.EpisodeConfig().turn_search)
         if search is not None:
-            switches["turn_search"] = dataclasses.replace(search, modes=modes)
-    if "turn_edge" in opts:
-        edge = bool(opts.pop("turn_edge"))
-        search = switches.get("turn_search", episode.EpisodeConfig().turn_search)
-        if search is not None:
-            switches["turn_search"] = dataclasses.replace(search, follow_edge=edge)
+            switches["turn_search"] = dataclasses.replace(search, **search_fields)
     if "rest" in opts or "rest_hypotheses" in opts:
         from nbpe import resting
 

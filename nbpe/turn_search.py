@@ -431,12 +431,14 @@ def search_turn(estimate: np.ndarray, *, model: mujoco.MjModel, geom: RobotGeome
             break
         # The best turn on an edge of the turns searched: the evidence points past the
         # belief's spread, so the search goes one step further on that side.
+        # (The outermost turns are offsets[0] and offsets[-1], within range_deg: the range
+        # need not be a multiple of the step.)
         best = offsets[int(np.argmax(score))]
         first, last = offsets[inside][[0, -1]]
-        if best <= first + 1e-9 and first > -config.range_deg + 1e-9:
-            below = min(config.range_deg, -first + config.step_deg)
-        elif best >= last - 1e-9 and last < config.range_deg - 1e-9:
-            above = min(config.range_deg, last + config.step_deg)
+        if best <= first + 1e-9 and first > offsets[0] + 1e-9:
+            below = -first + config.step_deg
+        elif best >= last - 1e-9 and last < offsets[-1] - 1e-9:
+            above = last + config.step_deg
         else:
             break
     lo, hi = _kept_run(score, config.keep_nats)

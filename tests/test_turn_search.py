@@ -428,7 +428,7 @@ def test_search_scores_compare_across_starts_and_modes_are_searched(tiny_step):
 
 def _edge_emulated(log_lik, offsets, reach, step, top):
     """The turns the edge-following search ends with, read off the whole range's scores (a
-    loop over the same rule, one step at a time)."""
+    loop over the same rule, one step at a time; ``top``: the outermost turn, deg)."""
     below = above = reach
     while True:
         inside = (offsets >= -below - 1e-9) & (offsets <= above + 1e-9)
@@ -471,3 +471,22 @@ def test_follow_edge_searches_on_while_the_best_turn_is_on_the_edge(tiny_step, t
     # A superset of the near search's turns: its best score is at least the near search's.
     assert np.nanmax(np.where(searched, edge.log_lik, np.nan)) >= np.nanmax(
         np.where(np.isfinite(near.log_lik), near.log_lik, np.nan))
+
+
+def test_follow_edge_ends_where_the_range_is_no_multiple_of_the_step(tiny_step):
+    """The outermost turns lie inside ``range_deg`` (+-3 of 3.5): the edge rule ends at them
+    (it once stepped its bound from 3 to 3.5 and back without a new turn, for ever), with the
+    turns the rule picks off the whole range's scores."""
+    pipe, state, view, plan, outcome = tiny_step
+    w = pipe.world
+    true = np.asarray(default_scene().object_pose, np.float64)
+    kw = dict(model=w.model, geom=w.geom, params=w.params, actions=[plan.action],
+              stops=[(outcome.stop_time, outcome.stop_progress)], symmetry=w.symmetries[0],
+              exec_config=pipe.config.execute, spread_deg=0.1)  # the reach: 2 steps
+    cfg = TurnSearch(range_deg=3.5, step_deg=1.0, spread_factor=1.5, follow_edge=True)
+    res = search_turn(true, config=cfg, **kw)
+    whole = search_turn(true, config=dataclasses.replace(cfg, spread_factor=None), **kw)
+    np.testing.assert_array_equal(res.offsets_deg, np.arange(-3.0, 4.0))
+    inside = _edge_emulated(whole.log_lik, whole.offsets_deg, 2.0, 1.0, 3.0)
+    np.testing.assert_array_equal(np.isfinite(res.log_lik), inside)
+    assert res.replays == int(inside.sum()) and res.reach_deg <= 3.0

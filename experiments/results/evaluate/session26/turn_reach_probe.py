@@ -90,8 +90,8 @@ def _choose(offsets: np.ndarray, score: np.ndarray, reach: float, keep: float) -
     return float(np.sum(w * offsets[lo:hi + 1]) / np.sum(w))
 
 
-def _edge_reach(offsets: np.ndarray, score: np.ndarray, reach: float, step: float,
-                top: float) -> tuple[float, float]:
+def _edge_reach(offsets: np.ndarray, score: np.ndarray, reach: float,
+                step: float) -> tuple[float, float]:
     """The turns ``TurnSearch(follow_edge=True)`` ends with (``-below <= d <= above``), read
     off the whole range's scores: while the best turn searched is the first or last one, one
     step further on that side. (The runs before 2026-12-25 recorded ``edge_offset_deg`` from
@@ -102,10 +102,10 @@ def _edge_reach(offsets: np.ndarray, score: np.ndarray, reach: float, step: floa
         inside = (offsets >= -below - 1e-9) & (offsets <= above + 1e-9)
         best = offsets[int(np.argmax(np.where(inside, score, -np.inf)))]
         first, last = offsets[inside][[0, -1]]
-        if best <= first + 1e-9 and first > -top + 1e-9:
-            below = min(top, -first + step)
-        elif best >= last - 1e-9 and last < top - 1e-9:
-            above = min(top, last + step)
+        if best <= first + 1e-9 and first > offsets[0] + 1e-9:
+            below = -first + step
+        elif best >= last - 1e-9 and last < offsets[-1] - 1e-9:
+            above = last + step
         else:
             return below, above
 
@@ -149,8 +149,7 @@ def report(dirs: list[pathlib.Path]) -> None:
         score = np.array([-np.inf if x is None else x for x in c["log_lik"]])
         start = np.asarray(c["start"])
         up = np.asarray(c["up"])
-        below, above = _edge_reach(offsets, score, c["reach_deg"], c["step_deg"],
-                                   c["range_deg"])
+        below, above = _edge_reach(offsets, score, c["reach_deg"], c["step_deg"])
         c["edge_offset_deg"] = _choose_between(offsets, score, below, above, c["keep_nats"])
         edge = max(below, above)
         # The emulation from the whole range's scores agrees with the search itself.
