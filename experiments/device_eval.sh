@@ -29,7 +29,9 @@ set -u -o pipefail
 export PYTHONUNBUFFERED=1 XLA_FLAGS= NBPE_JAX_CACHE=${NBPE_JAX_CACHE:-/tmp/jaxcache}
 T0=$(date +%s)
 LIMIT=${CALL_LIMIT:-570}
-for p in .whl_min/site.part.*; do
+# A warm machine keeps /tmp/site: unpack again only where it is missing (another job of the
+# same call may already be running from it).
+[ -f /tmp/site/mujoco/__init__.py ] || for p in .whl_min/site.part.*; do
   [ -f "$p" ] && bash experiments/results/stopmodel/mjx_gpu/session17/site_part.sh "$p"
 done
 [ -f /tmp/site/mujoco/__init__.py ] || { echo "no packages in /tmp/site"; exit 3; }

@@ -32,12 +32,11 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 from compare_stop_geometry import offsets_table  # noqa: E402
-from validate_stop_model import build_problem, machine_info  # noqa: E402
+from validate_stop_model import build_problem, machine_info, scene_for  # noqa: E402
 
 from nbpe import actions, execute  # noqa: E402
 from nbpe.io import atomic_write_json  # noqa: E402
 from nbpe.kinematic_stop import MOTIONS, kinematic_stops  # noqa: E402
-from nbpe.scene import Scene  # noqa: E402
 
 
 def pair_stops(prob: object, pairs: np.ndarray, motion: str) -> np.ndarray:
@@ -102,7 +101,7 @@ def load_validation(path: pathlib.Path, problem: pathlib.Path | None = None, *,
         saved = recorded if recorded.is_file() else None
     if saved is not None and not saved.is_file():
         raise SystemExit(f"--problem {saved}: no such file")
-    prob = build_problem(Scene(object=sizes["object"]), config,
+    prob = build_problem(scene_for(sizes["object"], sizes.get("setting")), config,
                          n_hypotheses=sizes["hypotheses"], n_candidates=sizes["candidates"],
                          n_waypoints=sizes["waypoints"], xy_noise=rec.get("xy_noise", 0.005),
                          seed=seed, finger_touch=True, margin=float(rec["sphere_margin"]),

@@ -72,6 +72,7 @@ from nbpe import (  # noqa: E402
     validation,
 )
 from nbpe.episode import EpisodeConfig  # noqa: E402
+from nbpe.gentle import GentleConfig  # noqa: E402
 from nbpe.io import atomic_write_bytes, atomic_write_json  # noqa: E402
 from nbpe.pipeline import Pipeline  # noqa: E402
 from nbpe.scene import Scene  # noqa: E402
@@ -163,15 +164,21 @@ def load_problem_arrays(path: pathlib.Path, n_hypotheses: int, n_waypoints: int,
 def build_problem(scene: Scene, config: execute.ExecConfig, *, n_hypotheses: int,
                   n_candidates: int, n_waypoints: int, xy_noise: float, seed: int,
                   points: int = 300, finger_touch: bool = False, margin: float = 0.0,
-                  saved: pathlib.Path | None = None) -> Problem:
+                  saved: pathlib.Path | None = None, gentle: bool = False) -> Problem:
     """Model, hypotheses, valid candidate actions and the fast model's stop times (the paper's
     joint-offset model by default; ``finger_touch`` / ``margin`` as in
     :meth:`Problem.fast_stops`); ``saved``: the hypotheses and actions of
     :func:`save_problem`'s file instead of drawn ones (the view, grid and fast stops are this
-    machine's)."""
+    machine's). ``gentle``: the problem's executor settings (``Problem.config``) are
+    ``config`` with the episode's object-aware wrench threshold, speed limit and lead-in
+    (``nbpe.gentle``, ``EpisodeConfig.gentle``'s default), as the loop executes; otherwise
+    ``config`` as given (a recorded run's effective settings)."""
     # The pipeline's world (physics model, robot, grid, collision model) and its view; the
     # beliefs here are chosen poses, not the prior, so the rest is built below.
-    pipe = Pipeline.from_scene(scene, EpisodeConfig(n_points=points, execute=config), seed=seed)
+    episode = EpisodeConfig(n_points=points, execute=config,
+                            gentle=GentleConfig() if gentle else None)
+    pipe = Pipeline.from_scene(scene, episode, seed=seed)
+    config = pipe.config.execute
     world = pipe.world
     model, geom, params, spec = world.model, world.geom, world.params, world.spec
     key = jax.random.PRNGKey(seed)
@@ -198,6 +205,19 @@ def build_problem(scene: Scene, config: execute.ExecConfig, *, n_hypotheses: int
                    n_candidates=n_candidates, config=config, belief=b, log_odds=log_odds)
     return dataclasses.replace(prob, fast_stop=prob.fast_stops(
         config.q_thres, finger_touch=finger_touch, margin=margin))
+
+
+def scene_for(object_: str, setting: str | None = None) -> Scene:
+    """The validated scene: the default one with ``object_`` (a built-in name or a mesh path),
+    or, with ``setting``, an ``experiments/evaluate.py`` setting's scene (its object with its
+    mass and scale, camera and grid: the objects of ``eval_objects.py`` as evaluated)."""
+    if setting is None:
+        return Scene(object=object_)
+    import evaluate  # the settings' scenes; imported only where one is asked for
+
+    if setting not in evaluate.SETTINGS:
+        raise SystemExit(f"--setting {setting!r}: not one of {sorted(evaluate.SETTINGS)}")
+    return evaluate.scene_of(setting)
 
 
 def draw_pairs(n_actions: int, n_hyp: int, n_pairs: int, seed: int) -> np.ndarray:
@@ -296,6 +316,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--candidates", type=int, default=64, help="candidates sampled (valid kept)")
     ap.add_argument("--waypoints", type=int, default=32, help="waypoints T per action")
     ap.add_argument("--object", default="mug", help="built-in object or mesh path")
+    ap.add_argument("--setting", default=None, metavar="NAME",
+                    help="instead of --object: the scene of an experiments/evaluate.py setting "
+                         "(e.g. tall_bottle, l_bracket: the own objects with their mass and "
+                         "scale)")
     ap.add_argument("--substeps", type=int, default=execute.ExecConfig.substeps)
     ap.add_argument("--reference", choices=("twin", "synergy"), default="twin")
     ap.add_argument("--engine", choices=("auto", "mjx", "c"), default="auto",
@@ -306,6 +330,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch", type=int, default=64, help="lanes per compiled MJX call")
     ap.add_argument("--devices", type=int, default=1, help="local devices to shard pairs over")
     ap.add_argument("--window", type=int, default=2, help="agreement window (waypoints)")
+    ap.add_argument("--gentle", action=argparse.BooleanOptionalAction, default=True,
+                    help="physics stops under the loop's object-aware wrench threshold, speed "
+                         "limit and lead-in (nbpe.gentle; EpisodeConfig.gentle's default); "
+                         "--no-gentle: the fixed ExecConfig.wrench_threshold (3 N), as every "
+                         "validation before session 28 ran")
     ap.add_argument("--xy-noise", type=float, default=0.005, help="hypothesis xy noise (m)")
     ap.add_argument("--gain-q-thres", type=float, nargs="*", default=[0.5, 1.0, 2.0, 3.0, 5.0, 8.0],
                     help="also report agreement for these fast-model q_thres values")
@@ -344,15 +373,22 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--sphere-margin must lie in [0, 0.02] m")
     engine = args.engine if args.engine != "auto" else (
         "c" if jax.default_backend() == "cpu" else "mjx")
-    config = execute.ExecConfig(substeps=args.substeps, reference=args.reference)
-    scene = Scene(object=args.object)
+    if args.setting is not None and args.object != ap.get_default("object"):
+        ap.error("--object and --setting name the scene twice: give one")
+    try:
+        scene = scene_for(args.object, args.setting)
+    except SystemExit as err:
+        ap.error(str(err))
     t0 = time.perf_counter()
     # The validated fast model is the planner's default: a finger's first touch stops, spheres
     # grown by the margin (EpisodeConfig.finger_stop, .sphere_margin).
-    prob = build_problem(scene, config, n_hypotheses=args.hypotheses,
+    prob = build_problem(scene, execute.ExecConfig(substeps=args.substeps,
+                                                   reference=args.reference),
+                         n_hypotheses=args.hypotheses,
                          n_candidates=args.candidates, n_waypoints=args.waypoints,
                          xy_noise=args.xy_noise, seed=args.seed, finger_touch=True,
-                         margin=args.sphere_margin, saved=args.problem)
+                         margin=args.sphere_margin, saved=args.problem, gentle=args.gentle)
+    config = prob.config  # the executor physics runs: the loop's (with --gentle) or 3 N fixed
     if args.save_problem is not None:
         save_problem(prob, args.save_problem, seed=args.seed)
     setup_s = time.perf_counter() - t0
@@ -470,7 +506,8 @@ def main(argv: list[str] | None = None) -> int:
         sizes=dict(pairs=len(pairs), actions=a_n, candidates=args.candidates,
                                      hypotheses=args.hypotheses, waypoints=t_n,
                                      substeps=args.substeps, batch=val.stats["chunk"],
-                                     devices=val.stats["devices"], object=args.object),
+                                     devices=val.stats["devices"], object=str(scene.object),
+                                     setting=args.setting),
         config=dataclasses.asdict(config), window=args.window, setup_s=setup_s,
         compile_s=compile_s, timing_includes_compile=not args.warmup, rollout=val.stats,
         throughput=dict(engine=engine, device=machine_info()["device"], batch=val.stats["chunk"],

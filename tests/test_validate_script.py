@@ -157,3 +157,45 @@ def test_cross_check_of_an_engine_with_itself_is_exact(tmp_path: pathlib.Path, c
     assert sum(p["pairs"] for p in cc["by_primitive"].values()) == n
     tp = res["throughput"]
     assert tp["physics_steps"] == res["rollout"]["physics_steps"] and tp["steps_per_s"] > 0
+
+
+def test_physics_stops_under_the_loops_executor_unless_no_gentle(saved_run: dict,
+                                                                 tmp_path: pathlib.Path,
+                                                                 capsys) -> None:
+    """By default the validated physics is the loop's executor: the episode's object-aware
+    wrench threshold, speed limit and lead-in (``nbpe.gentle``, as ``Pipeline.from_scene``
+    sets them for the mug), below the fixed 3 N; ``--no-gentle`` runs the fixed
+    ``ExecConfig`` (every validation before session 28)."""
+    import dataclasses
+
+    from nbpe import execute
+    from nbpe.pipeline import Pipeline
+    from nbpe.scene import Scene
+
+    loop = Pipeline.from_scene(Scene(), EpisodeConfig(n_points=80), seed=0).config.execute
+    cfg = saved_run["result"]["config"]
+    assert cfg["wrench_threshold"] == pytest.approx(loop.wrench_threshold)
+    assert cfg["wrench_threshold"] < execute.ExecConfig.wrench_threshold
+    assert cfg["max_speed"] == pytest.approx(loop.max_speed) and cfg["lead_in"] == loop.lead_in
+    out = tmp_path / "fixed.json"
+    code, err = _run(["--no-gentle", "--pairs", "3", *SMALL[2:], "--out", out], capsys)
+    assert code == 0, err[-2000:]
+    assert json.loads(out.read_text())["config"] == dataclasses.asdict(execute.ExecConfig())
+
+
+def test_a_setting_names_the_scene_of_the_evaluation(tmp_path: pathlib.Path, capsys) -> None:
+    """``--setting``: the scene of an ``experiments/evaluate.py`` setting (the own objects with
+    their mass and scale, as evaluated), which ``kinematic_stops.py`` / ``sdf_stops.py``
+    rebuild from the recorded sizes; naming it beside ``--object``, or an unknown one, is one
+    clear error before any work."""
+    vsm = _script("validate_stop_model")
+    evaluate = _script("evaluate")
+    tall = vsm.scene_for("mug", "tall_bottle")
+    assert tall == evaluate.scene_of("tall_bottle") and tall.mass == pytest.approx(0.15)
+    assert vsm.scene_for("bottle").object == "bottle" and vsm.scene_for("bottle").mass is None
+    code, err = _run(["--setting", "tall_bottle", "--object", "bottle",
+                      "--out", tmp_path / "x.json"], capsys)
+    assert code == 2 and "give one" in err
+    code, err = _run(["--setting", "no_such", "--out", tmp_path / "y.json"], capsys)
+    assert code == 2 and "no_such" in err and "tall_bottle" in err
+    assert not (tmp_path / "x.json").exists() and not (tmp_path / "y.json").exists()
