@@ -8,6 +8,7 @@ message on stderr, read here through ``capsys``."""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import json
 import pathlib
@@ -16,6 +17,7 @@ import sys
 import numpy as np
 import pytest
 
+from nbpe import execute
 from nbpe.episode import EpisodeConfig
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -145,9 +147,11 @@ def test_cross_check_of_an_engine_with_itself_is_exact(tmp_path: pathlib.Path, c
     so its compilation is shared."""
     out = tmp_path / "v.json"
     code, err = _run(["--engine", "c", "--c-workers", "2", "--pairs", "5", *SMALL[2:8],
-                      "--gain-q-thres", "--out", out], capsys)
+                      "--gain-q-thres", "--no-gentle", "--out", out], capsys)
     assert code == 0, err[-2000:]
     res = json.loads(out.read_text())
+    # --no-gentle: the fixed ExecConfig, which the spawned C workers run too
+    assert res["config"] == dataclasses.asdict(execute.ExecConfig())
     cc, detail = res["c_engine_cross_check"], res["pairs_detail"]
     n = res["sizes"]["pairs"]
     assert cc["pairs"] == n == len(detail["c_stop"]) and cc["workers"] == 2
@@ -159,16 +163,11 @@ def test_cross_check_of_an_engine_with_itself_is_exact(tmp_path: pathlib.Path, c
     assert tp["physics_steps"] == res["rollout"]["physics_steps"] and tp["steps_per_s"] > 0
 
 
-def test_physics_stops_under_the_loops_executor_unless_no_gentle(saved_run: dict,
-                                                                 tmp_path: pathlib.Path,
-                                                                 capsys) -> None:
+def test_physics_stops_under_the_loops_executor(saved_run: dict) -> None:
     """By default the validated physics is the loop's executor: the episode's object-aware
     wrench threshold, speed limit and lead-in (``nbpe.gentle``, as ``Pipeline.from_scene``
     sets them for the mug), below the fixed 3 N; ``--no-gentle`` runs the fixed
-    ``ExecConfig`` (every validation before session 28)."""
-    import dataclasses
-
-    from nbpe import execute
+    ``ExecConfig`` (every validation before session 28; checked on the cross-check's run)."""
     from nbpe.pipeline import Pipeline
     from nbpe.scene import Scene
 
@@ -177,10 +176,6 @@ def test_physics_stops_under_the_loops_executor_unless_no_gentle(saved_run: dict
     assert cfg["wrench_threshold"] == pytest.approx(loop.wrench_threshold)
     assert cfg["wrench_threshold"] < execute.ExecConfig.wrench_threshold
     assert cfg["max_speed"] == pytest.approx(loop.max_speed) and cfg["lead_in"] == loop.lead_in
-    out = tmp_path / "fixed.json"
-    code, err = _run(["--no-gentle", "--pairs", "3", *SMALL[2:], "--out", out], capsys)
-    assert code == 0, err[-2000:]
-    assert json.loads(out.read_text())["config"] == dataclasses.asdict(execute.ExecConfig())
 
 
 def test_a_setting_names_the_scene_of_the_evaluation(tmp_path: pathlib.Path, capsys) -> None:
