@@ -14,7 +14,7 @@ without stopping (a light object yielding, a finger brushing), no geometric mode
 its stop, and ``physics_vs_first_contact`` says how often.
 
     python experiments/sdf_stops.py VALIDATION.json --problem PROBLEM.npz \\
-        --variant covering:0.75:2:-1 --variant inscribed:1.25:0:2 --out sdf.json
+        --variant covering:0.75:3:-1 --variant inscribed:1.25:0:2 --out sdf.json
 """
 
 from __future__ import annotations
@@ -37,7 +37,10 @@ from nbpe import actions, robot, sdf  # noqa: E402
 from nbpe.io import atomic_write_json  # noqa: E402
 from nbpe.robot.geometry import SPHERE_COVERS  # noqa: E402
 
-DEFAULT_VARIANTS = ("covering:0.75:2:-1",)
+_PLANNING = sdf.SdfPlanning()
+# The planner's own sphere model (``nbpe.sdf.SdfPlanning``'s defaults): one source of truth.
+DEFAULT_VARIANTS = (f"{_PLANNING.sphere_cover}:{_PLANNING.sphere_spacing:g}:"
+                    f"{_PLANNING.arm_links}:{_PLANNING.margin * 1e3:g}",)
 
 
 def parse_variant(text: str) -> tuple[str, float, int, float]:

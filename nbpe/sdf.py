@@ -216,16 +216,20 @@ class SdfPlanning:
         (``nbpe.robot.RobotGeometry.from_mjmodel``).
       cell: the object field's node spacing (m, :func:`object_sdf`).
 
-    The defaults were chosen on the held-out mug problem of session 14 (4,096 pairs, MJX's
-    stops): within +-1 waypoint of physics on 0.975 of the pairs (spring 0.968, grasp 0.969,
-    poke 0.989) against the fields' 0.871 (``experiments/results/stopmodel/README.md``).
+    The defaults were chosen on the mug problem of session 14 (4,096 pairs): within +-1
+    waypoint of physics on 0.975 of the pairs (spring 0.968, grasp 0.969, poke 0.989) against
+    the fields' 0.871. ``arm_links`` is 3, not 2, since physics was measured under the loop's
+    own executor (``nbpe.gentle``'s thresholds): the light bottle's spring pairs then stop at
+    their first contact, and with the arm's third link above the wrist the model agrees on
+    0.975 of them instead of 0.925; on the mug, knob and tall bottle problems the third link
+    changes no agreement (``experiments/results/stopmodel/README.md``, session 28).
     """
 
     candidates: int = 32
     margin: float = -0.001
     sphere_cover: str = "covering"
     sphere_spacing: float = 0.75
-    arm_links: int = 2
+    arm_links: int = 3
     cell: float = 0.0025
 
     def __post_init__(self) -> None:
