@@ -17,8 +17,12 @@ posterior with the camera's grid, valid ones only. Pairs are drawn uniformly ove
 action, hypothesis); the table also reports the pairs where either side stops.
 
     python experiments/validate_stop_model.py --pairs 400 --hypotheses 16 --candidates 64  # CPU
-    python experiments/validate_stop_model.py --pairs 4096 --batch 1024 --warmup    # GPU, MJX
-    python experiments/validate_stop_model.py --engine mjx --pairs 4096 --c-workers 14  # + C
+    python experiments/validate_stop_model.py --pairs 4096 --batch 1024 --warmup --no-gentle
+    python experiments/validate_stop_model.py --engine mjx --no-gentle --pairs 4096 --c-workers 14
+
+Physics runs the loop's executor by default (``--gentle``: ``nbpe.gentle``'s object-aware
+wrench threshold, per-action speed limit and lead-in), which only the C engine replays; MJX
+(one substep count per batch, no lead-in) needs ``--no-gentle``, the fixed 3 N executor.
 
 With ``--c-workers N`` the same pairs are also rolled out in the C engine by ``N``
 spawned CPU processes while MJX compiles and runs, and the two engines are compared pair for
@@ -373,6 +377,13 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--sphere-margin must lie in [0, 0.02] m")
     engine = args.engine if args.engine != "auto" else (
         "c" if jax.default_backend() == "cpu" else "mjx")
+    if engine == "mjx" and args.gentle:
+        # The loop's executor paces each action by its own substep count (ExecConfig.max_speed)
+        # and may start it earlier along its path (lead_in); make_mjx_rollout runs one count for
+        # the whole batch and no lead-in, so it cannot replay that executor yet.
+        ap.error("MJX replays only the fixed executor (one substep count per batch, no "
+                 "lead-in): pass --no-gentle for the fixed 3 N, or --engine c for the loop's "
+                 "executor")
     if args.setting is not None and args.object != ap.get_default("object"):
         ap.error("--object and --setting name the scene twice: give one")
     try:
