@@ -31,7 +31,7 @@ timeout "$(budget 50)" python3 experiments/bench_stop.py --actions 4096 --hypoth
 log "bench_stop rc=$?"
 B=$(( $(left) - 150 )); (( B > 200 )) && B=200; (( B < 5 )) && B=5
 ( XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 NBPE_JAX_CACHE=/tmp/jc_val timeout "$B" python3 \
-  experiments/validate_stop_model.py --engine mjx --pairs 4096 --hypotheses 64 \
+  experiments/validate_stop_model.py --engine mjx --no-gentle --pairs 4096 --hypotheses 64 \
   --candidates 256 --seed 4 --batch 4096 --c-workers 14 \
   --out "$R/validate_stop_model_mjx_4096.json" > "$R/validate.log" 2>&1
   log "validate rc=$?" ) &

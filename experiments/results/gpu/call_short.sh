@@ -20,7 +20,7 @@ log() { echo "[call $(( $(date +%s) - T0 )) s] $*" | tee -a "$R/parts.log"; }
 nvidia-smi > "$R/nvidia_smi.txt" 2>&1
 log "start"
 ( XLA_PYTHON_CLIENT_MEM_FRACTION=0.35 NBPE_JAX_CACHE=/tmp/jc_val timeout "$(budget 600)" \
-  python3 experiments/validate_stop_model.py --engine mjx --pairs 4096 --hypotheses 64 \
+  python3 experiments/validate_stop_model.py --engine mjx --no-gentle --pairs 4096 --hypotheses 64 \
   --candidates 256 --seed 4 --batch 4096 --c-workers 10 \
   --out "$R/validate_stop_model_mjx_4096.json" > "$R/validate.log" 2>&1
   log "validate rc=$?" ) &

@@ -32,7 +32,7 @@ log "start $(cat "$R/versions.txt")"
 PP=$!
 if [ "${VALIDATE:-1}" = 1 ]; then
   NBPE_JAX_CACHE=/tmp/jc_val timeout "$(( $(left) - 20 ))" taskset -c 0,1 python3 \
-    experiments/validate_stop_model.py --engine mjx --pairs "${PAIRS:-1024}" --hypotheses 64 \
+    experiments/validate_stop_model.py --engine mjx --no-gentle --pairs "${PAIRS:-1024}" --hypotheses 64 \
     --candidates 128 --seed 5 --batch "${PAIRS:-1024}" --out "$R/validate_mjx_mug_seed5.json" \
     > "$R/validate.log" 2>&1; log "validate rc=$?"
   tail -n 12 "$R/validate.log"

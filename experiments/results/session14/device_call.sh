@@ -45,7 +45,7 @@ if [ "${VALIDATE:-1}" = 1 ]; then
   # the same pairs in the C engine on ${CW:-14} CPU processes, the problem saved for the
   # kinematic stop and for CPUs elsewhere; then the kinematic stop on the same pairs.
   NBPE_JAX_CACHE=/tmp/jc_val timeout "$(( $(left) - 60 ))" python3 \
-    experiments/validate_stop_model.py --engine mjx --pairs "${PAIRS:-4096}" --hypotheses 64 \
+    experiments/validate_stop_model.py --engine mjx --no-gentle --pairs "${PAIRS:-4096}" --hypotheses 64 \
     --candidates "${CAND:-256}" --seed "${VSEED:-7}" --batch 1024 --c-workers "${CW:-14}" \
     --save-problem "$R/problem_mug_seed${VSEED:-7}.npz" \
     --out "$R/validate_mjx_mug_seed${VSEED:-7}.json" > "$R/validate.log" 2>&1; log "validate rc=$?"

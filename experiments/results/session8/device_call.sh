@@ -50,7 +50,7 @@ if [ "${GPU:-1}" = 1 ]; then
     --timesteps 64 --grid 96 --naive-actions 2 --out "$R/bench_gain_a4096.json" \
     > "$R/bench_a4096.log" 2>&1; log "bench a4096 rc=$?"
   NBPE_JAX_CACHE=/tmp/jc_val timeout "$(budget 260)" $G python3 \
-    experiments/validate_stop_model.py --engine mjx --pairs 4096 --hypotheses 64 \
+    experiments/validate_stop_model.py --engine mjx --no-gentle --pairs 4096 --hypotheses 64 \
     --candidates 256 --seed 4 --batch 4096 --out "$R/validate_stop_model_mjx_4096.json" \
     > "$R/validate.log" 2>&1; log "validate rc=$?"
   NBPE_JAX_CACHE=/tmp/jc_run timeout "$(budget 200)" $G python3 -m nbpe.cli run --out "$R/run" \

@@ -41,7 +41,7 @@ TV=$(( LIMIT - 20 - ($(date +%s) - T0) ))  # each validation ends by ~540 s
 val() {  # name object seed cache
   local t=$(date +%s)
   NBPE_JAX_CACHE=/tmp/jc_$4 timeout "$TV" python3 experiments/validate_stop_model.py \
-    --engine mjx --object "$2" --pairs 4096 --hypotheses 64 --candidates 256 --seed "$3" \
+    --engine mjx --no-gentle --object "$2" --pairs 4096 --hypotheses 64 --candidates 256 --seed "$3" \
     --batch 1024 --c-workers 7 --save-problem "$R/problem_$1_seed$3.npz" \
     --out "$R/validate_mjx_$1_seed$3.json" > "$R/validate_$1.log" 2>&1
   log "validate $1 rc=$? wall $(( $(date +%s) - t )) s"
