@@ -216,13 +216,13 @@ class SdfPlanning:
         (``nbpe.robot.RobotGeometry.from_mjmodel``).
       cell: the object field's node spacing (m, :func:`object_sdf`).
 
-    The defaults were chosen on the mug problem of session 14 (4,096 pairs): within +-1
-    waypoint of physics on 0.975 of the pairs (spring 0.968, grasp 0.969, poke 0.989) against
-    the fields' 0.871. ``arm_links`` is 3, not 2, since physics was measured under the loop's
-    own executor (``nbpe.gentle``'s thresholds): the light bottle's spring pairs then stop at
-    their first contact, and with the arm's third link above the wrist the model agrees on
-    0.975 of them instead of 0.925; on the mug, knob and tall bottle problems the third link
-    changes no agreement (``experiments/results/stopmodel/README.md``, session 28).
+    Why these defaults: covering spheres 0.75 apart, shrunk 1 mm, follow physics' stop more
+    closely than inscribed or sparser ones (chosen on the mug problem of session 14); the
+    arm's links above the wrist's force sensor are in the model because the hand reaching
+    around an object meets it with the wrist first, and the third link is what the light
+    bottle's spring touches when the loop's own thresholds (``nbpe.gentle``) stop at the
+    first contact. Agreement with physics per problem and primitive:
+    ``experiments/results/stopmodel/README.md`` (sessions 16 and 28-29).
     """
 
     candidates: int = 32
