@@ -219,9 +219,9 @@ class SdfPlanning:
     Why these defaults: covering spheres 0.75 apart, shrunk 1 mm, follow physics' stop more
     closely than inscribed or sparser ones (chosen on the mug problem of session 14); the
     arm's links above the wrist's force sensor are in the model because the hand reaching
-    around an object meets it with the wrist first, and the third link is what the light
-    bottle's spring touches when the loop's own thresholds (``nbpe.gentle``) stop at the
-    first contact. Agreement with physics per problem and primitive:
+    around an object meets it with the wrist first; the third link brought the light
+    bottle's spring pairs within a waypoint once physics ran the loop's own thresholds
+    (``nbpe.gentle``), which stop at the first contact. Agreement with physics per problem and primitive:
     ``experiments/results/stopmodel/README.md`` (sessions 16 and 28-29).
     """
 
