@@ -221,8 +221,8 @@ class SdfPlanning:
     arm's links above the wrist's force sensor are in the model because the hand reaching
     around an object meets it with the wrist first; the third link brought the light
     bottle's spring pairs within a waypoint once physics ran the loop's own thresholds
-    (``nbpe.gentle``), which stop at the first contact. Agreement with physics per problem and primitive:
-    ``experiments/results/stopmodel/README.md`` (sessions 16 and 28-29).
+    (``nbpe.gentle``), which stop at the first contact. Agreement with physics per problem
+    and primitive: ``experiments/results/stopmodel/README.md`` (sessions 16 and 28-29).
     """
 
     candidates: int = 32
