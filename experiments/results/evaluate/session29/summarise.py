@@ -31,6 +31,8 @@ RUNS = (
      KNOB_DEVICE),
     ("default scene, CPU sizes", "the defaults (sessions 26-27, VM)", DEFAULT_26),
     ("default scene, CPU sizes", "+ --sdf-planning 32 (VM)", DEFAULT_SDF),
+    ("tall bottle, thin plate, D puck, notched box, L bracket, seeds 10-13",
+     "the defaults (VM)", "session29/vm/own_10_13/*/trials.jsonl"),
 )
 
 if __name__ == "__main__":
