@@ -297,6 +297,8 @@ def test_max_speed_paces_the_action_with_the_fewest_substeps(world):
     assert paced.steps - plain.steps == (T - 1) * (n - CFG.substeps) * 2  # the path and retract
     with pytest.raises(ValueError, match="max_speed"):
         execute.make_mjx_rollout(world["model"], params, limit)
+    with pytest.raises(ValueError, match="lead_in"):  # MJX has no lead-in either
+        execute.make_mjx_rollout(world["model"], params, dataclasses.replace(CFG, lead_in=2))
 
 
 def test_lead_in_approaches_a_start_inside_the_object_under_the_stopping_rule(world):

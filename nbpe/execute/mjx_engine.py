@@ -346,7 +346,8 @@ def make_mjx_rollout(model: mujoco.MjModel, params: SynergyParams,
     Args:
       model: :func:`nbpe.execute.build_execution_model` output (convex geoms only).
       params: synergy parameters of the model.
-      config: as for :func:`nbpe.execute.execute_action`.
+      config: as for :func:`nbpe.execute.execute_action`, without ``max_speed`` or
+        ``lead_in`` (the C engine's per-action pacing and approach; refused here).
       batch_size: lanes per compiled call (rounded up to a multiple of the device count).
       devices: local devices to shard over (default: the default device only).
 
@@ -364,6 +365,10 @@ def make_mjx_rollout(model: mujoco.MjModel, params: SynergyParams,
     if config.max_speed is not None:
         raise ValueError("make_mjx_rollout runs one substep count for the whole batch: "
                          "ExecConfig.max_speed (the C engine's per-action pacing) must be None")
+    if config.lead_in:
+        raise ValueError("make_mjx_rollout places the robot at waypoint 0 of every pair: "
+                         "ExecConfig.lead_in (the C engine's approach from before a start "
+                         f"inside the object) must be 0, got {config.lead_in}")
     lay = model_addresses(model, config)
     if lay.idx.motor < 0:
         raise ValueError("the MJX rollouts support synergy hands only (this robot's gripper is "
