@@ -17,12 +17,13 @@ posterior with the camera's grid, valid ones only. Pairs are drawn uniformly ove
 action, hypothesis); the table also reports the pairs where either side stops.
 
     python experiments/validate_stop_model.py --pairs 400 --hypotheses 16 --candidates 64  # CPU
-    python experiments/validate_stop_model.py --pairs 4096 --batch 1024 --warmup --no-gentle
-    python experiments/validate_stop_model.py --engine mjx --no-gentle --pairs 4096 --c-workers 14
+    python experiments/validate_stop_model.py --pairs 4096 --batch 1024 --warmup
+    python experiments/validate_stop_model.py --engine mjx --pairs 4096 --c-workers 14
 
 Physics runs the loop's executor by default (``--gentle``: ``nbpe.gentle``'s object-aware
-wrench threshold, per-action speed limit and lead-in), which only the C engine replays; MJX
-(one substep count per batch, no lead-in) needs ``--no-gentle``, the fixed 3 N executor.
+wrench threshold, per-action speed limit and lead-in; both engines replay it, MJX with one
+compiled program per substep count, ``nbpe.execute.make_mjx_rollout``); ``--no-gentle`` runs
+the fixed 3 N executor of the validations before session 28.
 
 With ``--c-workers N`` the same pairs are also rolled out in the C engine by ``N``
 spawned CPU processes while MJX compiles and runs, and the two engines are compared pair for
@@ -377,13 +378,6 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--sphere-margin must lie in [0, 0.02] m")
     engine = args.engine if args.engine != "auto" else (
         "c" if jax.default_backend() == "cpu" else "mjx")
-    if engine == "mjx" and args.gentle:
-        # The loop's executor paces each action by its own substep count (ExecConfig.max_speed)
-        # and may start it earlier along its path (lead_in); make_mjx_rollout runs one count for
-        # the whole batch and no lead-in, so it cannot replay that executor yet.
-        ap.error("MJX replays only the fixed executor (one substep count per batch, no "
-                 "lead-in): pass --no-gentle for the fixed 3 N, or --engine c for the loop's "
-                 "executor")
     if args.setting is not None and args.object != ap.get_default("object"):
         ap.error("--object and --setting name the scene twice: give one")
     try:
@@ -453,6 +447,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"engine {engine}  device {jax.devices()[0]}  pairs {len(pairs)}  actions {a_n}  "
           f"hypotheses {args.hypotheses}  T {t_n}  substeps {args.substeps}  "
           f"batch {val.stats['chunk']}  devices {val.stats['devices']}")
+    if "substeps" in val.stats:  # MJX: pairs per substep count and per lead-in
+        print(f"pairs per substep count {val.stats['substeps']}, per lead-in (segments) "
+              f"{val.stats['lead_in']}")
     print(f"setup {setup_s:.1f} s, warm-up (compile) {compile_s:.1f} s, rollouts "
           f"{val.stats['wall_s']:.1f} s ({'excl.' if args.warmup else 'incl.'} compilation), "
           f"{val.stats['steps_per_s']:.3g} physics steps/s (twin lanes included); compile "

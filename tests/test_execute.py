@@ -295,10 +295,15 @@ def test_max_speed_paces_the_action_with_the_fewest_substeps(world):
     assert (paced.substeps, plain.substeps) == (n, CFG.substeps)
     assert paced.reason == plain.reason == "completed"
     assert paced.steps - plain.steps == (T - 1) * (n - CFG.substeps) * 2  # the path and retract
-    with pytest.raises(ValueError, match="max_speed"):
-        execute.make_mjx_rollout(world["model"], params, limit)
-    with pytest.raises(ValueError, match="lead_in"):  # MJX has no lead-in either
-        execute.make_mjx_rollout(world["model"], params, dataclasses.replace(CFG, lead_in=2))
+
+
+def _poke_inside(world):
+    """A poke whose pre-action pose is 1 cm inside the box (``Actions [1]``)."""
+    return actions.build_actions(
+        world["geom"], world["params"], jnp.asarray([robot.POKE]),
+        jnp.asarray([[0.0, 0.0, 0.05]], jnp.float32), jnp.asarray([[0.0, 0.0, -1.0]], jnp.float32),
+        jnp.asarray([-np.pi], jnp.float32),
+        config=actions.ActionConfig(n_waypoints=T, standoff=0.0, through=0.02))
 
 
 def test_lead_in_approaches_a_start_inside_the_object_under_the_stopping_rule(world):
@@ -306,11 +311,7 @@ def test_lead_in_approaches_a_start_inside_the_object_under_the_stopping_rule(wo
     aside before the rule runs; with ``lead_in`` the hand approaches along the path from a
     contact-free start and the rule stops it on the way, reported as a stop at waypoint 0."""
     geom, params = world["geom"], world["params"]
-    inside = actions.build_actions(
-        geom, params, jnp.asarray([robot.POKE]), jnp.asarray([[0.0, 0.0, 0.05]], jnp.float32),
-        jnp.asarray([[0.0, 0.0, -1.0]], jnp.float32), jnp.asarray([-np.pi], jnp.float32),
-        config=actions.ActionConfig(n_waypoints=T, standoff=0.0, through=0.02))
-    one = _one(inside, 0)
+    one = _one(_poke_inside(world), 0)
 
     def run(config):
         data = mujoco.MjData(world["model"])
@@ -536,6 +537,51 @@ def test_mjx_rejects_bad_input(world, mjx_run):
         rollout(world["acts"], np.array([0, 1]), pose[:1])
     with pytest.raises(ValueError, match="wrench_threshold"):
         rollout(world["acts"], np.array([0, 1]), pose, wrench_threshold=-1.0)
+
+
+def test_mjx_replays_the_paced_executor_and_its_lead_in(world, mjx_run):
+    """Under a speed limit and a lead-in, MJX runs each pair as the C engine does: the action
+    at its own substep count (the top poke and the far action doubled to 50, the slow poke from
+    inside the box at 25) and the start the C engine's search finds (the poke from inside the
+    box approaches from outside and stops on the way in, at waypoint 0). Same outcome as
+    :func:`execute_action` pair for pair; the 50-substep group reuses ``mjx_run``'s program."""
+    geom, params, model = world["geom"], world["params"], world["model"]
+    config = dataclasses.replace(CFG, substeps=25, max_speed=0.15, lead_in=4)
+    acts = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), world["acts"],
+                        _poke_inside(world))
+    pairs = np.array([0, 2, 4])  # top poke, far action, poke from inside
+    pose = np.asarray(world["rest"].qpos[:7], np.float32)
+    rollout = execute.make_mjx_rollout(model, params, config, batch_size=4)
+    res = rollout(acts, pairs, np.tile(pose, (3, 1)))
+    want = []
+    for a in pairs:
+        data = mujoco.MjData(model)
+        data.qpos[:7] = pose
+        mujoco.mj_forward(model, data)
+        lead = c_engine.lead_in_segments(model, data, params, _one(acts, a),
+                                         exec_model.model_addresses(model, config), config)
+        want.append((execute.execute_action(model, data, geom, params, _one(acts, a),
+                                            config=config), lead))
+    assert [r.substeps for r, _ in want] == [50, 50, 25]
+    assert rollout.stats["substeps"] == {25: 1, 50: 2}
+    leads = [lead for _, lead in want]
+    assert leads[:2] == [0, 0] and leads[2] > 0
+    assert rollout.stats["lead_in"] == {0: 2, leads[2]: 1}
+    assert bool(jnp.all(res.finite)) and res.wrench_offset.shape == (3, T)
+    for i, (r, _) in enumerate(want):
+        assert execute.REASONS[int(res.reason[i])] == r.reason
+        assert abs(int(res.stop_time[i]) - r.stop_time) <= 1
+        assert abs(float(res.stop_progress[i]) - r.stop_progress) <= 1.0
+    assert (int(res.stop_time[2]), float(res.stop_progress[2])) == (0, 0.0)
+    # The largest reading of each path, the stop's: the poke from inside stops at the
+    # approach's (about 21 N; placed inside the box it reads the shove's, about twice that), the
+    # top poke at 50 substeps reads about 21 N (at 25, unpaced, about 56): the lead-in and the
+    # pacing ran, not only their search.
+    np.testing.assert_allclose(np.nanmax(np.asarray(res.wrench_offset), axis=1),
+                               [np.nanmax(r.wrench_offset) for r, _ in want], rtol=0.1,
+                               atol=1e-3)
+    assert bool(res.contact[2, 0]) and float(res.disp_pos_at_stop[2]) < 1e-3
+    assert np.all(np.isnan(np.asarray(res.wrench_offset[2, 1:])))  # nothing after the stop
 
 
 def test_stop_agreement_against_brute_force():

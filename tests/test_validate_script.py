@@ -82,14 +82,6 @@ def test_bad_margin_is_one_clear_error(tmp_path: pathlib.Path, capsys) -> None:
     assert not (tmp_path / "x.json").exists()
 
 
-def test_mjx_refuses_the_gentle_executor(tmp_path: pathlib.Path, capsys) -> None:
-    """The loop's paced executor is the C engine's: MJX under --gentle is a clear error before
-    any work (the fixed executor, --no-gentle, is what MJX replays)."""
-    code, err = _run(["--engine", "mjx", "--out", tmp_path / "x.json"], capsys)
-    assert code == 2 and "--no-gentle" in err
-    assert not (tmp_path / "x.json").exists()
-
-
 def test_saved_problem_is_the_one_validated(saved_run: dict, tmp_path: pathlib.Path,
                                            capsys) -> None:
     """--problem with the saved hypotheses reversed: the C engine's stop of (a, h) is the

@@ -276,17 +276,18 @@ def execute_action(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeomet
     """
     lay = model_addresses(model, config)  # once: the helpers below take it
     check_action(action_one, len(lay.idx.arm_qpos))
-    lead = _lead_in(model, data, params, action_one, lay, config) if config.lead_in > 0 else 0
+    lead = (lead_in_segments(model, data, params, action_one, lay, config)
+            if config.lead_in > 0 else 0)
     if refuse_blocked and _start_penetrates(model, data, params, action_one, lead, lay, config):
         raise StartBlocked("the robot's start of this action penetrates an object (every "
                            f"lead-in start up to {config.lead_in} segments tried)")
     if lead == 0:
         return _execute(model, data, geom, params, action_one, lay, config, key)
-    return _without_lead_in(_execute(model, data, geom, params, _extended(action_one, lead),
-                                     lay, config, key), lead)
+    return _without_lead_in(_execute(model, data, geom, params,
+                                     extended_action(action_one, lead), lay, config, key), lead)
 
 
-def _extended(action_one: Actions, lead: int) -> Actions:
+def extended_action(action_one: Actions, lead: int) -> Actions:
     """``action_one`` with ``lead`` waypoints before waypoint 0 along its first segment's
     direction (joint angles and wrist position extrapolated; synergy and orientation held)."""
     steps = np.arange(lead, 0, -1, dtype=np.float64)[:, None]  # lead .. 1
@@ -319,7 +320,7 @@ def _start_plan(params: SynergyParams, action_one: Actions, lead: int, lay: Mode
                 config: ExecConfig) -> dict:
     """The control plan of ``action_one`` extended by ``lead`` segments, as :func:`_place`
     reads it."""
-    act = _host(action_one if lead == 0 else _extended(action_one, lead))
+    act = _host(action_one if lead == 0 else extended_action(action_one, lead))
     planned = plan_action(params, act, lay.lead, lay.ctrl_lo, lay.ctrl_hi,
                           substeps=config.substeps, dt=lay.timestep)
     plan = {f.name: np.asarray(getattr(planned, f.name), np.float64)
@@ -330,10 +331,13 @@ def _start_plan(params: SynergyParams, action_one: Actions, lead: int, lay: Mode
     return plan
 
 
-def _lead_in(model: mujoco.MjModel, data: mujoco.MjData, params: SynergyParams,
-             action_one: Actions, lay: ModelAddresses, config: ExecConfig) -> int:
+def lead_in_segments(model: mujoco.MjModel, data: mujoco.MjData, params: SynergyParams,
+                     action_one: Actions, lay: ModelAddresses, config: ExecConfig) -> int:
     """Segments to start before waypoint 0: 0 if placing the robot there is contact-free,
-    else the fewest (up to ``config.lead_in``) whose start is; ``config.lead_in`` if none."""
+    else the fewest (up to ``config.lead_in``) whose start is; ``config.lead_in`` if none.
+
+    The executor's start search (also the MJX rollouts', which run the action
+    :func:`extended_action` by this many segments); ``data`` is not modified."""
     scratch = mujoco.MjData(model)
     for lead in range(config.lead_in + 1):
         mujoco.mj_copyData(scratch, model, data)
@@ -343,26 +347,58 @@ def _lead_in(model: mujoco.MjModel, data: mujoco.MjData, params: SynergyParams,
     return config.lead_in
 
 
+def strip_lead_in(values: np.ndarray, stop: np.ndarray, lead: np.ndarray,
+                  t_n: int) -> np.ndarray:
+    """Readings of extended actions as readings of the actions themselves.
+
+    Args:
+      values: ``[N, T_ext, ...]`` per-waypoint readings of ``N`` actions run
+        :func:`extended_action` by ``lead [N]`` segments (``T_ext >= t_n + lead``; entries past
+        ``t_n + lead`` are ignored).
+      stop: ``[N]`` the stop waypoint in the extended frame.
+      t_n: the actions' own waypoint count ``T``.
+    Returns:
+      ``[N, t_n, ...]``: extended waypoint ``t + lead`` as waypoint ``t``; a stop on the way in
+      (``stop < lead``) is a stop at waypoint 0 with that reading's values.
+    """
+    rows = np.arange(len(lead))[:, None]
+    out = np.array(values[rows, lead[:, None] + np.arange(t_n)], copy=True)
+    early = np.flatnonzero(stop < lead)
+    out[early, 0] = values[early, stop[early]]
+    return out
+
+
+def strip_lead_in_contact(contact: np.ndarray, lead: np.ndarray, t_n: int) -> np.ndarray:
+    """``contact [N, T_ext]`` (bool per segment) of extended actions as the actions' ``[N,
+    t_n]``: waypoint 0 holds any contact of the lead-in segments and of the placement."""
+    out = np.array(contact[np.arange(len(lead))[:, None], lead[:, None] + np.arange(t_n)],
+                   copy=True)
+    out[:, 0] |= np.any(contact & (np.arange(contact.shape[1]) <= lead[:, None]), axis=1)
+    return out
+
+
+def strip_lead_in_stop(stop: np.ndarray, progress: np.ndarray, lead: np.ndarray,
+                       t_n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The stop waypoint and fractional stop (``[N]`` each, extended frame, ``t_n + lead`` =
+    completed) as the actions' own: completed is ``t_n``, a stop on the way in is 0."""
+    done = stop == t_n + lead
+    return (np.where(done, t_n, np.maximum(0, stop - lead)),
+            np.where(done, float(t_n), np.maximum(0.0, progress - lead)))
+
+
 def _without_lead_in(r: ExecutionResult, lead: int) -> ExecutionResult:
-    """The result of an extended action as one of the action itself: waypoint ``t + lead``
-    becomes ``t``; a stop before waypoint 0 is a stop at 0 with that reading's values."""
-    t_ext = len(r.wrench_offset)
-    t_n = t_ext - lead
-    stop = max(0, r.stop_time - lead)
-    progress = float(t_n) if r.stop_time == t_ext else max(0.0, r.stop_progress - lead)
+    """The result of an extended action as one of the action itself (:func:`strip_lead_in`)."""
+    t_n = len(r.wrench_offset) - lead
+    ld, st = np.asarray([lead]), np.asarray([r.stop_time])
+    stop, progress = strip_lead_in_stop(st, np.asarray([r.stop_progress]), ld, t_n)
 
     def cut(a: np.ndarray) -> np.ndarray:
-        out = np.array(a[lead:], copy=True)
-        if r.stop_time < lead:  # stopped on the way: that reading is waypoint 0's
-            out[0] = a[r.stop_time]
-        return out
+        return strip_lead_in(a[None], st, ld, t_n)[0]
 
-    contact = np.array(r.contact[lead:], copy=True)
-    contact[0] |= bool(np.any(r.contact[:lead + 1]))
     return dataclasses.replace(
-        r, stop_time=t_n if r.stop_time == t_ext else stop, stop_progress=progress,
-        wrench_offset=cut(r.wrench_offset),
-        joint_offset=cut(r.joint_offset), contact=contact, q_arm=cut(r.q_arm),
+        r, stop_time=int(stop[0]), stop_progress=float(progress[0]),
+        wrench_offset=cut(r.wrench_offset), joint_offset=cut(r.joint_offset),
+        contact=strip_lead_in_contact(r.contact[None], ld, t_n)[0], q_arm=cut(r.q_arm),
         q_hand=cut(r.q_hand))
 
 

@@ -27,8 +27,8 @@ class ExecConfig:
         until it is slow enough, :func:`nbpe.execute.paced_substeps`), the same for every
         segment of it, so the hand
         meets the object slowly enough not to knock it over (an episode with
-        ``EpisodeConfig.gentle`` sets it from the object: ``nbpe.gentle``). The MJX rollouts,
-        one substep count for a whole batch, refuse a config with a limit.
+        ``EpisodeConfig.gentle`` sets it from the object: ``nbpe.gentle``). The MJX rollouts
+        run each pair at its action's count too, one compiled program per count.
       lead_in: up to this many segments of approach before waypoint 0 when placing the robot
         at the pre-action configuration would penetrate an object (see
         :func:`nbpe.execute.execute_action`); 0: placed there regardless (an object in the way

@@ -17,6 +17,7 @@ reads, set by :func:`nbpe.execute.build_execution_model`) bound the work per ste
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 from collections.abc import Callable, Sequence
@@ -30,6 +31,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from nbpe import robot, stop_rule
+from nbpe.execute import c_engine
 from nbpe.execute.config import ExecConfig
 from nbpe.execute.model import TWIN_SHIFT, model_addresses
 from nbpe.execute.plan import ControlPlan, plan_actions
@@ -118,9 +120,12 @@ def _pose_change_jnp(a: Array, b: Array) -> tuple[Array, Array]:
     return jnp.linalg.norm(b[:3] - a[:3]), 2.0 * jnp.arccos(dot)
 
 
-def _flat_controls(plan: ControlPlan, ref: _Reference, config: ExecConfig) -> dict[str, Array]:
+def _flat_controls(plan: ControlPlan, ref: _Reference, n_wp: Array,
+                   config: ExecConfig) -> dict[str, Array]:
     """Per-physics-step inputs of one rollout: ``settle_steps``, then ``T - 1`` segments of
-    ``substeps``, then ``hold_steps``; ``S`` steps in all."""
+    ``substeps``, then ``hold_steps``; ``S`` steps in all. The lane's own path has ``n_wp <=
+    T`` waypoints: segments from ``n_wp`` on are holding (segment id ``n_wp``, unchecked),
+    as the hold after the path is, so lanes of several path lengths share one program."""
     t_n = plan.arm.shape[0] + 1
     n, ns, nh = config.substeps, config.settle_steps, config.hold_steps
     nj = plan.hand0.shape[0]
@@ -135,6 +140,8 @@ def _flat_controls(plan: ControlPlan, ref: _Reference, config: ExecConfig) -> di
     check_sub = (jnp.ones(n, bool) if config.monitor == "substep"
                  else jnp.arange(n) == n - 1)
     seg_id = jnp.broadcast_to(jnp.arange(1, t_n, dtype=jnp.int32)[:, None], (t_n - 1, n))
+    on_path = seg_id < n_wp
+    seg_id = jnp.where(on_path, seg_id, n_wp)
     eval0 = jnp.zeros((ns,), bool).at[-1].set(True)
     return dict(
         arm=rows(plan.arm0, plan.arm, plan.arm[-1, -1]),
@@ -142,16 +149,16 @@ def _flat_controls(plan: ControlPlan, ref: _Reference, config: ExecConfig) -> di
         f=rows(ref.f0, ref.f, jnp.zeros(3)), tau=rows(ref.tau0, ref.tau, jnp.zeros(3)),
         q=rows(plan.hand0 if synergy else ref.q0, q_ref, jnp.zeros(nj)),
         seg=jnp.concatenate([jnp.zeros((ns,), jnp.int32), seg_id.reshape(-1),
-                             jnp.full((nh,), t_n, jnp.int32)]),
-        check=jnp.concatenate([eval0, jnp.broadcast_to(check_sub, (t_n - 1, n)).reshape(-1),
+                             jnp.full((nh,), n_wp, jnp.int32)]),
+        check=jnp.concatenate([eval0, (check_sub & on_path).reshape(-1),
                                jnp.zeros((nh,), bool)]),
         eval0=jnp.concatenate([eval0, jnp.zeros(((t_n - 1) * n + nh,), bool)]),
         i=jnp.arange(ns + (t_n - 1) * n + nh, dtype=jnp.int32))
 
 
 def _lane(mx: Any, d0: Any, geoms: tuple[Array, Array], plan: ControlPlan, pose: Array,
-          ref: _Reference, w_th: Array, q_th: Array, key: Array, *, idx: robot.RobotIndex,
-          obj_qpos: int, config: ExecConfig) -> tuple[dict, _Reference]:
+          ref: _Reference, w_th: Array, q_th: Array, key: Array, n_wp: Array, *,
+          idx: robot.RobotIndex, obj_qpos: int, config: ExecConfig) -> tuple[dict, _Reference]:
     """One rollout in MJX: a single ``lax.scan`` over all physics steps (one ``mjx.step`` in
     the program), the stopping rule inside it with a "stopped" flag that freezes the stop time
     and switches the controller to holding.
@@ -164,6 +171,9 @@ def _lane(mx: Any, d0: Any, geoms: tuple[Array, Array], plan: ControlPlan, pose:
       ref: the plan's twin readings (zeros for ``reference="synergy"``).
       w_th, q_th: ``[]`` the pair's thresholds (N; units of sigma_q).
       key: the pair's PRNG key for measurement noise.
+      n_wp: ``[]`` int32 waypoints of the lane's own path, ``<= T`` (the plan's later
+        segments are holding; :func:`_flat_controls`); the stop and the outcome are in the
+        frame of this path (``n_wp`` = completed).
       idx, obj_qpos: static addresses (:class:`nbpe.execute.model.ModelAddresses`).
     Returns:
       The pair's outcome (the fields of :class:`MjxRolloutResult`) and the lane's own per-step
@@ -179,7 +189,7 @@ def _lane(mx: Any, d0: Any, geoms: tuple[Array, Array], plan: ControlPlan, pose:
     robot_geom, object_geom = geoms
     t_n = plan.arm.shape[0] + 1
     synergy = config.reference == "synergy"
-    xs = _flat_controls(plan, ref, config)
+    xs = _flat_controls(plan, ref, n_wp, config)
     scale = jnp.asarray(config.noise_scale(len(idx.hand_qpos)))
 
     qpos = d0.qpos.at[oq:oq + 7].set(pose).at[arm_q].set(plan.arm0).at[hand_q].set(plan.hand0)
@@ -194,7 +204,7 @@ def _lane(mx: Any, d0: Any, geoms: tuple[Array, Array], plan: ControlPlan, pose:
         return jnp.any(ro & (c.dist < 0))
 
     zero3 = jnp.zeros(3, jnp.float32)
-    init = dict(d=d, stopped=jnp.zeros((), bool), stop=jnp.int32(t_n),
+    init = dict(d=d, stopped=jnp.zeros((), bool), stop=jnp.asarray(n_wp, jnp.int32),
                 reason=jnp.int32(stop_rule.COMPLETED), hold_arm=plan.arm0, hold_motor=plan.motor0,
                 since=jnp.int32(0), stop_step=jnp.int32(0), captured=jnp.zeros((), bool),
                 at_stop=pose,
@@ -203,7 +213,7 @@ def _lane(mx: Any, d0: Any, geoms: tuple[Array, Array], plan: ControlPlan, pose:
     def step(s: dict, x: dict) -> tuple[dict, tuple]:
         d = s["d"]
         # The path ended without a stop: hold the measured configuration from here on.
-        done = ~s["stopped"] & (x["seg"] == t_n)
+        done = ~s["stopped"] & (x["seg"] == n_wp)
         s = dict(s, stopped=s["stopped"] | done, since=jnp.where(done, 0, s["since"]),
                  hold_arm=jnp.where(done, d.qpos[arm_q], s["hold_arm"]),
                  hold_motor=jnp.where(done, x["motor"], s["hold_motor"]))
@@ -228,7 +238,7 @@ def _lane(mx: Any, d0: Any, geoms: tuple[Array, Array], plan: ControlPlan, pose:
         dq = stop_rule.joint_offset_norm(qm - x["q"], sigma_q)
         active = ~was & x["check"]
         stop, reason, new = stop_rule.first_stop(s["stop"], s["reason"], x["seg"], w, dq, w_th,
-                                                 q_th, n_waypoints=t_n, check=active)
+                                                 q_th, n_waypoints=n_wp, check=active)
         since = jnp.where(new, 0, jnp.where(was, s["since"] + 1, s["since"]))
         stopped = was | new
         take = stopped & ~s["captured"] & (since >= config.hold_steps)
@@ -272,7 +282,7 @@ def _lane(mx: Any, d0: Any, geoms: tuple[Array, Array], plan: ControlPlan, pose:
         disp_angle=jnp.concatenate([jnp.zeros(1), last(da)]),
         disp_pos_at_stop=sp, disp_angle_at_stop=sa, finite=s["finite"],
         # Segment t's step k is global step ns + (t - 1) n + k: (t - 1) + (k + 1) / n.
-        stop_progress=jnp.where(s["stop"] == t_n, jnp.float32(t_n), jnp.where(
+        stop_progress=jnp.where(s["stop"] == n_wp, n_wp.astype(jnp.float32), jnp.where(
             s["stop"] == 0, 0.0, (s["stop_step"] - ns + 1).astype(jnp.float32) / n)))
     i0 = ns - 1
     shape = (t_n - 1, n)
@@ -282,9 +292,9 @@ def _lane(mx: Any, d0: Any, geoms: tuple[Array, Array], plan: ControlPlan, pose:
 
 
 def _lanes(mx: Any, d0: Any, geoms: tuple[Array, Array], plan: ControlPlan, pose: Array,
-           ref: _Reference, w_th: Array, q_th: Array, keys: Array, *, idx: robot.RobotIndex,
-           obj_qpos: int, config: ExecConfig, sequential: bool, mesh: Mesh
-           ) -> tuple[dict, _Reference]:
+           ref: _Reference, w_th: Array, q_th: Array, keys: Array, n_wp: Array, *,
+           idx: robot.RobotIndex, obj_qpos: int, config: ExecConfig, sequential: bool,
+           mesh: Mesh) -> tuple[dict, _Reference]:
     """:func:`_lane` over a chunk of ``L`` lanes (every argument after ``geoms`` has a leading
     ``L``, a multiple of the device count); ``mx``, ``d0`` and ``geoms`` are shared by all.
 
@@ -306,9 +316,9 @@ def _lanes(mx: Any, d0: Any, geoms: tuple[Array, Array], plan: ControlPlan, pose
     lanes = P("p")
     # check_vma off: MJX's solver loops mix replicated model values and per-lane state in their
     # carries, which the varying-axes check would reject; nothing here communicates.
-    split = jax.shard_map(local, mesh=mesh, in_specs=(P(), P(), P(), *(lanes,) * 6),
+    split = jax.shard_map(local, mesh=mesh, in_specs=(P(), P(), P(), *(lanes,) * 7),
                           out_specs=lanes, check_vma=False)
-    return split(mx, d0, geoms, plan, pose, ref, w_th, q_th, keys)
+    return split(mx, d0, geoms, plan, pose, ref, w_th, q_th, keys, n_wp)
 
 
 # The compiled chunk program, with the model, its data and the plans as arguments: one program
@@ -343,11 +353,20 @@ def make_mjx_rollout(model: mujoco.MjModel, params: SynergyParams,
     device runs the one-device program on its lanes); the ``mjx.Model`` and ``mjx.Data`` are
     placed replicated on the devices once and passed to the compiled program as arguments.
 
+    The C engine's pacing and approach are replayed as it runs them: with
+    ``config.max_speed`` every action runs at its own substep count
+    (:func:`nbpe.execute.paced_substeps`; the pairs are grouped by count, one compiled program
+    per count, a handful since counts are doublings); with ``config.lead_in`` each pair's start
+    is searched as the C engine searches it (``c_engine.lead_in_segments``: placement checks in
+    MuJoCo's C engine on the host, no simulation) and the pair runs its action extended by that
+    many segments, its outcome reported in the action's own waypoints (a stop on the way in is
+    a stop at waypoint 0). Lanes of one count share one program whatever their lead-in: paths
+    shorter than the group's longest end in holding.
+
     Args:
       model: :func:`nbpe.execute.build_execution_model` output (convex geoms only).
       params: synergy parameters of the model.
-      config: as for :func:`nbpe.execute.execute_action`, without ``max_speed`` or
-        ``lead_in`` (the C engine's per-action pacing and approach; refused here).
+      config: as for :func:`nbpe.execute.execute_action`.
       batch_size: lanes per compiled call (rounded up to a multiple of the device count).
       devices: local devices to shard over (default: the default device only).
 
@@ -358,17 +377,11 @@ def make_mjx_rollout(model: mujoco.MjModel, params: SynergyParams,
       per-pair thresholds ``[N]`` (default ``config``'s; ``inf`` disables a rule, e.g. to record
       the offsets of a whole path) and ``key`` (required iff ``config.noisy``; one stream per
       pair). ``rollout.stats`` holds the last call's timing
-      (``wall_s``, ``physics_steps``, ``steps_per_s``, ``lanes``).
+      (``wall_s``, ``physics_steps``, ``steps_per_s``, ``lanes``) and ``substeps`` / ``lead_in``,
+      the number of pairs run at each substep count and each lead-in.
     """
     from mujoco import mjx
 
-    if config.max_speed is not None:
-        raise ValueError("make_mjx_rollout runs one substep count for the whole batch: "
-                         "ExecConfig.max_speed (the C engine's per-action pacing) must be None")
-    if config.lead_in:
-        raise ValueError("make_mjx_rollout places the robot at waypoint 0 of every pair: "
-                         "ExecConfig.lead_in (the C engine's approach from before a start "
-                         f"inside the object) must be 0, got {config.lead_in}")
     lay = model_addresses(model, config)
     if lay.idx.motor < 0:
         raise ValueError("the MJX rollouts support synergy hands only (this robot's gripper is "
@@ -390,23 +403,90 @@ def make_mjx_rollout(model: mujoco.MjModel, params: SynergyParams,
     platform = devices[0].platform
     cpu = platform == "cpu"
     run_lanes = functools.partial(_run_lanes_cpu if cpu else _run_lanes, mx, d0, geoms,
-                                  idx=lay.idx, obj_qpos=lay.obj_qpos, config=config,
-                                  sequential=cpu, mesh=mesh)
-    stats: dict[str, float] = {}
+                                  idx=lay.idx, obj_qpos=lay.obj_qpos, sequential=cpu,
+                                  mesh=mesh)
+    # What one compiled program runs: a fixed substep count and the placement at its plan's
+    # start (the pacing and the lead-in are resolved per pair on the host, below).
+    fixed = dataclasses.replace(config, max_speed=None, lead_in=0)
+    geom = robot.RobotGeometry.from_mjmodel(model) if config.max_speed is not None else None
+    stats: dict[str, Any] = {}
 
     def run_chunks(plan: ControlPlan, pose: Array, ref: _Reference, w_th: Array, q_th: Array,
-                   keys: Array):
+                   keys: Array, n_wp: Array, cfg: ExecConfig):
         n = pose.shape[0]
         n_pad = -(-n // chunk) * chunk
-        args = jax.tree.map(lambda x: _pad_to(x, n_pad), (plan, pose, ref, w_th, q_th, keys))
+        args = jax.tree.map(lambda x: _pad_to(x, n_pad),
+                            (plan, pose, ref, w_th, q_th, keys, n_wp))
         outs, refs = [], []
         for i in range(0, n_pad, chunk):
             part = jax.tree.map(lambda x, i=i: jax.device_put(x[i:i + chunk], lanes), args)
-            o, r = run_lanes(*part)
+            o, r = run_lanes(*part, config=cfg)
             outs.append(o)
             refs.append(r)
         cat = lambda *x: jnp.concatenate(x)[:n]  # noqa: E731
         return jax.tree.map(cat, *outs), jax.tree.map(cat, *refs), n_pad
+
+    def starts(acts: Actions, pair_action: np.ndarray, poses: np.ndarray) -> np.ndarray:
+        """``[N]`` each pair's lead-in (segments), the C engine's start search."""
+        lead = np.zeros(len(pair_action), np.int64)
+        if config.lead_in == 0:
+            return lead
+        data = mujoco.MjData(model)
+        for i, (a, pose) in enumerate(zip(pair_action, poses, strict=True)):
+            mujoco.mj_resetData(model, data)
+            data.qpos[lay.obj_qpos:lay.obj_qpos + 7] = pose
+            mujoco.mj_forward(model, data)
+            lead[i] = c_engine.lead_in_segments(model, data, params,
+                                                jax.tree.map(lambda x, a=a: x[a], acts), lay,
+                                                config)
+        return lead
+
+    def extended(acts: Actions, a: np.ndarray, lead: np.ndarray, t_ext: int) -> Actions:
+        """``[K]`` action ``a[k]`` extended by ``lead[k]`` segments and held at its end to
+        ``t_ext`` waypoints."""
+        rows = []
+        for ak, lk in zip(a, lead, strict=True):
+            one = jax.tree.map(lambda x, ak=ak: x[ak], acts)
+            one = jax.tree.map(np.asarray, c_engine.extended_action(one, int(lk)) if lk else one)
+            pad = t_ext - one.q_arm.shape[0]
+            rows.append(dataclasses.replace(one, **{
+                f: np.concatenate([getattr(one, f), np.repeat(getattr(one, f)[-1:], pad, 0)])
+                for f in ("wrist", "sigma", "q_arm")}))
+        return jax.tree.map(lambda *x: np.stack(x), *rows)
+
+    def run_group(acts: Actions, n_wp: np.ndarray, which: np.ndarray, poses: np.ndarray,
+                  w_th: Array, q_th: Array, keys: Array, cfg: ExecConfig) -> tuple[dict, int]:
+        """The pairs ``which [N]`` (indices into ``acts [K]``, paths of ``n_wp [K]``
+        waypoints) at one substep count; outcome in the paths' own frame, ``[N, T_ext]``."""
+        k_n, t_ext = np.shape(acts.q_arm)[:2]
+        plan = plan_actions(params, acts, lay.lead, lay.ctrl_lo, lay.ctrl_hi,
+                            substeps=cfg.substeps, dt=lay.timestep)
+        nj = len(lay.idx.hand_qpos)
+        shape = (k_n, t_ext - 1, cfg.substeps)
+        ref = _Reference(f0=jnp.zeros((k_n, 3)), tau0=jnp.zeros((k_n, 3)),
+                         q0=jnp.zeros((k_n, nj)), f=jnp.zeros((*shape, 3)),
+                         tau=jnp.zeros((*shape, 3)), q=jnp.zeros((*shape, nj)))
+        wp = jnp.asarray(n_wp, jnp.int32)
+        lanes_run = 0
+        if cfg.reference == "twin":
+            # The twin object stands upright (the scene's pose) far away on the table plane.
+            far_pose = np.concatenate([lay.rest_pose[:3] + TWIN_SHIFT, lay.rest_pose[3:]])
+            far = jnp.broadcast_to(jnp.asarray(far_pose, jnp.float32), (k_n, 7))
+            inf = jnp.full((k_n,), jnp.inf, jnp.float32)
+            twin_out, ref, pad = run_chunks(plan, far, ref, inf, inf,
+                                            keys[:1].repeat(k_n, axis=0), wp, cfg)
+            lanes_run += pad
+            ref_ok = twin_out["finite"] & jax.vmap(
+                lambda r: jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in
+                                             jax.tree.leaves(r)])))(ref)
+        else:
+            ref_ok = jnp.ones((k_n,), bool)
+        sel = jnp.asarray(which, jnp.int32)
+        take = lambda x: x[sel]  # noqa: E731
+        out, _, pad = run_chunks(jax.tree.map(take, plan), jnp.asarray(poses),
+                                 jax.tree.map(take, ref), w_th, q_th, keys, wp[sel], cfg)
+        out = dict(out, finite=out["finite"] & ref_ok[sel])
+        return jax.tree.map(np.asarray, out), lanes_run + pad
 
     def rollout(actions: Actions, pair_action: Any, poses: Any, *,
                 wrench_threshold: Any = None, q_thres: Any = None,
@@ -447,43 +527,50 @@ def make_mjx_rollout(model: mujoco.MjModel, params: SynergyParams,
         w_th = thresholds(wrench_threshold, config.wrench_threshold, "wrench_threshold")
         q_th = thresholds(q_thres, config.q_thres, "q_thres")
         t0 = time.perf_counter()
-        plan = plan_actions(params, actions, lay.lead, lay.ctrl_lo, lay.ctrl_hi,
-                            substeps=config.substeps, dt=lay.timestep)
-        nj = len(lay.idx.hand_qpos)
-        shape = (a_n, t_n - 1, config.substeps)
-        ref = _Reference(f0=jnp.zeros((a_n, 3)), tau0=jnp.zeros((a_n, 3)),
-                         q0=jnp.zeros((a_n, nj)), f=jnp.zeros((*shape, 3)),
-                         tau=jnp.zeros((*shape, 3)), q=jnp.zeros((*shape, nj)))
-        lanes_run = 0
-        if config.reference == "twin":
-            # The twin object stands upright (the scene's pose) far away on the table plane.
-            far_pose = np.concatenate([lay.rest_pose[:3] + TWIN_SHIFT, lay.rest_pose[3:]])
-            far = jnp.broadcast_to(jnp.asarray(far_pose, jnp.float32), (a_n, 7))
-            inf = jnp.full((a_n,), jnp.inf, jnp.float32)
-            twin_out, ref, pad = run_chunks(plan, far, ref, inf, inf,
-                                            keys[:1].repeat(a_n, axis=0))
-            lanes_run += pad
-            ref_ok = twin_out["finite"] & jax.vmap(
-                lambda r: jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in
-                                             jax.tree.leaves(r)])))(ref)
-        else:
-            ref_ok = jnp.ones((a_n,), bool)
-        sel = jnp.asarray(pair_action, jnp.int32)
-        take = lambda x: x[sel]  # noqa: E731
-        out, _, pad = run_chunks(jax.tree.map(take, plan), jnp.asarray(poses),
-                                 jax.tree.map(take, ref), w_th, q_th, keys)
-        out = dict(out, finite=out["finite"] & ref_ok[sel])
-        out = jax.block_until_ready(out)
-        lanes_run += pad
+        acts = jax.tree.map(np.asarray, actions)
+        pair_action = pair_action.astype(np.int64)
+        lead = starts(acts, pair_action, poses.astype(np.float64))
+        # One path per distinct (action, lead-in); its substep count under the speed limit.
+        uniq, path_of = np.unique(pair_action * (config.lead_in + 1) + lead,
+                                  return_inverse=True)
+        path_a, path_lead = np.divmod(uniq, config.lead_in + 1)
+        path_n = np.asarray([config.substeps if geom is None else c_engine.paced_substeps(
+            geom, params, jax.tree.map(lambda x, a=a: x[a], acts) if not ld else
+            c_engine.extended_action(jax.tree.map(lambda x, a=a: x[a], acts), int(ld)),
+            config, lay.timestep) for a, ld in zip(path_a, path_lead, strict=True)])
+        pair_n = path_n[path_of]
+        res: dict[str, np.ndarray] = {}
+        lanes_run = steps = 0
+        for sub in np.unique(path_n):
+            paths = np.flatnonzero(path_n == sub)
+            mine = np.flatnonzero(pair_n == sub)
+            t_ext = t_n + int(path_lead[paths].max())
+            local = np.searchsorted(paths, path_of[mine])  # pair -> row of this group's paths
+            cfg = dataclasses.replace(fixed, substeps=int(sub))
+            out, run = run_group(extended(acts, path_a[paths], path_lead[paths], t_ext),
+                                 t_n + path_lead[paths], local, poses[mine], w_th[mine],
+                                 q_th[mine], keys[mine], cfg)
+            lanes_run += run
+            steps += run * (cfg.settle_steps + (t_ext - 1) * cfg.substeps + cfg.hold_steps)
+            ld = lead[mine]
+            stop, progress = c_engine.strip_lead_in_stop(out["stop_time"], out["stop_progress"],
+                                                         ld, t_n)
+            out = dict(out, stop_time=stop.astype(np.int32),
+                       stop_progress=progress.astype(np.float32),
+                       contact=c_engine.strip_lead_in_contact(out["contact"], ld, t_n),
+                       **{f: c_engine.strip_lead_in(out[f], out["stop_time"], ld, t_n)
+                          for f in ("wrench_offset", "joint_offset", "disp_pos",
+                                    "disp_angle")})
+            for f, v in out.items():
+                res.setdefault(f, np.zeros((n, *v.shape[1:]), v.dtype))[mine] = v
         wall = time.perf_counter() - t0
-        steps_per_lane = (config.settle_steps + (t_n - 1) * config.substeps +
-                          config.hold_steps)
-        stats.update(wall_s=wall, lanes=lanes_run, physics_steps=lanes_run * steps_per_lane,
-                     steps_per_s=lanes_run * steps_per_lane / wall, chunk=chunk,
-                     devices=n_dev, platform=platform)
-        return MjxRolloutResult(**out)
+        subs, sub_count = np.unique(pair_n, return_counts=True)
+        leads, lead_count = np.unique(lead, return_counts=True)
+        stats.update(wall_s=wall, lanes=lanes_run, physics_steps=steps,
+                     steps_per_s=steps / wall, chunk=chunk, devices=n_dev, platform=platform,
+                     substeps={int(k): int(c) for k, c in zip(subs, sub_count, strict=True)},
+                     lead_in={int(k): int(c) for k, c in zip(leads, lead_count, strict=True)})
+        return MjxRolloutResult(**{f: jnp.asarray(v) for f, v in res.items()})
 
     rollout.stats = stats
     return rollout
-
-
