@@ -5,7 +5,9 @@ Each pair is one lane: the same plan (:mod:`nbpe.execute.plan`), controller and 
 (:mod:`nbpe.stop_rule`) as the C engine, with the object's free joint placed at the pair's pose.
 A lane is a single ``lax.scan`` over all physics steps (settle, segments, hold), so the program
 holds one copy of ``mjx.step``; a "stopped" flag in the carry freezes the stop time and
-switches the controller to holding the measured configuration.
+switches the controller to holding the measured configuration. The C engine's per-action
+pacing (``ExecConfig.max_speed``) and lead-in are resolved per pair on the host
+(:func:`make_mjx_rollout`): one program per substep count, lanes of several path lengths in it.
 
 MJX collides, for the geom types used here, plane/box/capsule/sphere/mesh pairs (capsule-mesh,
 box-mesh and mesh-mesh through its convex-convex routine, box-box, capsule-box): every pair in
