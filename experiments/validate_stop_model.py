@@ -293,6 +293,11 @@ def finish_c_cross_check(pool: concurrent.futures.ProcessPoolExecutor, futures: 
         workers=workers, wall_s=wall, physics_steps=steps,
         steps_per_s=steps / wall if wall > 0 else float("nan"),
         pairs=len(c_stop), stop_equal=int(equal.sum()), stop_equal_fraction=float(equal.mean()),
+        # The pairs the closed loop would run: its executor refuses a blocked start.
+        stop_equal_unblocked=(None if val.rollout.start_blocked is None else int(
+            equal[~np.asarray(val.rollout.start_blocked)].sum())),
+        pairs_unblocked=(None if val.rollout.start_blocked is None else int(
+            (~np.asarray(val.rollout.start_blocked)).sum())),
         stop_within_window=int((np.abs(c_stop - m_stop) <= window).sum()),
         reason_equal=int((c_reason == m_reason).sum()),
         first_contact_equal=int((c_first == m_first).sum()), by_primitive=by_prim,
@@ -440,6 +445,9 @@ def main(argv: list[str] | None = None) -> int:
         reasons={r: int((val.physics_reason == i).sum()) for i, r in
                  enumerate(execute.REASONS)},
         nonfinite_rollouts=int((~np.asarray(val.rollout.finite)).sum()),
+        # Starts inside the object at every lead-in tried: the loop refuses these actions.
+        start_blocked=(None if val.rollout.start_blocked is None else
+                       int(np.asarray(val.rollout.start_blocked).sum())),
         disp_at_stop_mm_mean=float(np.mean(np.asarray(val.rollout.disp_pos_at_stop)) * 1e3),
         disp_at_stop_mm_max=float(np.max(np.asarray(val.rollout.disp_pos_at_stop)) * 1e3),
     )
@@ -531,6 +539,8 @@ def main(argv: list[str] | None = None) -> int:
         pairs_detail=dict(pairs=val.pairs, physics_stop=val.physics_stop,
                           fast_stop=val.fast_stop, reason=val.physics_reason,
                           first_contact=val.first_contact, primitive=val.primitive,
+                          **({} if val.rollout.start_blocked is None else dict(
+                              start_blocked=np.asarray(val.rollout.start_blocked))),
                           **({} if c_check is None else dict(c_stop=c_check["c_stop"],
                                                               c_reason=c_check["c_reason"])))))
     print(f"wrote {out}")

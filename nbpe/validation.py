@@ -39,7 +39,9 @@ def make_c_rollout(model: mujoco.MjModel, geom: RobotGeometry, params: SynergyPa
     Returns:
       ``rollout(actions, pair_action, poses) -> MjxRolloutResult`` (same arguments as the MJX
       rollout, without per-pair thresholds). ``disp_pos`` / ``disp_angle`` per segment are not
-      recorded by the C executor and are NaN; everything else is filled.
+      recorded by the C executor and are NaN; ``start_blocked`` is ``None`` unless
+      ``config.lead_in > 0`` (only then does the executor search the start); everything else
+      is filled.
     """
     stats: dict[str, Any] = {}
     jnt = model.body("object").jntadr[0]
@@ -77,7 +79,9 @@ def make_c_rollout(model: mujoco.MjModel, geom: RobotGeometry, params: SynergyPa
                                           np.float32),
             finite=np.asarray([np.all(np.isfinite(r.object_after)) for r in rows]),
             stop_progress=np.asarray([r.stop_progress for r in rows], np.float32),
-            signature=np.stack([r.signature for r in rows]).astype(np.float32))
+            signature=np.stack([r.signature for r in rows]).astype(np.float32),
+            start_blocked=None if any(r.start_blocked is None for r in rows) else
+            np.asarray([r.start_blocked for r in rows], bool))
         wall = time.perf_counter() - t0
         stats.update(wall_s=wall, lanes=len(rows), physics_steps=steps,
                      steps_per_s=steps / wall if wall > 0 else float("nan"), chunk=1,

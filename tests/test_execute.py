@@ -351,13 +351,14 @@ def test_a_start_inside_the_object_is_refused_when_asked_and_data_kept(world):
     np.testing.assert_array_equal(data.qpos, qpos)
     assert data.time == time_
     ran = execute.execute_action(world["model"], data, geom, params, deep, config=config)
-    assert ran.contact[0]
+    assert ran.contact[0] and ran.start_blocked is True
     shallow = poke([0.0, 0.0, 0.05], 0.02)  # the lead-in test's poke: backs out of it
     data = mujoco.MjData(world["model"])
     mujoco.mj_copyData(data, world["model"], world["rest"])
     led = execute.execute_action(world["model"], data, geom, params, shallow, config=config,
                                  refuse_blocked=True)
-    assert (led.stop_time, led.reason) == (0, "wrench")
+    assert (led.stop_time, led.reason) == (0, "wrench") and led.start_blocked is False
+    assert _run(world, 0).start_blocked is None  # no lead-in, not refused: not searched
 
 
 def test_synergy_reference_sees_the_closing_lag(world):
@@ -558,15 +559,17 @@ def test_mjx_replays_the_paced_executor_and_its_lead_in(world, mjx_run):
         data = mujoco.MjData(model)
         data.qpos[:7] = pose
         mujoco.mj_forward(model, data)
-        lead = c_engine.lead_in_segments(model, data, params, _one(acts, a),
-                                         exec_model.model_addresses(model, config), config)
-        want.append((execute.execute_action(model, data, geom, params, _one(acts, a),
-                                            config=config), lead))
+        lead, blocked = c_engine.start_search(model, data, params, _one(acts, a),
+                                              exec_model.model_addresses(model, config), config)
+        r = execute.execute_action(model, data, geom, params, _one(acts, a), config=config)
+        assert r.start_blocked is blocked is False
+        want.append((r, lead))
     assert [r.substeps for r, _ in want] == [50, 50, 25]
     assert rollout.stats["substeps"] == {25: 1, 50: 2}
     leads = [lead for _, lead in want]
     assert leads[:2] == [0, 0] and leads[2] > 0
     assert rollout.stats["lead_in"] == {0: 2, leads[2]: 1}
+    assert not np.any(np.asarray(res.start_blocked)) and rollout.stats["start_blocked"] == 0
     assert bool(jnp.all(res.finite)) and res.wrench_offset.shape == (3, T)
     for i, (r, _) in enumerate(want):
         assert execute.REASONS[int(res.reason[i])] == r.reason

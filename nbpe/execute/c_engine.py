@@ -71,6 +71,9 @@ class ExecutionResult:
         those poses; ``displacements_pos_at_stop``, ``displacements_angle_at_stop`` the same at
         the stop. The stopping rule cannot tell which object the hand touched: these are ground
         truth from the simulator.
+      start_blocked: with ``config.lead_in > 0`` (or ``refuse_blocked``), whether the robot's
+        start penetrated an object at every lead-in start tried (:func:`start_search`; the
+        action then ran from inside it); ``None`` where the start was not searched.
     """
 
     stop_time: int
@@ -96,6 +99,7 @@ class ExecutionResult:
     substeps: int
     stop_progress: float
     signature: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+    start_blocked: bool | None = None
 
     @property
     def stopped(self) -> bool:
@@ -276,15 +280,19 @@ def execute_action(model: mujoco.MjModel, data: mujoco.MjData, geom: RobotGeomet
     """
     lay = model_addresses(model, config)  # once: the helpers below take it
     check_action(action_one, len(lay.idx.arm_qpos))
-    lead = (lead_in_segments(model, data, params, action_one, lay, config)
-            if config.lead_in > 0 else 0)
-    if refuse_blocked and _start_penetrates(model, data, params, action_one, lead, lay, config):
+    searched = config.lead_in > 0 or refuse_blocked
+    lead, blocked = (start_search(model, data, params, action_one, lay, config) if searched
+                     else (0, None))
+    if refuse_blocked and blocked:
         raise StartBlocked("the robot's start of this action penetrates an object (every "
                            f"lead-in start up to {config.lead_in} segments tried)")
     if lead == 0:
-        return _execute(model, data, geom, params, action_one, lay, config, key)
-    return _without_lead_in(_execute(model, data, geom, params,
-                                     extended_action(action_one, lead), lay, config, key), lead)
+        result = _execute(model, data, geom, params, action_one, lay, config, key)
+    else:
+        result = _without_lead_in(_execute(model, data, geom, params,
+                                           extended_action(action_one, lead), lay, config,
+                                           key), lead)
+    return dataclasses.replace(result, start_blocked=blocked)
 
 
 def extended_action(action_one: Actions, lead: int) -> Actions:
@@ -305,17 +313,6 @@ def extended_action(action_one: Actions, lead: int) -> Actions:
                           jnp.asarray(action_one.sigma).dtype))
 
 
-def _start_penetrates(model: mujoco.MjModel, data: mujoco.MjData, params: SynergyParams,
-                      action_one: Actions, lead: int, lay: ModelAddresses,
-                      config: ExecConfig) -> bool:
-    """Whether placing the robot at the start of ``action_one`` extended by ``lead`` segments
-    penetrates an object (checked on a scratch copy of ``data``)."""
-    scratch = mujoco.MjData(model)
-    mujoco.mj_copyData(scratch, model, data)
-    _place(model, scratch, lay, _start_plan(params, action_one, lead, lay, config))
-    return robot_object_contact(scratch, lay)
-
-
 def _start_plan(params: SynergyParams, action_one: Actions, lead: int, lay: ModelAddresses,
                 config: ExecConfig) -> dict:
     """The control plan of ``action_one`` extended by ``lead`` segments, as :func:`_place`
@@ -331,20 +328,24 @@ def _start_plan(params: SynergyParams, action_one: Actions, lead: int, lay: Mode
     return plan
 
 
-def lead_in_segments(model: mujoco.MjModel, data: mujoco.MjData, params: SynergyParams,
-                     action_one: Actions, lay: ModelAddresses, config: ExecConfig) -> int:
-    """Segments to start before waypoint 0: 0 if placing the robot there is contact-free,
-    else the fewest (up to ``config.lead_in``) whose start is; ``config.lead_in`` if none.
+def start_search(model: mujoco.MjModel, data: mujoco.MjData, params: SynergyParams,
+                 action_one: Actions, lay: ModelAddresses, config: ExecConfig
+                 ) -> tuple[int, bool]:
+    """The executor's start search: ``(lead, blocked)``.
 
-    The executor's start search (also the MJX rollouts', which run the action
-    :func:`extended_action` by this many segments); ``data`` is not modified."""
+    ``lead``: segments to start before waypoint 0, 0 if placing the robot there is
+    contact-free, else the fewest (up to ``config.lead_in``) whose start is;
+    ``config.lead_in`` if none. ``blocked``: none is, so the robot starts inside an object
+    (the closed loop's executor refuses such an action, :class:`StartBlocked`; a replay runs
+    it, and physics then mostly resolves the penetration, each engine in its own way). The MJX
+    rollouts run the action :func:`extended_action` by ``lead``; ``data`` is not modified."""
     scratch = mujoco.MjData(model)
     for lead in range(config.lead_in + 1):
         mujoco.mj_copyData(scratch, model, data)
         _place(model, scratch, lay, _start_plan(params, action_one, lead, lay, config))
         if not robot_object_contact(scratch, lay):
-            return lead
-    return config.lead_in
+            return lead, False
+    return config.lead_in, True
 
 
 def strip_lead_in(values: np.ndarray, stop: np.ndarray, lead: np.ndarray,

@@ -84,6 +84,10 @@ class MjxRolloutResult:
       signature: ``[N, 6 + NJ]`` float32 what the sensors read at the stop
         (``nbpe.execute.ExecutionResult.signature``); recorded by the C engine's rollout
         (``nbpe.validation.make_c_rollout``), ``None`` from MJX.
+      start_blocked: ``[N]`` bool, the robot's start penetrates the object at every lead-in
+        start tried (``c_engine.start_search``): the closed loop's executor refuses such an
+        action (``nbpe.execute.StartBlocked``), and a replay's outcome is mostly how the engine
+        resolves the penetration; ``None`` where not searched.
     """
 
     stop_time: Array
@@ -98,6 +102,7 @@ class MjxRolloutResult:
     finite: Array
     stop_progress: Array
     signature: Array | None = None
+    start_blocked: Array | None = None
 
 
 @pytree_dataclass
@@ -359,7 +364,7 @@ def make_mjx_rollout(model: mujoco.MjModel, params: SynergyParams,
     ``config.max_speed`` every action runs at its own substep count
     (:func:`nbpe.execute.paced_substeps`; the pairs are grouped by count, one compiled program
     per count, a handful since counts are doublings); with ``config.lead_in`` each pair's start
-    is searched as the C engine searches it (``c_engine.lead_in_segments``: placement checks in
+    is searched as the C engine searches it (``c_engine.start_search``: placement checks in
     MuJoCo's C engine on the host, no simulation) and the pair runs its action extended by that
     many segments, its outcome reported in the action's own waypoints (a stop on the way in is
     a stop at waypoint 0). Lanes of one count share one program whatever their lead-in: paths
@@ -428,20 +433,20 @@ def make_mjx_rollout(model: mujoco.MjModel, params: SynergyParams,
         cat = lambda *x: jnp.concatenate(x)[:n]  # noqa: E731
         return jax.tree.map(cat, *outs), jax.tree.map(cat, *refs), n_pad
 
-    def starts(acts: Actions, pair_action: np.ndarray, poses: np.ndarray) -> np.ndarray:
-        """``[N]`` each pair's lead-in (segments), the C engine's start search."""
+    def starts(acts: Actions, pair_action: np.ndarray, poses: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """``[N]`` each pair's lead-in (segments) and whether its start is blocked: the C
+        engine's start search (placement checks only)."""
         lead = np.zeros(len(pair_action), np.int64)
-        if config.lead_in == 0:
-            return lead
+        blocked = np.zeros(len(pair_action), bool)
         data = mujoco.MjData(model)
         for i, (a, pose) in enumerate(zip(pair_action, poses, strict=True)):
             mujoco.mj_resetData(model, data)
             data.qpos[lay.obj_qpos:lay.obj_qpos + 7] = pose
             mujoco.mj_forward(model, data)
-            lead[i] = c_engine.lead_in_segments(model, data, params,
-                                                jax.tree.map(lambda x, a=a: x[a], acts), lay,
-                                                config)
-        return lead
+            lead[i], blocked[i] = c_engine.start_search(
+                model, data, params, jax.tree.map(lambda x, a=a: x[a], acts), lay, config)
+        return lead, blocked
 
     def extended(acts: Actions, a: np.ndarray, lead: np.ndarray, t_ext: int) -> Actions:
         """``[K]`` action ``a[k]`` extended by ``lead[k]`` segments and held at its end to
@@ -531,7 +536,7 @@ def make_mjx_rollout(model: mujoco.MjModel, params: SynergyParams,
         t0 = time.perf_counter()
         acts = jax.tree.map(np.asarray, actions)
         pair_action = pair_action.astype(np.int64)
-        lead = starts(acts, pair_action, poses.astype(np.float64))
+        lead, blocked = starts(acts, pair_action, poses.astype(np.float64))
         # One path per distinct (action, lead-in); its substep count under the speed limit.
         uniq, path_of = np.unique(pair_action * (config.lead_in + 1) + lead,
                                   return_inverse=True)
@@ -571,8 +576,10 @@ def make_mjx_rollout(model: mujoco.MjModel, params: SynergyParams,
         stats.update(wall_s=wall, lanes=lanes_run, physics_steps=steps,
                      steps_per_s=steps / wall, chunk=chunk, devices=n_dev, platform=platform,
                      substeps={int(k): int(c) for k, c in zip(subs, sub_count, strict=True)},
-                     lead_in={int(k): int(c) for k, c in zip(leads, lead_count, strict=True)})
-        return MjxRolloutResult(**{f: jnp.asarray(v) for f, v in res.items()})
+                     lead_in={int(k): int(c) for k, c in zip(leads, lead_count, strict=True)},
+                     start_blocked=int(blocked.sum()))
+        return MjxRolloutResult(**{f: jnp.asarray(v) for f, v in res.items()},
+                                start_blocked=jnp.asarray(blocked))
 
     rollout.stats = stats
     return rollout
