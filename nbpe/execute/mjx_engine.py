@@ -448,17 +448,17 @@ def make_mjx_rollout(model: mujoco.MjModel, params: SynergyParams,
                 model, data, params, jax.tree.map(lambda x, a=a: x[a], acts), lay, config)
         return lead, blocked
 
-    def extended(acts: Actions, a: np.ndarray, lead: np.ndarray, t_ext: int) -> Actions:
-        """``[K]`` action ``a[k]`` extended by ``lead[k]`` segments and held at its end to
-        ``t_ext`` waypoints."""
-        rows = []
-        for ak, lk in zip(a, lead, strict=True):
-            one = jax.tree.map(lambda x, ak=ak: x[ak], acts)
-            one = jax.tree.map(np.asarray, c_engine.extended_action(one, int(lk)) if lk else one)
-            pad = t_ext - one.q_arm.shape[0]
-            rows.append(dataclasses.replace(one, **{
-                f: np.concatenate([getattr(one, f), np.repeat(getattr(one, f)[-1:], pad, 0)])
-                for f in ("wrist", "sigma", "q_arm")}))
+    def path(acts: Actions, a: int, lead: int) -> Actions:
+        """Action ``a`` extended by ``lead`` segments (the C engine's extended action)."""
+        one = jax.tree.map(lambda x: x[a], acts)
+        return jax.tree.map(np.asarray, c_engine.extended_action(one, lead) if lead else one)
+
+    def held_to(paths: Sequence[Actions], t_ext: int) -> Actions:
+        """``[K]`` the paths, each held at its end to ``t_ext`` waypoints."""
+        rows = [dataclasses.replace(one, **{
+            f: np.concatenate([getattr(one, f), np.repeat(getattr(one, f)[-1:],
+                                                          t_ext - one.q_arm.shape[0], 0)])
+            for f in ("wrist", "sigma", "q_arm")}) for one in paths]
         return jax.tree.map(lambda *x: np.stack(x), *rows)
 
     def run_group(acts: Actions, n_wp: np.ndarray, which: np.ndarray, poses: np.ndarray,
@@ -541,10 +541,10 @@ def make_mjx_rollout(model: mujoco.MjModel, params: SynergyParams,
         uniq, path_of = np.unique(pair_action * (config.lead_in + 1) + lead,
                                   return_inverse=True)
         path_a, path_lead = np.divmod(uniq, config.lead_in + 1)
+        all_paths = [path(acts, int(a), int(ld)) for a, ld in zip(path_a, path_lead,
+                                                                   strict=True)]
         path_n = np.asarray([config.substeps if geom is None else c_engine.paced_substeps(
-            geom, params, jax.tree.map(lambda x, a=a: x[a], acts) if not ld else
-            c_engine.extended_action(jax.tree.map(lambda x, a=a: x[a], acts), int(ld)),
-            config, lay.timestep) for a, ld in zip(path_a, path_lead, strict=True)])
+            geom, params, one, config, lay.timestep) for one in all_paths])
         pair_n = path_n[path_of]
         res: dict[str, np.ndarray] = {}
         lanes_run = steps = 0
@@ -554,7 +554,7 @@ def make_mjx_rollout(model: mujoco.MjModel, params: SynergyParams,
             t_ext = t_n + int(path_lead[paths].max())
             local = np.searchsorted(paths, path_of[mine])  # pair -> row of this group's paths
             cfg = dataclasses.replace(fixed, substeps=int(sub))
-            out, run = run_group(extended(acts, path_a[paths], path_lead[paths], t_ext),
+            out, run = run_group(held_to([all_paths[k] for k in paths], t_ext),
                                  t_n + path_lead[paths], local, poses[mine], w_th[mine],
                                  q_th[mine], keys[mine], cfg)
             lanes_run += run
